@@ -1,0 +1,39 @@
+# fillsense: every target sets itself up from a fresh clone.
+TORCH_SPEC ?= torch==2.13.0
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.fillsense-setup
+# What the installed environment was built from; a change re-runs the install.
+SETUP_KEY = $(TORCH_SPEC) $(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+SCALE ?= demo
+export PIP_DISABLE_PIP_VERSION_CHECK = 1
+
+.PHONY: setup test demo lint clean-data
+
+setup:
+	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
+		echo "setup: $(VENV) is up to date ($(TORCH_SPEC))"; \
+	else \
+		set -e; \
+		[ -x "$(PY)" ] || $(PYTHON) -m venv $(VENV); \
+		echo "setup: installing $(TORCH_SPEC) first, then fillsense[dev]"; \
+		$(PY) -m pip install --quiet "$(TORCH_SPEC)"; \
+		$(PY) -m pip install --quiet -e '.[dev]'; \
+		echo "$(SETUP_KEY)" > $(STAMP); \
+	fi
+
+test: setup
+	$(PY) -m pytest -q
+
+# The main job on the embedded default: simulated recordings (issue #5 grows it into the
+# full paper experiment).
+demo: setup
+	$(PY) -m fillsense.simulate scale=$(SCALE) skip_existing=true
+
+lint: setup
+	$(VENV)/bin/ruff check src tests
+	$(VENV)/bin/ruff format --check src tests
+
+clean-data:
+	rm -rf data/simulated

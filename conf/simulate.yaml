@@ -1,0 +1,133 @@
+# python -m fillsense.simulate [scale=tiny|demo|paper] [key=value ...]
+# Writes a dataset folder: recordings/<id>/ (rosbag2 + MCAP), manifest.csv, annotations.json.
+defaults:
+  - _self_
+  - scale: demo
+
+out_dir: data/simulated/${scale.name}
+seed: 0
+workers: 2                 # parallel processes; episodes are independent
+skip_existing: false       # a complete dataset with the same config is kept as it is
+overwrite: false           # replace an existing out_dir
+
+# The paper's 7 classes. Labels, containers and fills are data, not code.
+classes:
+  - {label: bottle_empty, container: bottle, fill: empty}
+  - {label: bottle_half, container: bottle, fill: half}
+  - {label: bottle_full, container: bottle, fill: full}
+  - {label: spam_empty, container: spam, fill: empty}
+  - {label: spam_full, container: spam, fill: full}
+  - {label: can_empty, container: can, fill: empty}
+  - {label: can_full, container: can, fill: full}
+fills: {empty: 0.0, half: 0.5, full: 1.0}   # share of the content mass
+containers:
+  bottle:   # 0.5 l PET water bottle, side grasp
+    {kind: bottle, size: [0.033, 0.033, 0.21], grasp: side, mass_empty: 0.015,
+     content_full: 0.5, liquid: true, visual_fill: {empty: 0.0, half: 0.45, full: 0.88}}
+  spam:     # YCB potted meat can (box 0.05 x 0.097 x 0.082 m, 370 g full), top grasp
+    {kind: spam, size: [0.05, 0.097, 0.082], grasp: top, mass_empty: 0.03,
+     content_full: 0.34, liquid: false}
+  can:      # YCB tomato soup can (r 0.033, h 0.101 m, 349 g full), side grasp
+    {kind: can, size: [0.033, 0.033, 0.101], grasp: side, mass_empty: 0.045,
+     content_full: 0.304, liquid: false}
+
+topics:     # NICOL-like names; the data config maps them to modalities
+  image: /head_camera/color/image_raw/compressed
+  tactile: /right/AllSensors
+  joints: /right/open_manipulator_p/joint_states
+image_format: jpeg         # jpeg | png (sensor_msgs/CompressedImage) | raw (sensor_msgs/Image rgb8)
+jpeg_quality: 90
+bag: {compression: zstd, chunk_size: 1048576, max_file_mb: null}   # max_file_mb splits like --max-bag-size
+
+camera:
+  width: ${scale.image_width}
+  height: ${scale.image_height}
+  hfov_deg: 110
+  position: [0.05, 0.0, 0.62]
+  look_at: [0.6, -0.1, 0.0]
+  distortion: [-0.02, 0.003, 0.0, 0.0]
+timing:
+  camera_hz: 30
+  tactile_hz: 50
+  joints_hz: 40
+  clock_jitter_ms: 0.3
+  latency_ms: {image: [45.0, 8.0], tactile: [6.0, 2.0], joints: [4.0, 1.5]}   # mean, sd
+annotate: {every_nth: 10, margin_s: 1.0}   # COCO boxes for every 10th frame near the held phase
+
+episode:
+  approach_s: [0.8, 1.4]
+  close_s: 0.35
+  lift_s: [0.7, 1.1]
+  move_s: ${scale.move_s}
+  place_s: [0.7, 1.1]
+  release_s: 0.35
+  retreat_s: [0.4, 0.8]
+  lift_height_m: [0.10, 0.22]
+  move_amplitude_m: [0.04, 0.14]
+  move_frequency_hz: [0.2, 0.6]
+  position_jitter_m: 0.03
+  idle_s: 0.3                      # before the approach and after the retreat
+  table_position: [0.55, -0.15]    # where the container stands (x, y)
+  grasp_height_frac: [0.3, 0.6]    # side grasp: where the fingers meet the container
+
+# ---- Difficulty knobs. Defaults aim at the paper's unimodal accuracies with its protocol
+# (tactile ~75 %, vision ~61 %, proprioception ~43 %); calibrated with the training (#4). ----
+grip:
+  base_force_n: [3.0, 8.0]      # grip controller's minimum force: hides light loads
+  slip_margin: 1.4
+  friction_mu: [0.6, 1.0]
+  tau_s: 0.08
+  slosh_hz: [2.0, 3.5]
+  slosh_damping: 0.08
+  slosh_mass_fraction: {half: 0.35, full: 0.05}
+tactile:
+  sensor_ids: [0, 1, 2, 3, 4]     # thumb, index, middle, ring, little
+  contact_prob:                   # chance that each finger touches, per grasp type
+    side: [1.0, 1.0, 1.0, 0.8, 0.4]
+    top: [1.0, 1.0, 1.0, 1.0, 0.5]
+  sensed_load_share: [0.4, 0.9]   # share of the load on the fingertip sensors (rest: palm)
+  finger_angle_sd_deg: 20.0
+  placement_wobble: 0.15
+  counts_per_newton: 100.0
+  gain_spread: 0.25
+  offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets
+  noise_sd_counts: 6.0
+  drift_sd_counts_per_s: 4.0
+  dropout_prob: 0.003             # a message that lacks one sensor (absent from the array)
+proprio:
+  shoulder: [0.0, -0.30, 0.38]    # right shoulder in the table frame (m)
+  upper_arm_m: 0.32
+  forearm_m: 0.30
+  upper_arm_kg: 1.6
+  forearm_kg: 1.2
+  hand_kg: 0.6
+  friction_nm: [0.3, 0.8]
+  viscous_nms: 0.5
+  effort_noise_sd: 1.5            # the paper's weakest sense: noisy motor efforts
+  effort_offset_sd: 1.0
+  position_noise_rad: 0.002
+  velocity_noise_rads: 0.02
+  finger_effort_per_n: 0.05
+  finger_effort_noise_sd: 0.05
+vision:
+  light_gain: [0.6, 1.3]
+  light_tint_sd: 0.05
+  flicker: 0.05
+  water_line_visibility: [0.0, 1.0]   # per-episode lighting of the water line
+  visibility_swing: 0.4
+  dent_depth_m: 0.003                 # an empty container gives a little under the grip
+  hold_tilt_rad: 0.06
+  renderer:
+    bottle_alpha: 0.15
+    water_tint_alpha: 0.12
+    water_line_contrast: 0.6
+    specular: 0.5
+    noise_sigma: 3.0
+    n_clutter: 3
+    dent_scale: 1.0
+
+hydra:
+  run:
+    dir: outputs/simulate/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,3 @@
+"""fillsense: multimodal container-content classification on robots."""
+
+__version__ = "0.1.0"

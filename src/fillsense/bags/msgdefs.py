@@ -1,0 +1,94 @@
+"""ROS 2 message definitions (``ros2msg`` schema text) of the types fillsense writes.
+
+A schema embedded in an MCAP file must carry the full text of every dependency, each after a
+line of exactly 80 ``=`` and a ``MSG: pkg/Type`` line, as rosbag2 writes it; readers such as
+``rosbags`` reject shorter separators.
+"""
+
+from __future__ import annotations
+
+SEPARATOR = "=" * 80
+
+# Field text of each type, as in its .msg file (nested types spelled pkg/Type).
+_FIELDS: dict[str, str] = {
+    "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
+    "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
+    "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Wrench": "geometry_msgs/Vector3 force\ngeometry_msgs/Vector3 torque",
+    "geometry_msgs/WrenchStamped": "std_msgs/Header header\ngeometry_msgs/Wrench wrench",
+    "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data",
+    "sensor_msgs/Image": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+        "uint8 is_bigendian\nuint32 step\nuint8[] data"
+    ),
+    "sensor_msgs/JointState": (
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
+        "float64[] effort"
+    ),
+    # Seed Robotics fingertip sensors (RH8D hand): counts, not newtons. The ROS 1 message
+    # calls the last field is_3D; ROS 2 (rosidl) only allows lower-case field names.
+    "sensor_pkg/LoneSensor": (
+        "int8 id\nint64 fx\nint64 fy\nint64 fz\nfloat64 abs\nfloat64 yaw\nfloat64 pitch\n"
+        "bool is_present\nbool is_3d"
+    ),
+    "sensor_pkg/AllSensors": "std_msgs/Header header\nint8 length\nsensor_pkg/LoneSensor[] data",
+}
+
+_PRIMITIVES = {
+    "bool",
+    "byte",
+    "char",
+    "float32",
+    "float64",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "int64",
+    "uint64",
+    "string",
+    "wstring",
+}
+
+
+def _short(datatype: str) -> str:
+    """``pkg/msg/Type`` -> ``pkg/Type``."""
+    parts = datatype.split("/")
+    if len(parts) == 3 and parts[1] == "msg":
+        return f"{parts[0]}/{parts[2]}"
+    return datatype
+
+
+def fields(datatype: str) -> list[tuple[str, str]]:
+    """(type, name) of each field of ``datatype``, nested types as ``pkg/Type``."""
+    key = _short(datatype)
+    if key not in _FIELDS:
+        raise KeyError(f"no message definition for {datatype!r}; known: {sorted(_FIELDS)}")
+    out = []
+    for line in _FIELDS[key].splitlines():
+        ftype, name = line.split()
+        out.append((ftype, name))
+    return out
+
+
+def _dependencies(datatype: str, seen: list[str]) -> list[str]:
+    for ftype, _ in fields(datatype):
+        base = ftype.split("[")[0]
+        if base in _PRIMITIVES or base in seen:
+            continue
+        seen.append(base)
+        _dependencies(base, seen)
+    return seen
+
+
+def msgdef(datatype: str) -> str:
+    """Full ``ros2msg`` text of ``datatype`` (``pkg/msg/Type``) with all its dependencies."""
+    text = [_FIELDS[_short(datatype)]]
+    for dep in _dependencies(datatype, []):
+        text += [SEPARATOR, f"MSG: {dep}", _FIELDS[dep]]
+    return "\n".join(text) + "\n"
+
+
+MSGDEFS: dict[str, str] = {f"{t.split('/')[0]}/msg/{t.split('/')[1]}": msgdef(t) for t in _FIELDS}

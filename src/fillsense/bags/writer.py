@@ -1,0 +1,237 @@
+"""A rosbag2 folder writer: ``metadata.yaml`` plus ``<name>_<i>.mcap`` files, as
+``ros2 bag record -s mcap`` lays them out (profile ``ros2``, ``ros2msg`` schemas, ``cdr``
+messages, chunked and compressed), optionally split by size like ``--max-bag-size``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_ros2._dynamic import serialize_dynamic
+
+from fillsense import __version__
+from fillsense.bags.msgdefs import _PRIMITIVES, MSGDEFS, fields
+
+# What `ros2 bag record` stores for a default sensor-data subscription.
+_QOS = (
+    "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 0\n"
+    "    nsec: 0\n  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n"
+    "  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n"
+    "  avoid_ros_namespace_conventions: false"
+)
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+class BagWriteError(ValueError):
+    """A message that does not fit its topic's type, or a misuse of the writer."""
+
+
+def _check(value: Any, ftype: str, where: str) -> None:
+    """Raise on values the CDR encoder would silently zero, pad or reject."""
+    base, is_array = ftype.split("[")[0], "[" in ftype
+    if is_array:
+        if base == "uint8":
+            if not isinstance(value, bytes | bytearray):
+                raise BagWriteError(f"{where}: uint8[] must be bytes, got {type(value).__name__}")
+            return
+        if not isinstance(value, list | tuple):
+            raise BagWriteError(
+                f"{where}: {ftype} must be a list, got {type(value).__name__}"
+                " (numpy arrays: use .tolist())"
+            )
+        for i, item in enumerate(value[:1]):
+            _check(item, base, f"{where}[{i}]")
+        return
+    if base in _PRIMITIVES:
+        return
+    if not isinstance(value, dict):
+        raise BagWriteError(f"{where}: {base} must be a dict, got {type(value).__name__}")
+    names = [n for _, n in fields(base)]
+    missing, extra = set(names) - set(value), set(value) - set(names)
+    if missing or extra:
+        raise BagWriteError(
+            f"{where} ({base}): missing fields {sorted(missing)}, unknown fields {sorted(extra)}"
+        )
+    for t, n in fields(base):
+        _check(value[n], t, f"{where}.{n}")
+
+
+class BagWriter:
+    """Write one recording into the folder ``bag_dir`` (created; must not exist yet).
+
+    Use as a context manager; ``close()`` finishes every file and writes ``metadata.yaml``
+    last, so a folder with a metadata file is a complete bag.
+    """
+
+    def __init__(
+        self,
+        bag_dir: str | os.PathLike,
+        *,
+        compression: str = "zstd",
+        chunk_size: int = 1 << 20,
+        max_file_bytes: int | None = None,
+        ros_distro: str = "jazzy",
+    ) -> None:
+        if compression not in _COMPRESSION:
+            raise BagWriteError(
+                f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}"
+            )
+        self.dir = Path(bag_dir)
+        self.dir.mkdir(parents=True, exist_ok=False)
+        self._compression = _COMPRESSION[compression]
+        self._chunk_size = chunk_size
+        self._max_file_bytes = max_file_bytes
+        self._ros_distro = ros_distro
+        self._types: dict[str, str] = {}
+        self._counts: dict[str, int] = {}
+        self._files: list[dict[str, Any]] = []
+        self._stream = None
+        self._writer: McapWriter | None = None
+        self._channels: dict[str, int] = {}
+        self._encoders: dict[str, Any] = {}
+        self._checked: set[str] = set()
+        self._closed = False
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        if self._writer is not None:
+            raise BagWriteError(f"topic {topic}: add every topic before the first write")
+        if msgtype not in MSGDEFS:
+            raise BagWriteError(
+                f"topic {topic}: no message definition for {msgtype!r}; known: {sorted(MSGDEFS)}"
+            )
+        self._types[topic] = msgtype
+        self._counts.setdefault(topic, 0)
+        if msgtype not in self._encoders:
+            self._encoders[msgtype] = serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+
+    def _open_file(self) -> None:
+        path = self.dir / f"{self.dir.name}_{len(self._files)}.mcap"
+        self._stream = open(path, "wb")  # noqa: SIM115 - closed in _close_file
+        self._writer = McapWriter(
+            self._stream, chunk_size=self._chunk_size, compression=self._compression
+        )
+        self._writer.start(profile="ros2", library=f"fillsense {__version__}")
+        # rosbag2 repeats the topic's QoS in the channel; readers (rosbags) match on it.
+        schemas = {
+            t: self._writer.register_schema(t, SchemaEncoding.ROS2, MSGDEFS[t].encode())
+            for t in sorted(set(self._types.values()))
+        }
+        self._channels = {
+            topic: self._writer.register_channel(
+                topic,
+                MessageEncoding.CDR,
+                schemas[t],
+                metadata={"offered_qos_profiles": _QOS, "topic_type_hash": ""},
+            )
+            for topic, t in self._types.items()
+        }
+        self._files.append({"path": path.name, "start": None, "end": None, "count": 0})
+
+    def _close_file(self) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.finish()
+            finally:
+                self._stream.close()
+                self._writer = self._stream = None
+
+    def write(
+        self,
+        topic: str,
+        message: dict[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        if self._closed:
+            raise BagWriteError(f"{self.dir}: write after close")
+        if topic not in self._types:
+            raise BagWriteError(f"topic {topic} was not added (add_topic) before writing")
+        msgtype = self._types[topic]
+        if topic not in self._checked:
+            _check(message, msgtype.replace("/msg/", "/"), topic)
+            self._checked.add(topic)
+        if self._writer is None:
+            self._open_file()
+        count = self._counts[topic]
+        self._writer.add_message(
+            self._channels[topic],
+            log_time=log_time_ns,
+            data=self._encoders[msgtype](message),
+            publish_time=publish_time_ns or log_time_ns,
+            sequence=count,
+        )
+        f = self._files[-1]
+        f["start"] = log_time_ns if f["start"] is None else min(f["start"], log_time_ns)
+        f["end"] = log_time_ns if f["end"] is None else max(f["end"], log_time_ns)
+        f["count"] += 1
+        self._counts[topic] += 1
+        if self._max_file_bytes and self._stream.tell() >= self._max_file_bytes:
+            self._close_file()
+
+    def close(self) -> Path:
+        if self._closed:
+            return self.dir
+        self._close_file()
+        self._closed = True
+        files = [f for f in self._files if f["count"]]
+        start = min((f["start"] for f in files), default=0)
+        end = max((f["end"] for f in files), default=0)
+        info = {
+            "version": 8,
+            "storage_identifier": "mcap",
+            "duration": {"nanoseconds": end - start},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": sum(self._counts.values()),
+            "topics_with_message_count": [
+                {
+                    "topic_metadata": {
+                        "name": t,
+                        "type": self._types[t],
+                        "serialization_format": "cdr",
+                        "offered_qos_profiles": _QOS,
+                        "type_description_hash": "",
+                    },
+                    "message_count": self._counts[t],
+                }
+                for t in self._types
+            ],
+            "compression_format": "",
+            "compression_mode": "",
+            "relative_file_paths": [f["path"] for f in files],
+            "files": [
+                {
+                    "path": f["path"],
+                    "starting_time": {"nanoseconds_since_epoch": f["start"]},
+                    "duration": {"nanoseconds": f["end"] - f["start"]},
+                    "message_count": f["count"],
+                }
+                for f in files
+            ],
+            "custom_data": None,
+            "ros_distro": self._ros_distro,
+        }
+        tmp = self.dir / "metadata.yaml.tmp"
+        tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
+        os.replace(tmp, self.dir / "metadata.yaml")
+        return self.dir
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            # Leave no metadata.yaml: the folder does not look like a complete bag.
+            self._close_file()
+            self._closed = True

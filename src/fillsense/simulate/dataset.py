@@ -1,0 +1,333 @@
+"""Write a whole simulated dataset folder, atomically, episodes in parallel processes."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import fields as dc_fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from fillsense import __version__
+from fillsense.simulate.containers import ClassSpec, build_containers
+from fillsense.simulate.motion import EpisodeKnobs, GripKnobs
+from fillsense.simulate.recording import (
+    IMAGE_TYPES,
+    EpisodeSpec,
+    SensorTiming,
+    SimSettings,
+    VisionKnobs,
+    write_recording,
+)
+from fillsense.simulate.robot import ArmKnobs
+from fillsense.simulate.tactile import TactileKnobs
+
+log = logging.getLogger(__name__)
+
+MANIFEST_COLUMNS = [
+    "recording",
+    "container",
+    "fill",
+    "label",
+    "grasp",
+    "seed",
+    "held_start_ns",
+    "held_end_ns",
+]
+T0_NS = 1_700_000_000_000_000_000  # recordings start at a fixed epoch: same seed, same bytes
+RECORDING_GAP_NS = 120_000_000_000
+
+
+class SimConfigError(ValueError):
+    """A simulator setting that cannot work; the message names the key."""
+
+
+def _knobs(cls, cfg: dict, key: str):
+    names = {f.name for f in dc_fields(cls)}
+    unknown = set(cfg) - names
+    if unknown:
+        raise SimConfigError(f"{key}: unknown setting(s) {sorted(unknown)}; known: {sorted(names)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+
+
+def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
+    """Validate the composed config (a plain dict) and build what the workers need."""
+    scale = cfg["scale"]
+    n = scale.get("episodes_per_class")
+    if not isinstance(n, int) or n < 1:
+        raise SimConfigError(f"scale.episodes_per_class must be an integer >= 1, got {n!r}")
+    if not isinstance(cfg["workers"], int) or cfg["workers"] < 1:
+        raise SimConfigError(f"workers must be an integer >= 1, got {cfg['workers']!r}")
+    cam = dict(cfg["camera"])
+    for k in ("width", "height"):
+        if not isinstance(cam[k], int) or cam[k] < 32:
+            raise SimConfigError(f"camera.{k} must be an integer >= 32, got {cam[k]!r}")
+    if cfg["image_format"] not in IMAGE_TYPES:
+        raise SimConfigError(
+            f"image_format must be one of {sorted(IMAGE_TYPES)}, got {cfg['image_format']!r}"
+        )
+    containers = build_containers(cfg["containers"])
+    classes = []
+    for i, c in enumerate(cfg["classes"]):
+        spec = ClassSpec(**c)
+        if spec.container not in containers:
+            raise SimConfigError(
+                f"classes[{i}] ({spec.label}): unknown container "
+                f"{spec.container!r}; known: {sorted(containers)}"
+            )
+        if spec.fill not in cfg["fills"]:
+            raise SimConfigError(
+                f"classes[{i}] ({spec.label}): unknown fill {spec.fill!r}; "
+                f"known: {sorted(cfg['fills'])}"
+            )
+        classes.append(spec)
+    if len({c.label for c in classes}) != len(classes):
+        raise SimConfigError("classes: labels must be unique")
+    every = cfg["annotate"]["every_nth"]
+    if not isinstance(every, int) or every < 1:
+        raise SimConfigError(f"annotate.every_nth must be an integer >= 1, got {every!r}")
+    vision = dict(cfg["vision"])
+    settings = SimSettings(
+        containers=containers,
+        fills={k: float(v) for k, v in cfg["fills"].items()},
+        topics=dict(cfg["topics"]),
+        camera=cam,
+        image_format=cfg["image_format"],
+        jpeg_quality=int(cfg["jpeg_quality"]),
+        bag=dict(cfg["bag"]),
+        annotate_every_nth=every,
+        annotate_margin_s=float(cfg["annotate"]["margin_s"]),
+        episode=_knobs(EpisodeKnobs, cfg["episode"], "episode"),
+        grip=_knobs(GripKnobs, cfg["grip"], "grip"),
+        tactile=_knobs(TactileKnobs, cfg["tactile"], "tactile"),
+        arm=_knobs(ArmKnobs, cfg["proprio"], "proprio"),
+        vision=_knobs(VisionKnobs, vision, "vision"),
+        timing=_knobs(SensorTiming, cfg["timing"], "timing"),
+    )
+    for key, rng in (
+        ("episode.move_s", settings.episode.move_s),
+        ("episode.approach_s", settings.episode.approach_s),
+    ):
+        if min(rng) <= 0:
+            raise SimConfigError(f"{key} must be positive, got {list(rng)}")
+    return settings, classes
+
+
+def episode_specs(classes: list[ClassSpec], per_class: int, seed: int) -> list[EpisodeSpec]:
+    """Recording ids say nothing about the class: classes are shuffled over the ids."""
+    order = [c for c in classes for _ in range(per_class)]
+    perm = np.random.default_rng(seed).permutation(len(order))
+    specs = []
+    for i, j in enumerate(perm):
+        c = order[j]
+        ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+        specs.append(
+            EpisodeSpec(
+                recording=f"rec_{i:04d}",
+                label=c.label,
+                container=c.container,
+                fill=c.fill,
+                seed=ep_seed,
+                t0_ns=T0_NS + i * RECORDING_GAP_NS,
+            )
+        )
+    return specs
+
+
+def config_hash(cfg: dict) -> str:
+    keep = {
+        k: v
+        for k, v in cfg.items()
+        if k not in ("workers", "skip_existing", "overwrite", "out_dir", "hydra")
+    }
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check_writable(out_dir: Path) -> None:
+    parent = out_dir.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".fillsense-probe-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise SimConfigError(
+            f"out_dir {out_dir}: cannot write into {parent} ({e.strerror}); "
+            "choose a writable out_dir=..."
+        ) from None
+
+
+def _coco(results: list[dict], categories: list[str]) -> dict:
+    cat_id = {name: i + 1 for i, name in enumerate(categories)}
+    images, annotations = [], []
+    for r in results:
+        rec, w_h = r["row"]["recording"], r["image_size"]
+        for f in r["frames"]:
+            image_id = len(images) + 1
+            images.append(
+                {
+                    "id": image_id,
+                    "file_name": f"{rec}/{f['stamp_ns']}.jpg",
+                    "width": w_h[0],
+                    "height": w_h[1],
+                    "recording": rec,
+                    "stamp_ns": f["stamp_ns"],
+                    "frame_index": f["frame_index"],
+                }
+            )
+            x, y, w, h = f["bbox"]
+            annotations.append(
+                {
+                    "id": len(annotations) + 1,
+                    "image_id": image_id,
+                    "category_id": cat_id[r["row"]["container"]],
+                    "bbox": [x, y, w, h],
+                    "area": round(w * h, 2),
+                    "iscrowd": 0,
+                }
+            )
+    return {
+        "info": {
+            "description": "fillsense simulated recordings: container boxes",
+            "version": __version__,
+        },
+        "images": images,
+        "annotations": annotations,
+        "categories": [
+            {"id": i, "name": n, "supercategory": "container"} for n, i in cat_id.items()
+        ],
+    }
+
+
+def _run(
+    specs: list[EpisodeSpec], settings: SimSettings, rec_dir: Path, workers: int
+) -> list[dict]:
+    bar = tqdm(total=len(specs), desc="simulating", unit="rec", dynamic_ncols=True)
+    results = []
+    try:
+        if workers == 1:
+            for spec in specs:
+                results.append(write_recording(spec, settings, rec_dir))
+                bar.update()
+        else:
+            # spawn: fresh interpreters, no inherited OpenCV thread pools (fork + cv2 can hang)
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(write_recording, s, settings, rec_dir): s for s in specs}
+                for fut in as_completed(futures):
+                    results.append(fut.result())
+                    bar.update()
+    finally:
+        bar.close()
+    return sorted(results, key=lambda r: r["row"]["recording"])
+
+
+def simulate_dataset(cfg: dict) -> dict[str, Any]:
+    """Write the dataset described by ``cfg`` (the composed config as a plain dict) and return
+    its summary. The folder appears complete or not at all."""
+    settings, classes = settings_from_config(cfg)
+    out_dir = Path(cfg["out_dir"]).expanduser().resolve()
+    digest = config_hash(cfg)
+    info_path = out_dir / "dataset.json"
+    if out_dir.exists():
+        if info_path.exists() and not cfg["overwrite"]:
+            info = json.loads(info_path.read_text())
+            if cfg["skip_existing"] and info.get("config_hash") == digest:
+                log.info("%s is up to date (same config); nothing to do", out_dir)
+                return info
+            raise SimConfigError(
+                f"out_dir {out_dir} already holds a dataset"
+                + ("" if info.get("config_hash") == digest else " from a different config")
+                + "; pass overwrite=true to replace it or choose another out_dir=..."
+            )
+        if not cfg["overwrite"] and any(out_dir.iterdir()):
+            raise SimConfigError(
+                f"out_dir {out_dir} exists and is not a fillsense dataset; "
+                "pass overwrite=true to replace it or choose another out_dir"
+            )
+    _check_writable(out_dir)
+
+    specs = episode_specs(classes, cfg["scale"]["episodes_per_class"], int(cfg["seed"]))
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "recordings").mkdir(parents=True)
+    started = time.perf_counter()
+    try:
+        results = _run(specs, settings, tmp / "recordings", min(cfg["workers"], len(specs)))
+        with open(tmp / "manifest.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=MANIFEST_COLUMNS)
+            w.writeheader()
+            w.writerows(r["row"] for r in results)
+        coco = _coco(results, list(settings.containers))
+        (tmp / "annotations.json").write_text(json.dumps(coco))
+        info = _summary(results, classes, settings, tmp, time.perf_counter() - started)
+        info.update(
+            config_hash=digest,
+            fillsense_version=__version__,
+            scale=cfg["scale"]["name"],
+            seed=int(cfg["seed"]),
+            config=cfg,
+        )
+        (tmp / "dataset.json").write_text(json.dumps(info, indent=2))
+        if out_dir.exists():
+            trash = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            os.replace(out_dir, trash)
+            shutil.rmtree(trash)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    info["path"] = str(out_dir)
+    return info
+
+
+def _summary(
+    results: list[dict], classes: list[ClassSpec], settings: SimSettings, root: Path, seconds: float
+) -> dict[str, Any]:
+    per_class = {c.label: {"recordings": 0, "held_s": 0.0} for c in classes}
+    for r in results:
+        per_class[r["row"]["label"]]["recordings"] += 1
+        per_class[r["row"]["label"]]["held_s"] += r["held_s"]
+    topics = settings.topics
+    messages = {topics[k]: sum(r["counts"][k] for r in results) for k in topics}
+    duration = sum(r["duration_s"] for r in results)
+    size = sum(p.stat().st_size for p in (root / "recordings").rglob("*") if p.is_file())
+    return {
+        "recordings": len(results),
+        "classes": per_class,
+        "messages": messages,
+        "recorded_s": round(duration, 1),
+        "held_s": round(sum(r["held_s"] for r in results), 1),
+        "annotated_frames": sum(len(r["frames"]) for r in results),
+        "image_size": results[0]["image_size"] if results else None,
+        "bytes": size,
+        "generation_s": round(seconds, 1),
+    }
+
+
+def format_summary(info: dict[str, Any]) -> str:
+    lines = [
+        f"dataset {info.get('path', '')}  (scale={info['scale']}, seed={info['seed']})",
+        f"  {info['recordings']} recordings, {info['recorded_s']} s recorded, "
+        f"{info['held_s']} s held, {info['bytes'] / 2**20:.1f} MiB, "
+        f"images {info['image_size'][0]}x{info['image_size'][1]}",
+        f"  {'class':<14}{'recordings':>11}{'held s':>9}",
+    ]
+    for label, c in info["classes"].items():
+        lines.append(f"  {label:<14}{c['recordings']:>11}{c['held_s']:>9.1f}")
+    for topic, n in info["messages"].items():
+        lines.append(f"  {topic}: {n} messages ({n / info['recorded_s']:.1f}/s)")
+    lines.append(
+        f"  {info['annotated_frames']} annotated frames (annotations.json), "
+        f"generated in {info['generation_s']} s"
+    )
+    return "\n".join(lines)

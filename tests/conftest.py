@@ -1,0 +1,56 @@
+"""Shared fixtures: configs composed once through Hydra, one tiny simulated dataset per
+session written by the real command line."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from fillsense.paths import CONF_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = REPO.parent / "shared" / "fixtures"
+
+
+def compose_config(name: str, overrides: list[str] | None = None) -> dict:
+    """The composed config ``name`` (e.g. ``simulate``) as a plain dict."""
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose(name, overrides=overrides or [])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+@pytest.fixture(scope="session")
+def sim_cfg() -> dict:
+    """The simulator config at test size."""
+    return compose_config("simulate", ["scale=tiny"])
+
+
+def run_cli(module: str, *args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """``python -m fillsense.simulate scale=tiny`` as a user runs it (2 worker processes)."""
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    logs = tmp_path_factory.mktemp("simlogs")
+    proc = run_cli(
+        "fillsense.simulate", "scale=tiny", f"out_dir={out}", "workers=2", f"hydra.run.dir={logs}"
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "14 recordings" in proc.stdout, proc.stdout
+    return out

@@ -1,0 +1,118 @@
+"""The rosbag2 writer: standard bags that independent readers accept, validated input."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+
+from fillsense.bags import MSGDEFS, BagWriteError, BagWriter
+from fillsense.bags.msgdefs import SEPARATOR
+
+
+def _header(ns: int) -> dict:
+    return {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": "f"}
+
+
+def _joints(ns: int) -> dict:
+    return {
+        "header": _header(ns),
+        "name": ["a", "b"],
+        "position": [0.1, 0.2],
+        "velocity": [0.0, 0.0],
+        "effort": [1.0, -1.0],
+    }
+
+
+def test_msgdefs_carry_every_dependency_after_80_char_separators():
+    text = MSGDEFS["sensor_pkg/msg/AllSensors"]
+    sections = text.split(SEPARATOR + "\n")
+    assert len(SEPARATOR) == 80
+    names = [s.splitlines()[0] for s in sections[1:]]
+    assert sorted(names) == [
+        "MSG: builtin_interfaces/Time",
+        "MSG: sensor_pkg/LoneSensor",
+        "MSG: std_msgs/Header",
+    ]
+    assert "std_msgs/Header header" in sections[0]
+
+
+def test_split_bag_reads_back_with_both_readers(tmp_path: Path):
+    t0 = 1_700_000_000 * 10**9
+    with BagWriter(tmp_path / "bag", max_file_bytes=4096, chunk_size=1024) as w:
+        w.add_topic("/joints", "sensor_msgs/msg/JointState")
+        w.add_topic("/img", "sensor_msgs/msg/CompressedImage")
+        for i in range(200):
+            w.write("/joints", _joints(t0 + i * 10**7), t0 + i * 10**7 + 1000)
+            if i % 4 == 0:
+                w.write(
+                    "/img",
+                    {
+                        "header": _header(t0 + i * 10**7),
+                        "format": "jpeg",
+                        "data": bytes(range(256)),
+                    },
+                    t0 + i * 10**7 + 5000,
+                )
+    meta = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    files = info["relative_file_paths"]
+    assert len(files) > 1 and files[0] == "bag_0.mcap"
+    assert info["message_count"] == 250
+    assert {
+        t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]
+    } == {"/joints": 200, "/img": 50}
+    assert sum(f["message_count"] for f in info["files"]) == 250
+
+    n = 0
+    for name in files:
+        with open(tmp_path / "bag" / name, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            assert reader.get_header().profile == "ros2"
+            for schema, channel, message, decoded in reader.iter_decoded_messages():
+                assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+                assert message.log_time >= decoded.header.stamp.sec * 10**9
+                n += 1
+    assert n == 250
+    with AnyReader([tmp_path / "bag"]) as r:
+        msgs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages()]
+    assert len(msgs) == 250
+    assert list(msgs[0].position) == [0.1, 0.2]
+
+
+def test_numpy_arrays_and_missing_fields_are_refused_naming_the_field(tmp_path: Path):
+    with BagWriter(tmp_path / "a") as w:
+        w.add_topic("/joints", "sensor_msgs/msg/JointState")
+        bad = _joints(0) | {"position": np.zeros(2)}
+        with pytest.raises(BagWriteError, match=r"/joints\.position.*tolist"):
+            w.write("/joints", bad, 1)
+    with BagWriter(tmp_path / "b") as w:
+        w.add_topic("/t", "sensor_pkg/msg/AllSensors")
+        sensor = {
+            "id": 0,
+            "fx": 1,
+            "fy": 2,
+            "fz": 3,
+            "abs": 1.0,
+            "yaw": 0.0,
+            "pitch": 0.0,
+            "is_present": True,
+        }
+        with pytest.raises(BagWriteError, match=r"/t\.data\[0\].*missing fields \['is_3d'\]"):
+            w.write("/t", {"header": _header(0), "length": 1, "data": [sensor]}, 1)
+    with pytest.raises(BagWriteError, match="was not added"), BagWriter(tmp_path / "c") as w:
+        w.write("/nope", _joints(0), 1)
+
+
+def test_a_failed_recording_leaves_no_metadata(tmp_path: Path):
+    with pytest.raises(RuntimeError), BagWriter(tmp_path / "bag") as w:
+        w.add_topic("/joints", "sensor_msgs/msg/JointState")
+        w.write("/joints", _joints(0), 1)
+        raise RuntimeError("robot stopped")
+    assert not (tmp_path / "bag" / "metadata.yaml").exists()
+    # the MCAP itself is still closed properly (valid end magic), so it can be inspected
+    with open(tmp_path / "bag" / "bag_0.mcap", "rb") as f:
+        assert len(list(make_reader(f).iter_messages())) == 1

@@ -1,0 +1,360 @@
+"""The simulated robot recordings: standard bags, sensible rates, physics, boxes, seeds."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+
+from conftest import run_cli
+from fillsense.simulate.camera import FisheyeCamera
+from fillsense.simulate.dataset import (
+    SimConfigError,
+    episode_specs,
+    settings_from_config,
+    simulate_dataset,
+)
+from fillsense.simulate.recording import Episode, EpisodeSpec, write_recording
+from fillsense.simulate.render import SceneRenderer
+
+TOPICS = {
+    "image": "/head_camera/color/image_raw/compressed",
+    "tactile": "/right/AllSensors",
+    "joints": "/right/open_manipulator_p/joint_states",
+}
+LABELS = {
+    "bottle_empty",
+    "bottle_half",
+    "bottle_full",
+    "spam_empty",
+    "spam_full",
+    "can_empty",
+    "can_full",
+}
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def read_bag(bag: Path, topics=None) -> dict[str, list[tuple[int, object]]]:
+    """(log_time, decoded) per topic, through mcap_ros2's decoder."""
+    out: dict[str, list] = {}
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    for name in meta["relative_file_paths"]:
+        with open(bag / name, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics):
+                out.setdefault(channel.topic, []).append((message.log_time, decoded))
+    return out
+
+
+def manifest(ds: Path) -> list[dict]:
+    with open(ds / "manifest.csv") as f:
+        return list(csv.DictReader(f))
+
+
+# --------------------------------------------------------------------------- the dataset
+
+
+def test_dataset_layout_and_manifest(tiny_dataset: Path):
+    rows = manifest(tiny_dataset)
+    assert list(rows[0]) == [
+        "recording",
+        "container",
+        "fill",
+        "label",
+        "grasp",
+        "seed",
+        "held_start_ns",
+        "held_end_ns",
+    ]
+    assert len(rows) == 14 and {r["label"] for r in rows} == LABELS
+    for r in rows:
+        bag = tiny_dataset / "recordings" / r["recording"]
+        assert (bag / "metadata.yaml").exists() and (bag / f"{r['recording']}_0.mcap").exists()
+        assert r["grasp"] == ("top" if r["container"] == "spam" else "side")
+        assert r["label"] == f"{r['container']}_{r['fill']}"
+        held_s = (int(r["held_end_ns"]) - int(r["held_start_ns"])) / 1e9
+        assert 3.0 < held_s < 6.0
+    info = json.loads((tiny_dataset / "dataset.json").read_text())
+    assert info["recordings"] == 14 and info["scale"] == "tiny"
+    assert not list(tiny_dataset.parent.glob(".tiny.tmp-*"))
+
+
+def test_bags_read_back_with_mcap_ros2_and_rosbags(tiny_dataset: Path):
+    rec = manifest(tiny_dataset)[0]["recording"]
+    bag = tiny_dataset / "recordings" / rec
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap"
+    counts = {
+        t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]
+    }
+    assert set(counts) == set(TOPICS.values())
+    with open(bag / f"{rec}_0.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert reader.get_header().profile == "ros2"
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        assert summary.chunk_indexes and {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        assert "MSG: builtin_interfaces/Time" in next(
+            s.data.decode() for s in summary.schemas.values() if s.name.endswith("AllSensors")
+        )
+    decoded = read_bag(bag)
+    assert {t: len(m) for t, m in decoded.items()} == counts
+    assert sum(counts.values()) == meta["message_count"]
+
+    with AnyReader([bag]) as r:
+        by_topic: dict[str, int] = {}
+        for conn, _, raw in r.messages():
+            msg = r.deserialize(raw, conn.msgtype)
+            by_topic[conn.topic] = by_topic.get(conn.topic, 0) + 1
+        assert by_topic == counts
+        assert {c.topic: c.msgtype for c in r.connections} == {
+            TOPICS["image"]: "sensor_msgs/msg/CompressedImage",
+            TOPICS["tactile"]: "sensor_pkg/msg/AllSensors",
+            TOPICS["joints"]: "sensor_msgs/msg/JointState",
+        }
+    assert msg is not None
+
+
+def test_rates_stamps_and_latency(tiny_dataset: Path):
+    rec = manifest(tiny_dataset)[1]["recording"]
+    decoded = read_bag(tiny_dataset / "recordings" / rec)
+    latency = {}
+    for key, rate in (("image", 30), ("tactile", 50), ("joints", 40)):
+        msgs = decoded[TOPICS[key]]
+        stamps = np.array([stamp_ns(m) for _, m in msgs])
+        logs = np.array([t for t, _ in msgs])
+        assert np.all(np.diff(stamps) > 0), f"{key} stamps not monotonic"
+        assert np.all(logs >= stamps), f"{key} logged before it was acquired"
+        measured = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+        assert abs(measured / rate - 1) < 0.02, f"{key}: {measured:.2f} Hz"
+        latency[key] = np.mean(logs - stamps) / 1e6
+    # images travel longer: synchronising on log time would shift them against the rest
+    assert latency["image"] > 4 * max(latency["tactile"], latency["joints"])
+    joints = decoded[TOPICS["joints"]][0][1]
+    assert len(joints.name) == 23 and len(joints.effort) == 23
+    tactile = [m for _, m in decoded[TOPICS["tactile"]]]
+    ids = {s.id for m in tactile for s in m.data}
+    assert ids == {0, 1, 2, 3, 4}
+    assert all(m.length == len(m.data) for m in tactile)
+
+
+def test_coco_boxes_lie_in_the_image_and_name_real_frames(tiny_dataset: Path):
+    coco = json.loads((tiny_dataset / "annotations.json").read_text())
+    cats = {c["id"]: c["name"] for c in coco["categories"]}
+    assert sorted(cats.values()) == ["bottle", "can", "spam"]
+    images = {im["id"]: im for im in coco["images"]}
+    assert len(coco["annotations"]) == len(images) > 14 * 10
+    rows = {r["recording"]: r for r in manifest(tiny_dataset)}
+    for ann in coco["annotations"]:
+        im = images[ann["image_id"]]
+        x, y, w, h = ann["bbox"]
+        assert x >= 0 and y >= 0 and w > 2 and h > 2
+        assert x + w <= im["width"] + 1e-6 and y + h <= im["height"] + 1e-6
+        assert cats[ann["category_id"]] == rows[im["recording"]]["container"]
+        assert im["file_name"] == f"{im['recording']}/{im['stamp_ns']}.jpg"
+    # every annotated stamp is the header stamp of a camera frame in that bag
+    rec = coco["images"][0]["recording"]
+    frames = {
+        stamp_ns(m)
+        for _, m in read_bag(tiny_dataset / "recordings" / rec, [TOPICS["image"]])[TOPICS["image"]]
+    }
+    annotated = [im for im in coco["images"] if im["recording"] == rec]
+    assert annotated and all(im["stamp_ns"] in frames for im in annotated)
+    held = rows[rec]
+    inside = [
+        im
+        for im in annotated
+        if int(held["held_start_ns"]) <= im["stamp_ns"] <= int(held["held_end_ns"])
+    ]
+    assert len(inside) >= 0.9 * (int(held["held_end_ns"]) - int(held["held_start_ns"])) / 1e9 * 3
+
+
+def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
+    """Re-render annotated frames with the container mask: the box covers every pixel."""
+    settings, classes = settings_from_config(sim_cfg)
+    specs = episode_specs(classes, sim_cfg["scale"]["episodes_per_class"], sim_cfg["seed"])
+    coco = json.loads((tiny_dataset / "annotations.json").read_text())
+    boxes = {
+        (im["recording"], im["stamp_ns"]): a["bbox"]
+        for im, a in zip(coco["images"], coco["annotations"], strict=True)
+    }
+    for spec in specs[:4]:
+        ep = Episode(spec, settings)
+        renderer = SceneRenderer(
+            camera=FisheyeCamera(**settings.camera), seed=ep.render_seed, **settings.vision.renderer
+        )
+        checked = 0
+        for i, t in enumerate(ep.stamps["image"]):
+            key = (spec.recording, int(ep.stamp_ns["image"][i]))
+            if key not in boxes:
+                continue
+            out = renderer.render(ep.look, ep.frame_state(float(t)), with_mask=True)
+            ys, xs = np.nonzero(out.mask)
+            x, y, w, h = boxes[key]
+            assert xs.min() >= x - 1 and xs.max() <= x + w + 1
+            assert ys.min() >= y - 1 and ys.max() <= y + h + 1
+            checked += 1
+        assert checked > 5
+
+
+# --------------------------------------------------------------------------- physics
+
+
+def _episode_signals(spec: EpisodeSpec, settings, tmp: Path) -> dict[str, np.ndarray]:
+    """Held-phase means from the written bag, raw counts minus the pre-contact baseline."""
+    write_recording(spec, settings, tmp)
+    ep = Episode(spec, settings)
+    h0, h1 = ep.held_ns
+    msgs = read_bag(tmp / spec.recording)
+    tac = [
+        (stamp_ns(m), {s.id: (s.fx, s.fy, s.fz) for s in m.data})
+        for _, m in msgs[TOPICS["tactile"]]
+    ]
+    full = [(t, np.array([d[i] for i in range(5)], float)) for t, d in tac if len(d) == 5]
+    approach_ns = spec.t0_ns + int(ep.motion.times["idle"] * 1e9)
+    base = np.mean([c for t, c in full if t < approach_ns], axis=0)
+    held = np.mean([c for t, c in full if h0 < t < h1], axis=0) - base
+    joints = [(stamp_ns(m), m) for _, m in msgs[TOPICS["joints"]]]
+    names = list(joints[0][1].name)
+    eff = np.array([m.effort for t, m in joints if h0 < t < h1])
+    return {
+        "tactile": held,  # (5 sensors, fx fy fz)
+        "shoulder": eff[:, names.index("r_joint2")].mean(),
+        "elbow": eff[:, names.index("r_joint4")].mean(),
+    }
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed: int):
+    settings, _ = settings_from_config(sim_cfg)
+    sig = {
+        fill: _episode_signals(
+            EpisodeSpec(f"b_{fill}", f"bottle_{fill}", "bottle", fill, seed, 10**18),
+            settings,
+            tmp_path,
+        )
+        for fill in ("empty", "half", "full")
+    }
+    shear = {f: np.abs(s["tactile"][:, :2]).sum() for f, s in sig.items()}
+    assert shear["empty"] < shear["half"] < shear["full"]
+    for joint in ("shoulder", "elbow"):
+        assert sig["empty"][joint] < sig["half"][joint] < sig["full"][joint], joint
+
+
+def test_top_and_side_grasps_load_different_axes(sim_cfg: dict, tmp_path: Path):
+    settings, _ = settings_from_config(sim_cfg)
+    top = _episode_signals(
+        EpisodeSpec("s", "spam_full", "spam", "full", 5, 10**18), settings, tmp_path
+    )["tactile"]
+    side = _episode_signals(
+        EpisodeSpec("c", "can_full", "can", "full", 5, 10**18), settings, tmp_path
+    )["tactile"]
+    # The weight pulls along the fingers (x) from above, across them (y) from the side.
+    ratio = lambda f: np.abs(f[:, 0]).sum() / np.abs(f[:, 1]).sum()  # noqa: E731
+    assert ratio(top) > 1.5 and ratio(side) < 1 / 1.5
+
+
+# --------------------------------------------------------------------------- seeds
+
+
+def test_same_seed_same_bytes_other_seed_other_episode(sim_cfg: dict, tmp_path: Path):
+    settings, _ = settings_from_config(sim_cfg)
+    spec = EpisodeSpec("r", "can_empty", "can", "empty", 7, 10**18)
+    for d in ("a", "b"):
+        write_recording(spec, settings, tmp_path / d)
+    write_recording(replace(spec, seed=8), settings, tmp_path / "c")
+    same = [(tmp_path / d / "r" / "r_0.mcap").read_bytes() for d in ("a", "b", "c")]
+    assert same[0] == same[1]
+    assert same[0] != same[2]
+    a = read_bag(tmp_path / "a" / "r", [TOPICS["joints"]])[TOPICS["joints"]]
+    c = read_bag(tmp_path / "c" / "r", [TOPICS["joints"]])[TOPICS["joints"]]
+    assert not np.allclose(a[50][1].position, c[50][1].position)
+
+
+def test_specs_spread_classes_and_seeds(sim_cfg: dict):
+    _, classes = settings_from_config(sim_cfg)
+    specs = episode_specs(classes, 3, seed=0)
+    assert len({s.seed for s in specs}) == 21 and len({s.recording for s in specs}) == 21
+    assert [s.label for s in specs] != [c.label for c in classes for _ in range(3)]
+    assert episode_specs(classes, 3, seed=0) == specs
+    assert episode_specs(classes, 3, seed=1) != specs
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_unknown_scale_names_the_choices(tmp_path: Path):
+    proc = run_cli("fillsense.simulate", "scale=huge", f"out_dir={tmp_path / 'x'}")
+    assert proc.returncode != 0
+    assert "scale/huge" in proc.stderr and "tiny" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ({"scale": {"episodes_per_class": -1}}, "scale.episodes_per_class must be an integer >= 1"),
+        ({"workers": 0}, "workers must be an integer >= 1"),
+        ({"image_format": "bmp"}, "image_format must be one of"),
+        ({"tactile": {"noise_sd": 1.0}}, r"tactile: unknown setting\(s\) \['noise_sd'\]"),
+    ],
+)
+def test_bad_settings_fail_naming_the_key(sim_cfg: dict, tmp_path: Path, override, message):
+    cfg = json.loads(json.dumps(sim_cfg)) | {"out_dir": str(tmp_path / "ds")}
+    for k, v in override.items():
+        cfg[k] = cfg[k] | v if isinstance(v, dict) else v
+    with pytest.raises(SimConfigError, match=message):
+        simulate_dataset(cfg)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_unwritable_out_dir_and_existing_dataset(sim_cfg: dict, tmp_path: Path, tiny_dataset: Path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cfg = sim_cfg | {"out_dir": str(blocker / "ds")}
+    with pytest.raises(SimConfigError, match=r"out_dir .*file/ds: cannot write"):
+        simulate_dataset(cfg)
+    proc = run_cli(
+        "fillsense.simulate",
+        "scale=tiny",
+        f"out_dir={tiny_dataset}",
+        f"hydra.run.dir={tmp_path / 'logs'}",
+    )
+    assert proc.returncode == 2 and "overwrite=true" in proc.stderr
+    proc = run_cli(
+        "fillsense.simulate",
+        "scale=tiny",
+        f"out_dir={tiny_dataset}",
+        "skip_existing=true",
+        f"hydra.run.dir={tmp_path / 'logs'}",
+    )
+    assert proc.returncode == 0 and "14 recordings" in proc.stdout
+
+
+def test_a_failing_episode_leaves_no_dataset(sim_cfg: dict, tmp_path: Path, monkeypatch):
+    import fillsense.simulate.dataset as dataset
+
+    calls = []
+
+    def flaky(spec, settings, rec_dir):
+        calls.append(spec)
+        if len(calls) == 3:
+            raise RuntimeError("disk full")
+        return write_recording(spec, settings, rec_dir)
+
+    monkeypatch.setattr(dataset, "write_recording", flaky)
+    cfg = sim_cfg | {"out_dir": str(tmp_path / "ds"), "workers": 1}
+    with pytest.raises(RuntimeError, match="disk full"):
+        simulate_dataset(cfg)
+    assert list(tmp_path.iterdir()) == []

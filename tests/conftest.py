@@ -54,3 +54,21 @@ def tiny_dataset(tmp_path_factory) -> Path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "14 recordings" in proc.stdout, proc.stdout
     return out
+
+
+def data_config(dataset: Path, cache: Path, overrides: list[str] | None = None) -> dict:
+    """The default data config pointed at ``dataset`` with its cache in ``cache``."""
+    cfg = compose_config(
+        "ingest", [f"data.dataset_dir={dataset}", f"data.cache_dir={cache}", *(overrides or [])]
+    )
+    return cfg["data"]
+
+
+@pytest.fixture(scope="session")
+def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
+    """Data config of the tiny dataset, its cache built once per session."""
+    from fillsense.ingest import ingest, ingest_settings
+
+    cfg = data_config(tiny_dataset, tmp_path_factory.mktemp("cache"))
+    ingest(ingest_settings(cfg), progress=False)
+    return cfg

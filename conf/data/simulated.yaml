@@ -1,0 +1,60 @@
+# The simulated NICOL-like recordings (python -m fillsense.simulate). For your own robot, copy
+# this file to conf/data/<robot>.yaml and change the topics and fields: this mapping is the
+# interface between your bags and fillsense.
+_target_: fillsense.data.FillDataModule
+dataset_dir: data/simulated/demo        # recordings/, manifest.csv, annotations.json
+cache_dir: data/cache
+modalities: [vision, tactile, proprio]  # what is ingested and served
+class_names: [bottle_empty, bottle_half, bottle_full, spam_empty, spam_full, can_empty, can_full]
+
+streams:
+  vision:
+    topic: /head_camera/color/image_raw/compressed   # CompressedImage (jpeg/png) or Image
+    every_nth: 10                                     # of the camera stream, as in the paper
+  tactile:
+    sources:
+      - topic: /right/AllSensors
+        array: data          # sensor_pkg/msg/AllSensors: entries matched by id, not position
+        key: id
+        keys: [0, 1, 2, 3, 4]
+        fields: [fx, fy, fz]
+  proprio:
+    sources:
+      - topic: /right/open_manipulator_p/joint_states
+        names: [r_joint1, r_joint2, r_joint3, r_joint4, r_joint5, r_joint6, r_joint7, r_joint8,
+                r_thumb_1, r_thumb_2, r_thumb_3, r_index_1, r_index_2, r_index_3,
+                r_middle_1, r_middle_2, r_middle_3, r_ring_1, r_ring_2, r_ring_3,
+                r_little_1, r_little_2, r_little_3]
+        fields: [position, velocity, effort]
+
+time_base: header          # header (header.stamp, acquisition) | log (the bag's log time)
+
+held:                      # drop what happens while the container is not held
+  method: force            # force | manifest (held_start_ns/held_end_ns) | none
+  modality: tactile        # force: the fingertip stream whose magnitude says "held"
+  baseline_s: 0.25         # force: the first and last seconds (hand open) give each channel's
+                           #   zero, linear in between: slow sensor drift cancels
+  on_threshold: 120.0      # force: magnitude above which contact starts (data units)
+  off_threshold: 80.0      # force: ... and below which it ends (hysteresis)
+  min_duration_s: 0.5      # force: shorter contacts are ignored
+
+sync:
+  lead: vision             # null: the lowest-rate selected modality leads
+  slop_ms: 40.0            # a lead sample without a partner this close is dropped
+  window_ms: 0.0           # > 0: average each partner over +-window_ms
+
+preprocess:
+  image_size: 64           # the paper uses 256; 64 trains ~30x faster on a CPU
+  margin: 0.15             # square crop around the box, this much wider on each side
+  invert: true             # colour inversion, as in the paper
+  box_tolerance_ms: 400.0  # interpolate boxes between annotated frames this close
+
+split:
+  method: recording        # recording (whole lifts, stratified by class) | sample (paper 80:20)
+  val_fraction: 0.2
+seed: ${oc.select:seed,0}
+
+ingest_workers: 2
+batch_size: 32
+num_workers: 0
+pin_memory: false

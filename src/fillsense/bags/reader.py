@@ -1,0 +1,187 @@
+"""Read ROS 2 bags (a rosbag2 folder of split ``.mcap`` files, or a bare ``.mcap``), streaming
+decoded messages of chosen topics with the schemas embedded in the file."""
+
+from __future__ import annotations
+
+import re
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+TIME_BASES = ("header", "log")
+
+
+class BagReadError(ValueError):
+    """A bag that cannot be read as asked; the message names the file or topic."""
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    name: str
+    type: str
+    count: int
+    serialization_format: str
+
+
+def _split_index(path: Path) -> tuple:
+    # rosbag2 numbers split files name_0.mcap, name_1.mcap, ... ; sort 10 after 9
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", path.name))
+
+
+class Bag:
+    """One recording. ``Bag(path)`` checks the layout; messages are read only on iteration."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.metadata: dict[str, Any] | None = None
+        if self.path.is_file():
+            if self.path.suffix != ".mcap":
+                raise BagReadError(f"{self.path}: not an .mcap file or a rosbag2 folder")
+            self.files = [self.path]
+        elif self.path.is_dir():
+            self.files = self._folder_files()
+        else:
+            raise BagReadError(
+                f"{self.path}: no such bag (expected a rosbag2 folder with "
+                "metadata.yaml, or an .mcap file)"
+            )
+        self.topics = self._topics()
+
+    def _folder_files(self) -> list[Path]:
+        meta = self.path / "metadata.yaml"
+        if not meta.exists():
+            files = sorted(self.path.glob("*.mcap"), key=_split_index)
+            if not files:
+                raise BagReadError(f"{self.path}: neither metadata.yaml nor .mcap files")
+            return files
+        try:
+            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            rel = info["relative_file_paths"]
+        except (yaml.YAMLError, KeyError, TypeError) as e:
+            raise BagReadError(f"{meta}: not a rosbag2 metadata file ({e})") from None
+        self.metadata = info
+        if info.get("storage_identifier", "mcap") != "mcap":
+            raise BagReadError(
+                f"{meta}: storage {info['storage_identifier']!r}; fillsense reads "
+                "mcap bags (convert with `ros2 bag convert`)"
+            )
+        if info.get("compression_mode"):
+            raise BagReadError(
+                f"{meta}: file-compressed bags ({info['compression_mode']}) are "
+                "not supported; decompress with `ros2 bag decompress`"
+            )
+        files = [self.path / Path(p).name for p in rel]
+        missing = [str(p) for p in files if not p.exists()]
+        if missing:
+            raise BagReadError(f"{meta}: listed files are missing: {missing}")
+        return files
+
+    def _topics(self) -> dict[str, TopicInfo]:
+        if self.metadata is not None:
+            out = {}
+            for t in self.metadata.get("topics_with_message_count", []):
+                m = t["topic_metadata"]
+                out[m["name"]] = TopicInfo(
+                    m["name"],
+                    m["type"],
+                    int(t["message_count"]),
+                    m.get("serialization_format", "cdr"),
+                )
+            return out
+        out: dict[str, TopicInfo] = {}
+        for path in self.files:
+            with self._open(path) as f:
+                try:
+                    summary = make_reader(f).get_summary()
+                except (McapError, struct.error, ValueError, EOFError) as e:
+                    raise self._corrupt(path, e) from None
+                if summary is None:
+                    raise BagReadError(
+                        f"{path}: MCAP file has no summary (truncated or still "
+                        "being recorded); run `mcap recover` on it"
+                    )
+                stats = summary.statistics.channel_message_counts if summary.statistics else {}
+                for cid, ch in summary.channels.items():
+                    schema = summary.schemas.get(ch.schema_id)
+                    prev = out.get(ch.topic)
+                    count = stats.get(cid, 0) + (prev.count if prev else 0)
+                    out[ch.topic] = TopicInfo(
+                        ch.topic, schema.name if schema else "?", count, ch.message_encoding
+                    )
+        return out
+
+    @staticmethod
+    def _open(path: Path):
+        try:
+            return open(path, "rb")  # noqa: SIM115 - returned as a context manager
+        except OSError as e:
+            raise BagReadError(f"{path}: cannot open ({e.strerror})") from None
+
+    @staticmethod
+    def _corrupt(path: Path, err: Exception) -> BagReadError:
+        return BagReadError(
+            f"{path}: corrupt or truncated MCAP ({type(err).__name__}: {err}); "
+            "re-copy the file, or try `mcap recover`"
+        )
+
+    def check_topics(self, topics: Iterable[str]) -> None:
+        """Raise naming each wanted topic the bag lacks, or that is not CDR-encoded."""
+        missing = [t for t in topics if t not in self.topics]
+        if missing:
+            raise BagReadError(
+                f"{self.path}: missing topic(s) {missing}; the bag has "
+                f"{sorted(self.topics)} (fix the topic names in the data config)"
+            )
+        for t in topics:
+            fmt = self.topics[t].serialization_format
+            if fmt != "cdr":
+                raise BagReadError(
+                    f"{self.path}: topic {t} is serialized as {fmt!r}; fillsense "
+                    "decodes cdr (the ROS 2 default rmw) only"
+                )
+
+    def messages(
+        self, topics: Iterable[str], time_base: str = "header"
+    ) -> Iterator[tuple[str, int, int, Any]]:
+        """Yield ``(topic, time_ns, log_time_ns, decoded)`` in log-time order per file, files
+        in order. ``time_base`` picks ``header`` (the message's header.stamp) or ``log``."""
+        if time_base not in TIME_BASES:
+            raise BagReadError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
+        topics = list(topics)
+        self.check_topics(topics)
+        for path in self.files:
+            with self._open(path) as f:
+                reader = make_reader(f, decoder_factories=[DecoderFactory()])
+                try:
+                    for _, channel, msg, decoded in reader.iter_decoded_messages(topics=topics):
+                        if time_base == "log":
+                            t = msg.log_time
+                        else:
+                            try:
+                                stamp = decoded.header.stamp
+                            except AttributeError:
+                                raise BagReadError(
+                                    f"{path}: topic {channel.topic} has no header.stamp; use "
+                                    "time_base: log for it"
+                                ) from None
+                            t = stamp.sec * 1_000_000_000 + stamp.nanosec
+                        yield channel.topic, t, msg.log_time, decoded
+                except BagReadError:
+                    raise
+                except (
+                    McapError,
+                    struct.error,
+                    ValueError,
+                    EOFError,
+                    IndexError,
+                    KeyError,
+                    UnicodeDecodeError,
+                ) as e:
+                    raise self._corrupt(path, e) from None

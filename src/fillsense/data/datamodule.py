@@ -1,0 +1,223 @@
+"""The LightningDataModule: synchronised multimodal samples from the ingestion cache."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
+
+from fillsense.data.splits import SPLIT_METHODS, recording_split, sample_split
+from fillsense.ingest import DataConfigError, ingest, ingest_settings
+from fillsense.ingest.cache import plan
+
+log = logging.getLogger(__name__)
+
+
+def _batch_identity(batch):
+    return batch
+
+
+class CachedSamples(torch.utils.data.Dataset):
+    """Rows of the cache; fetched a batch at a time (``__getitems__``), which keeps the
+    per-step overhead of tiny MLP batches low."""
+
+    def __init__(
+        self,
+        arrays: dict[str, np.ndarray],
+        labels: np.ndarray,
+        rows: np.ndarray,
+        norm: dict[str, tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        self.arrays, self.labels, self.rows, self.norm = arrays, labels, rows, norm
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitems__(self, positions: list[int]) -> dict[str, torch.Tensor]:
+        rows = self.rows[np.asarray(positions)]
+        order = np.argsort(rows)  # memmap reads go forward
+        sorted_rows = rows[order]
+        inverse = np.argsort(order)
+        batch: dict[str, torch.Tensor] = {}
+        for m, a in self.arrays.items():
+            x = np.asarray(a[sorted_rows])[inverse]
+            mean, std = self.norm[m]
+            if m == "vision":
+                x = (x.astype(np.float32) / 255.0 - mean) / std
+                batch[m] = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+            else:
+                batch[m] = torch.from_numpy(((x - mean) / std).astype(np.float32))
+        batch["label"] = torch.from_numpy(self.labels[rows].astype(np.int64))
+        batch["index"] = torch.from_numpy(rows.astype(np.int64))
+        return batch
+
+    def __getitem__(self, position: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([position]).items()}
+
+
+class FillDataModule(L.LightningDataModule):
+    """Every key of the data config is a keyword argument. ``load`` picks the modalities a
+    strategy needs (default: all of ``modalities``); only those are read."""
+
+    def __init__(
+        self,
+        *,
+        dataset_dir: str,
+        cache_dir: str,
+        modalities: list[str],
+        class_names: list[str],
+        streams: dict,
+        time_base: str = "header",
+        held: dict | None = None,
+        sync: dict | None = None,
+        preprocess: dict | None = None,
+        split: dict | None = None,
+        seed: int = 0,
+        ingest_workers: int = 1,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        load: list[str] | None = None,
+    ) -> None:
+        super().__init__()
+        self.data_cfg = {
+            "dataset_dir": dataset_dir,
+            "cache_dir": cache_dir,
+            "modalities": list(modalities),
+            "class_names": list(class_names),
+            "streams": streams,
+            "time_base": time_base,
+            "held": held or {},
+            "sync": sync or {},
+            "preprocess": preprocess or {},
+            "ingest_workers": ingest_workers,
+        }
+        self.settings = ingest_settings(self.data_cfg)
+        split = dict(split or {})
+        self.split_method = split.get("method", "recording")
+        self.val_fraction = float(split.get("val_fraction", 0.2))
+        if self.split_method not in SPLIT_METHODS:
+            raise DataConfigError(
+                f"data.split.method must be one of {SPLIT_METHODS}, got {self.split_method!r}"
+            )
+        if not 0 < self.val_fraction < 1:
+            raise DataConfigError(
+                f"data.split.val_fraction must be in (0, 1), got {self.val_fraction}"
+            )
+        self.load = list(load or self.settings.modalities)
+        if missing := [m for m in self.load if m not in self.settings.modalities]:
+            raise DataConfigError(
+                f"modalities {missing} are needed but data.modalities is "
+                f"{list(self.settings.modalities)}; add them to the data config"
+            )
+        self.seed, self.batch_size = int(seed), int(batch_size)
+        self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
+        self.class_names = list(self.settings.class_names)
+        self.cache: Path | None = None
+
+    # -- Lightning hooks
+    def prepare_data(self) -> None:
+        ingest(self.settings)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.cache is not None:
+            return
+        _, _, key = plan(self.settings)
+        cache = self.settings.cache_dir / key
+        if not (cache / "meta.json").exists():
+            cache = ingest(self.settings)  # used outside a Trainer: build it here
+        self.cache = cache
+        self.meta = json.loads((cache / "meta.json").read_text())
+        with open(cache / "index.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        self.index = rows
+        self.recordings = np.array([r["recording"] for r in rows])
+        self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
+        self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
+        if self.split_method == "recording":
+            self.train_rows, self.val_rows = recording_split(
+                self.recordings, self.labels, self.val_fraction, self.seed
+            )
+        else:
+            self.train_rows, self.val_rows = sample_split(len(rows), self.val_fraction, self.seed)
+        if len(self.train_rows) == 0 or len(self.val_rows) == 0:
+            raise DataConfigError(
+                f"the {self.split_method} split of {len(rows)} samples left "
+                "an empty side; use more recordings or split.method=sample"
+            )
+        self.norm = self._normalisation()
+
+    def _normalisation(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Statistics of the training split only."""
+        norm = {}
+        rng = np.random.default_rng(self.seed)
+        for m, a in self.arrays.items():
+            rows = self.train_rows
+            if m == "vision":
+                rows = np.sort(rng.choice(rows, min(len(rows), 2000), replace=False))
+                x = np.asarray(a[rows], np.float32) / 255.0
+                mean, std = x.mean(axis=(0, 1, 2)), x.std(axis=(0, 1, 2))
+            else:
+                x = np.asarray(a[rows], np.float64)
+                mean, std = x.mean(0), x.std(0)
+            std = np.where(std < 1e-6, 1.0, std)
+            norm[m] = (mean.astype(np.float32), std.astype(np.float32))
+        return norm
+
+    # -- what the strategies and apps read
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    @property
+    def dims(self) -> dict[str, tuple[int, ...]]:
+        return {m: tuple(self.meta["dims"][m]) for m in self.load}
+
+    def split_info(self) -> dict[str, Any]:
+        return {
+            "method": self.split_method,
+            "seed": self.seed,
+            "val_fraction": self.val_fraction,
+            "cache": self.meta["key"],
+            "n_train": int(len(self.train_rows)),
+            "n_val": int(len(self.val_rows)),
+            "val_recordings": sorted(set(self.recordings[self.val_rows].tolist())),
+            "train": self.train_rows.tolist(),
+            "val": self.val_rows.tolist(),
+        }
+
+    def save_split(self, path: str | os.PathLike) -> None:
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.split_info()))
+        os.replace(tmp, path)
+
+    def dataset(self, rows: np.ndarray) -> CachedSamples:
+        return CachedSamples(self.arrays, self.labels, rows, self.norm)
+
+    def _loader(self, rows: np.ndarray, shuffle: bool, batch_size: int | None = None):
+        ds = self.dataset(rows)
+        gen = torch.Generator().manual_seed(self.seed)
+        sampler = RandomSampler(ds, generator=gen) if shuffle else SequentialSampler(ds)
+        return DataLoader(
+            ds,
+            num_workers=self.num_workers,
+            batch_sampler=BatchSampler(sampler, batch_size or self.batch_size, drop_last=False),
+            collate_fn=_batch_identity,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self):
+        return self._loader(self.train_rows, shuffle=True)
+
+    def val_dataloader(self):
+        return self._loader(self.val_rows, shuffle=False)

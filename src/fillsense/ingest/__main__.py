@@ -1,0 +1,48 @@
+"""``python -m fillsense.ingest [data=...] [data.key=value ...]``: build the sample cache."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from fillsense.paths import CONF_DIR
+
+
+def summary(cache: Path) -> str:
+    meta = json.loads((cache / "meta.json").read_text())
+    with open(cache / "index.csv") as f:
+        labels = Counter(line.split(",")[3] for line in list(f)[1:])
+    dropped: Counter = Counter()
+    for stats in meta["recordings"].values():
+        dropped.update(stats["dropped"])
+    lead = sum(s["lead"] for s in meta["recordings"].values())
+    lines = [
+        f"cache {cache}",
+        f"  {meta['samples']} samples from {len(meta['recordings'])} recordings "
+        f"({lead} lead samples considered)",
+        "  " + ", ".join(f"{m} {tuple(d)}" for m, d in meta["dims"].items()),
+    ]
+    lines += [f"  {c:<14}{labels.get(c, 0):>7}" for c in meta["class_names"]]
+    lines += [f"  dropped: {k}: {v}" for k, v in sorted(dropped.items())]
+    return "\n".join(lines)
+
+
+@hydra.main(config_path=str(CONF_DIR), config_name="ingest", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from fillsense.ingest import DataConfigError, IngestError, ingest, ingest_settings
+
+    try:
+        cache = ingest(ingest_settings(OmegaConf.to_container(cfg.data, resolve=True)))
+    except (DataConfigError, IngestError) as e:
+        print(f"fillsense.ingest: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(summary(cache))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,281 @@
+"""The sample cache: per-recording shards keyed by the recording's content and every
+preprocessing option, assembled into memory-mappable arrays and an index table. Everything is
+written under a temporary name and renamed into place, so an interrupted ingestion never
+leaves a cache that looks complete."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from fillsense import __version__
+from fillsense.bags.reader import BagReadError
+from fillsense.ingest.annotations import AnnotationError, Boxes
+from fillsense.ingest.config import IngestSettings
+from fillsense.ingest.recording import IngestError, ingest_recording
+
+log = logging.getLogger(__name__)
+CACHE_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class RecordingJob:
+    recording: str
+    path: Path
+    label: str
+    row: dict[str, str]
+    shard: Path
+
+
+def _hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _file_key(path: Path) -> list:
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+
+
+def read_manifest(dataset: Path, class_names: tuple[str, ...]) -> dict[str, dict[str, str]]:
+    path = dataset / "manifest.csv"
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except FileNotFoundError:
+        raise IngestError(f"{path}: no manifest (one row per recording with its label)") from None
+    if not rows or "recording" not in rows[0] or "label" not in rows[0]:
+        raise IngestError(f"{path}: needs at least the columns recording,label")
+    out = {}
+    for i, r in enumerate(rows, start=2):
+        if r["label"] not in class_names:
+            raise IngestError(
+                f"{path}:{i}: recording {r['recording']} has label "
+                f"{r['label']!r}, not one of data.class_names {list(class_names)}"
+            )
+        out[r["recording"]] = r
+    return out
+
+
+def find_recordings(dataset: Path) -> dict[str, Path]:
+    rec_dir = dataset / "recordings"
+    if not rec_dir.is_dir():
+        raise IngestError(
+            f"{dataset}: no recordings/ folder (expected recordings/<id>/ bag "
+            "folders or recordings/<id>.mcap)"
+        )
+    found = {}
+    for p in sorted(rec_dir.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if p.is_dir() or p.suffix == ".mcap":
+            found[p.stem if p.is_file() else p.name] = p
+    return found
+
+
+def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None, str]:
+    """The jobs, the boxes, and the key of the assembled cache."""
+    dataset = s.dataset_dir
+    if not dataset.is_dir():
+        raise IngestError(
+            f"data.dataset_dir {dataset} does not exist (simulate one with "
+            "`python -m fillsense.simulate`, or point it at your dataset)"
+        )
+    manifest = read_manifest(dataset, s.class_names)
+    recordings = find_recordings(dataset)
+    if unlisted := sorted(set(recordings) - set(manifest)):
+        raise IngestError(
+            f"{dataset / 'manifest.csv'}: no row for recording(s) {unlisted}; "
+            "add them with their label, or move them out of recordings/"
+        )
+    if absent := sorted(set(manifest) - set(recordings)):
+        raise IngestError(
+            f"{dataset / 'manifest.csv'} lists {absent}, which are not in {dataset / 'recordings'}"
+        )
+    boxes = None
+    if s.vision_topic:
+        try:
+            boxes = Boxes.load(dataset / "annotations.json")
+        except AnnotationError as e:
+            raise IngestError(str(e)) from None
+    settings_key = _hash([CACHE_FORMAT, s.fingerprint()])
+    jobs = []
+    for rec, path in recordings.items():
+        row = manifest[rec]
+        key = _hash([settings_key, rec, row, _file_key(path), boxes.digest(rec) if boxes else None])
+        jobs.append(
+            RecordingJob(
+                rec, path, row["label"], row, s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
+            )
+        )
+    return jobs, boxes, _hash([settings_key, [j.shard.name for j in jobs]])[:16]
+
+
+def _build_shard(job: RecordingJob, boxes: Boxes | None, s: IngestSettings) -> dict:
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        arrays, stats = ingest_recording(job.path, job.recording, job.row, boxes, s)
+    except BagReadError as e:
+        raise IngestError(str(e)) from None
+    tmp = job.shard.with_name(f".{job.shard.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays, stats=np.array(json.dumps(stats)))
+    os.replace(tmp, job.shard)
+    return stats
+
+
+def _load_shard(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "stats"}
+        return arrays, json.loads(str(z["stats"]))
+
+
+def ingest(s: IngestSettings, progress: bool = True) -> Path:
+    """Build (or reuse) the cache for ``s``; returns its directory."""
+    jobs, boxes, key = plan(s)
+    final = s.cache_dir / key
+    if (final / "meta.json").exists():
+        log.info("cache %s is up to date", final)
+        return final
+    (s.cache_dir / "shards").mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not j.shard.exists()]
+    started = time.perf_counter()
+    if todo:
+        _run(todo, boxes, s, progress)
+    stats = _assemble(jobs, s, final, key)
+    log.info(
+        "ingested %d recordings (%d built) into %s in %.1f s: %d samples",
+        len(jobs),
+        len(todo),
+        final,
+        time.perf_counter() - started,
+        stats["samples"],
+    )
+    return final
+
+
+def _run(todo: list[RecordingJob], boxes: Boxes | None, s: IngestSettings, progress: bool) -> None:
+    bar = tqdm(
+        total=len(todo), desc="ingesting", unit="rec", disable=not progress, dynamic_ncols=True
+    )
+    try:
+        workers = min(s.workers, len(todo))
+        if workers == 1:
+            for j in todo:
+                _report(j, _build_shard(j, boxes, s))
+                bar.update()
+            return
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_build_shard, j, boxes, s): j for j in todo}
+            for fut in as_completed(futures):
+                _report(futures[fut], fut.result())
+                bar.update()
+    finally:
+        bar.close()
+
+
+def _report(job: RecordingJob, stats: dict) -> None:
+    dropped = ", ".join(f"{k} {v}" for k, v in stats["dropped"].items()) or "none"
+    log.info(
+        "%s: kept %d of %d lead samples (dropped: %s)",
+        job.recording,
+        stats["kept"],
+        stats["lead"],
+        dropped,
+    )
+
+
+def _assemble(jobs: list[RecordingJob], s: IngestSettings, final: Path, key: str) -> dict:
+    tmp = s.cache_dir / f".{key}.{os.getpid()}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        shards = [_load_shard(j.shard) for j in jobs]
+        n = sum(len(a["lead_ns"]) for a, _ in shards)
+        dims = {m: shards[0][0][m].shape[1:] for m in s.modalities}
+        out = {
+            m: np.lib.format.open_memmap(
+                tmp / f"{m}.npy",
+                mode="w+",
+                dtype=np.uint8 if m == "vision" else np.float32,
+                shape=(n, *dims[m]),
+            )
+            for m in s.modalities
+        }
+        rows, per_rec, pos = [], {}, 0
+        label_index = {c: i for i, c in enumerate(s.class_names)}
+        for job, (arrays, stats) in zip(jobs, shards, strict=True):
+            k = len(arrays["lead_ns"])
+            for m in s.modalities:
+                if arrays[m].shape[1:] != dims[m]:
+                    raise IngestError(
+                        f"{job.recording}: {m} has shape {arrays[m].shape[1:]}, "
+                        f"other recordings {dims[m]}"
+                    )
+                out[m][pos : pos + k] = arrays[m]
+            for i in range(k):
+                rows.append(
+                    [
+                        pos + i,
+                        job.recording,
+                        int(arrays["lead_ns"][i]),
+                        job.label,
+                        label_index[job.label],
+                        *[int(arrays[f"stamp_{m}"][i]) for m in s.modalities],
+                    ]
+                )
+            per_rec[job.recording] = stats
+            pos += k
+        for m in out.values():
+            m.flush()
+        del out
+        with open(tmp / "index.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(
+                [
+                    "index",
+                    "recording",
+                    "stamp_ns",
+                    "label",
+                    "label_index",
+                    *[f"stamp_{m}" for m in s.modalities],
+                ]
+            )
+            w.writerows(rows)
+        meta = {
+            "key": key,
+            "format": CACHE_FORMAT,
+            "fillsense_version": __version__,
+            "samples": n,
+            "class_names": list(s.class_names),
+            "modalities": list(s.modalities),
+            "dims": {m: list(d) for m, d in dims.items()},
+            "dataset_dir": str(s.dataset_dir),
+            "settings": s.fingerprint(),
+            "recordings": per_rec,
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            if not (final / "meta.json").exists():  # another process finished first: fine
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return meta

@@ -1,0 +1,168 @@
+"""Turn decoded ROS messages into modality vectors, as the data config says.
+
+A source is one topic and a selector:
+- ``names`` (``sensor_msgs/msg/JointState`` style): entries picked and ordered by the
+  ``name_field`` array, each of ``fields`` a parallel array; vector = fields x names.
+- ``array`` + ``key`` + ``keys`` (``sensor_pkg/msg/AllSensors`` style): entries of an array
+  of structs matched by a key field (never by position); vector = keys x fields.
+- neither: ``fields`` are dotted paths to numbers or numeric arrays (``wrench.force.x``,
+  ``data``), concatenated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+class FieldError(ValueError):
+    """A field path or selector that does not fit the message; names topic and field."""
+
+
+class MissingEntries(Exception):  # noqa: N818 - an expected, counted event, not a failure
+    """The message lacks a selected joint name or sensor id: drop it and count it."""
+
+
+def get_path(msg: Any, path: str) -> Any:
+    value = msg
+    for part in path.split("."):
+        try:
+            value = getattr(value, part)
+        except AttributeError:
+            raise FieldError(f"no field {part!r} in {path!r}") from None
+    return value
+
+
+@dataclass(frozen=True)
+class Source:
+    topic: str
+    fields: tuple[str, ...]
+    names: tuple[str, ...] | None = None
+    name_field: str = "name"
+    array: str | None = None
+    key: str | None = None
+    keys: tuple | None = None
+
+    @classmethod
+    def from_config(cls, cfg: dict, where: str) -> Source:
+        known = {"topic", "fields", "names", "name_field", "array", "key", "keys"}
+        if unknown := set(cfg) - known:
+            raise FieldError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+        if "topic" not in cfg or not cfg.get("fields"):
+            raise FieldError(f"{where}: needs a topic and a non-empty list of fields")
+        if (cfg.get("array") is None) != (cfg.get("key") is None) or (
+            cfg.get("array") is not None and not cfg.get("keys")
+        ):
+            raise FieldError(f"{where}: array, key and keys go together")
+        if cfg.get("names") is not None and cfg.get("array") is not None:
+            raise FieldError(f"{where}: use either names or array/key/keys, not both")
+
+        def tup(v):
+            return None if v is None else tuple(v)
+
+        return cls(
+            topic=cfg["topic"],
+            fields=tuple(cfg["fields"]),
+            names=tup(cfg.get("names")),
+            name_field=cfg.get("name_field", "name"),
+            array=cfg.get("array"),
+            key=cfg.get("key"),
+            keys=tup(cfg.get("keys")),
+        )
+
+    @property
+    def size(self) -> int | None:
+        """Vector length when the config fixes it (names/keys); None for plain paths."""
+        if self.names is not None:
+            return len(self.names) * len(self.fields)
+        if self.keys is not None:
+            return len(self.keys) * len(self.fields)
+        return None
+
+    def labels(self, width: int | None = None) -> list[str]:
+        """A name per vector element, for logs and inspection."""
+        if self.names is not None:
+            return [f"{f}[{n}]" for f in self.fields for n in self.names]
+        if self.keys is not None:
+            return [f"{self.array}[{self.key}={k}].{f}" for k in self.keys for f in self.fields]
+        return (
+            list(self.fields)
+            if width in (None, len(self.fields))
+            else [f"{self.topic}[{i}]" for i in range(width)]
+        )
+
+    def extract(self, msg: Any) -> np.ndarray:
+        """float64 vector; raises MissingEntries or FieldError."""
+        try:
+            if self.names is not None:
+                return self._by_name(msg)
+            if self.array is not None:
+                return self._by_key(msg)
+            parts = [np.asarray(get_path(msg, f), dtype=np.float64).ravel() for f in self.fields]
+            return np.concatenate(parts)
+        except FieldError as e:
+            raise FieldError(f"topic {self.topic}: {e}") from None
+        except (TypeError, ValueError) as e:
+            raise FieldError(f"topic {self.topic}: field values are not numeric ({e})") from None
+
+    def _by_name(self, msg: Any) -> np.ndarray:
+        names = list(get_path(msg, self.name_field))
+        index = {n: i for i, n in enumerate(names)}
+        try:
+            idx = [index[n] for n in self.names]
+        except KeyError:
+            raise MissingEntries() from None
+        out = []
+        for f in self.fields:
+            values = get_path(msg, f)
+            if len(values) != len(names):
+                raise MissingEntries()  # JointState may leave velocity/effort empty
+            out.append(np.asarray(values, dtype=np.float64)[idx])
+        return np.concatenate(out)
+
+    def _by_key(self, msg: Any) -> np.ndarray:
+        entries = {get_path(e, self.key): e for e in get_path(msg, self.array)}
+        try:
+            chosen = [entries[k] for k in self.keys]
+        except KeyError:
+            raise MissingEntries() from None
+        return np.array([float(get_path(e, f)) for e in chosen for f in self.fields])
+
+    def missing_in(self, msg: Any) -> list[str]:
+        """Which selected names/keys/fields a sample message lacks (for inspection)."""
+        try:
+            if self.names is not None:
+                present = set(get_path(msg, self.name_field))
+                missing = [f"name {n!r}" for n in self.names if n not in present]
+                return missing + [f"field {f!r}" for f in self.fields if not _has(msg, f)]
+            if self.array is not None:
+                entries = list(get_path(msg, self.array))
+                present = {get_path(e, self.key) for e in entries}
+                missing = [f"{self.key} {k!r}" for k in self.keys if k not in present]
+                if entries:
+                    missing += [f"field {f!r}" for f in self.fields if not _has(entries[0], f)]
+                return missing
+            return [f"field {f!r}" for f in self.fields if not _has(msg, f)]
+        except FieldError as e:
+            return [str(e)]
+
+
+def _has(msg: Any, path: str) -> bool:
+    try:
+        get_path(msg, path)
+        return True
+    except FieldError:
+        return False
+
+
+def sources_from_config(modality: str, cfg: dict) -> list[Source]:
+    srcs: Sequence[dict] = cfg.get("sources") or []
+    if not srcs:
+        raise FieldError(f"data.streams.{modality}: needs a list of sources")
+    return [
+        Source.from_config(dict(s), f"data.streams.{modality}.sources[{i}]")
+        for i, s in enumerate(srcs)
+    ]

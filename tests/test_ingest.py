@@ -1,0 +1,385 @@
+"""Ingestion: held phase, synchronisation, boxes, the cache and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import FIXTURES, data_config
+from fillsense.bags import BagWriter
+from fillsense.bags.reader import Bag, BagReadError
+from fillsense.ingest import DataConfigError, IngestError, ingest, ingest_settings
+from fillsense.ingest.annotations import Boxes
+from fillsense.ingest.held import force_windows
+from fillsense.ingest.images import reduction_for, square_crop
+from fillsense.ingest.recording import ingest_recording
+from fillsense.ingest.sync import match_nearest
+
+
+def _manifest(ds: Path) -> list[dict]:
+    with open(ds / "manifest.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _copy_dataset(src: Path, dst: Path, recordings: list[str] | None = None) -> Path:
+    """A dataset folder with some of ``src``'s recordings (bags symlinked: cheap)."""
+    rows = [r for r in _manifest(src) if recordings is None or r["recording"] in recordings]
+    (dst / "recordings").mkdir(parents=True)
+    for r in rows:
+        (dst / "recordings" / r["recording"]).symlink_to(src / "recordings" / r["recording"])
+    with open(dst / "manifest.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    shutil.copy(src / "annotations.json", dst / "annotations.json")
+    return dst
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+def test_match_nearest_uses_each_partner_once_and_respects_slop():
+    lead = np.array([100, 110, 300, 1000])
+    other = np.array([104, 290, 305, 2000])
+    j = match_nearest(lead, other, slop_ns=20)
+    # 100 and 110 both want 104: the closer (100) gets it, 110 has no other partner in slop
+    assert j.tolist() == [0, -1, 2, -1]
+
+
+def test_force_held_windows_match_the_ground_truth(tiny_cache_cfg: dict, tiny_dataset: Path):
+    s = ingest_settings(tiny_cache_cfg)
+    src = s.sources["tactile"][0]
+    ious = []
+    for row in _manifest(tiny_dataset):
+        t, v = [], []
+        for _, ts, _, msg in Bag(tiny_dataset / "recordings" / row["recording"]).messages(
+            [src.topic]
+        ):
+            if len(msg.data) == 5:
+                t.append(ts)
+                v.append(src.extract(msg))
+        windows = force_windows(np.array(t), np.array(v), s.held)
+        a0, a1 = int(row["held_start_ns"]), int(row["held_end_ns"])
+        inter = sum(max(0, min(b1, a1) - max(b0, a0)) for b0, b1 in windows)
+        union = (a1 - a0) + sum(b1 - b0 for b0, b1 in windows) - inter
+        ious.append(inter / union)
+    print(
+        f"force held window vs ground truth: mean IoU {np.mean(ious):.4f}, min {np.min(ious):.4f}"
+    )
+    assert np.mean(ious) >= 0.95 and np.min(ious) > 0.9
+
+
+def test_square_crop_is_clamped_and_decode_reduction_keeps_resolution():
+    assert square_crop((10, 10, 20, 40), 640, 360, 0.25) == (0, 0, 60)  # pushed inside
+    assert square_crop((600, 300, 30, 50), 640, 360, 0.0) == (590, 300, 50)
+    assert square_crop((0, 0, 600, 500), 640, 360, 0.5)[2] == 360  # image-sized
+    assert reduction_for(300, 64, compressed=True) == 4
+    assert reduction_for(100, 64, compressed=True) == 1
+    assert reduction_for(300, 64, compressed=False) == 1
+
+
+def test_boxes_interpolate_between_annotated_frames(tmp_path: Path):
+    coco = {
+        "images": [
+            {"id": 1, "file_name": "r/1000.jpg", "width": 100, "height": 50},
+            {"id": 2, "file_name": "frames/r/3000.jpg", "width": 100, "height": 50},
+        ],
+        "annotations": [
+            {"id": 1, "image_id": 1, "bbox": [0, 0, 10, 10]},
+            {"id": 2, "image_id": 2, "bbox": [20, 10, 30, 10]},
+        ],
+        "categories": [{"id": 1, "name": "bottle"}],
+    }
+    (tmp_path / "a.json").write_text(json.dumps(coco))
+    boxes = Boxes.load(tmp_path / "a.json")
+    assert boxes.lookup("r", 1000, 0) == (0, 0, 10, 10)
+    assert boxes.lookup("r", 2000, 1500) == (10, 5, 20, 10)
+    assert boxes.lookup("r", 2000, 500) is None  # neighbours too far
+    assert boxes.lookup("r", 4000, 5000) is None  # nothing after it
+    assert boxes.lookup("other", 1000, 5000) is None
+
+
+# --------------------------------------------------------------------------- the cache
+
+
+def test_cache_contents_follow_the_config(tiny_cache_cfg: dict):
+    s = ingest_settings(tiny_cache_cfg)
+    cache = ingest(s, progress=False)
+    meta = json.loads((cache / "meta.json").read_text())
+    assert meta["dims"] == {"vision": [64, 64, 3], "tactile": [15], "proprio": [69]}
+    vision = np.load(cache / "vision.npy", mmap_mode="r")
+    tactile = np.load(cache / "tactile.npy", mmap_mode="r")
+    assert vision.dtype == np.uint8 and tactile.dtype == np.float32
+    assert len(vision) == len(tactile) == meta["samples"] > 14 * 8
+    with open(cache / "index.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == [
+        "index",
+        "recording",
+        "stamp_ns",
+        "label",
+        "label_index",
+        "stamp_vision",
+        "stamp_tactile",
+        "stamp_proprio",
+    ]
+    for r in rows:
+        lead = int(r["stamp_ns"])
+        assert abs(int(r["stamp_tactile"]) - lead) <= 40e6
+        assert abs(int(r["stamp_proprio"]) - lead) <= 40e6
+    # every 10th camera frame, held only: neighbouring samples are >= 1/3 s apart
+    by_rec = {}
+    for r in rows:
+        by_rec.setdefault(r["recording"], []).append(int(r["stamp_ns"]))
+    gaps = np.concatenate([np.diff(v) for v in by_rec.values()])
+    assert gaps.min() > 0.3e9
+    # the dropped messages are counted, per recording
+    dropped = [st["dropped"] for st in meta["recordings"].values()]
+    assert all(d.get("not held", 0) > 0 for d in dropped)
+
+
+def test_second_run_reuses_and_a_changed_option_rebuilds(tiny_cache_cfg: dict):
+    s = ingest_settings(tiny_cache_cfg)
+    cache = ingest(s, progress=False)
+    mtime = (cache / "meta.json").stat().st_mtime_ns
+    assert ingest(s, progress=False) == cache
+    assert (cache / "meta.json").stat().st_mtime_ns == mtime
+    other = ingest_settings(
+        tiny_cache_cfg | {"preprocess": tiny_cache_cfg["preprocess"] | {"invert": False}}
+    )
+    cache2 = ingest(other, progress=False)
+    assert cache2 != cache
+    a = np.load(cache / "vision.npy", mmap_mode="r")
+    b = np.load(cache2 / "vision.npy", mmap_mode="r")
+    assert np.array_equal(a[:5], 255 - b[:5])
+
+
+def test_a_failed_ingestion_leaves_no_cache(tiny_dataset: Path, tmp_path: Path):
+    ds = _copy_dataset(tiny_dataset, tmp_path / "ds")
+    victim = _manifest(ds)[3]["recording"]
+    (ds / "recordings" / victim).unlink()
+    shutil.copytree(tiny_dataset / "recordings" / victim, ds / "recordings" / victim)
+    mcap = ds / "recordings" / victim / f"{victim}_0.mcap"
+    mcap.write_bytes(mcap.read_bytes()[:20000])
+    cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=1"])
+    with pytest.raises(IngestError, match=rf"{victim}_0\.mcap.*(corrupt|truncated)"):
+        ingest(ingest_settings(cfg), progress=False)
+    leftovers = [p.name for p in (tmp_path / "cache").iterdir() if p.name != "shards"]
+    assert leftovers == []
+    assert not list((tmp_path / "cache" / "shards").glob(f"{victim}-*"))
+
+
+def test_manifest_problems_are_errors(tiny_dataset: Path, tmp_path: Path):
+    ds = _copy_dataset(tiny_dataset, tmp_path / "ds")
+    rows = _manifest(ds)
+    with open(ds / "manifest.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows[1:])
+    cfg = data_config(ds, tmp_path / "cache")
+    with pytest.raises(IngestError, match=rf"no row for recording\(s\) \['{rows[0]['recording']}'"):
+        ingest(ingest_settings(cfg), progress=False)
+    rows[1]["label"] = "bottle_quarter"
+    with open(ds / "manifest.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(IngestError, match=r"manifest.csv:3: recording .* 'bottle_quarter'"):
+        ingest(ingest_settings(cfg), progress=False)
+
+
+def test_bad_data_configs_name_the_key(tiny_dataset: Path, tmp_path: Path):
+    cfg = data_config(tiny_dataset, tmp_path)
+    with pytest.raises(DataConfigError, match=r"data.modalities must be a non-empty subset"):
+        ingest_settings(cfg | {"modalities": ["smell"]})
+    with pytest.raises(DataConfigError, match=r"data.held.method must be one of"):
+        ingest_settings(cfg | {"held": {"method": "magic"}})
+    with pytest.raises(DataConfigError, match=r"data.sync.lead='vision' is not a selected"):
+        ingest_settings(cfg | {"modalities": ["tactile", "proprio"]})
+    bad_src = cfg["streams"] | {
+        "tactile": {"sources": [{"topic": "/t", "fields": ["fx"], "array": "data"}]}
+    }
+    with pytest.raises(DataConfigError, match=r"sources\[0\]: array, key and keys go together"):
+        ingest_settings(cfg | {"streams": bad_src})
+
+
+# --------------------------------------------------------------------------- recordings
+
+
+def _one(tiny_dataset: Path, tmp_path: Path, cfg_changes: dict, rec_index: int = 0):
+    row = _manifest(tiny_dataset)[rec_index]
+    cfg = data_config(tiny_dataset, tmp_path)
+    for k, v in cfg_changes.items():
+        cfg[k] = v
+    s = ingest_settings(cfg)
+    boxes = Boxes.load(tiny_dataset / "annotations.json") if s.vision_topic else None
+    return ingest_recording(
+        tiny_dataset / "recordings" / row["recording"], row["recording"], row, boxes, s
+    )
+
+
+def test_missing_joint_or_sensor_is_counted_then_an_error(tiny_dataset: Path, tmp_path: Path):
+    cfg = data_config(tiny_dataset, tmp_path)
+    streams = json.loads(json.dumps(cfg["streams"]))
+    streams["tactile"]["sources"][0]["keys"] = [0, 1, 2, 3, 9]
+    with pytest.raises(
+        IngestError,
+        match=r"no usable message on /right/AllSensors.*"
+        r"missing entries \(/right/AllSensors\)",
+    ):
+        _one(tiny_dataset, tmp_path, {"streams": streams})
+    streams = json.loads(json.dumps(cfg["streams"]))
+    streams["proprio"]["sources"][0]["fields"] = ["position", "torque"]
+    with pytest.raises(IngestError, match=r"no field 'torque'"):
+        _one(tiny_dataset, tmp_path, {"streams": streams})
+    # the simulated hand drops a sensor now and then: those messages are counted
+    _, stats = _one(tiny_dataset, tmp_path, {}, rec_index=2)
+    assert stats["kept"] > 0 and set(stats["dropped"]) <= {
+        "not held",
+        "missing entries (/right/AllSensors)",
+        "no box",
+    }
+
+
+def test_without_vision_the_lowest_rate_sense_leads(tiny_dataset: Path, tmp_path: Path):
+    cfg = data_config(tiny_dataset, tmp_path)
+    arrays, stats = _one(
+        tiny_dataset,
+        tmp_path,
+        {"modalities": ["tactile", "proprio"], "sync": cfg["sync"] | {"lead": None}},
+    )
+    assert "vision" not in arrays
+    # joints (40 Hz) lead tactile (50 Hz): each joint sample once, its stamps are the lead
+    assert np.array_equal(arrays["lead_ns"], arrays["stamp_proprio"])
+    assert len(np.unique(arrays["stamp_tactile"])) == len(arrays["stamp_tactile"])
+    held_s = (arrays["lead_ns"][-1] - arrays["lead_ns"][0]) / 1e9
+    assert abs(stats["kept"] / held_s - 40) < 4
+
+
+def test_manifest_held_window_and_no_held_filter(tiny_dataset: Path, tmp_path: Path):
+    cfg = data_config(tiny_dataset, tmp_path)
+    row = _manifest(tiny_dataset)[0]
+    arrays, _ = _one(tiny_dataset, tmp_path, {"held": cfg["held"] | {"method": "manifest"}})
+    assert arrays["lead_ns"].min() >= int(row["held_start_ns"])
+    assert arrays["lead_ns"].max() <= int(row["held_end_ns"])
+    everything, stats = _one(tiny_dataset, tmp_path, {"held": {"method": "none"}})
+    assert len(everything["lead_ns"]) > len(arrays["lead_ns"])
+    assert "not held" not in stats["dropped"] and stats["dropped"]["no box"] > 0
+
+
+def test_thresholds_that_never_fire_say_what_to_change(tiny_dataset: Path, tmp_path: Path):
+    cfg = data_config(tiny_dataset, tmp_path)
+    with pytest.raises(IngestError, match=r"never exceeds data.held.on_threshold=1e\+09"):
+        _one(
+            tiny_dataset,
+            tmp_path,
+            {"held": cfg["held"] | {"on_threshold": 1e9, "off_threshold": 1e8}},
+        )
+
+
+def test_non_cdr_bag_is_refused(tmp_path: Path):
+    cfg = data_config(tmp_path, tmp_path)
+    s = ingest_settings(
+        cfg
+        | {
+            "modalities": ["tactile"],
+            "held": {"method": "none"},
+            "sync": {"lead": None, "slop_ms": 40},
+            "streams": {
+                "tactile": {"sources": [{"topic": "/test_topic", "fields": ["int32_value"]}]}
+            },
+        }
+    )
+    with pytest.raises(BagReadError, match="/test_topic is serialized as 'wrong_format'"):
+        ingest_recording(FIXTURES / "rosbag2" / "wrong_rmw_test", "w", {}, None, s)
+
+
+# ------------------------------------------------------------ synthetic bags for edge cases
+
+
+def _header(ns: int) -> dict:
+    return {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": ""}
+
+
+def _wrench_bag(
+    path: Path, n: int = 100, nan_at: int | None = None, swap_at: int | None = None
+) -> None:
+    """Two fingers as WrenchStamped topics (100 Hz) and a joint (20 Hz)."""
+    t0 = 10**18
+    with BagWriter(path) as w:
+        for f in ("/thumb", "/index"):
+            w.add_topic(f"{f}/wrench", "geometry_msgs/msg/WrenchStamped")
+        w.add_topic("/joints", "sensor_msgs/msg/JointState")
+        stamps = [t0 + i * 10**7 for i in range(n)]
+        if swap_at is not None:
+            stamps[swap_at], stamps[swap_at + 1] = stamps[swap_at + 1], stamps[swap_at]
+        for i, ts in enumerate(stamps):
+            for k, f in enumerate(("/thumb", "/index")):
+                fx = float("nan") if i == nan_at and k == 0 else float(i)
+                msg = {
+                    "header": _header(ts),
+                    "wrench": {
+                        "force": {"x": fx, "y": float(k), "z": 1.0},
+                        "torque": {"x": 0.0, "y": 0.0, "z": 0.0},
+                    },
+                }
+                w.write(f"{f}/wrench", msg, t0 + i * 10**7 + 1000 + k)
+            if i % 5 == 0:
+                w.write(
+                    "/joints",
+                    {
+                        "header": _header(ts),
+                        "name": ["b", "a"],
+                        "position": [2.0, float(i)],
+                        "velocity": [0.0, 0.0],
+                        "effort": [0.0, 0.0],
+                    },
+                    t0 + i * 10**7 + 2000,
+                )
+
+
+def _wrench_settings(tmp_path: Path):
+    cfg = data_config(tmp_path, tmp_path)
+    return ingest_settings(
+        cfg
+        | {
+            "modalities": ["tactile", "proprio"],
+            "held": {"method": "none"},
+            "sync": {"lead": None, "slop_ms": 3.0},
+            "streams": {
+                "tactile": {
+                    "sources": [
+                        {"topic": f"{f}/wrench", "fields": ["wrench.force.x", "wrench.force.y"]}
+                        for f in ("/thumb", "/index")
+                    ]
+                },
+                "proprio": {
+                    "sources": [{"topic": "/joints", "names": ["a"], "fields": ["position"]}]
+                },
+            },
+        }
+    )
+
+
+def test_several_topics_concatenate_into_one_modality(tmp_path: Path):
+    _wrench_bag(tmp_path / "bag")
+    arrays, stats = ingest_recording(tmp_path / "bag", "bag", {}, None, _wrench_settings(tmp_path))
+    assert arrays["tactile"].shape == (20, 4)  # (thumb x, y, index x, y) per joint sample
+    assert np.allclose(arrays["tactile"][:, 0], arrays["proprio"][:, 0])  # same instant
+    assert np.allclose(arrays["tactile"][:, 1], 0) and np.allclose(arrays["tactile"][:, 3], 1)
+    assert stats["kept"] == 20
+
+
+def test_nan_values_are_dropped_and_counted_and_stamps_sorted(tmp_path: Path):
+    _wrench_bag(tmp_path / "bag", nan_at=10, swap_at=40)
+    arrays, stats = ingest_recording(tmp_path / "bag", "bag", {}, None, _wrench_settings(tmp_path))
+    assert stats["dropped"]["non-finite values (/thumb/wrench)"] == 1
+    assert any("not monotonic" in w for w in stats["warnings"])
+    assert np.all(np.diff(arrays["stamp_tactile"]) > 0)
+    # the joint sample at message 10 lost its thumb partner within the 3 ms slop
+    assert stats["kept"] == 19

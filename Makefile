@@ -9,7 +9,7 @@ SETUP_KEY = $(TORCH_SPEC) $(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 SCALE ?= demo
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
-.PHONY: setup test demo lint clean-data
+.PHONY: setup test demo bench lint clean-data
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -30,6 +30,10 @@ test: setup
 # full paper experiment).
 demo: setup
 	$(PY) -m fillsense.simulate scale=$(SCALE) skip_existing=true
+
+# Speed against baselines measured in the same run (results in outputs/bench/).
+bench: setup
+	$(PY) benchmarks/bench_ingest.py
 
 lint: setup
 	$(VENV)/bin/ruff check src tests

@@ -383,3 +383,21 @@ def test_nan_values_are_dropped_and_counted_and_stamps_sorted(tmp_path: Path):
     assert np.all(np.diff(arrays["stamp_tactile"]) > 0)
     # the joint sample at message 10 lost its thumb partner within the 3 ms slop
     assert stats["kept"] == 19
+
+
+def test_ingest_command_line_builds_then_reuses(tiny_dataset: Path, tmp_path: Path):
+    from conftest import run_cli
+
+    args = [
+        f"data.dataset_dir={tiny_dataset}",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        f"hydra.run.dir={tmp_path / 'logs'}",
+    ]
+    first = run_cli("fillsense.ingest", *args)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "samples from 14 recordings" in first.stdout and "dropped: not held" in first.stdout
+    assert "kept" in first.stderr + first.stdout  # per-recording log lines
+    again = run_cli("fillsense.ingest", *args)
+    assert again.returncode == 0 and "is up to date" in again.stderr + again.stdout
+    bad = run_cli("fillsense.ingest", *args, "data.dataset_dir=/nonexistent")
+    assert bad.returncode == 2 and "/nonexistent does not exist" in bad.stderr

@@ -64,3 +64,49 @@ def test_truncated_and_missing_files_name_the_file(tmp_path: Path):
     (folder / "metadata.yaml").write_text((ROSBAG2 / "wbag" / "metadata.yaml").read_text())
     with pytest.raises(BagReadError, match="listed files are missing"):
         Bag(folder)
+
+
+def test_fast_decoders_agree_with_the_generic_decoder(tiny_dataset: Path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from fillsense.bags.fastcdr import fast_decoder, peek_stamp
+
+    rec = next((tiny_dataset / "recordings").iterdir())
+    checked = set()
+    with open(rec / f"{rec.name}_0.mcap", "rb") as f:
+        generic = DecoderFactory()
+        for schema, _, msg in make_reader(f).iter_messages():
+            slow = generic.decoder_for("cdr", schema)(msg.data)
+            stamp = slow.header.stamp.sec * 10**9 + slow.header.stamp.nanosec
+            assert peek_stamp(msg.data) == stamp
+            fast = fast_decoder(schema.name, schema.data.decode())
+            if fast is None:
+                continue
+            quick = fast(msg.data)
+            assert quick.header.stamp.nanosec == slow.header.stamp.nanosec
+            if schema.name.endswith("JointState"):
+                assert quick.name == list(slow.name)
+                for field in ("position", "velocity", "effort"):
+                    assert list(getattr(quick, field)) == list(getattr(slow, field))
+            else:
+                assert quick.length == slow.length
+                assert [vars(s) for s in quick.data] == [
+                    {k: getattr(s, k) for k in vars(q)}
+                    for s, q in zip(slow.data, quick.data, strict=True)
+                ]
+            checked.add(schema.name)
+    assert checked == {"sensor_msgs/msg/JointState", "sensor_pkg/msg/AllSensors"}
+
+
+def test_fast_decoder_only_for_the_exact_schema():
+    from fillsense.bags import MSGDEFS
+    from fillsense.bags.fastcdr import fast_decoder
+
+    text = MSGDEFS["sensor_msgs/msg/JointState"]
+    commented = "# This is a message that holds data\n" + text.replace(
+        "float64[] effort", "float64[] effort  # N m"
+    )
+    assert fast_decoder("sensor_msgs/msg/JointState", commented) is not None
+    assert fast_decoder("sensor_msgs/msg/JointState", text + "uint8 extra\n") is None
+    assert fast_decoder("std_msgs/msg/String", "string data\n") is None

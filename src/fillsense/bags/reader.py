@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,9 +13,12 @@ from typing import Any
 import yaml
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.decoder import DecoderFactory, McapROS2DecodeError
+
+from fillsense.bags.fastcdr import fast_decoder, has_leading_header, peek_stamp
 
 TIME_BASES = ("header", "log")
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 class BagReadError(ValueError):
@@ -62,7 +65,7 @@ class Bag:
                 raise BagReadError(f"{self.path}: neither metadata.yaml nor .mcap files")
             return files
         try:
-            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            info = yaml.load(meta.read_text(), Loader=_YAML_LOADER)["rosbag2_bagfile_information"]
             rel = info["relative_file_paths"]
         except (yaml.YAMLError, KeyError, TypeError) as e:
             raise BagReadError(f"{meta}: not a rosbag2 metadata file ({e})") from None
@@ -148,19 +151,40 @@ class Bag:
                 )
 
     def messages(
-        self, topics: Iterable[str], time_base: str = "header"
+        self, topics: Iterable[str], time_base: str = "header", lazy: Iterable[str] = ()
     ) -> Iterator[tuple[str, int, int, Any]]:
-        """Yield ``(topic, time_ns, log_time_ns, decoded)`` in log-time order per file, files
-        in order. ``time_base`` picks ``header`` (the message's header.stamp) or ``log``."""
+        """Yield ``(topic, time_ns, log_time_ns, message)`` in file order (rosbag2 writes in
+        arrival order), files in order. ``time_base`` picks ``header`` (the message's
+        header.stamp) or ``log``.
+        Messages of ``lazy`` topics come as :class:`LazyMessage` (``.decode()`` on demand):
+        a camera stream of which every n-th frame is used costs little to skip through."""
         if time_base not in TIME_BASES:
             raise BagReadError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
-        topics = list(topics)
+        topics, lazy = list(topics), set(lazy)
         self.check_topics(topics)
         for path in self.files:
             with self._open(path) as f:
-                reader = make_reader(f, decoder_factories=[DecoderFactory()])
+                decoders: dict[int, tuple[Callable, bool]] = {}
                 try:
-                    for _, channel, msg, decoded in reader.iter_decoded_messages(topics=topics):
+                    for schema, channel, msg in make_reader(f).iter_messages(
+                        topics=topics, log_time_order=False
+                    ):
+                        if channel.message_encoding != "cdr":
+                            raise BagReadError(
+                                f"{path}: topic {channel.topic} is encoded as "
+                                f"{channel.message_encoding!r}; fillsense decodes cdr only"
+                            )
+                        if channel.id not in decoders:
+                            decoders[channel.id] = self._decoder(schema, path, channel.topic)
+                        decode, leading_header = decoders[channel.id]
+                        if channel.topic in lazy:
+                            message: Any = LazyMessage(msg.data, decode)
+                            if time_base == "header" and leading_header:
+                                yield channel.topic, peek_stamp(msg.data), msg.log_time, message
+                                continue
+                            decoded = message.decode()
+                        else:
+                            message = decoded = decode(msg.data)
                         if time_base == "log":
                             t = msg.log_time
                         else:
@@ -172,11 +196,12 @@ class Bag:
                                     "time_base: log for it"
                                 ) from None
                             t = stamp.sec * 1_000_000_000 + stamp.nanosec
-                        yield channel.topic, t, msg.log_time, decoded
+                        yield channel.topic, t, msg.log_time, message
                 except BagReadError:
                     raise
                 except (
                     McapError,
+                    McapROS2DecodeError,
                     struct.error,
                     ValueError,
                     EOFError,
@@ -185,3 +210,28 @@ class Bag:
                     UnicodeDecodeError,
                 ) as e:
                     raise self._corrupt(path, e) from None
+
+    @staticmethod
+    def _decoder(schema, path: Path, topic: str) -> tuple[Callable, bool]:
+        if schema is None or schema.encoding != "ros2msg":
+            raise BagReadError(
+                f"{path}: topic {topic} has no ros2msg schema "
+                f"({getattr(schema, 'encoding', None)!r}); cannot decode it"
+            )
+        text = schema.data.decode()
+        decode = fast_decoder(schema.name, text)
+        if decode is None:
+            decode = DecoderFactory().decoder_for("cdr", schema)
+        return decode, has_leading_header(text)
+
+
+class LazyMessage:
+    """A message not decoded yet."""
+
+    __slots__ = ("_data", "_decode")
+
+    def __init__(self, data: bytes, decode: Callable) -> None:
+        self._data, self._decode = data, decode
+
+    def decode(self) -> Any:
+        return self._decode(self._data)

@@ -75,7 +75,8 @@ def ingest_recording(
     warnings: list[str] = []
     frames: list[tuple[int, Any]] = []  # every n-th camera frame in arrival order
     frame_stamps: list[int] = []
-    for topic, t, _, msg in bag.messages(topics, time_base=s.time_base):
+    lazy = [s.vision_topic] if s.vision_topic else []
+    for topic, t, _, msg in bag.messages(topics, time_base=s.time_base, lazy=lazy):
         if topic == s.vision_topic:
             if len(frame_stamps) % s.every_nth == 0:
                 frames.append((t, msg))
@@ -164,13 +165,14 @@ def ingest_recording(
     if s.vision_topic:
         images, good = [], []
         for pos, i in enumerate(idx):
-            t, msg = frames[i]
+            t, lazy_msg = frames[i]
             box = boxes.lookup(recording, t, s.box_tolerance_ms * 1e6) if boxes else None
             if box is None:
                 dropped["no box"] += 1
                 continue
-            size = image_size(msg) or boxes.sizes[recording]
             try:
+                msg = lazy_msg.decode()
+                size = image_size(msg) or boxes.sizes[recording]
                 images.append(
                     preprocess(
                         msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert

@@ -1,0 +1,171 @@
+"""Ingestion speed and memory, each against its baseline in the same run.
+
+    python benchmarks/bench_ingest.py [--dataset DIR] [--out results.json]
+
+- frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
+  JPEG-decodes the same frames (bytes already in memory);
+- speed-up with 2 processes;
+- peak RSS of an ingestion process for a dataset and one with 4x longer bags (flat is good).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+
+def _cfg(dataset: Path, cache: Path, workers: int) -> dict:
+    from conftest import data_config
+
+    return data_config(dataset, cache, [f"data.ingest_workers={workers}"])
+
+
+def _simulate(out: Path, *extra: str) -> Path:
+    if not (out / "dataset.json").exists():
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "fillsense.simulate",
+                "scale=tiny",
+                f"out_dir={out}",
+                "workers=2",
+                f"hydra.run.dir={out}.logs",
+                *extra,
+            ],
+            check=True,
+            capture_output=True,
+        )
+    return out
+
+
+def _used_frames(cache: Path, dataset: Path, topic: str) -> list[bytes]:
+    from fillsense.bags.reader import Bag
+
+    with open(cache / "index.csv") as f:
+        rows = [line.split(",") for line in list(f)[1:]]
+    wanted: dict[str, set[int]] = {}
+    for r in rows:
+        wanted.setdefault(r[1], set()).add(int(r[2]))
+    frames = []
+    for rec, stamps in wanted.items():
+        for _, t, _, msg in Bag(dataset / "recordings" / rec).messages([topic]):
+            if t in stamps:
+                frames.append(bytes(msg.data))
+    return frames
+
+
+def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
+    from fillsense.ingest import ingest, ingest_settings
+
+    with tempfile.TemporaryDirectory() as tmp:
+        s = ingest_settings(_cfg(dataset, Path(tmp), workers))
+        t0 = time.perf_counter()
+        cache = ingest(s, progress=False)
+        dt = time.perf_counter() - t0
+        keep = Path(tempfile.mkdtemp()) / "cache"
+        cache.rename(keep)
+    return dt, keep
+
+
+def _peak_rss_mb(dataset: Path) -> float:
+    code = (
+        "import sys, tempfile, resource; sys.path.insert(0, 'tests');"
+        "from conftest import data_config; from fillsense.ingest import ingest, "
+        "ingest_settings; from pathlib import Path;"
+        f"ingest(ingest_settings(data_config(Path('{dataset}'), Path(tempfile.mkdtemp()),"
+        "['data.ingest_workers=1'])), progress=False);"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, check=True, capture_output=True, text=True
+    )
+    return int(out.stdout.strip().splitlines()[-1]) / 1024
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--dataset", type=Path, default=REPO / "data" / "simulated" / "demo")
+    ap.add_argument("--out", type=Path, default=REPO / "outputs" / "bench" / "ingest.json")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    work = Path(tempfile.gettempdir()) / "fillsense-bench"
+    dataset = (
+        args.dataset if (args.dataset / "manifest.csv").exists() else _simulate(work / "small")
+    )
+    topic = _cfg(dataset, work, 1)["streams"]["vision"]["topic"]
+
+    rows = []
+    hd = _simulate(work / "tiny_1080p", "scale.image_width=1920", "scale.image_height=1080")
+    for name, ds in ((f"{dataset.name}", dataset), ("tiny at 1920x1080", hd)):
+        t1, cache = _ingest_time(ds, 1)
+        frames = _used_frames(cache, ds, topic)
+        t0 = time.perf_counter()
+        for buf in frames:
+            cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+        t_decode = time.perf_counter() - t0
+        t2, _ = _ingest_time(ds, 2)
+        rows.append(
+            {
+                "dataset": name,
+                "used_frames": len(frames),
+                "ingest_fps_1proc": len(frames) / t1,
+                "decode_loop_fps": len(frames) / t_decode,
+                "ratio_vs_decode": t_decode / t1,
+                "ingest_fps_2proc": len(frames) / t2,
+                "speedup_2proc": t1 / t2,
+            }
+        )
+
+    small = _simulate(work / "rss_small")
+    large = _simulate(work / "rss_large", "scale.move_s=[22.0,24.0]")
+    sizes = [
+        sum(p.stat().st_size for p in (d / "recordings").rglob("*.mcap")) / 14 / 2**20
+        for d in (small, large)
+    ]
+    rss = [_peak_rss_mb(small), _peak_rss_mb(large)]
+
+    res = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores (affinity "
+        f"{len(os.sched_getaffinity(0))})",
+        "throughput": rows,
+        "bag_mb": sizes,
+        "peak_rss_mb": rss,
+        "rss_ratio_larger_bags": rss[1] / rss[0],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2))
+    print(f"{'ingestion benchmark':<52}{'value':>10}{'baseline':>10}{'ratio':>8}")
+    for r in rows:
+        print(
+            f"{'used frames/s, 1 proc vs JPEG decode, ' + r['dataset']:<52}"
+            f"{r['ingest_fps_1proc']:>10.0f}{r['decode_loop_fps']:>10.0f}"
+            f"{r['ratio_vs_decode']:>8.2f}"
+        )
+        print(
+            f"{'used frames/s, 2 procs vs 1, ' + r['dataset']:<52}"
+            f"{r['ingest_fps_2proc']:>10.0f}{r['ingest_fps_1proc']:>10.0f}"
+            f"{r['speedup_2proc']:>8.2f}"
+        )
+    print(
+        f"{f'peak RSS MB, bags {sizes[1]:.1f} MB vs {sizes[0]:.1f} MB':<52}"
+        f"{rss[1]:>10.0f}{rss[0]:>10.0f}{res['rss_ratio_larger_bags']:>8.2f}"
+    )
+    print(f"saved {args.out}")
+
+
+if __name__ == "__main__":
+    main()

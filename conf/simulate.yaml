@@ -6,6 +6,7 @@ defaults:
 
 out_dir: data/simulated/${scale.name}
 seed: 0
+hardware_seed: 0           # the simulated robot's sensor calibration (same in every recording)
 workers: 2                 # parallel processes; episodes are independent
 skip_existing: false       # a complete dataset with the same config is kept as it is
 overwrite: false           # replace an existing out_dir
@@ -90,7 +91,8 @@ tactile:
   placement_wobble: 0.15
   counts_per_newton: 100.0
   gain_spread: 0.25
-  offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets
+  offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets (the hand's)
+  episode_offset_sd_counts: 15.0  # and a small re-zeroing error per episode
   noise_sd_counts: 6.0
   drift_sd_counts_per_s: 4.0
   dropout_prob: 0.003             # a message that lacks one sensor (absent from the array)
@@ -104,7 +106,8 @@ proprio:
   friction_nm: [0.3, 0.8]
   viscous_nms: 0.5
   effort_noise_sd: 1.5            # the paper's weakest sense: noisy motor efforts
-  effort_offset_sd: 1.0
+  effort_offset_sd: 1.0           # per joint, the robot's calibration
+  effort_episode_offset_sd: 0.3   # thermal drift per episode
   position_noise_rad: 0.002
   velocity_noise_rads: 0.02
   finger_effort_per_n: 0.05

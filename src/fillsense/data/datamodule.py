@@ -203,7 +203,8 @@ class FillDataModule(L.LightningDataModule):
     def dataset(self, rows: np.ndarray) -> CachedSamples:
         return CachedSamples(self.arrays, self.labels, rows, self.norm)
 
-    def _loader(self, rows: np.ndarray, shuffle: bool, batch_size: int | None = None):
+    def loader(self, rows: np.ndarray, shuffle: bool, batch_size: int | None = None):
+        """Batches of the given cache rows (folds, subsets, prediction)."""
         ds = self.dataset(rows)
         gen = torch.Generator().manual_seed(self.seed)
         sampler = RandomSampler(ds, generator=gen) if shuffle else SequentialSampler(ds)
@@ -217,7 +218,7 @@ class FillDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self):
-        return self._loader(self.train_rows, shuffle=True)
+        return self.loader(self.train_rows, shuffle=True)
 
     def val_dataloader(self):
-        return self._loader(self.val_rows, shuffle=False)
+        return self.loader(self.val_rows, shuffle=False)

@@ -113,6 +113,7 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
         arm=_knobs(ArmKnobs, cfg["proprio"], "proprio"),
         vision=_knobs(VisionKnobs, vision, "vision"),
         timing=_knobs(SensorTiming, cfg["timing"], "timing"),
+        hardware_seed=int(cfg["hardware_seed"]),
     )
     for key, rng in (
         ("episode.move_s", settings.episode.move_s),

@@ -67,6 +67,7 @@ class SimSettings:
     arm: ArmKnobs
     vision: VisionKnobs
     timing: SensorTiming
+    hardware_seed: int  # the robot's own sensor calibration, shared by all recordings
 
 
 @dataclass(frozen=True)
@@ -111,8 +112,10 @@ class Episode:
         self.container = c
         fill_level = s.fills[spec.fill]
         self.motion: Motion = plan_motion(rng, c, spec.fill, fill_level, s.episode, s.grip)
-        self.fingers = FingertipSensors(rng, c.grasp, s.tactile)
-        self.arm = Arm(rng, c, s.arm)
+        self.fingers = FingertipSensors(
+            rng, c.grasp, s.tactile, np.random.default_rng([s.hardware_seed, 1])
+        )
+        self.arm = Arm(rng, c, s.arm, np.random.default_rng([s.hardware_seed, 2]))
         v, tm = s.vision, s.timing
         self.light = (
             rng.uniform(*v.light_gain),

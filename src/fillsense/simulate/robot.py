@@ -29,7 +29,8 @@ class ArmKnobs:
     friction_nm: tuple[float, float]  # Coulomb friction per joint
     viscous_nms: float
     effort_noise_sd: float  # motor-current noise, N m
-    effort_offset_sd: float  # per-episode calibration offset, N m
+    effort_offset_sd: float  # calibration offset per joint, the same in every recording
+    effort_episode_offset_sd: float  # drift per episode, N m
     position_noise_rad: float
     velocity_noise_rads: float
     finger_effort_per_n: float  # finger motor effort per newton of grip
@@ -37,12 +38,21 @@ class ArmKnobs:
 
 
 class Arm:
-    def __init__(self, rng: np.random.Generator, container: Container, knobs: ArmKnobs) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        container: Container,
+        knobs: ArmKnobs,
+        hardware: np.random.Generator,
+    ) -> None:
         k = knobs
         self.knobs, self.container = k, container
         n = len(JOINT_NAMES)
         self.friction = rng.uniform(*k.friction_nm, n)
-        self.offset = rng.normal(0, k.effort_offset_sd, n)
+        # Motor calibration offsets belong to the robot; episodes add thermal drift.
+        self.offset = hardware.normal(0, k.effort_offset_sd, n) + rng.normal(
+            0, k.effort_episode_offset_sd, n
+        )
         self.roll = rng.normal(0, 0.1, 3)  # upper-arm, forearm, wrist roll habits
         self.noise_seed = int(rng.integers(2**31))
         # Fingers close until they meet the container; a finger that misses it closes fully.

@@ -22,8 +22,9 @@ class TactileKnobs:
     finger_angle_sd_deg: float  # fingertip rotation on the surface
     placement_wobble: float  # normal-force shifts while moving
     counts_per_newton: float
-    gain_spread: float  # per sensor axis, relative
-    offset_sd_counts: float
+    gain_spread: float  # per sensor axis, relative; the same in every recording
+    offset_sd_counts: float  # per sensor axis, the same in every recording
+    episode_offset_sd_counts: float  # re-zeroing error per episode
     noise_sd_counts: float
     drift_sd_counts_per_s: float
     dropout_prob: float  # a message lacks one sensor
@@ -32,7 +33,13 @@ class TactileKnobs:
 class FingertipSensors:
     """Per-episode contact layout and sensor calibration, drawn from ``rng``."""
 
-    def __init__(self, rng: np.random.Generator, grasp: str, knobs: TactileKnobs) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        grasp: str,
+        knobs: TactileKnobs,
+        hardware: np.random.Generator,
+    ) -> None:
         k = knobs
         self.knobs = k
         self.grasp = grasp
@@ -47,8 +54,14 @@ class FingertipSensors:
         self.angle = np.deg2rad(rng.normal(0, k.finger_angle_sd_deg, n))
         self.wobble_f = rng.uniform(0.1, 0.5, n)
         self.wobble_phase = rng.uniform(0, 2 * np.pi, n)
-        self.gain = k.counts_per_newton * (1 + rng.uniform(-k.gain_spread, k.gain_spread, (n, 3)))
-        self.offset = rng.normal(0, k.offset_sd_counts, (n, 3))
+        # The same hand in every recording: gains and zero offsets belong to the sensors;
+        # each episode adds only a small re-zeroing error.
+        self.gain = k.counts_per_newton * (
+            1 + hardware.uniform(-k.gain_spread, k.gain_spread, (n, 3))
+        )
+        self.offset = hardware.normal(0, k.offset_sd_counts, (n, 3)) + rng.normal(
+            0, k.episode_offset_sd_counts, (n, 3)
+        )
         self.drift = rng.normal(0, k.drift_sd_counts_per_s, (n, 3))
         self.noise_seed = int(rng.integers(2**31))
 

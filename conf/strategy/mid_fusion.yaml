@@ -1,0 +1,12 @@
+# A net on the concatenated unimodal outputs. in_sample trains it on the unimodal nets' own
+# training-set outputs (the paper); cross_fit on out-of-fold outputs, so it never learns from
+# over-confident in-sample predictions.
+name: mid_fusion
+kind: mid_fusion
+modalities: [vision, tactile, proprio]
+stacking: cross_fit
+folds: 5
+net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
+optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001}
+epochs: 10
+batch_size: 5

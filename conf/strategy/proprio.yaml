@@ -1,0 +1,4 @@
+# The proprio net alone (hyperparameters: conf/unimodal/).
+name: proprio
+kind: unimodal
+modalities: [proprio]

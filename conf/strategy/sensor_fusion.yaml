@@ -1,0 +1,16 @@
+# One net over the raw senses: a conv arm (4 blocks, dense) for the image, a dense arm (4 x 100)
+# for the rest, joined in 100 units, three more dense layers, the output layer.
+name: sensor_fusion
+kind: sensor_fusion
+modalities: [vision, tactile, proprio]
+net:
+  _target_: fillsense.nets.build_sensor_fusion
+  conv_blocks: 4
+  channels: 16
+  conv_dense: 100
+  arm: [100, 100, 100, 100]
+  join: 100
+  head: [100, 100, 100]
+optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001}
+epochs: 10
+batch_size: 32

@@ -1,0 +1,4 @@
+# The vision net alone (hyperparameters: conf/unimodal/).
+name: vision
+kind: unimodal
+modalities: [vision]

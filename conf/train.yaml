@@ -1,0 +1,26 @@
+# python -m fillsense.train strategy=<name> [seed=N] [modalities=[vision,tactile]] [experiment=..]
+defaults:
+  - _self_
+  - data: simulated
+  - unimodal: paper
+  - strategy: tactile
+  - trainer: cpu
+  - logger: tensorboard
+  - callbacks: default
+  - experiment: null
+
+seed: 0
+modalities: null            # null: the strategy's own; a subset of >= 2 for fusion ablations
+store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
+
+hydra:
+  run:
+    dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir]

@@ -1,0 +1,10 @@
+# Lightning's own DDP over all GPUs of each node; set num_nodes for a cluster (SLURM sets ranks).
+_target_: lightning.Trainer
+accelerator: gpu
+devices: -1
+num_nodes: 1
+strategy: ddp
+deterministic: true
+num_sanity_val_steps: 0
+enable_progress_bar: false
+log_every_n_steps: 50

@@ -1,0 +1,224 @@
+"""Build and run one strategy for one seed: unimodal nets from the store, fusion nets
+trained here. Everything that varies is in the composed config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler
+
+from fillsense.data import FillDataModule
+from fillsense.strategies.modules import (
+    Classifier,
+    MidFusionModule,
+    SensorFusionModule,
+    UnimodalModule,
+    VoteModule,
+)
+from fillsense.strategies.store import ModelStore, store_key
+
+KINDS = ("unimodal", "vote", "mid_fusion", "sensor_fusion")
+
+
+class StrategyError(ValueError):
+    """A strategy that cannot run with this config; says what to do."""
+
+
+def check_strategy(strategy: DictConfig, modalities: list[str], available: list[str]) -> None:
+    name, kind = strategy.name, strategy.kind
+    if kind not in KINDS:
+        raise StrategyError(f"strategy {name}: unknown kind {kind!r}; one of {KINDS}")
+    if missing := [m for m in modalities if m not in available]:
+        raise StrategyError(
+            f"strategy {name}: modalities {missing} are not in the data "
+            f"(data.modalities = {available}); add them there or choose "
+            "modalities=[...] from those"
+        )
+    if kind == "unimodal" and len(modalities) != 1:
+        raise StrategyError(f"strategy {name} uses one modality, got {modalities}")
+    if kind != "unimodal" and len(modalities) < 2:
+        raise StrategyError(
+            f"strategy {name} fuses at least two modalities, got "
+            f"{modalities}; pass e.g. modalities=[vision,tactile], or use "
+            f"strategy={modalities[0] if modalities else 'tactile'}"
+        )
+
+
+def _net_inputs(modality: str, dm: FillDataModule) -> dict[str, int]:
+    d = dm.dims[modality]
+    return {"image_size": d[0]} if modality == "vision" else {"in_dim": d[0]}
+
+
+def _seed_for(key: str) -> int:
+    return int(key[:8], 16) % (2**31)
+
+
+def trainer_for(cfg: DictConfig, **overrides) -> L.Trainer:
+    return instantiate(cfg.trainer, **overrides)
+
+
+def predict_probs(
+    net: nn.Module, modality: str, dm: FillDataModule, rows: np.ndarray
+) -> torch.Tensor:
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for batch in dm.loader(rows, shuffle=False, batch_size=256):
+            out.append(net(batch[modality]).softmax(-1))
+    return torch.cat(out) if out else torch.zeros(0, dm.num_classes)
+
+
+def unimodal_net(
+    cfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modality: str,
+    rows: np.ndarray,
+    fold: tuple[int, int] | None = None,
+) -> nn.Module:
+    """The unimodal net of ``modality`` trained on ``rows`` (the training split, or a fold
+    of it), from the store when this seed has trained it already."""
+    ucfg = cfg.unimodal[modality]
+    material = {
+        "cache": dm.meta["key"],
+        "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
+        "seed": int(cfg.seed),
+        "modality": modality,
+        "fold": fold,
+        "rows": store_key({"rows": rows.tolist()}),
+        "net": OmegaConf.to_container(ucfg, resolve=True),
+    }
+    key = store_key(material)
+    L.seed_everything(_seed_for(key), workers=True, verbose=False)
+    net = instantiate(ucfg.net, **_net_inputs(modality, dm), num_classes=dm.num_classes)
+
+    def train(net: nn.Module) -> None:
+        module = UnimodalModule(net=net, modality=modality, optimizer=instantiate(ucfg.optimizer))
+        trainer = trainer_for(
+            cfg,
+            max_epochs=int(ucfg.epochs),
+            logger=False,
+            enable_checkpointing=False,
+            enable_model_summary=False,
+            callbacks=[],
+        )
+        trainer.fit(
+            module, train_dataloaders=dm.loader(rows, shuffle=True, batch_size=int(ucfg.batch_size))
+        )
+
+    return store.get_or_train(key, material, net, train)
+
+
+def _folds(dm: FillDataModule, rows: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
+    """k folds of the training rows; whole recordings per fold when the split is by
+    recording, so no fold net has seen a neighbouring frame of the rows it predicts."""
+    rng = np.random.default_rng(seed)
+    if dm.split_method == "recording":
+        groups = np.unique(dm.recordings[rows])
+        if len(groups) < k:
+            raise StrategyError(
+                f"stacking: cross_fit needs at least folds={k} training "
+                f"recordings, there are {len(groups)}; lower strategy.folds"
+            )
+        parts = np.array_split(rng.permutation(groups), k)
+        return [rows[np.isin(dm.recordings[rows], p)] for p in parts]
+    return [np.sort(p) for p in np.array_split(rng.permutation(rows), k)]
+
+
+class FeatureSet(torch.utils.data.Dataset):
+    def __init__(self, features: torch.Tensor, labels: torch.Tensor) -> None:
+        self.features, self.labels = features, labels
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitems__(self, idx: list[int]) -> dict[str, torch.Tensor]:
+        i = torch.as_tensor(idx)
+        return {"features": self.features[i], "label": self.labels[i]}
+
+
+def _identity(batch):
+    return batch
+
+
+def stacking_features(
+    cfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modalities: list[str],
+    nets: dict[str, nn.Module],
+) -> torch.Tensor:
+    """Training inputs of the mid-fusion net: the unimodal outputs on the training rows,
+    in-sample (the paper) or out-of-fold (cross_fit: each row predicted by nets that never
+    saw it)."""
+    rows = dm.train_rows
+    if cfg.strategy.stacking == "in_sample":
+        return torch.cat([predict_probs(nets[m], m, dm, rows) for m in modalities], 1)
+    if cfg.strategy.stacking != "cross_fit":
+        raise StrategyError(
+            f"strategy.stacking must be in_sample or cross_fit, got {cfg.strategy.stacking!r}"
+        )
+    k = int(cfg.strategy.folds)
+    feats = torch.zeros(len(rows), len(modalities) * dm.num_classes)
+    position = {int(r): i for i, r in enumerate(rows)}
+    for f, held_out in enumerate(_folds(dm, rows, k, int(cfg.seed))):
+        fit_rows = np.setdiff1d(rows, held_out)
+        at = torch.as_tensor([position[int(r)] for r in held_out])
+        for j, m in enumerate(modalities):
+            net = unimodal_net(cfg, dm, store, m, fit_rows, fold=(f, k))
+            feats[at, j * dm.num_classes : (j + 1) * dm.num_classes] = predict_probs(
+                net, m, dm, held_out
+            )
+    return feats
+
+
+def build_strategy(
+    cfg: DictConfig, dm: FillDataModule, store: ModelStore, modalities: list[str]
+) -> tuple[Classifier, dict[str, Any] | None]:
+    """The module to evaluate, and what ``trainer.fit`` needs (None: nothing to train)."""
+    s = cfg.strategy
+    mods = sorted(modalities)
+    if s.kind == "unimodal":
+        (m,) = mods
+        net = unimodal_net(cfg, dm, store, m, dm.train_rows)
+        return UnimodalModule(net=net, modality=m), None
+    if s.kind == "sensor_fusion":
+        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        net = instantiate(s.net, dims={m: dm.dims[m] for m in mods}, num_classes=dm.num_classes)
+        module = SensorFusionModule(net=net, modalities=mods, optimizer=instantiate(s.optimizer))
+        return module, {
+            "max_epochs": int(s.epochs),
+            "train": dm.loader(dm.train_rows, True, int(s.batch_size)),
+        }
+    nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in mods}
+    if s.kind == "vote":
+        return VoteModule(nets=nets, rule=s.rule), None
+    feats = stacking_features(cfg, dm, store, mods, nets)
+    labels = torch.from_numpy(dm.labels[dm.train_rows])
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    fusion = instantiate(s.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
+    module = MidFusionModule(nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer))
+    ds = FeatureSet(feats, labels)
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    loader = DataLoader(
+        ds,
+        batch_sampler=BatchSampler(
+            RandomSampler(ds, generator=gen), int(s.batch_size), drop_last=False
+        ),
+        collate_fn=_identity,
+    )
+    return module, {"max_epochs": int(s.epochs), "train": loader}
+
+
+def save_final(module: Classifier, run_dir: Path) -> Path:
+    path = run_dir / "checkpoints" / "final.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(module.state_dict(), path)
+    return path

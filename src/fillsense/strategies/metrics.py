@@ -1,0 +1,183 @@
+"""The metrics every strategy shares: accuracy (an undecided vote counts as wrong), accuracy
+per class and the confusion matrix, logged to TensorBoard and kept for metrics.json."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
+
+from fillsense.strategies.voting import UNDECIDED
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+class FillMetrics(L.Callback):
+    """Collects the validation records of any strategy module (see ``modules.Classifier``)."""
+
+    def __init__(self, class_names: list[str]) -> None:
+        self.class_names = list(class_names)
+        c = len(class_names) + 1  # + an "undecided" column for hard voting
+        self.accuracy = MulticlassAccuracy(num_classes=c, average="micro")
+        self.per_class = MulticlassAccuracy(num_classes=c, average=None)
+        self.confusion = MulticlassConfusionMatrix(num_classes=c)
+        self.records: list[dict] = []
+        self.result: dict[str, Any] | None = None
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:
+        self.records = []
+
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+    ) -> None:
+        self.records.append(
+            {
+                k: (
+                    v.detach().cpu()
+                    if torch.is_tensor(v)
+                    else {m: p.detach().cpu() for m, p in v.items()}
+                )
+                for k, v in outputs.items()
+            }
+        )
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if not self.records:
+            return
+        r = self._gather(pl_module)
+        c = len(self.class_names)
+        pred = torch.where(r["pred"] == UNDECIDED, torch.full_like(r["pred"], c), r["pred"])
+        label = r["label"]
+        acc = float(self.accuracy(pred, label))
+        per = self.per_class(pred, label)[:c].tolist()
+        cm = self.confusion(pred, label)[:c].to(torch.int64)
+        for metric in (self.accuracy, self.per_class, self.confusion):
+            metric.reset()
+        undecided = float((r["pred"] == UNDECIDED).float().mean())
+        pl_module.log("val/accuracy", acc, sync_dist=False)
+        for name, value in zip(self.class_names, per, strict=True):
+            pl_module.log(f"val_class/{name}", value, sync_dist=False)
+        self.result = {
+            "n_val": int(len(label)),
+            "accuracy": acc,
+            "per_class_accuracy": dict(zip(self.class_names, per, strict=True)),
+            "confusion_matrix": cm[:, :c].tolist(),
+            "undecided_count": int(cm[:, c].sum()) if cm.shape[1] > c else 0,
+            "undecided_fraction": undecided,
+            "records": r,
+        }
+        self._log_confusion(trainer, cm[:, :c].numpy())
+
+    def _gather(self, pl_module) -> dict[str, Any]:
+        cat = {
+            k: torch.cat([rec[k] for rec in self.records])
+            for k in ("pred", "probs", "label", "index")
+        }
+        mods = sorted(self.records[0]["modality_probs"])
+        cat["modality_probs"] = {
+            m: torch.cat([rec["modality_probs"][m] for rec in self.records]) for m in mods
+        }
+        if pl_module.trainer.world_size > 1:
+            # DistributedSampler pads with repeats: gather every rank's rows, keep each once.
+            flat = {
+                k: pl_module.all_gather(v).flatten(0, 1).cpu()
+                for k, v in cat.items()
+                if k != "modality_probs"
+            }
+            flat["modality_probs"] = {
+                m: pl_module.all_gather(v).flatten(0, 1).cpu()
+                for m, v in cat["modality_probs"].items()
+            }
+            _, first = np.unique(flat["index"].numpy(), return_index=True)
+            keep = torch.from_numpy(first)
+            cat = {k: v[keep] for k, v in flat.items() if k != "modality_probs"}
+            cat["modality_probs"] = {m: v[keep] for m, v in flat["modality_probs"].items()}
+        order = torch.argsort(cat["index"])
+        out = {k: v[order] for k, v in cat.items() if k != "modality_probs"}
+        out["modality_probs"] = {m: v[order] for m, v in cat["modality_probs"].items()}
+        return out
+
+    def _log_confusion(self, trainer, cm: np.ndarray) -> None:
+        logger = trainer.logger
+        if logger is None or not hasattr(logger.experiment, "add_figure"):
+            return
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib import pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 5))
+        rows = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+        ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+        ax.set_xticks(range(len(self.class_names)), self.class_names, rotation=45, ha="right")
+        ax.set_yticks(range(len(self.class_names)), self.class_names)
+        for i in range(cm.shape[0]):
+            for j in range(cm.shape[1]):
+                ax.text(
+                    j,
+                    i,
+                    int(cm[i, j]),
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="white" if rows[i, j] > 0.5 else "black",
+                )
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        fig.tight_layout()
+        logger.experiment.add_figure("val/confusion_matrix", fig, global_step=trainer.global_step)
+        plt.close(fig)
+
+    def write(
+        self, run_dir: Path, header: dict[str, Any], index_rows: list[dict], has_undecided: bool
+    ) -> dict[str, Any]:
+        """metrics.json and predictions.csv of the last validation."""
+        r = self.result
+        if r is None:
+            raise RuntimeError("no validation has run")
+        metrics = {
+            **header,
+            "class_names": self.class_names,
+            "n_val": r["n_val"],
+            "accuracy": r["accuracy"],
+            "per_class_accuracy": r["per_class_accuracy"],
+            "confusion_matrix": r["confusion_matrix"],
+            "undecided_rate": r["undecided_fraction"] if has_undecided else None,
+        }
+        _atomic_write(run_dir / "metrics.json", lambda f: json.dump(metrics, f, indent=2))
+        rec = r["records"]
+        mods = list(rec["modality_probs"])
+        prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
+
+        def rows(f):
+            w = csv.writer(f)
+            w.writerow(["index", "recording", "stamp_ns", "label", "pred", *prob_cols])
+            for i in range(len(rec["index"])):
+                row = index_rows[int(rec["index"][i])]
+                p = int(rec["pred"][i])
+                extra = [f"{float(x):.6f}" for m in mods for x in rec["modality_probs"][m][i]]
+                w.writerow(
+                    [
+                        int(rec["index"][i]),
+                        row["recording"],
+                        row["stamp_ns"],
+                        row["label"],
+                        "undecided" if p == UNDECIDED else self.class_names[p],
+                        *extra,
+                    ]
+                )
+
+        _atomic_write(run_dir / "predictions.csv", rows)
+        return metrics

@@ -1,0 +1,135 @@
+"""One LightningModule per strategy. Each ``evaluate`` returns the same record, which the
+shared metrics callback collects: final prediction, final class scores, and for fusion
+strategies each modality's class probabilities."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import lightning as L
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from fillsense.strategies.voting import hard_vote, soft_vote
+
+Batch = dict[str, torch.Tensor]
+
+
+class Classifier(L.LightningModule):
+    def __init__(self, optimizer: Callable | None = None) -> None:
+        super().__init__()
+        self.optimizer_factory = optimizer
+
+    def evaluate(self, batch: Batch) -> dict:
+        raise NotImplementedError
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> dict:
+        out = self.evaluate(batch)
+        out.update(label=batch["label"], index=batch["index"])
+        return out
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        return self.optimizer_factory(params)
+
+    def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        loss = F.cross_entropy(logits, labels)
+        # Logged once per epoch: a per-step log costs more than a tiny MLP's step.
+        self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(labels))
+        return loss
+
+
+def _probs_record(logits: torch.Tensor) -> dict:
+    probs = logits.softmax(-1)
+    return {"pred": probs.argmax(-1), "probs": probs, "modality_probs": {}}
+
+
+class UnimodalModule(Classifier):
+    """One sense, one net (the paper's CNN or MLP)."""
+
+    def __init__(self, *, net: nn.Module, modality: str, optimizer: Callable | None = None):
+        super().__init__(optimizer)
+        self.net, self.modality = net, modality
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.net(batch[self.modality])
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._train_loss(self(batch), batch["label"])
+
+    def evaluate(self, batch: Batch) -> dict:
+        return _probs_record(self(batch))
+
+
+def _modality_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor]:
+    return {m: nets[m](batch[m]).softmax(-1) for m in sorted(nets.keys())}
+
+
+class VoteModule(Classifier):
+    """Hard (one vote per sense, ties undecided) or soft (summed probabilities) voting over
+    trained unimodal nets."""
+
+    def __init__(self, *, nets: dict[str, nn.Module], rule: str) -> None:
+        super().__init__()
+        if rule not in ("hard", "soft"):
+            raise ValueError(f"rule must be hard or soft, got {rule!r}")
+        self.nets, self.rule = nn.ModuleDict(nets), rule
+
+    def evaluate(self, batch: Batch) -> dict:
+        per = _modality_probs(self.nets, batch)
+        stacked = torch.stack(list(per.values()))  # (M, N, C)
+        if self.rule == "hard":
+            pred = hard_vote(stacked.argmax(-1), stacked.shape[-1])
+            scores = F.one_hot(stacked.argmax(-1), stacked.shape[-1]).float().mean(0)
+        else:
+            pred = soft_vote(stacked)
+            scores = stacked.mean(0)
+        return {"pred": pred, "probs": scores, "modality_probs": per}
+
+
+class MidFusionModule(Classifier):
+    """A net trained on the concatenated class probabilities of frozen unimodal nets. It
+    trains on feature batches ``{"features", "label"}`` (in-sample or out-of-fold outputs) and
+    is evaluated on raw batches through the unimodal nets."""
+
+    def __init__(
+        self, *, nets: dict[str, nn.Module], fusion: nn.Module, optimizer: Callable | None = None
+    ) -> None:
+        super().__init__(optimizer)
+        self.nets = nn.ModuleDict(nets)
+        for p in self.nets.parameters():
+            p.requires_grad_(False)
+        self.fusion = fusion
+
+    def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        per = _modality_probs(self.nets, batch)
+        return torch.cat(list(per.values()), dim=1), per
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._train_loss(self.fusion(batch["features"]), batch["label"])
+
+    def evaluate(self, batch: Batch) -> dict:
+        feats, per = self.features(batch)
+        out = _probs_record(self.fusion(feats))
+        out["modality_probs"] = per
+        return out
+
+
+class SensorFusionModule(Classifier):
+    """One net over the raw senses, trained end to end."""
+
+    def __init__(
+        self, *, net: nn.Module, modalities: list[str], optimizer: Callable | None = None
+    ) -> None:
+        super().__init__(optimizer)
+        self.net, self.modalities = net, sorted(modalities)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.net({m: batch[m] for m in self.modalities})
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._train_loss(self(batch), batch["label"])
+
+    def evaluate(self, batch: Batch) -> dict:
+        return _probs_record(self(batch))

@@ -1,0 +1,59 @@
+"""Trained unimodal nets, shared by every strategy of a seed (and by concurrent sweep jobs):
+keyed by a hash of what determines them, trained once under a file lock, written atomically."""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+
+def store_key(material: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()).hexdigest()[
+        :20
+    ]
+
+
+class ModelStore:
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.trained: list[str] = []
+        self.reused: list[str] = []
+
+    def path(self, key: str) -> Path:
+        return self.root / f"{key}.pt"
+
+    def get_or_train(
+        self, key: str, material: dict[str, Any], net: nn.Module, train: Callable[[nn.Module], None]
+    ) -> nn.Module:
+        """Load ``net``'s weights from the store, or train it (``train(net)``) and store them.
+        A second process asking for the same key waits on the lock and then reuses."""
+        path = self.path(key)
+        with open(self.root / f"{key}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if path.exists():
+                    net.load_state_dict(torch.load(path, weights_only=True))
+                    self.reused.append(key)
+                    return net
+                log.info("training unimodal net %s (%s)", key, material.get("modality"))
+                train(net)
+                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+                torch.save(net.state_dict(), tmp)
+                (self.root / f"{key}.json").write_text(json.dumps(material, indent=1, default=str))
+                os.replace(tmp, path)
+                self.trained.append(key)
+                return net
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)

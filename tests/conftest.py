@@ -72,3 +72,31 @@ def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
     cfg = data_config(tiny_dataset, tmp_path_factory.mktemp("cache"))
     ingest(ingest_settings(cfg), progress=False)
     return cfg
+
+
+TINY_TRAINING = [
+    "unimodal.vision.epochs=2",
+    "unimodal.tactile.epochs=2",
+    "unimodal.proprio.epochs=3",
+    "strategy.epochs=2",
+]
+
+
+def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | None = None):
+    """The train config composed through Hydra, pointed at the tiny cache and shrunk."""
+    from hydra import compose, initialize_config_dir
+
+    overrides = [
+        f"strategy={strategy}",
+        f"data.dataset_dir={tiny_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cfg['cache_dir']}",
+        f"store_dir={store}",
+        "logger=tensorboard",
+        *TINY_TRAINING,
+    ]
+    if strategy == "mid_fusion":
+        overrides.append("strategy.folds=2")
+    if strategy not in ("mid_fusion", "sensor_fusion"):
+        overrides.remove("strategy.epochs=2")
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=overrides + (extra or []))

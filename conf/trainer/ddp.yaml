@@ -4,6 +4,7 @@ accelerator: gpu
 devices: -1
 num_nodes: 1
 strategy: ddp
+use_distributed_sampler: false   # the DataModule shards its batches per rank itself
 deterministic: true
 num_sanity_val_steps: 0
 enable_progress_bar: false

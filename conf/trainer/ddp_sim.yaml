@@ -3,6 +3,7 @@ _target_: lightning.Trainer
 accelerator: cpu
 devices: 2
 strategy: ddp
+use_distributed_sampler: false   # the DataModule shards its batches per rank itself
 deterministic: true
 num_sanity_val_steps: 0
 enable_progress_bar: false

@@ -12,7 +12,13 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
+from torch.utils.data import (
+    BatchSampler,
+    DataLoader,
+    DistributedSampler,
+    RandomSampler,
+    SequentialSampler,
+)
 
 from fillsense.data.splits import SPLIT_METHODS, recording_split, sample_split
 from fillsense.ingest import DataConfigError, ingest, ingest_settings
@@ -206,8 +212,15 @@ class FillDataModule(L.LightningDataModule):
     def loader(self, rows: np.ndarray, shuffle: bool, batch_size: int | None = None):
         """Batches of the given cache rows (folds, subsets, prediction)."""
         ds = self.dataset(rows)
-        gen = torch.Generator().manual_seed(self.seed)
-        sampler = RandomSampler(ds, generator=gen) if shuffle else SequentialSampler(ds)
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            # Under DDP each rank batches its own share (trainer: use_distributed_sampler
+            # false); Lightning would otherwise swap our batch sampler for a per-sample one.
+            sampler = DistributedSampler(ds, shuffle=shuffle, seed=self.seed)
+        elif shuffle:
+            sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(self.seed))
+        else:
+            sampler = SequentialSampler(ds)
         return DataLoader(
             ds,
             num_workers=self.num_workers,

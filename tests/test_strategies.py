@@ -1,0 +1,199 @@
+"""The seven strategies, the metrics they write, the model store, the train app."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_cli, train_config
+from fillsense.strategies.build import StrategyError
+from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
+from fillsense.train import run
+
+FUSIONS = ["hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
+SUBSETS = [
+    ["vision", "tactile"],
+    ["vision", "proprio"],
+    ["tactile", "proprio"],
+    ["vision", "tactile", "proprio"],
+]
+
+
+def test_hard_vote_majority_and_ties():
+    preds = torch.tensor(
+        [
+            [0, 1, 2, 3, 4],  # vision
+            [0, 1, 0, 3, 5],  # tactile
+            [1, 2, 2, 6, 6],
+        ]
+    )  # proprio
+    assert hard_vote(preds, 7).tolist() == [0, 1, 2, 3, UNDECIDED]
+    two = torch.tensor([[0, 1], [0, 2]])  # two senses: agree, or a tie
+    assert hard_vote(two, 3).tolist() == [0, UNDECIDED]
+
+
+def test_soft_vote_sums_probabilities():
+    probs = torch.tensor([[[0.6, 0.4, 0.0]], [[0.0, 0.45, 0.55]], [[0.1, 0.5, 0.4]]])
+    # argmaxes are 0, 2, 1 (a hard-vote tie); the sums are 0.7, 1.35, 0.95
+    assert soft_vote(probs).tolist() == [1]
+
+
+def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    with open(run_dir / "predictions.csv") as f:
+        rows = list(csv.DictReader(f))
+    names = metrics["class_names"]
+    assert metrics["strategy"] == strategy and metrics["modalities"] == sorted(modalities)
+    assert metrics["n_val"] == len(rows) > 0
+    correct = [r["pred"] == r["label"] for r in rows]
+    assert metrics["accuracy"] == pytest.approx(np.mean(correct), abs=1e-6)
+    cm = np.zeros((len(names), len(names)), int)
+    for r in rows:
+        if r["pred"] != "undecided":
+            cm[names.index(r["label"]), names.index(r["pred"])] += 1
+    assert cm.tolist() == metrics["confusion_matrix"]
+    for c in names:
+        mine = [r["pred"] == c for r in rows if r["label"] == c]
+        assert metrics["per_class_accuracy"][c] == pytest.approx(np.mean(mine), abs=1e-6)
+    if strategy in ("hard_vote", "soft_vote", "mid_fusion"):
+        for m in modalities:
+            p = np.array([[float(r[f"p_{m}_{c}"]) for c in names] for r in rows])
+            assert np.allclose(p.sum(1), 1, atol=1e-4)
+    if strategy == "hard_vote":
+        undecided = np.mean([r["pred"] == "undecided" for r in rows])
+        assert metrics["undecided_rate"] == pytest.approx(undecided)
+    else:
+        assert metrics["undecided_rate"] is None
+    split = json.loads((run_dir / "split.json").read_text())
+    assert sorted(int(r["index"]) for r in rows) == sorted(split["val"])
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
+    assert state
+    return metrics
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("strategy", ["vision", "tactile", "proprio"])
+def test_unimodal_strategies_end_to_end(tiny_cache_cfg, tmp_path, strategy):
+    cfg = train_config(tiny_cache_cfg, tmp_path / "store", strategy)
+    run(cfg, tmp_path / "run")
+    _check_files(tmp_path / "run", strategy, [strategy])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("strategy", FUSIONS)
+@pytest.mark.parametrize("subset", SUBSETS, ids=["+".join(s) for s in SUBSETS])
+def test_every_fusion_over_every_subset(tiny_cache_cfg, tmp_path_factory, strategy, subset):
+    store = tmp_path_factory.getbasetemp() / "shared_store"  # reuse across the grid
+    cfg = train_config(tiny_cache_cfg, store, strategy, [f"modalities=[{','.join(subset)}]"])
+    run_dir = tmp_path_factory.mktemp("run")
+    run(cfg, run_dir)
+    _check_files(run_dir, strategy, subset)
+
+
+@pytest.mark.slow
+def test_the_second_strategy_of_a_seed_trains_no_unimodal_net(tiny_cache_cfg, tmp_path):
+    store = tmp_path / "store"
+    run(train_config(tiny_cache_cfg, store, "soft_vote"), tmp_path / "a")
+    trained = sorted(p.name for p in store.glob("*.pt"))
+    assert len(trained) == 3
+    run(train_config(tiny_cache_cfg, store, "hard_vote"), tmp_path / "b")
+    run(train_config(tiny_cache_cfg, store, "tactile"), tmp_path / "c")
+    assert sorted(p.name for p in store.glob("*.pt")) == trained
+    # another seed is another model
+    run(train_config(tiny_cache_cfg, store, "tactile", ["seed=1"]), tmp_path / "d")
+    assert len(list(store.glob("*.pt"))) == 4
+
+
+@pytest.mark.slow
+def test_same_config_twice_gives_identical_metrics(tiny_cache_cfg, tmp_path):
+    for d in ("a", "b"):
+        run(
+            train_config(
+                tiny_cache_cfg,
+                tmp_path / f"store_{d}",
+                "sensor_fusion",
+                ["modalities=[tactile,proprio]"],
+            ),
+            tmp_path / d,
+        )
+    a, b = ((tmp_path / d / "metrics.json").read_text() for d in ("a", "b"))
+    assert a == b
+
+
+def test_cross_fit_never_feeds_a_samples_own_prediction(tiny_cache_cfg, tmp_path, monkeypatch):
+    import fillsense.strategies.build as build
+
+    seen = []
+    real = build.unimodal_net
+
+    def spy(cfg, dm, store, modality, rows, fold=None):
+        seen.append((fold, set(rows.tolist())))
+        return real(cfg, dm, store, modality, rows, fold)
+
+    predicted = []
+    real_predict = build.predict_probs
+
+    def spy_predict(net, modality, dm, rows):
+        predicted.append(set(rows.tolist()))
+        return real_predict(net, modality, dm, rows)
+
+    monkeypatch.setattr(build, "unimodal_net", spy)
+    monkeypatch.setattr(build, "predict_probs", spy_predict)
+    cfg = train_config(
+        tiny_cache_cfg,
+        tmp_path / "store",
+        "mid_fusion",
+        ["modalities=[tactile,proprio]", "strategy.folds=3"],
+    )
+    run(cfg, tmp_path / "run")
+    folds = [rows for fold, rows in seen if fold is not None]
+    assert len(folds) == 3 * 2
+    # each fold net predicts exactly the rows it was not trained on
+    for (fold, trained_on), rows in zip(
+        [s for s in seen if s[0] is not None], predicted[: len(folds)], strict=True
+    ):
+        assert not trained_on & rows and fold[1] == 3
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    assert set().union(*predicted[: len(folds)]) == set(split["train"])
+
+
+def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
+    with pytest.raises(StrategyError, match=r"fuses at least two modalities.*strategy=tactile"):
+        run(
+            train_config(tiny_cache_cfg, tmp_path, "soft_vote", ["modalities=[tactile]"]),
+            tmp_path / "r",
+        )
+    with pytest.raises(StrategyError, match=r"\['smell'\] are not in the data"):
+        run(
+            train_config(tiny_cache_cfg, tmp_path, "mid_fusion", ["modalities=[tactile,smell]"]),
+            tmp_path / "r",
+        )
+    proc = run_cli("fillsense.train", "strategy=majority", f"hydra.run.dir={tmp_path / 'x'}")
+    assert proc.returncode != 0 and "strategy/majority" in proc.stderr
+    assert "soft_vote" in proc.stderr
+
+
+@pytest.mark.slow
+def test_ddp_sim_fit_on_two_cpu_processes(tiny_cache_cfg, tmp_path):
+    proc = run_cli(
+        "fillsense.train",
+        "strategy=sensor_fusion",
+        "trainer=ddp_sim",
+        "modalities=[tactile,proprio]",
+        "strategy.epochs=1",
+        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+        f"store_dir={tmp_path / 'store'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "run" / "train_ddp_process_1.log").exists()
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    assert metrics["n_val"] == len(split["val"])  # both ranks' rows, each once

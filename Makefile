@@ -9,7 +9,7 @@ SETUP_KEY = $(TORCH_SPEC) $(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 SCALE ?= demo
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
-.PHONY: setup test demo bench lint clean-data
+.PHONY: setup test demo tensorboard bench lint clean-data
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -26,10 +26,19 @@ setup:
 test: setup
 	$(PY) -m pytest -q
 
-# The main job on the embedded default: simulated recordings (issue #5 grows it into the
-# full paper experiment).
+# The main job on the embedded default: simulate the recordings (if absent), ingest, the demo
+# experiment (7 strategies x 3 seeds, two jobs at a time), the report. Re-running resumes.
 demo: setup
 	$(PY) -m fillsense.simulate scale=$(SCALE) skip_existing=true
+	$(PY) -m fillsense.ingest data.dataset_dir=data/simulated/$(SCALE)
+	$(PY) -m fillsense.train -m experiment=demo data.dataset_dir=data/simulated/$(SCALE)
+	$(PY) -m fillsense.report outputs/sweeps/demo
+	@echo ""
+	@echo "Report:      outputs/sweeps/demo/report.md (figures beside it)"
+	@echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"
+
+tensorboard: setup
+	$(VENV)/bin/tensorboard --logdir outputs --port 6006
 
 # Speed against baselines measured in the same run (results in outputs/bench/).
 bench: setup

@@ -71,8 +71,9 @@ episode:
   table_position: [0.55, -0.15]    # where the container stands (x, y)
   grasp_height_frac: [0.3, 0.6]    # side grasp: where the fingers meet the container
 
-# ---- Difficulty knobs. Defaults aim at the paper's unimodal accuracies with its protocol
-# (tactile ~75 %, vision ~61 %, proprioception ~43 %); calibrated with the training (#4). ----
+# ---- Difficulty knobs. Calibrated so that the paper's protocol (random 80:20 split, its
+# epochs) lands near its unimodal accuracies: tactile ~75 %, vision ~61 %, proprio ~43 %
+# (README: "Calibration"). Fusion results were not tuned. ----
 grip:
   base_force_n: [3.0, 8.0]      # grip controller's minimum force: hides light loads
   slip_margin: 1.4
@@ -88,12 +89,12 @@ tactile:
     top: [1.0, 1.0, 1.0, 1.0, 0.5]
   sensed_load_share: [0.4, 0.9]   # share of the load on the fingertip sensors (rest: palm)
   finger_angle_sd_deg: 20.0
-  placement_wobble: 0.15
+  placement_wobble: 0.35           # normal force shifts as the fingers settle while moving
   counts_per_newton: 100.0
   gain_spread: 0.25
   offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets (the hand's)
-  episode_offset_sd_counts: 15.0  # and a small re-zeroing error per episode
-  noise_sd_counts: 6.0
+  episode_offset_sd_counts: 40.0  # and a re-zeroing error per episode
+  noise_sd_counts: 35.0            # per sample; with the wobble, what keeps tactile near 75 %
   drift_sd_counts_per_s: 4.0
   dropout_prob: 0.003             # a message that lacks one sensor (absent from the array)
 proprio:
@@ -105,27 +106,27 @@ proprio:
   hand_kg: 0.6
   friction_nm: [0.3, 0.8]
   viscous_nms: 0.5
-  effort_noise_sd: 1.5            # the paper's weakest sense: noisy motor efforts
+  effort_noise_sd: 12.0           # the paper's weakest sense: motor currents are noisy
   effort_offset_sd: 1.0           # per joint, the robot's calibration
   effort_episode_offset_sd: 0.3   # thermal drift per episode
-  position_noise_rad: 0.002
-  velocity_noise_rads: 0.02
+  position_noise_rad: 0.1         # backlash and encoder noise of the cheap joints
+  velocity_noise_rads: 1.0
   finger_effort_per_n: 0.05
-  finger_effort_noise_sd: 0.05
+  finger_effort_noise_sd: 0.8
 vision:
-  light_gain: [0.6, 1.3]
+  light_gain: [0.75, 1.2]
   light_tint_sd: 0.05
-  flicker: 0.05
+  flicker: 0.1
   water_line_visibility: [0.0, 1.0]   # per-episode lighting of the water line
   visibility_swing: 0.4
   dent_depth_m: 0.003                 # an empty container gives a little under the grip
   hold_tilt_rad: 0.06
   renderer:
     bottle_alpha: 0.15
-    water_tint_alpha: 0.12
-    water_line_contrast: 0.6
+    water_tint_alpha: 0.06           # how much water shows through the bottle
+    water_line_contrast: 0.3
     specular: 0.5
-    noise_sigma: 3.0
+    noise_sigma: 8.0
     n_clutter: 3
     dent_scale: 1.0
 

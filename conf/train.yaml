@@ -8,16 +8,19 @@ defaults:
   - logger: tensorboard
   - callbacks: default
   - experiment: null
+  # hydra/launcher: basic (Hydra's default), joblib (local jobs), submitit_slurm (a cluster)
 
+experiment_name: default
 seed: 0
 modalities: null            # null: the strategy's own; a subset of >= 2 for fusion ablations
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
+reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
 
 hydra:
   run:
-    dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S-%f}
   sweep:
-    dir: outputs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/sweeps/${experiment_name}/${now:%Y-%m-%d_%H-%M-%S-%f}
     subdir: ${hydra.job.override_dirname}
   job:
     chdir: false

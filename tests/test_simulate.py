@@ -238,7 +238,11 @@ def _episode_signals(spec: EpisodeSpec, settings, tmp: Path) -> dict[str, np.nda
 
 @pytest.mark.parametrize("seed", [11, 12])
 def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed: int):
-    settings, _ = settings_from_config(sim_cfg)
+    # physics, not noise: the sensors' per-sample noise (a difficulty knob) is switched off
+    quiet = json.loads(json.dumps(sim_cfg))
+    quiet["tactile"]["noise_sd_counts"] = 0.0
+    quiet["proprio"]["effort_noise_sd"] = 0.0
+    settings, _ = settings_from_config(quiet)
     sig = {
         fill: _episode_signals(
             EpisodeSpec(f"b_{fill}", f"bottle_{fill}", "bottle", fill, seed, 10**18),

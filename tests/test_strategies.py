@@ -74,6 +74,9 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     assert list(run_dir.glob("events.out.tfevents.*"))
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state
+    if strategy in ("mid_fusion", "sensor_fusion"):
+        ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True)
+        assert ckpt["state_dict"].keys() == state.keys()
     return metrics
 
 
@@ -172,6 +175,11 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
     with pytest.raises(StrategyError, match=r"\['smell'\] are not in the data"):
         run(
             train_config(tiny_cache_cfg, tmp_path, "mid_fusion", ["modalities=[tactile,smell]"]),
+            tmp_path / "r",
+        )
+    with pytest.raises(StrategyError, match=r"no trained proprio net for seed 0.*strategy=proprio"):
+        run(
+            train_config(tiny_cache_cfg, tmp_path / "empty", "hard_vote", ["reuse_only=true"]),
             tmp_path / "r",
         )
     proc = run_cli("fillsense.train", "strategy=majority", f"hydra.run.dir={tmp_path / 'x'}")

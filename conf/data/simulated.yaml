@@ -34,9 +34,10 @@ held:                      # drop what happens while the container is not held
   modality: tactile        # force: the fingertip stream whose magnitude says "held"
   baseline_s: 0.25         # force: the first and last seconds (hand open) give each channel's
                            #   zero, linear in between: slow sensor drift cancels
-  on_threshold: 120.0      # force: magnitude above which contact starts (data units)
-  off_threshold: 80.0      # force: ... and below which it ends (hysteresis)
+  on_threshold: 150.0      # force: magnitude above which contact starts (data units)
+  off_threshold: 100.0     # force: ... and below which it ends (hysteresis)
   min_duration_s: 0.5      # force: shorter contacts are ignored
+  smooth_s: 0.1            # force: moving mean before the threshold (sensor noise)
 
 sync:
   lead: vision             # null: the lowest-rate selected modality leads

@@ -4,8 +4,11 @@ checkpoints and TensorBoard events into the run directory."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import sys
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -13,11 +16,21 @@ import hydra
 import lightning as L
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from fillsense.paths import CONF_DIR
 
 log = logging.getLogger("fillsense.train")
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """What a run's result depends on: the composed config, data included."""
+    content = OmegaConf.to_container(cfg, resolve=True)
+    for where in ("store_dir", "reuse_only"):   # where nets are cached changes no result
+        content.pop(where, None)
+    return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[
+        :16
+    ]
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -55,6 +68,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "modalities": modalities,
         "seed": int(cfg.seed),
         "split": dm.split_method,
+        "config_hash": config_hash(cfg),
     }
     if trainer.global_rank != 0:
         return {}
@@ -88,16 +102,42 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     return metrics
 
 
+FAILURE_MARKER = "FAILED.txt"
+
+
 @hydra.main(config_path=str(CONF_DIR), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
+    from hydra.types import RunMode
+
     from fillsense.ingest import DataConfigError, IngestError
     from fillsense.strategies.build import StrategyError
 
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
+    sweeping = hc.mode == RunMode.MULTIRUN
+    done = run_dir / "metrics.json"
+    if done.exists():
+        previous = json.loads(done.read_text())
+        if previous.get("config_hash") == config_hash(cfg):
+            # a re-run of the same sweep resumes: finished runs are kept as they are
+            log.info("%s has metrics.json of this config: already done, skipped", run_dir)
+            return previous["accuracy"]
+        log.warning(
+            "%s holds a run of another config (data or settings changed): running again", run_dir
+        )
+    (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
     try:
-        metrics = run(cfg, Path(HydraConfig.get().runtime.output_dir))
-    except (StrategyError, DataConfigError, IngestError) as e:
-        print(f"fillsense.train: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        metrics = run(cfg, run_dir)
+    except Exception as e:
+        # The sweep goes on; the marker tells the report (and the user) what happened.
+        (run_dir / FAILURE_MARKER).write_text(traceback.format_exc())
+        if isinstance(e, StrategyError | DataConfigError | IngestError):
+            print(f"fillsense.train: error: {e}", file=sys.stderr)
+        else:
+            log.exception("run failed")
+        if sweeping:
+            return None
+        sys.exit(2 if isinstance(e, StrategyError | DataConfigError | IngestError) else 1)
     if metrics:
         print(
             f"{cfg.strategy.name} seed={cfg.seed}: accuracy {metrics['accuracy']:.4f} "

@@ -24,6 +24,7 @@ class HeldSettings:
     on_threshold: float
     off_threshold: float
     min_duration_s: float
+    smooth_s: float
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,7 @@ def ingest_settings(data: dict) -> IngestSettings:
         on_threshold=_number(h, "on_threshold", "data.held") if method == "force" else 0.0,
         off_threshold=_number(h, "off_threshold", "data.held") if method == "force" else 0.0,
         min_duration_s=_number(h, "min_duration_s", "data.held") if method == "force" else 0.0,
+        smooth_s=float(h.get("smooth_s", 0.0)) if method == "force" else 0.0,
     )
     time_base = data.get("time_base", "header")
     if time_base not in ("header", "log"):

@@ -12,8 +12,8 @@ def force_windows(t_ns: np.ndarray, values: np.ndarray, h: HeldSettings) -> list
 
     Each channel's zero is the median of the first and of the last ``baseline_s`` (the hand is
     open there), linear in between so slow drift cancels; contact is where the magnitude of the
-    zeroed vector rises above ``on_threshold`` until it falls below ``off_threshold``, kept if
-    it lasts ``min_duration_s``.
+    zeroed vector, averaged over ``smooth_s``, rises above ``on_threshold`` until it falls
+    below ``off_threshold``, kept if it lasts ``min_duration_s``.
     """
     if len(t_ns) < 2:
         return []
@@ -24,7 +24,15 @@ def force_windows(t_ns: np.ndarray, values: np.ndarray, h: HeldSettings) -> list
     b0 = np.median(values[:base_n], axis=0)
     b1 = np.median(values[-end_n:], axis=0)
     frac = (t / span)[:, None] if span > 0 else np.zeros((len(t), 1))
-    magnitude = np.linalg.norm(values - (b0 + frac * (b1 - b0)), axis=1)
+    zeroed = values - (b0 + frac * (b1 - b0))
+    # A moving mean over smooth_s keeps per-sample sensor noise from toggling the state.
+    k = max(1, int(round(h.smooth_s / max(np.median(np.diff(t)), 1e-9))))
+    if k > 1:
+        csum = np.vstack([np.zeros((1, zeroed.shape[1])), np.cumsum(zeroed, axis=0)])
+        lo = np.clip(np.arange(len(t)) - k // 2, 0, len(t))
+        hi = np.clip(lo + k, 0, len(t))
+        zeroed = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
+    magnitude = np.linalg.norm(zeroed, axis=1)
     windows, start, on = [], 0, False
     for i, m in enumerate(magnitude):
         if not on and m > h.on_threshold:

@@ -134,7 +134,8 @@ class Episode:
             fill_fraction=c.visual_fill.get(spec.fill, 0.0),
             dent_depth=v.dent_depth_m * (1 - fill_level),
         )
-        self.render_seed = int(rng.integers(2**31))
+        # One lab: the table, wall and clutter are the same in every recording.
+        self.render_seed = int(np.random.SeedSequence([s.hardware_seed, 3]).generate_state(1)[0])
         end = self.motion.t[-1]
         jitter = tm.clock_jitter_ms / 1000
         self.stamps = {

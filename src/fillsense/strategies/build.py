@@ -96,11 +96,20 @@ def unimodal_net(
         "net": OmegaConf.to_container(ucfg, resolve=True),
     }
     key = store_key(material)
+    if cfg.get("reuse_only") and not store.path(key).exists():
+        raise StrategyError(
+            f"strategy {cfg.strategy.name}: no trained {modality} net for seed {cfg.seed} on "
+            f"this data and split in {store.root} (reuse_only=true); train it first with "
+            f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
+        )
     L.seed_everything(_seed_for(key), workers=True, verbose=False)
     net = instantiate(ucfg.net, **_net_inputs(modality, dm), num_classes=dm.num_classes)
 
     def train(net: nn.Module) -> None:
         module = UnimodalModule(net=net, modality=modality, optimizer=instantiate(ucfg.optimizer))
+        # One device: the store trains under a file lock, which a DDP launch (the other ranks
+        # re-run the script and would wait on that lock) cannot share; the unimodal nets are
+        # small, and the ranks then find them in the store.
         trainer = trainer_for(
             cfg,
             max_epochs=int(ucfg.epochs),
@@ -108,6 +117,9 @@ def unimodal_net(
             enable_checkpointing=False,
             enable_model_summary=False,
             callbacks=[],
+            devices=1,
+            num_nodes=1,
+            strategy="auto",
         )
         trainer.fit(
             module, train_dataloaders=dm.loader(rows, shuffle=True, batch_size=int(ucfg.batch_size))

@@ -113,30 +113,11 @@ class FillMetrics(L.Callback):
         logger = trainer.logger
         if logger is None or not hasattr(logger.experiment, "add_figure"):
             return
-        import matplotlib
-
-        matplotlib.use("Agg")
         from matplotlib import pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(6, 5))
-        rows = cm / np.maximum(cm.sum(1, keepdims=True), 1)
-        ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
-        ax.set_xticks(range(len(self.class_names)), self.class_names, rotation=45, ha="right")
-        ax.set_yticks(range(len(self.class_names)), self.class_names)
-        for i in range(cm.shape[0]):
-            for j in range(cm.shape[1]):
-                ax.text(
-                    j,
-                    i,
-                    int(cm[i, j]),
-                    ha="center",
-                    va="center",
-                    fontsize=7,
-                    color="white" if rows[i, j] > 0.5 else "black",
-                )
-        ax.set_xlabel("predicted")
-        ax.set_ylabel("true")
-        fig.tight_layout()
+        from fillsense.plots import confusion_figure
+
+        fig = confusion_figure(cm, self.class_names)
         logger.experiment.add_figure("val/confusion_matrix", fig, global_step=trainer.global_step)
         plt.close(fig)
 

@@ -1,0 +1,15 @@
+# @package _global_
+# Each fusion strategy over each subset of senses, seeds 0-4, recording split.
+#   python -m fillsense.train -m experiment=ablation
+experiment_name: ablation
+data:
+  split: {method: recording, val_fraction: 0.2}
+
+hydra:
+  sweep:
+    dir: outputs/sweeps/${experiment_name}
+  sweeper:
+    params:
+      strategy: hard_vote,soft_vote,mid_fusion,sensor_fusion
+      modalities: "[vision,tactile],[vision,proprio],[tactile,proprio],[vision,tactile,proprio]"
+      seed: range(0,5)

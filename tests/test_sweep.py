@@ -1,0 +1,99 @@
+"""Sweeps through Hydra's multirun with a real launcher, fault tolerance, resume, the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import TINY_TRAINING, run_cli
+from fillsense.report import collect, report
+
+
+def _sweep(cfg: dict, sweep: Path, store: Path, *extra: str):
+    return run_cli(
+        "fillsense.train",
+        "-m",
+        "strategy=tactile,mid_fusion",
+        "seed=0,1",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
+        f"data.dataset_dir={cfg['dataset_dir']}",
+        f"data.cache_dir={cfg['cache_dir']}",
+        f"store_dir={store}",
+        *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
+        *extra,
+    )
+
+
+@pytest.mark.slow
+def test_sweep_with_a_failing_job_report_and_resume(tiny_cache_cfg: dict, tmp_path: Path):
+    sweep, store = tmp_path / "sweep", tmp_path / "store"
+    # mid_fusion cannot split 11 training recordings into 50 folds: a planted failure
+    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.folds=50")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs, failed = collect(sweep)
+    assert sorted((m["strategy"], m["seed"]) for m in runs) == [("tactile", 0), ("tactile", 1)]
+    assert len(failed) == 2 and all("mid_fusion" in f["run_dir"] for f in failed)
+    assert all("folds=50" in f["error"] for f in failed)
+    assert all("seed=" in m["run_dir"] and "strategy=" in m["run_dir"] for m in runs)
+
+    text = report(sweep)
+    assert "FAILED" in text and "tactile" in text
+    md = (sweep / "report.md").read_text()
+    assert "## Failed runs" in md and md.count("mid_fusion") >= 2
+    acc = [m["accuracy"] * 100 for m in runs]
+    with open(sweep / "table.csv") as f:
+        header, row = f.readline().strip().split(","), f.readline().strip().split(",")
+    table = dict(zip(header, row, strict=True))
+    assert float(table["mean_accuracy"]) == pytest.approx(np.mean(acc), abs=0.01)
+    assert float(table["std_accuracy"]) == pytest.approx(np.std(acc, ddof=1), abs=0.01)
+    assert table["n_runs"] == "2" and table["paper_mean"] == "74.9"
+    for png in ("per_class.png", "confusion_tactile.png"):
+        assert (sweep / png).stat().st_size > 1000
+
+    # the same sweep again resumes: finished runs are skipped, nothing is trained again
+    nets = sorted(store.glob("*.pt"))
+    stamps = {
+        m["run_dir"]: (sweep / m["run_dir"] / "metrics.json").stat().st_mtime_ns for m in runs
+    }
+    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.folds=50")
+    assert proc.returncode == 0
+    assert sorted(store.glob("*.pt")) == nets
+    assert {d: (sweep / d / "metrics.json").stat().st_mtime_ns for d in stamps} == stamps
+
+
+def test_report_of_an_empty_sweep_is_a_clear_error(tmp_path: Path):
+    proc = run_cli("fillsense.report", str(tmp_path))
+    assert proc.returncode == 2 and "no finished run" in proc.stderr
+
+
+def test_report_numbers_are_the_runs_means(tmp_path: Path):
+    names = ["a", "b"]
+    for i, (strategy, acc) in enumerate([("tactile", 0.5), ("tactile", 0.7), ("soft_vote", 0.9)]):
+        d = tmp_path / f"strategy={strategy},seed={i}"
+        d.mkdir()
+        d.joinpath("metrics.json").write_text(
+            json.dumps(
+                {
+                    "strategy": strategy,
+                    "modalities": ["tactile"]
+                    if strategy == "tactile"
+                    else ["proprio", "tactile", "vision"],
+                    "seed": i,
+                    "split": "sample",
+                    "class_names": names,
+                    "n_val": 10,
+                    "accuracy": acc,
+                    "per_class_accuracy": {"a": acc, "b": acc},
+                    "confusion_matrix": [[5, 0], [0, 5]],
+                    "undecided_rate": None,
+                }
+            )
+        )
+    text = report(tmp_path, plots=False)
+    assert "60.0 ± 14.1" in text and "90.0 ± 0.0" in text
+    assert "83.5 ± 4.9" in text  # the paper's soft-vote number beside ours

@@ -49,6 +49,8 @@ preprocess:
   margin: 0.15             # square crop around the box, this much wider on each side
   invert: true             # colour inversion, as in the paper
   box_tolerance_ms: 400.0  # interpolate boxes between annotated frames this close
+  fixed_box: null          # [x, y, w, h] full-frame pixels where the container stands: what
+                           #   predict uses for a new bag that has no annotations
 
 split:
   method: recording        # recording (whole lifts, stratified by class) | sample (paper 80:20)

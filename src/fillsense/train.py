@@ -26,11 +26,40 @@ log = logging.getLogger("fillsense.train")
 def config_hash(cfg: DictConfig) -> str:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
-    for where in ("store_dir", "reuse_only"):   # where nets are cached changes no result
+    for where in ("store_dir", "reuse_only"):  # where nets are cached changes no result
         content.pop(where, None)
     return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[
         :16
     ]
+
+
+def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> None:
+    """What predict and robustness need to rebuild the model and its inputs without the
+    training data: the resolved config, the model's inputs, the normalisation."""
+    import numpy as np
+
+    from fillsense import __version__
+
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    info = {
+        "fillsense_version": __version__,
+        "strategy": cfg.strategy.name,
+        "kind": cfg.strategy.kind,
+        "modalities": modalities,
+        "class_names": dm.class_names,
+        "dims": {m: list(d) for m, d in dm.dims.items()},
+        "cache": dm.meta["key"],
+        "data_modalities": list(dm.settings.modalities),
+    }
+    (run_dir / "model.json").write_text(json.dumps(info, indent=1))
+    np.savez(
+        run_dir / "normalisation.npz",
+        **{
+            f"{m}_{k}": v
+            for m, (mean, std) in dm.norm.items()
+            for k, v in (("mean", mean), ("std", std))
+        },
+    )
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -47,6 +76,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm.prepare_data()
     dm.setup("fit")
     dm.save_split(run_dir / "split.json")
+    save_run_info(run_dir, cfg, dm, modalities)
     store = ModelStore(cfg.store_dir)
     module, fit = build_strategy(cfg, dm, store, modalities)
 

@@ -31,6 +31,22 @@ def _batch_identity(batch):
     return batch
 
 
+def to_batch(
+    arrays: dict[str, np.ndarray], norm: dict[str, tuple[np.ndarray, np.ndarray]]
+) -> dict[str, torch.Tensor]:
+    """Cache-format arrays (images uint8 N x S x S x 3) to normalised network inputs; the one
+    transform of training, validation and prediction."""
+    batch: dict[str, torch.Tensor] = {}
+    for m, x in arrays.items():
+        mean, std = norm[m]
+        if m == "vision":
+            x = (x.astype(np.float32) / 255.0 - mean) / std
+            batch[m] = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+        else:
+            batch[m] = torch.from_numpy(((x - mean) / std).astype(np.float32))
+    return batch
+
+
 class CachedSamples(torch.utils.data.Dataset):
     """Rows of the cache; fetched a batch at a time (``__getitems__``), which keeps the
     per-step overhead of tiny MLP batches low."""
@@ -52,15 +68,9 @@ class CachedSamples(torch.utils.data.Dataset):
         order = np.argsort(rows)  # memmap reads go forward
         sorted_rows = rows[order]
         inverse = np.argsort(order)
-        batch: dict[str, torch.Tensor] = {}
-        for m, a in self.arrays.items():
-            x = np.asarray(a[sorted_rows])[inverse]
-            mean, std = self.norm[m]
-            if m == "vision":
-                x = (x.astype(np.float32) / 255.0 - mean) / std
-                batch[m] = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-            else:
-                batch[m] = torch.from_numpy(((x - mean) / std).astype(np.float32))
+        batch = to_batch(
+            {m: np.asarray(a[sorted_rows])[inverse] for m, a in self.arrays.items()}, self.norm
+        )
         batch["label"] = torch.from_numpy(self.labels[rows].astype(np.int64))
         batch["index"] = torch.from_numpy(rows.astype(np.int64))
         return batch

@@ -234,3 +234,28 @@ def save_final(module: Classifier, run_dir: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(module.state_dict(), path)
     return path
+
+
+def module_skeleton(
+    cfg: DictConfig, dims: dict[str, list[int]], num_classes: int, modalities: list[str]
+) -> Classifier:
+    """The strategy's module with untrained weights, to load a run's checkpoint into."""
+    s = cfg.strategy
+    mods = sorted(modalities)
+
+    def inputs(m: str) -> dict[str, int]:
+        return {"image_size": dims[m][0]} if m == "vision" else {"in_dim": dims[m][0]}
+
+    def uni(m: str) -> nn.Module:
+        return instantiate(cfg.unimodal[m].net, **inputs(m), num_classes=num_classes)
+
+    if s.kind == "unimodal":
+        return UnimodalModule(net=uni(mods[0]), modality=mods[0])
+    if s.kind == "sensor_fusion":
+        net = instantiate(s.net, dims={m: tuple(dims[m]) for m in mods}, num_classes=num_classes)
+        return SensorFusionModule(net=net, modalities=mods)
+    nets = {m: uni(m) for m in mods}
+    if s.kind == "vote":
+        return VoteModule(nets=nets, rule=s.rule)
+    fusion = instantiate(s.net, in_dim=len(mods) * num_classes, num_classes=num_classes)
+    return MidFusionModule(nets=nets, fusion=fusion)

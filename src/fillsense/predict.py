@@ -1,0 +1,210 @@
+"""``python -m fillsense.predict RUN RECORDING [RECORDING ...]``: what is in the container?
+
+RUN is a trained run directory, or a sweep directory (its best run, ``--strategy`` to pick
+one). Each recording (a rosbag2 folder or an .mcap, no manifest needed) goes through the
+run's own ingestion (held phase, synchronisation, preprocessing, normalisation); the answer
+is per sample and per recording (mean probability over the lift, and the majority vote)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+
+from fillsense.bags.reader import Bag, BagReadError
+from fillsense.data.datamodule import to_batch
+from fillsense.ingest import IngestError, ingest_settings
+from fillsense.ingest.annotations import AnnotationError, Boxes
+from fillsense.ingest.images import decode
+from fillsense.ingest.recording import ingest_recording
+from fillsense.runs import RunError, TrainedRun, load_run
+from fillsense.strategies.voting import UNDECIDED
+
+log = logging.getLogger("fillsense.predict")
+
+
+class PredictError(ValueError):
+    pass
+
+
+class FixedBox:
+    """The container stands at a known spot: one box for every frame."""
+
+    def __init__(self, box: list[float], size: tuple[int, int]) -> None:
+        self.box, self.size = tuple(float(v) for v in box), size
+
+    def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
+        return self.box
+
+    @property
+    def sizes(self):
+        return _Always(self.size)
+
+
+class _Always(dict):
+    def __init__(self, value) -> None:
+        super().__init__()
+        self.value = value
+
+    def __missing__(self, key):
+        return self.value
+
+
+def _recording_name(path: Path) -> str:
+    return path.stem if path.is_file() else path.name
+
+
+def _settings(run: TrainedRun):
+    data = OmegaConf.to_container(run.cfg.data, resolve=True)
+    held = data.get("held") or {}
+    if held.get("method") == "manifest":
+        # a new recording has no manifest row: find the held phase from the fingertips
+        method = "force" if "tactile" in data["modalities"] else "none"
+        log.warning(
+            "the run used data.held.method=manifest; new recordings have no manifest, using %s",
+            method,
+        )
+        data["held"] = {**held, "method": method}
+    return ingest_settings(data)
+
+
+def _boxes(run: TrainedRun, settings, recordings: list[Path], annotations: Path | None):
+    if not settings.vision_topic:
+        return None
+    if annotations is not None:
+        try:
+            return Boxes.load(annotations)
+        except AnnotationError as e:
+            raise PredictError(str(e)) from None
+    fixed = (run.cfg.data.get("preprocess") or {}).get("fixed_box")
+    if fixed:
+        for _, _, _, msg in Bag(recordings[0]).messages(
+            [settings.vision_topic], lazy=[settings.vision_topic]
+        ):
+            img, _ = decode(msg.decode())
+            return FixedBox(list(fixed), (img.shape[1], img.shape[0]))
+    uses_vision = "vision" in run.modalities
+    raise PredictError(
+        "vision needs the container's box: pass --annotations (a COCO file, e.g. from "
+        "fillsense.export_frames and CVAT) or set data.preprocess.fixed_box in the run's data "
+        "config"
+        + (
+            "; or use a run of a strategy without vision (tactile, proprio, or a "
+            "fusion with modalities=[tactile,proprio])"
+            if uses_vision
+            else ""
+        )
+    )
+
+
+def predict(
+    run: TrainedRun, recordings: list[Path], annotations: Path | None = None
+) -> list[dict[str, Any]]:
+    settings = _settings(run)
+    boxes = _boxes(run, settings, recordings, annotations)
+    names = run.class_names
+    out = []
+    for path in recordings:
+        name = _recording_name(path)
+        try:
+            arrays, stats = ingest_recording(path, name, None, boxes, settings)
+        except BagReadError as e:
+            raise PredictError(
+                f"{e} (the model {run.info['strategy']} needs {run.modalities})"
+            ) from None
+        except IngestError as e:
+            raise PredictError(str(e)) from None
+        batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm)
+        with torch.no_grad():
+            rec = run.module.evaluate(batch)
+        probs = rec["probs"].numpy()
+        preds = rec["pred"].numpy()
+        mean = probs.mean(0)
+        votes = Counter(int(p) for p in preds if p != UNDECIDED)
+        majority, count = votes.most_common(1)[0] if votes else (UNDECIDED, 0)
+        out.append(
+            {
+                "recording": name,
+                "path": str(path),
+                "samples": int(len(preds)),
+                "dropped": stats["dropped"],
+                "verdict": {
+                    "mean_probability": {
+                        "class": names[int(mean.argmax())],
+                        "confidence": float(mean.max()),
+                    },
+                    "majority": {
+                        "class": names[majority] if majority >= 0 else "undecided",
+                        "fraction": count / max(len(preds), 1),
+                    },
+                },
+                "per_sample": [
+                    {
+                        "stamp_ns": int(t),
+                        "pred": names[int(p)] if p >= 0 else "undecided",
+                        "probs": {c: round(float(v), 5) for c, v in zip(names, pr, strict=True)},
+                    }
+                    for t, p, pr in zip(arrays["lead_ns"], preds, probs, strict=True)
+                ],
+            }
+        )
+    return out
+
+
+def format_table(results: list[dict], run: TrainedRun) -> str:
+    lines = [
+        f"model: {run.info['strategy']} {run.modalities} from {run.path}",
+        f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}",
+    ]
+    for r in results:
+        mp, mj = r["verdict"]["mean_probability"], r["verdict"]["majority"]
+        mean_txt = f"{mp['class']} ({mp['confidence']:.2f})"
+        major_txt = f"{mj['class']} ({mj['fraction']:.0%} of samples)"
+        lines.append(f"{r['recording']:<22}{r['samples']:>8}  {mean_txt:<28}{major_txt:<26}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m fillsense.predict", description=__doc__)
+    ap.add_argument("run", type=Path, help="a trained run directory or a sweep directory")
+    ap.add_argument("recordings", type=Path, nargs="+")
+    ap.add_argument("--strategy", help="with a sweep directory: the best run of this strategy")
+    ap.add_argument("--annotations", type=Path, help="COCO boxes of the container")
+    ap.add_argument("--output", type=Path, help="write the predictions as JSON here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    try:
+        run = load_run(args.run, args.strategy)
+        results = predict(run, args.recordings, args.annotations)
+    except (RunError, PredictError) as e:
+        print(f"fillsense.predict: error: {e}", file=sys.stderr)
+        return 2
+    print(format_table(results, run))
+    if args.output:
+        tmp = args.output.with_name(f".{args.output.name}.tmp")
+        tmp.write_text(
+            json.dumps(
+                {
+                    "run": str(run.path),
+                    "strategy": run.info["strategy"],
+                    "modalities": run.modalities,
+                    "recordings": results,
+                },
+                indent=1,
+            )
+        )
+        os.replace(tmp, args.output)
+        print(f"written: {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Classifying new recordings with a trained run."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from conftest import FIXTURES, run_cli, train_config
+from fillsense.predict import PredictError, predict
+from fillsense.runs import RunError, load_run
+from fillsense.train import run
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_cache_cfg, tmp_path_factory) -> Path:
+    """soft_vote over all three senses, recording split: whole lifts are held out."""
+    d = tmp_path_factory.mktemp("predict")
+    run(
+        train_config(
+            tiny_cache_cfg,
+            d / "store",
+            "soft_vote",
+            ["unimodal.vision.epochs=15", "unimodal.tactile.epochs=15"],
+        ),
+        d / "run",
+    )
+    return d / "run"
+
+
+def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, tmp_path):
+    split = json.loads((trained / "split.json").read_text())
+    rec = split["val_recordings"][0]
+    out = tmp_path / "pred.json"
+    proc = run_cli(
+        "fillsense.predict",
+        str(trained),
+        str(tiny_dataset / "recordings" / rec),
+        "--annotations",
+        str(tiny_dataset / "annotations.json"),
+        "--output",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert rec in proc.stdout and "mean probability" in proc.stdout
+    result = json.loads(out.read_text())["recordings"][0]
+    with open(trained / "predictions.csv") as f:
+        val = [r for r in csv.DictReader(f) if r["recording"] == rec]
+    assert [s["stamp_ns"] for s in result["per_sample"]] == [int(r["stamp_ns"]) for r in val]
+    assert [s["pred"] for s in result["per_sample"]] == [r["pred"] for r in val]
+    assert result["samples"] == len(val)
+    verdict = result["verdict"]
+    assert 0 < verdict["mean_probability"]["confidence"] <= 1
+    assert 0 < verdict["majority"]["fraction"] <= 1
+
+
+def test_an_easy_case_is_recognised(trained: Path, tiny_dataset: Path):
+    """The spam box is the easy case: the only box, and the only container grasped from above.
+    Its held-out lifts are recognised as spam (with one training lift per class, the fill is
+    a coin toss at this size)."""
+    split = json.loads((trained / "split.json").read_text())
+    with open(tiny_dataset / "manifest.csv") as f:
+        labels = {r["recording"]: r["label"] for r in csv.DictReader(f)}
+    spam = [r for r in split["val_recordings"] if labels[r].startswith("spam")]
+    results = predict(
+        load_run(trained),
+        [tiny_dataset / "recordings" / r for r in spam],
+        tiny_dataset / "annotations.json",
+    )
+    assert len(results) == 2
+    for r in results:
+        assert r["verdict"]["mean_probability"]["class"].startswith("spam_")
+        assert r["verdict"]["majority"]["class"].startswith("spam_")
+
+
+def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
+    run_obj = load_run(trained)
+    with pytest.raises(PredictError, match=r"missing topic.*needs \['proprio', 'tactile', "):
+        predict(run_obj, [FIXTURES / "rosbag2" / "talker"], tiny_dataset / "annotations.json")
+    rec = next((tiny_dataset / "recordings").iterdir())
+    with pytest.raises(PredictError, match=r"--annotations.*fixed_box.*without vision"):
+        predict(run_obj, [rec])
+    broken = tmp_path / "run"
+    broken.mkdir()
+    for f in ("config.yaml", "normalisation.npz", "metrics.json"):
+        (broken / f).write_bytes((trained / f).read_bytes())
+    info = json.loads((trained / "model.json").read_text()) | {"fillsense_version": "9.0.0"}
+    (broken / "model.json").write_text(json.dumps(info))
+    with pytest.raises(RunError, match=r"final.pt is missing"):
+        load_run(broken)
+    (broken / "checkpoints").mkdir()
+    (broken / "checkpoints" / "final.pt").write_bytes(
+        (trained / "checkpoints" / "final.pt").read_bytes()
+    )
+    with pytest.raises(RunError, match=r"trained with fillsense 9.0.0"):
+        load_run(broken)
+    with pytest.raises(RunError, match="no trained run"):
+        load_run(tmp_path / "nothing_here")

@@ -27,6 +27,7 @@ class SensorFusionNet(nn.Module):
         head: Sequence[int] = (100, 100, 100),
     ) -> None:
         super().__init__()
+        self.dims = {m: tuple(d) for m, d in dims.items()}
         self.dense_inputs = sorted(m for m in dims if m != "vision")
         width = 0
         self.conv = None

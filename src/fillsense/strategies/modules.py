@@ -63,7 +63,8 @@ class UnimodalModule(Classifier):
 
 
 def _modality_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor]:
-    return {m: nets[m](batch[m]).softmax(-1) for m in sorted(nets.keys())}
+    """Class probabilities of each sense present in the batch (a missing sense is absent)."""
+    return {m: nets[m](batch[m]).softmax(-1) for m in sorted(nets.keys()) if m in batch}
 
 
 class VoteModule(Classifier):
@@ -104,7 +105,13 @@ class MidFusionModule(Classifier):
 
     def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         per = _modality_probs(self.nets, batch)
-        return torch.cat(list(per.values()), dim=1), per
+        n = len(batch["label"]) if "label" in batch else len(next(iter(per.values())))
+        c = self.fusion[-1].out_features
+        # A missing sense says nothing: a uniform distribution in its place.
+        blocks = [
+            per[m] if m in per else torch.full((n, c), 1.0 / c) for m in sorted(self.nets.keys())
+        ]
+        return torch.cat(blocks, dim=1), per
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         return self._train_loss(self.fusion(batch["features"]), batch["label"])
@@ -126,7 +133,16 @@ class SensorFusionModule(Classifier):
         self.net, self.modalities = net, sorted(modalities)
 
     def forward(self, batch: Batch) -> torch.Tensor:
-        return self.net({m: batch[m] for m in self.modalities})
+        inputs = {}
+        for m in self.modalities:
+            if m in batch:
+                inputs[m] = batch[m]
+            else:
+                # A missing sense is fed as its training mean: zeros after normalisation.
+                d = self.net.dims[m]
+                shape = (3, d[0], d[1]) if m == "vision" else tuple(d)
+                inputs[m] = torch.zeros(len(batch["label"]), *shape)
+        return self.net(inputs)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         return self._train_loss(self(batch), batch["label"])

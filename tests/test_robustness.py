@@ -1,0 +1,79 @@
+"""Robustness to noisy or missing senses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import run_cli, train_config
+from fillsense.robustness import corrupt, evaluate_run
+from fillsense.runs import load_run
+from fillsense.train import run
+
+
+@pytest.fixture(scope="module")
+def fusion_runs(tiny_cache_cfg, tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("robust")
+    out = {}
+    for s in ("soft_vote", "mid_fusion", "sensor_fusion"):
+        run(train_config(tiny_cache_cfg, d / "store", s, ["modalities=[tactile,proprio]"]), d / s)
+        out[s] = d / s
+    return out
+
+
+@pytest.mark.slow
+def test_level_zero_is_the_runs_accuracy_and_unused_senses_change_nothing(fusion_runs):
+    for strategy, path in fusion_runs.items():
+        trained = load_run(path)
+        rows = evaluate_run(trained, ["tactile", "vision"])
+        accuracy = json.loads((path / "metrics.json").read_text())["accuracy"]
+        zero = [r for r in rows if r["level"] == 0.0 and r["corruption"] != "missing"]
+        assert zero and all(r["accuracy"] == pytest.approx(accuracy, abs=1e-6) for r in zero)
+        unused = [r for r in rows if r["corrupted"] == "vision"]
+        assert {r["corruption"] for r in unused} >= {"gaussian", "blur", "missing"}
+        assert all(r["accuracy"] == pytest.approx(accuracy, abs=1e-6) for r in unused), strategy
+        # a strong corruption of a sense in use reaches the model: its scores change
+        batch = {"tactile": torch.randn(8, 15), "proprio": torch.randn(8, 69),
+                 "label": torch.zeros(8, dtype=torch.long)}
+        noisy = corrupt(batch, "tactile", "gaussian", 2.0, trained.norm,
+                        torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            clean_p = trained.module.evaluate(batch)["probs"]
+            noisy_p = trained.module.evaluate(noisy)["probs"]
+        assert not torch.allclose(clean_p, noisy_p), strategy
+
+
+def test_missing_sense_per_strategy(fusion_runs):
+    """Votes vote without it, mid fusion reads a uniform distribution, sensor fusion the
+    training mean: each still answers for every sample."""
+    for path in fusion_runs.values():
+        trained = load_run(path)
+        batch = {
+            "tactile": torch.randn(4, 15),
+            "proprio": torch.randn(4, 69),
+            "label": torch.zeros(4, dtype=torch.long),
+        }
+        gone = corrupt(batch, "proprio", "missing", 1.0, trained.norm, torch.Generator())
+        assert "proprio" not in gone
+        out = trained.module.evaluate(gone)
+        assert out["pred"].shape == (4,) and torch.isfinite(out["probs"]).all()
+
+
+@pytest.mark.slow
+def test_command_line_writes_table_and_curves(fusion_runs, tmp_path):
+    proc = run_cli(
+        "fillsense.robustness",
+        str(fusion_runs["soft_vote"]),
+        str(fusion_runs["mid_fusion"]),
+        "--out",
+        str(tmp_path),
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "robustness.png").stat().st_size > 5000
+    text = (tmp_path / "robustness.csv").read_text()
+    assert "soft_vote" in text and "mid_fusion" in text and "missing" in text
+    bad = run_cli("fillsense.robustness", str(tmp_path / "none"))
+    assert bad.returncode == 2 and "no trained run" in bad.stderr

@@ -36,10 +36,14 @@ def test_level_zero_is_the_runs_accuracy_and_unused_senses_change_nothing(fusion
         assert {r["corruption"] for r in unused} >= {"gaussian", "blur", "missing"}
         assert all(r["accuracy"] == pytest.approx(accuracy, abs=1e-6) for r in unused), strategy
         # a strong corruption of a sense in use reaches the model: its scores change
-        batch = {"tactile": torch.randn(8, 15), "proprio": torch.randn(8, 69),
-                 "label": torch.zeros(8, dtype=torch.long)}
-        noisy = corrupt(batch, "tactile", "gaussian", 2.0, trained.norm,
-                        torch.Generator().manual_seed(0))
+        batch = {
+            "tactile": torch.randn(8, 15),
+            "proprio": torch.randn(8, 69),
+            "label": torch.zeros(8, dtype=torch.long),
+        }
+        noisy = corrupt(
+            batch, "tactile", "gaussian", 2.0, trained.norm, torch.Generator().manual_seed(0)
+        )
         with torch.no_grad():
             clean_p = trained.module.evaluate(batch)["probs"]
             noisy_p = trained.module.evaluate(noisy)["probs"]

@@ -186,10 +186,25 @@ def _plot(rows: list[dict], path: Path) -> None:
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("validation accuracy %")
-    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    labels: dict[str, object] = {}
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            labels.setdefault(label, handle)
+    # one colour per strategy and sense across all panels
+    colours = {lab: plt.get_cmap("tab20")(i % 20) for i, lab in enumerate(sorted(labels))}
+    for ax in axes[0]:
+        for line in ax.get_lines():
+            line.set_color(colours[line.get_label()])
+    fig.legend(
+        [labels[k] for k in sorted(labels)],
+        sorted(labels),
+        fontsize=7,
+        loc="center left",
+        bbox_to_anchor=(1.0, 0.5),
+    )
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
     os.replace(tmp, path)
     plt.close(fig)
 

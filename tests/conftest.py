@@ -15,7 +15,8 @@ from omegaconf import OmegaConf
 from fillsense.paths import CONF_DIR
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "fixtures"
+# shared/ lies beside the checkout (CI, the developers' machines); FILLSENSE_SHARED overrides.
+FIXTURES = Path(os.environ.get("FILLSENSE_SHARED", REPO.parent / "shared")) / "fixtures"
 
 
 def compose_config(name: str, overrides: list[str] | None = None) -> dict:

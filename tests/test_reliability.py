@@ -1,0 +1,103 @@
+"""Nothing is lost or half-written when things go wrong."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from fillsense.bags.reader import Bag, BagReadError
+
+
+@pytest.mark.slow
+def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(tiny_dataset: Path,
+                                                               tiny_cache_cfg: dict,
+                                                               tmp_path: Path):
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "fillsense.ingest", f"data.dataset_dir={tiny_dataset}",
+           f"data.cache_dir={cache}", "data.ingest_workers=1", f"hydra.run.dir={tmp_path}/l"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list((cache / "shards").glob("*.npz"))) < 3:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(list((cache / "shards").glob("*.npz"))) < 14, "finished before the kill"
+    assert not list(cache.glob("*/meta.json")), "a killed run left a complete-looking cache"
+    assert subprocess.run(cmd, cwd=REPO, capture_output=True).returncode == 0
+    (rebuilt,) = [p.parent for p in cache.glob("*/meta.json")]
+    (reference,) = [p.parent for p in Path(tiny_cache_cfg["cache_dir"]).glob("*/meta.json")
+                    if p.parent.name == rebuilt.name]
+    for name in ("vision.npy", "tactile.npy", "proprio.npy", "index.csv"):
+        a, b = rebuilt / name, reference / name
+        if name.endswith(".npy"):
+            assert np.array_equal(np.load(a), np.load(b)), name
+        else:
+            assert a.read_text() == b.read_text()
+
+
+def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
+    """Truncated and bit-flipped copies of a simulated bag: the reader raises BagReadError
+    (naming the file) or reads what is intact; nothing else escapes and nothing hangs."""
+    rec = sorted((tiny_dataset / "recordings").iterdir())[0]
+    data = (rec / f"{rec.name}_0.mcap").read_bytes()
+    rng = np.random.default_rng(0)
+    topics = ["/right/AllSensors", "/right/open_manipulator_p/joint_states",
+              "/head_camera/color/image_raw/compressed"]
+    outcomes = {"error": 0, "read": 0}
+    for i in range(40):
+        broken = bytearray(data)
+        if i % 2 == 0:
+            broken = broken[: int(rng.integers(1, len(data)))]
+        else:
+            for pos in rng.integers(0, len(data), 8):
+                broken[pos] ^= 1 << int(rng.integers(0, 8))
+        path = tmp_path / f"fuzz_{i}.mcap"
+        path.write_bytes(bytes(broken))
+        started = time.perf_counter()
+        try:
+            bag = Bag(path)
+            for topic in topics:
+                if topic in bag.topics:
+                    for _ in bag.messages([topic], time_base="log"):
+                        pass
+            outcomes["read"] += 1
+        except BagReadError as e:
+            assert path.name in str(e)
+            outcomes["error"] += 1
+        assert time.perf_counter() - started < 10
+    assert outcomes["error"] >= 20
+
+
+@pytest.mark.slow
+def test_two_jobs_racing_for_one_unimodal_net(tiny_cache_cfg: dict, tmp_path: Path):
+    """Both ask for the same net at once: one trains it, the other waits and reuses it."""
+    code = f"""
+import sys, json
+sys.path.insert(0, {str(REPO / 'tests')!r})
+from pathlib import Path
+from conftest import train_config
+from hydra.utils import instantiate
+from fillsense.strategies.build import unimodal_net
+from fillsense.strategies.store import ModelStore
+cfg = train_config({tiny_cache_cfg!r}, Path({str(tmp_path / 'store')!r}), 'tactile')
+dm = instantiate(cfg.data, load=['tactile'], _convert_='all'); dm.setup()
+store = ModelStore(cfg.store_dir)
+unimodal_net(cfg, dm, store, 'tactile', dm.train_rows)
+print(json.dumps({{'trained': len(store.trained), 'reused': len(store.reused)}}))
+"""
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True) for _ in range(2)]
+    results = [__import__("json").loads(p.communicate(timeout=300)[0].strip().splitlines()[-1])
+               for p in procs]
+    assert sorted(r["trained"] for r in results) == [0, 1]
+    assert sorted(r["reused"] for r in results) == [0, 1]
+    assert len(list((tmp_path / "store").glob("*.pt"))) == 1

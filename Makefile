@@ -43,6 +43,7 @@ tensorboard: setup
 # Speed against baselines measured in the same run (results in outputs/bench/).
 bench: setup
 	$(PY) benchmarks/bench_ingest.py
+	$(PY) benchmarks/bench_train.py
 
 lint: setup
 	$(VENV)/bin/ruff check src tests

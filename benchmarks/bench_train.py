@@ -36,8 +36,12 @@ def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
             except StopIteration:
                 break
             wait += time.perf_counter() - tw
-            loss = F.cross_entropy(module(batch) if not hasattr(module, "fusion") else
-                                   module.fusion(batch["features"]), batch["label"])
+            loss = F.cross_entropy(
+                module(batch)
+                if not hasattr(module, "fusion")
+                else module.fusion(batch["features"]),
+                batch["label"],
+            )
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -46,9 +50,16 @@ def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
 
 
 def _lightning(module, loader, epochs: int) -> tuple[float, int]:
-    trainer = L.Trainer(accelerator="cpu", devices=1, max_epochs=epochs, logger=False,
-                        enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, num_sanity_val_steps=0)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_epochs=epochs,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+    )
     t0 = time.perf_counter()
     trainer.fit(module, train_dataloaders=loader)
     return time.perf_counter() - t0, trainer.global_step
@@ -56,7 +67,6 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 def main() -> None:
     from conftest import train_config
-
     from fillsense.strategies.build import FeatureSet, _identity
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
@@ -75,44 +85,79 @@ def main() -> None:
     nc = dm.num_classes
 
     def unimodal(m):
-        net = instantiate(cfg.unimodal[m].net, **({"image_size": dm.dims[m][0]} if m ==
-                          "vision" else {"in_dim": dm.dims[m][0]}), num_classes=nc)
-        return UnimodalModule(net=net, modality=m,
-                              optimizer=instantiate(cfg.unimodal[m].optimizer))
+        net = instantiate(
+            cfg.unimodal[m].net,
+            **({"image_size": dm.dims[m][0]} if m == "vision" else {"in_dim": dm.dims[m][0]}),
+            num_classes=nc,
+        )
+        return UnimodalModule(net=net, modality=m, optimizer=instantiate(cfg.unimodal[m].optimizer))
 
     def sensor():
         net = instantiate(cfg.strategy.net, dims=dm.dims, num_classes=nc)
-        return SensorFusionModule(net=net, modalities=list(dm.dims),
-                                  optimizer=instantiate(cfg.strategy.optimizer))
+        return SensorFusionModule(
+            net=net, modalities=list(dm.dims), optimizer=instantiate(cfg.strategy.optimizer)
+        )
 
     def mid():
-        fusion = instantiate({"_target_": "fillsense.nets.build_mlp",
-                              "hidden": [100, 100, 100, 100]}, in_dim=3 * nc, num_classes=nc)
+        fusion = instantiate(
+            {"_target_": "fillsense.nets.build_mlp", "hidden": [100, 100, 100, 100]},
+            in_dim=3 * nc,
+            num_classes=nc,
+        )
         return MidFusionModule(nets={}, fusion=fusion, optimizer=torch.optim.Adam)
 
     feats = FeatureSet(torch.rand(len(rows), 3 * nc), torch.from_numpy(dm.labels[rows]))
     feat_loader = torch.utils.data.DataLoader(
-        feats, batch_sampler=torch.utils.data.BatchSampler(
-            torch.utils.data.RandomSampler(feats), 5, False), collate_fn=_identity)
-    cases = [("tactile MLP, batch 32", lambda: unimodal("tactile"), dm.loader(rows, True, 32), 10),
-             ("proprio MLP, batch 32", lambda: unimodal("proprio"), dm.loader(rows, True, 32), 10),
-             ("vision CNN 64 px, batch 32", lambda: unimodal("vision"),
-              dm.loader(rows, True, 32), 2),
-             ("sensor fusion, batch 32", sensor, dm.loader(rows, True, 32), 2),
-             ("mid fusion MLP, batch 5", mid, feat_loader, 5)]
+        feats,
+        batch_sampler=torch.utils.data.BatchSampler(
+            torch.utils.data.RandomSampler(feats), 5, False
+        ),
+        collate_fn=_identity,
+    )
+    cases = [
+        (
+            "tactile MLP, batch 32",
+            lambda: unimodal("tactile"),
+            dm.loader(rows, True, 32, ["tactile"]),
+            10,
+        ),
+        (
+            "proprio MLP, batch 32",
+            lambda: unimodal("proprio"),
+            dm.loader(rows, True, 32, ["proprio"]),
+            10,
+        ),
+        (
+            "vision CNN 64 px, batch 32",
+            lambda: unimodal("vision"),
+            dm.loader(rows, True, 32, ["vision"]),
+            2,
+        ),
+        ("sensor fusion, batch 32", sensor, dm.loader(rows, True, 32), 2),
+        ("mid fusion MLP, batch 5", mid, feat_loader, 5),
+    ]
     results = []
-    print(f"{'training benchmark (steps/s)':<34}{'Lightning':>11}{'plain':>9}{'ratio':>7}"
-          f"{'data wait':>11}")
+    print(
+        f"{'training benchmark (steps/s)':<34}{'Lightning':>11}{'plain':>9}{'ratio':>7}"
+        f"{'data wait':>11}"
+    )
     for name, build, loader, epochs in cases:
         L.seed_everything(0, verbose=False)
         tp, steps_p, wait = _plain(build(), loader, epochs)
         L.seed_everything(0, verbose=False)
         tl, steps_l = _lightning(build(), loader, epochs)
-        r = {"case": name, "lightning_steps_s": steps_l / tl, "plain_steps_s": steps_p / tp,
-             "ratio": (steps_l / tl) / (steps_p / tp), "data_wait_share": wait / tp}
+        r = {
+            "case": name,
+            "lightning_steps_s": steps_l / tl,
+            "plain_steps_s": steps_p / tp,
+            "ratio": (steps_l / tl) / (steps_p / tp),
+            "data_wait_share": wait / tp,
+        }
         results.append(r)
-        print(f"{name:<34}{r['lightning_steps_s']:>11.0f}{r['plain_steps_s']:>9.0f}"
-              f"{r['ratio']:>7.2f}{r['data_wait_share']:>10.0%}")
+        print(
+            f"{name:<34}{r['lightning_steps_s']:>11.0f}{r['plain_steps_s']:>9.0f}"
+            f"{r['ratio']:>7.2f}{r['data_wait_share']:>10.0%}"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"saved {args.out}")

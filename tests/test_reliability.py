@@ -11,20 +11,28 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
 
+from conftest import REPO
 from fillsense.bags.reader import Bag, BagReadError
 
 
 @pytest.mark.slow
-def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(tiny_dataset: Path,
-                                                               tiny_cache_cfg: dict,
-                                                               tmp_path: Path):
+def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(
+    tiny_dataset: Path, tiny_cache_cfg: dict, tmp_path: Path
+):
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "fillsense.ingest", f"data.dataset_dir={tiny_dataset}",
-           f"data.cache_dir={cache}", "data.ingest_workers=1", f"hydra.run.dir={tmp_path}/l"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "fillsense.ingest",
+        f"data.dataset_dir={tiny_dataset}",
+        f"data.cache_dir={cache}",
+        "data.ingest_workers=1",
+        f"hydra.run.dir={tmp_path}/l",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.time() + 60
     while time.time() < deadline and len(list((cache / "shards").glob("*.npz"))) < 3:
         time.sleep(0.05)
@@ -34,8 +42,11 @@ def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(tiny_dataset: Pa
     assert not list(cache.glob("*/meta.json")), "a killed run left a complete-looking cache"
     assert subprocess.run(cmd, cwd=REPO, capture_output=True).returncode == 0
     (rebuilt,) = [p.parent for p in cache.glob("*/meta.json")]
-    (reference,) = [p.parent for p in Path(tiny_cache_cfg["cache_dir"]).glob("*/meta.json")
-                    if p.parent.name == rebuilt.name]
+    (reference,) = [
+        p.parent
+        for p in Path(tiny_cache_cfg["cache_dir"]).glob("*/meta.json")
+        if p.parent.name == rebuilt.name
+    ]
     for name in ("vision.npy", "tactile.npy", "proprio.npy", "index.csv"):
         a, b = rebuilt / name, reference / name
         if name.endswith(".npy"):
@@ -50,8 +61,11 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
     rec = sorted((tiny_dataset / "recordings").iterdir())[0]
     data = (rec / f"{rec.name}_0.mcap").read_bytes()
     rng = np.random.default_rng(0)
-    topics = ["/right/AllSensors", "/right/open_manipulator_p/joint_states",
-              "/head_camera/color/image_raw/compressed"]
+    topics = [
+        "/right/AllSensors",
+        "/right/open_manipulator_p/joint_states",
+        "/head_camera/color/image_raw/compressed",
+    ]
     outcomes = {"error": 0, "read": 0}
     for i in range(40):
         broken = bytearray(data)
@@ -82,22 +96,32 @@ def test_two_jobs_racing_for_one_unimodal_net(tiny_cache_cfg: dict, tmp_path: Pa
     """Both ask for the same net at once: one trains it, the other waits and reuses it."""
     code = f"""
 import sys, json
-sys.path.insert(0, {str(REPO / 'tests')!r})
+sys.path.insert(0, {str(REPO / "tests")!r})
 from pathlib import Path
 from conftest import train_config
 from hydra.utils import instantiate
 from fillsense.strategies.build import unimodal_net
 from fillsense.strategies.store import ModelStore
-cfg = train_config({tiny_cache_cfg!r}, Path({str(tmp_path / 'store')!r}), 'tactile')
+cfg = train_config({tiny_cache_cfg!r}, Path({str(tmp_path / "store")!r}), 'tactile')
 dm = instantiate(cfg.data, load=['tactile'], _convert_='all'); dm.setup()
 store = ModelStore(cfg.store_dir)
 unimodal_net(cfg, dm, store, 'tactile', dm.train_rows)
 print(json.dumps({{'trained': len(store.trained), 'reused': len(store.reused)}}))
 """
-    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.DEVNULL, text=True) for _ in range(2)]
-    results = [__import__("json").loads(p.communicate(timeout=300)[0].strip().splitlines()[-1])
-               for p in procs]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        for _ in range(2)
+    ]
+    results = [
+        __import__("json").loads(p.communicate(timeout=300)[0].strip().splitlines()[-1])
+        for p in procs
+    ]
     assert sorted(r["trained"] for r in results) == [0, 1]
     assert sorted(r["reused"] for r in results) == [0, 1]
     assert len(list((tmp_path / "store").glob("*.pt"))) == 1

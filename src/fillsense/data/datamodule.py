@@ -216,12 +216,20 @@ class FillDataModule(L.LightningDataModule):
         tmp.write_text(json.dumps(self.split_info()))
         os.replace(tmp, path)
 
-    def dataset(self, rows: np.ndarray) -> CachedSamples:
-        return CachedSamples(self.arrays, self.labels, rows, self.norm)
+    def dataset(self, rows: np.ndarray, modalities: list[str] | None = None) -> CachedSamples:
+        arrays = {m: a for m, a in self.arrays.items() if modalities is None or m in modalities}
+        return CachedSamples(arrays, self.labels, rows, self.norm)
 
-    def loader(self, rows: np.ndarray, shuffle: bool, batch_size: int | None = None):
-        """Batches of the given cache rows (folds, subsets, prediction)."""
-        ds = self.dataset(rows)
+    def loader(
+        self,
+        rows: np.ndarray,
+        shuffle: bool,
+        batch_size: int | None = None,
+        modalities: list[str] | None = None,
+    ):
+        """Batches of the given cache rows (folds, subsets, prediction), with only the given
+        modalities read (default: all loaded ones)."""
+        ds = self.dataset(rows, modalities)
         dist = torch.distributed
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
             # Under DDP each rank batches its own share (trainer: use_distributed_sampler

@@ -70,7 +70,7 @@ def predict_probs(
     net.eval()
     out = []
     with torch.no_grad():
-        for batch in dm.loader(rows, shuffle=False, batch_size=256):
+        for batch in dm.loader(rows, shuffle=False, batch_size=256, modalities=[modality]):
             out.append(net(batch[modality]).softmax(-1))
     return torch.cat(out) if out else torch.zeros(0, dm.num_classes)
 
@@ -122,7 +122,10 @@ def unimodal_net(
             strategy="auto",
         )
         trainer.fit(
-            module, train_dataloaders=dm.loader(rows, shuffle=True, batch_size=int(ucfg.batch_size))
+            module,
+            train_dataloaders=dm.loader(
+                rows, shuffle=True, batch_size=int(ucfg.batch_size), modalities=[modality]
+            ),
         )
 
     return store.get_or_train(key, material, net, train)

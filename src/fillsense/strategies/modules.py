@@ -35,9 +35,18 @@ class Classifier(L.LightningModule):
 
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         loss = F.cross_entropy(logits, labels)
-        # Logged once per epoch: a per-step log costs more than a tiny MLP's step.
-        self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(labels))
+        # Summed here, logged once per epoch: self.log on every step costs more than a tiny
+        # MLP's whole step (benchmarks/bench_train.py).
+        self._epoch_loss = self._epoch_loss + loss.detach() * len(labels)
+        self._epoch_count += len(labels)
         return loss
+
+    def on_train_epoch_start(self) -> None:
+        self._epoch_loss, self._epoch_count = torch.zeros(()), 0
+
+    def on_train_epoch_end(self) -> None:
+        if self._epoch_count:
+            self.log("train/loss", self._epoch_loss / self._epoch_count)
 
 
 def _probs_record(logits: torch.Tensor) -> dict:

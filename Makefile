@@ -18,7 +18,7 @@ setup:
 		set -e; \
 		[ -x "$(PY)" ] || $(PYTHON) -m venv $(VENV); \
 		echo "setup: installing $(TORCH_SPEC) first, then fillsense[dev]"; \
-		$(PY) -m pip install --quiet "$(TORCH_SPEC)"; \
+		$(PY) -m pip install --quiet $(TORCH_SPEC); \
 		$(PY) -m pip install --quiet -e '.[dev]'; \
 		echo "$(SETUP_KEY)" > $(STAMP); \
 	fi

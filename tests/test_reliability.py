@@ -125,3 +125,50 @@ print(json.dumps({{'trained': len(store.trained), 'reused': len(store.reused)}})
     assert sorted(r["trained"] for r in results) == [0, 1]
     assert sorted(r["reused"] for r in results) == [0, 1]
     assert len(list((tmp_path / "store").glob("*.pt"))) == 1
+
+
+@pytest.mark.slow
+def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_path: Path):
+    def cmd(run_dir: Path) -> list[str]:
+        return [
+            sys.executable,
+            "-m",
+            "fillsense.train",
+            "strategy=sensor_fusion",
+            "modalities=[tactile,proprio]",
+            "strategy.epochs=40",
+            f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+            f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+            f"store_dir={tmp_path / 'store'}",
+            f"hydra.run.dir={run_dir}",
+        ]
+
+    whole = subprocess.run(cmd(tmp_path / "whole"), cwd=REPO, capture_output=True, text=True)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        cmd(killed),
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    last = killed / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 120
+    while time.time() < deadline and not last.exists():
+        time.sleep(0.02)
+    time.sleep(0.3)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "metrics.json").exists(), "finished before the kill"
+    import torch
+
+    epoch_at_kill = torch.load(last, weights_only=True)["epoch"]
+    assert epoch_at_kill < 39
+    again = subprocess.run(cmd(killed), cwd=REPO, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "resuming from" in again.stdout + again.stderr
+    a = __import__("json").loads((tmp_path / "whole" / "metrics.json").read_text())
+    b = __import__("json").loads((killed / "metrics.json").read_text())
+    for key in ("accuracy", "per_class_accuracy", "confusion_matrix", "n_val"):
+        assert a[key] == b[key], key

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import sys
 import traceback
 from pathlib import Path
@@ -91,7 +92,16 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         default_root_dir=str(run_dir),
     )
     if fit:
-        trainer.fit(module, train_dataloaders=fit["train"], val_dataloaders=dm.val_dataloader())
+        # a run killed midway goes on from its last epoch (same run directory)
+        last = run_dir / "checkpoints" / "last.ckpt"
+        if last.exists():
+            log.info("resuming from %s", last)
+        trainer.fit(
+            module,
+            train_dataloaders=fit["train"],
+            val_dataloaders=dm.val_dataloader(),
+            ckpt_path=str(last) if last.exists() else None,
+        )
     trainer.validate(module, dataloaders=dm.val_dataloader(), verbose=False)
     header = {
         "strategy": s.name,
@@ -155,6 +165,7 @@ def main(cfg: DictConfig) -> float | None:
         log.warning(
             "%s holds a run of another config (data or settings changed): running again", run_dir
         )
+        shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
     (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
     try:
         metrics = run(cfg, run_dir)

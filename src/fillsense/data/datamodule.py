@@ -16,7 +16,6 @@ from torch.utils.data import (
     BatchSampler,
     DataLoader,
     DistributedSampler,
-    RandomSampler,
     SequentialSampler,
 )
 
@@ -45,6 +44,24 @@ def to_batch(
         else:
             batch[m] = torch.from_numpy(((x - mean) / std).astype(np.float32))
     return batch
+
+
+class EpochShuffle(torch.utils.data.Sampler):
+    """A shuffle that depends only on (seed, epoch): a run resumed from a checkpoint sees the
+    same order in its later epochs as an uninterrupted one (Lightning calls set_epoch)."""
+
+    def __init__(self, n: int, seed: int) -> None:
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self):
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=gen).tolist())
+
+    def __len__(self) -> int:
+        return self.n
 
 
 class CachedSamples(torch.utils.data.Dataset):
@@ -236,7 +253,7 @@ class FillDataModule(L.LightningDataModule):
             # false); Lightning would otherwise swap our batch sampler for a per-sample one.
             sampler = DistributedSampler(ds, shuffle=shuffle, seed=self.seed)
         elif shuffle:
-            sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(self.seed))
+            sampler = EpochShuffle(len(ds), self.seed)
         else:
             sampler = SequentialSampler(ds)
         return DataLoader(

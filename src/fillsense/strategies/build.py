@@ -12,9 +12,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torch.utils.data import BatchSampler, DataLoader, RandomSampler
+from torch.utils.data import BatchSampler, DataLoader
 
 from fillsense.data import FillDataModule
+from fillsense.data.datamodule import EpochShuffle
 from fillsense.strategies.modules import (
     Classifier,
     MidFusionModule,
@@ -221,11 +222,10 @@ def build_strategy(
     fusion = instantiate(s.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
     module = MidFusionModule(nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer))
     ds = FeatureSet(feats, labels)
-    gen = torch.Generator().manual_seed(int(cfg.seed))
     loader = DataLoader(
         ds,
         batch_sampler=BatchSampler(
-            RandomSampler(ds, generator=gen), int(s.batch_size), drop_last=False
+            EpochShuffle(len(ds), int(cfg.seed)), int(s.batch_size), drop_last=False
         ),
         collate_fn=_identity,
     )

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from collections import Counter
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
+from fillsense.atomic import write_text
 from fillsense.bags.reader import Bag, BagReadError
 from fillsense.data.datamodule import to_batch
 from fillsense.ingest import IngestError, ingest_settings
@@ -189,8 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(results, run))
     if args.output:
-        tmp = args.output.with_name(f".{args.output.name}.tmp")
-        tmp.write_text(
+        write_text(
+            args.output,
             json.dumps(
                 {
                     "run": str(run.path),
@@ -199,9 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                     "recordings": results,
                 },
                 indent=1,
-            )
+            ),
         )
-        os.replace(tmp, args.output)
         print(f"written: {args.output}")
     return 0
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fillsense.atomic import atomic_path, write_text
 from fillsense.plots import confusion_figure
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
@@ -106,12 +106,6 @@ def summarise(runs: list[dict]) -> tuple[list[dict], bool]:
     return rows, vary
 
 
-def _atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main_table(rows: list[dict], vary: bool) -> str:
     head = (
         f"{'strategy':<15}"
@@ -153,8 +147,8 @@ def _plots(sweep: Path, rows: list[dict]) -> list[str]:
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("accuracy per class, mean over runs")
     fig.tight_layout()
-    fig.savefig(sweep / ".per_class.png.tmp.png", dpi=120)
-    os.replace(sweep / ".per_class.png.tmp.png", sweep / "per_class.png")
+    with atomic_path(sweep / "per_class.png") as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     written.append("per_class.png")
     for r in rows:
@@ -166,8 +160,8 @@ def _plots(sweep: Path, rows: list[dict]) -> list[str]:
             title=f"{tag}: summed over {r['n_runs']} runs, row-normalised",
         )
         name = f"confusion_{tag}.png"
-        fig.savefig(sweep / f".{name}.tmp.png", dpi=110)
-        os.replace(sweep / f".{name}.tmp.png", sweep / name)
+        with atomic_path(sweep / name) as tmp:
+            fig.savefig(tmp, dpi=110)
         plt.close(fig)
         written.append(name)
     return written
@@ -185,7 +179,7 @@ def report(sweep: Path, plots: bool = True) -> str:
     rows, vary = summarise(runs)
     names = rows[0]["class_names"]
     table = main_table(rows, vary)
-    with open(sweep / ".table.csv.tmp", "w", newline="") as f:
+    with atomic_path(sweep / "table.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
             [
@@ -211,15 +205,13 @@ def report(sweep: Path, plots: bool = True) -> str:
                     "" if r["undecided"] is None else f"{r['undecided']:.2f}",
                 ]
             )
-    os.replace(sweep / ".table.csv.tmp", sweep / "table.csv")
-    with open(sweep / ".per_class.csv.tmp", "w", newline="") as f:
+    with atomic_path(sweep / "per_class.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["strategy", "modalities", *names])
         for r in rows:
             w.writerow(
                 [r["strategy"], r["modalities"], *[f"{r['per_class'][c]:.2f}" for c in names]]
             )
-    os.replace(sweep / ".per_class.csv.tmp", sweep / "per_class.csv")
     images = _plots(sweep, rows) if plots else []
     md = [
         f"# Sweep report: {sweep.name}",
@@ -258,7 +250,7 @@ def report(sweep: Path, plots: bool = True) -> str:
     md += [f"- `{f['run_dir']}`: {f['error']}" for f in failed] or ["none"]
     if images:
         md += ["", "## Figures", ""] + [f"![{i}]({i})" for i in images]
-    _atomic(sweep / "report.md", "\n".join(md) + "\n")
+    write_text(sweep / "report.md", "\n".join(md) + "\n")
     failed_lines = [f"FAILED {f['run_dir']}: {f['error']}" for f in failed]
     return "\n".join([table, *failed_lines])
 

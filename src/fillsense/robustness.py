@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -21,6 +20,7 @@ import torch
 from hydra.utils import instantiate
 from torch.nn import functional as F
 
+from fillsense.atomic import atomic_path
 from fillsense.runs import RunError, TrainedRun, load_run
 from fillsense.strategies.voting import UNDECIDED
 
@@ -203,9 +203,8 @@ def _plot(rows: list[dict], path: Path) -> None:
         bbox_to_anchor=(1.0, 0.5),
     )
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -226,12 +225,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or args.runs[0]
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / ".robustness.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(out / "robustness.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, out / "robustness.csv")
     _plot(rows, out / "robustness.png")
     mean = defaultdict(list)
     for r in rows:

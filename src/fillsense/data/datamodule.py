@@ -19,6 +19,7 @@ from torch.utils.data import (
     SequentialSampler,
 )
 
+from fillsense.atomic import write_text
 from fillsense.data.splits import SPLIT_METHODS, recording_split, sample_split
 from fillsense.ingest import DataConfigError, ingest, ingest_settings
 from fillsense.ingest.cache import plan
@@ -229,9 +230,7 @@ class FillDataModule(L.LightningDataModule):
 
     def save_split(self, path: str | os.PathLike) -> None:
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.split_info()))
-        os.replace(tmp, path)
+        write_text(path, json.dumps(self.split_info()))
 
     def dataset(self, rows: np.ndarray, modalities: list[str] | None = None) -> CachedSamples:
         arrays = {m: a for m, a in self.arrays.items() if modalities is None or m in modalities}

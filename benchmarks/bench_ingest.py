@@ -23,13 +23,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fillsense.config import data_config
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
 
 
 def _cfg(dataset: Path, cache: Path, workers: int) -> dict:
-    from conftest import data_config
-
     return data_config(dataset, cache, [f"data.ingest_workers={workers}"])
 
 
@@ -83,8 +82,8 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
 
 def _peak_rss_mb(dataset: Path) -> float:
     code = (
-        "import sys, tempfile, resource; sys.path.insert(0, 'tests');"
-        "from conftest import data_config; from fillsense.ingest import ingest, "
+        "import tempfile, resource;"
+        "from fillsense.config import data_config; from fillsense.ingest import ingest, "
         "ingest_settings; from pathlib import Path;"
         f"ingest(ingest_settings(data_config(Path('{dataset}'), Path(tempfile.mkdtemp()),"
         "['data.ingest_workers=1'])), progress=False);"

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,8 +18,10 @@ import torch
 from hydra.utils import instantiate
 from torch.nn import functional as F
 
+from fillsense.config import compose_config
+from fillsense.data import build_datamodule
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
 
 
 def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
@@ -66,7 +67,6 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 
 def main() -> None:
-    from conftest import train_config
     from fillsense.strategies.build import FeatureSet, _identity
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
@@ -77,8 +77,15 @@ def main() -> None:
     torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp())
     data = {"dataset_dir": str(args.dataset), "cache_dir": str(REPO / "data" / "cache")}
-    cfg = train_config(data, tmp / "store", "sensor_fusion")
-    dm = instantiate(cfg.data, _convert_="all")
+    cfg = compose_config(
+        "train",
+        [
+            "strategy=sensor_fusion",
+            f"store_dir={tmp / 'store'}",
+            *[f"data.{k}={v}" for k, v in data.items()],
+        ],
+    )
+    dm = build_datamodule(cfg.data)
     dm.prepare_data()
     dm.setup()
     rows = dm.train_rows

@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fillsense.paths import CONF_DIR
+from fillsense import config as fillsense_config
 
 REPO = Path(__file__).resolve().parents[1]
 # shared/ lies beside the checkout (CI, the developers' machines); FILLSENSE_SHARED overrides.
@@ -21,9 +20,7 @@ FIXTURES = Path(os.environ.get("FILLSENSE_SHARED", REPO.parent / "shared")) / "f
 
 def compose_config(name: str, overrides: list[str] | None = None) -> dict:
     """The composed config ``name`` (e.g. ``simulate``) as a plain dict."""
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose(name, overrides=overrides or [])
-    return OmegaConf.to_container(cfg, resolve=True)
+    return OmegaConf.to_container(fillsense_config.compose_config(name, overrides), resolve=True)
 
 
 @pytest.fixture(scope="session")
@@ -57,12 +54,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
     return out
 
 
-def data_config(dataset: Path, cache: Path, overrides: list[str] | None = None) -> dict:
-    """The default data config pointed at ``dataset`` with its cache in ``cache``."""
-    cfg = compose_config(
-        "ingest", [f"data.dataset_dir={dataset}", f"data.cache_dir={cache}", *(overrides or [])]
-    )
-    return cfg["data"]
+data_config = fillsense_config.data_config
 
 
 @pytest.fixture(scope="session")
@@ -85,8 +77,6 @@ TINY_TRAINING = [
 
 def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | None = None):
     """The train config composed through Hydra, pointed at the tiny cache and shrunk."""
-    from hydra import compose, initialize_config_dir
-
     overrides = [
         f"strategy={strategy}",
         f"data.dataset_dir={tiny_cfg['dataset_dir']}",
@@ -99,5 +89,4 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
         overrides.append("strategy.folds=2")
     if strategy not in ("mid_fusion", "sensor_fusion"):
         overrides.remove("strategy.epochs=2")
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose("train", overrides=overrides + (extra or []))
+    return fillsense_config.compose_config("train", overrides + (extra or []))

@@ -51,15 +51,14 @@ class ConfigError(ValueError):
 
 def load_data_config(name: str) -> dict[str, Any]:
     """The data config ``conf/data/<name>.yaml`` composed by Hydra, as a plain dict."""
-    from hydra import compose, initialize_config_dir
     from hydra.errors import MissingConfigException
     from omegaconf import OmegaConf
 
+    from fillsense.config import compose_config
     from fillsense.paths import CONF_DIR
 
     try:
-        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            cfg = compose("data/" + name)
+        cfg = compose_config("data/" + name)
     except MissingConfigException:
         known = sorted(p.stem for p in (Path(CONF_DIR) / "data").glob("*.yaml"))
         raise ConfigError(

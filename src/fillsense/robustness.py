@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra.utils import instantiate
 from torch.nn import functional as F
 
 from fillsense.atomic import atomic_path
+from fillsense.data import build_datamodule
 from fillsense.runs import RunError, TrainedRun, load_run
 from fillsense.strategies.voting import UNDECIDED
 
@@ -87,7 +87,7 @@ def corrupt(
 
 def _datamodule(run: TrainedRun, extra: list[str]):
     load = sorted(set(run.modalities) | set(extra))
-    dm = instantiate(run.cfg.data, load=load, _convert_="all")
+    dm = build_datamodule(run.cfg.data, load=load)
     dm.setup("validate")
     if dm.meta["key"] != run.info["cache"]:
         raise RunError(

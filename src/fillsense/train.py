@@ -64,6 +64,7 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+    from fillsense.data import build_datamodule
     from fillsense.strategies.build import build_strategy, check_strategy, save_final
     from fillsense.strategies.metrics import FillMetrics
     from fillsense.strategies.store import ModelStore
@@ -73,7 +74,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     s = cfg.strategy
     modalities = sorted(cfg.modalities or s.modalities)
     check_strategy(s, modalities, list(cfg.data.modalities))
-    dm = instantiate(cfg.data, load=modalities, _convert_="all")
+    dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")
     dm.save_split(run_dir / "split.json")

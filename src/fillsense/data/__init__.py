@@ -1,5 +1,5 @@
 """The LightningDataModule, splits and normalisation. Reads the ingestion cache only."""
 
-from fillsense.data.datamodule import CachedSamples, FillDataModule
+from fillsense.data.datamodule import CachedSamples, FillDataModule, build_datamodule
 
-__all__ = ["CachedSamples", "FillDataModule"]
+__all__ = ["CachedSamples", "FillDataModule", "build_datamodule"]

@@ -269,3 +269,17 @@ class FillDataModule(L.LightningDataModule):
 
     def val_dataloader(self):
         return self.loader(self.val_rows, shuffle=False)
+
+
+def build_datamodule(data_cfg, **overrides) -> FillDataModule:
+    """The data config instantiated by Hydra, with the DataModule's own errors (which name
+    the key) passed on as they are rather than wrapped in Hydra's InstantiationException."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    try:
+        return instantiate(data_cfg, **overrides, _convert_="all")
+    except InstantiationException as e:
+        if isinstance(e.__cause__, DataConfigError):
+            raise e.__cause__ from None
+        raise

@@ -15,6 +15,9 @@ seed: 0
 modalities: null            # null: the strategy's own; a subset of >= 2 for fusion ablations
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
 reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
+# multirun: each job runs in a child process, so a killed job fails alone and the sweep goes
+# on. false for local multi-GPU DDP sweeps (Lightning re-launches the command line per rank).
+isolate_jobs: true
 
 hydra:
   run:

@@ -29,8 +29,10 @@ def sim_cfg() -> dict:
     return compose_config("simulate", ["scale=tiny"])
 
 
-def run_cli(module: str, *args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
-    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+def run_cli(
+    module: str, *args: str, cwd: Path = REPO, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    env = os.environ | {"PYTHONUNBUFFERED": "1"} | (env or {})
     return subprocess.run(
         [sys.executable, "-m", module, *args],
         cwd=cwd,

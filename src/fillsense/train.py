@@ -7,6 +7,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import logging.config
+import re
 import shutil
 import sys
 import traceback
@@ -14,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-import lightning as L
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -27,7 +28,7 @@ log = logging.getLogger("fillsense.train")
 def config_hash(cfg: DictConfig) -> str:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
-    for where in ("store_dir", "reuse_only"):  # where nets are cached changes no result
+    for where in ("store_dir", "reuse_only", "isolate_jobs"):  # how it runs changes no result
         content.pop(where, None)
     return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[
         :16
@@ -64,6 +65,8 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+    import lightning as L
+
     from fillsense.data import build_datamodule
     from fillsense.strategies.build import build_strategy, check_strategy, save_final
     from fillsense.strategies.metrics import FillMetrics
@@ -146,12 +149,58 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
 FAILURE_MARKER = "FAILED.txt"
 
 
+def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]:
+    """``run``, with a failure recorded in the run directory: (metrics, exit status)."""
+    from fillsense.ingest import DataConfigError, IngestError
+    from fillsense.strategies.build import StrategyError
+
+    try:
+        return run(cfg, run_dir), 0
+    except Exception as e:
+        # The sweep goes on; the marker tells the report (and the user) what happened.
+        (run_dir / FAILURE_MARKER).write_text(traceback.format_exc())
+        if isinstance(e, StrategyError | DataConfigError | IngestError):
+            print(f"fillsense.train: error: {e}", file=sys.stderr)
+            return None, 2
+        log.exception("run failed")
+        return None, 1
+
+
+def _attempt_in_child(
+    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None
+) -> tuple[dict[str, Any] | None, int]:
+    if logging_cfg:
+        logging.config.dictConfig(logging_cfg)  # the job's own log file, as in the parent
+    return attempt(cfg, run_dir)
+
+
+def attempt_isolated(
+    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None
+) -> tuple[dict[str, Any] | None, int]:
+    """``attempt`` in a child process, so that a killed run (the out-of-memory killer picks
+    the process that holds the data) fails alone: a launcher loses the whole sweep when one
+    of its workers dies. The child is kept for the next job of this worker."""
+    from joblib.externals.loky import get_reusable_executor
+    from joblib.externals.loky.process_executor import TerminatedWorkerError
+
+    executor = get_reusable_executor(max_workers=1, timeout=300)
+    try:
+        return executor.submit(_attempt_in_child, cfg, run_dir, logging_cfg).result()
+    except TerminatedWorkerError as e:
+        codes = re.search(r"exit codes of the workers are \{([^}]*)\}", str(e))
+        message = (
+            f"the run's process was killed ({codes[1] if codes else 'exit status unknown'}): "
+            "out of memory, or a signal; "
+            "the same sweep again resumes it from checkpoints/last.ckpt"
+        )
+        (run_dir / FAILURE_MARKER).write_text(f"{e}\n{message}\n")
+        log.error("%s: %s", run_dir, message)
+        return None, 1
+
+
 @hydra.main(config_path=str(CONF_DIR), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
-
-    from fillsense.ingest import DataConfigError, IngestError
-    from fillsense.strategies.build import StrategyError
 
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
@@ -168,18 +217,15 @@ def main(cfg: DictConfig) -> float | None:
         )
         shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
     (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
-    try:
-        metrics = run(cfg, run_dir)
-    except Exception as e:
-        # The sweep goes on; the marker tells the report (and the user) what happened.
-        (run_dir / FAILURE_MARKER).write_text(traceback.format_exc())
-        if isinstance(e, StrategyError | DataConfigError | IngestError):
-            print(f"fillsense.train: error: {e}", file=sys.stderr)
-        else:
-            log.exception("run failed")
+    if sweeping and cfg.isolate_jobs:
+        logging_cfg = OmegaConf.to_container(hc.job_logging, resolve=True)
+        metrics, status = attempt_isolated(cfg, run_dir, logging_cfg)
+    else:
+        metrics, status = attempt(cfg, run_dir)
+    if status:
         if sweeping:
             return None
-        sys.exit(2 if isinstance(e, StrategyError | DataConfigError | IngestError) else 1)
+        sys.exit(status)
     if metrics:
         print(
             f"{cfg.strategy.name} seed={cfg.seed}: accuracy {metrics['accuracy']:.4f} "

@@ -7,6 +7,9 @@ STAMP := $(VENV)/.fillsense-setup
 # What the installed environment was built from; a change re-runs the install.
 SETUP_KEY = $(TORCH_SPEC) $(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 SCALE ?= demo
+# Where make demo keeps the recordings and cache, and its runs, store and report.
+DATA ?= data
+OUTPUTS ?= outputs
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
 .PHONY: setup test demo tensorboard bench lint clean-data
@@ -29,21 +32,28 @@ test: setup
 # The main job on the embedded default: simulate the recordings (if absent), ingest, the demo
 # experiment (7 strategies x 3 seeds, two jobs at a time), the report. Re-running resumes.
 demo: setup
-	$(PY) -m fillsense.simulate scale=$(SCALE) skip_existing=true
-	$(PY) -m fillsense.ingest data.dataset_dir=data/simulated/$(SCALE)
-	$(PY) -m fillsense.train -m experiment=demo data.dataset_dir=data/simulated/$(SCALE)
-	$(PY) -m fillsense.report outputs/sweeps/demo
+	$(PY) -m fillsense.simulate scale=$(SCALE) skip_existing=true out_dir=$(DATA)/simulated/$(SCALE) \
+		'hydra.run.dir=$(OUTPUTS)/simulate/$${now:%Y-%m-%d_%H-%M-%S}'
+	$(PY) -m fillsense.ingest data.dataset_dir=$(DATA)/simulated/$(SCALE) data.cache_dir=$(DATA)/cache \
+		'hydra.run.dir=$(OUTPUTS)/ingest/$${now:%Y-%m-%d_%H-%M-%S}'
+	$(PY) -m fillsense.train -m experiment=demo data.dataset_dir=$(DATA)/simulated/$(SCALE) \
+		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/demo
+	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/demo
 	@echo ""
-	@echo "Report:      outputs/sweeps/demo/report.md (figures beside it)"
+	@echo "Report:      $(OUTPUTS)/sweeps/demo/report.md (figures beside it)"
 	@echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"
 
 tensorboard: setup
-	$(VENV)/bin/tensorboard --logdir outputs --port 6006
+	$(VENV)/bin/tensorboard --logdir $(OUTPUTS) --port 6006
 
-# Speed against baselines measured in the same run (results in outputs/bench/).
+# Speed against baselines measured in the same run (results in outputs/bench/). bench_demo runs
+# make demo from empty folders first; the others then use its recordings (about 12 min in all).
+BENCH := outputs/bench/demo/data
 bench: setup
-	$(PY) benchmarks/bench_ingest.py
-	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_demo.py --work outputs/bench/demo
+	$(PY) benchmarks/bench_ingest.py --dataset $(BENCH)/simulated/demo
+	$(PY) benchmarks/bench_train.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
+	$(PY) benchmarks/bench_sweep.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 
 lint: setup
 	$(VENV)/bin/ruff check src tests

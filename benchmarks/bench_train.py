@@ -2,7 +2,7 @@
 on the same net, batch size and batches, in the same process; and the share of the plain
 loop's time spent waiting for data.
 
-    python benchmarks/bench_train.py [--dataset DIR] [--out results.json]
+    python benchmarks/bench_train.py [--dataset DIR] [--cache DIR] [--out results.json]
 """
 
 from __future__ import annotations
@@ -37,12 +37,7 @@ def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
             except StopIteration:
                 break
             wait += time.perf_counter() - tw
-            loss = F.cross_entropy(
-                module(batch)
-                if not hasattr(module, "fusion")
-                else module.fusion(batch["features"]),
-                batch["label"],
-            )
+            loss = F.cross_entropy(module.train_logits(batch), batch["label"])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -67,16 +62,18 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 
 def main() -> None:
+    from fillsense.data.datamodule import EpochShuffle
     from fillsense.strategies.build import FeatureSet, _identity
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--dataset", type=Path, default=REPO / "data" / "simulated" / "demo")
+    ap.add_argument("--cache", type=Path, default=REPO / "data" / "cache")
     ap.add_argument("--out", type=Path, default=REPO / "outputs" / "bench" / "train.json")
     args = ap.parse_args()
     torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp())
-    data = {"dataset_dir": str(args.dataset), "cache_dir": str(REPO / "data" / "cache")}
+    data = {"dataset_dir": str(args.dataset), "cache_dir": str(args.cache)}
     cfg = compose_config(
         "train",
         [
@@ -97,73 +94,105 @@ def main() -> None:
             **({"image_size": dm.dims[m][0]} if m == "vision" else {"in_dim": dm.dims[m][0]}),
             num_classes=nc,
         )
-        return UnimodalModule(net=net, modality=m, optimizer=instantiate(cfg.unimodal[m].optimizer))
+        return UnimodalModule(
+            net=net,
+            modality=m,
+            optimizer=instantiate(cfg.unimodal[m].optimizer),
+            step_rows=int(cfg.unimodal[m].batch_size),
+        )
 
     def sensor():
         net = instantiate(cfg.strategy.net, dims=dm.dims, num_classes=nc)
         return SensorFusionModule(
-            net=net, modalities=list(dm.dims), optimizer=instantiate(cfg.strategy.optimizer)
+            net=net,
+            modalities=list(dm.dims),
+            optimizer=instantiate(cfg.strategy.optimizer),
+            step_rows=int(cfg.strategy.batch_size),
         )
+
+    mid_cfg = compose_config("train", ["strategy=mid_fusion"]).strategy
 
     def mid():
-        fusion = instantiate(
-            {"_target_": "fillsense.nets.build_mlp", "hidden": [100, 100, 100, 100]},
-            in_dim=3 * nc,
-            num_classes=nc,
+        fusion = instantiate(mid_cfg.net, in_dim=3 * nc, num_classes=nc)
+        return MidFusionModule(
+            nets={},
+            fusion=fusion,
+            optimizer=instantiate(mid_cfg.optimizer),
+            step_rows=int(mid_cfg.batch_size),
         )
-        return MidFusionModule(nets={}, fusion=fusion, optimizer=torch.optim.Adam)
 
     feats = FeatureSet(torch.rand(len(rows), 3 * nc), torch.from_numpy(dm.labels[rows]))
-    feat_loader = torch.utils.data.DataLoader(
-        feats,
-        batch_sampler=torch.utils.data.BatchSampler(
-            torch.utils.data.RandomSampler(feats), 5, False
-        ),
-        collate_fn=_identity,
-    )
+
+    def feat_loader(batch: int):
+        return torch.utils.data.DataLoader(
+            feats,
+            batch_sampler=torch.utils.data.BatchSampler(EpochShuffle(len(feats), 0), batch, False),
+            collate_fn=_identity,
+        )
+
+    def loaders(batch: int, per_read: int, modalities=None):
+        """The plain loop's batches, and the same rows read per_read batches at a time, as
+        the strategies train (conf: batches_per_read)."""
+        return (
+            dm.loader(rows, True, batch, modalities),
+            dm.loader(rows, True, batch * per_read, modalities),
+        )
+
+    u = {
+        m: (int(cfg.unimodal[m].batch_size), int(cfg.unimodal[m].batches_per_read)) for m in dm.dims
+    }
+    s_bs, s_read = int(cfg.strategy.batch_size), int(cfg.strategy.batches_per_read)
+    m_bs, m_read = int(mid_cfg.batch_size), int(mid_cfg.batches_per_read)
     cases = [
         (
-            "tactile MLP, batch 32",
+            "tactile MLP",
+            u["tactile"],
             lambda: unimodal("tactile"),
-            dm.loader(rows, True, 32, ["tactile"]),
+            loaders(*u["tactile"], ["tactile"]),
             10,
         ),
         (
-            "proprio MLP, batch 32",
+            "proprio MLP",
+            u["proprio"],
             lambda: unimodal("proprio"),
-            dm.loader(rows, True, 32, ["proprio"]),
+            loaders(*u["proprio"], ["proprio"]),
             10,
         ),
         (
-            "vision CNN 64 px, batch 32",
+            f"vision CNN {dm.dims['vision'][0]} px",
+            u["vision"],
             lambda: unimodal("vision"),
-            dm.loader(rows, True, 32, ["vision"]),
+            loaders(*u["vision"], ["vision"]),
             2,
         ),
-        ("sensor fusion, batch 32", sensor, dm.loader(rows, True, 32), 2),
-        ("mid fusion MLP, batch 5", mid, feat_loader, 5),
+        ("sensor fusion", (s_bs, s_read), sensor, loaders(s_bs, s_read), 2),
+        ("mid fusion MLP", (m_bs, m_read), mid, (feat_loader(m_bs), feat_loader(m_bs * m_read)), 5),
     ]
     results = []
     print(
-        f"{'training benchmark (steps/s)':<34}{'Lightning':>11}{'plain':>9}{'ratio':>7}"
-        f"{'data wait':>11}"
+        f"{'training benchmark (steps/s)':<44}{'Lightning':>11}{'plain':>9}{'ratio':>7}"
+        f"{'1 per read':>12}{'data wait':>11}"
     )
-    for name, build, loader, epochs in cases:
+    for label, (batch, per_read), build, (plain_loader, read_loader), epochs in cases:
+        name = f"{label}, batch {batch} x {per_read} per read"
         L.seed_everything(0, verbose=False)
-        tp, steps_p, wait = _plain(build(), loader, epochs)
+        tp, steps_p, wait = _plain(build(), plain_loader, epochs)
         L.seed_everything(0, verbose=False)
-        tl, steps_l = _lightning(build(), loader, epochs)
+        tl, steps_l = _lightning(build(), read_loader, epochs)
+        assert steps_l == steps_p, (name, steps_l, steps_p)  # the same optimizer steps
+        t1 = _lightning(build(), plain_loader, epochs)[0] if per_read > 1 else tl
         r = {
             "case": name,
             "lightning_steps_s": steps_l / tl,
             "plain_steps_s": steps_p / tp,
             "ratio": (steps_l / tl) / (steps_p / tp),
+            "ratio_one_batch_per_read": tp / t1,
             "data_wait_share": wait / tp,
         }
         results.append(r)
         print(
-            f"{name:<34}{r['lightning_steps_s']:>11.0f}{r['plain_steps_s']:>9.0f}"
-            f"{r['ratio']:>7.2f}{r['data_wait_share']:>10.0%}"
+            f"{name:<44}{r['lightning_steps_s']:>11.0f}{r['plain_steps_s']:>9.0f}"
+            f"{r['ratio']:>7.2f}{r['ratio_one_batch_per_read']:>12.2f}{r['data_wait_share']:>10.0%}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))

@@ -205,3 +205,49 @@ def test_ddp_sim_fit_on_two_cpu_processes(tiny_cache_cfg, tmp_path):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     split = json.loads((tmp_path / "run" / "split.json").read_text())
     assert metrics["n_val"] == len(split["val"])  # both ranks' rows, each once
+
+
+def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
+    """Reading 4 batches at once and stepping through them is the same training as one
+    batch per Lightning step: the same weights after two epochs (the last read is short)."""
+    import functools
+
+    import lightning as L
+    from torch.utils.data import BatchSampler, DataLoader
+
+    from fillsense.data.datamodule import EpochShuffle
+    from fillsense.nets import build_mlp
+    from fillsense.strategies.build import FeatureSet, _identity
+    from fillsense.strategies.modules import MidFusionModule
+
+    g = torch.Generator().manual_seed(0)
+    ds = FeatureSet(torch.rand(203, 6, generator=g), torch.randint(0, 3, (203,), generator=g))
+
+    def trained(per_read: int) -> dict[str, torch.Tensor]:
+        L.seed_everything(0, verbose=False)
+        module = MidFusionModule(
+            nets={},
+            fusion=build_mlp(in_dim=6, num_classes=3, hidden=[8]),
+            optimizer=functools.partial(torch.optim.Adam, lr=0.01, fused=True),
+            step_rows=5,
+        )
+        loader = DataLoader(
+            ds,
+            batch_sampler=BatchSampler(EpochShuffle(len(ds), 3), 5 * per_read, drop_last=False),
+            collate_fn=_identity,
+        )
+        trainer = L.Trainer(
+            accelerator="cpu",
+            max_epochs=2,
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+        )
+        trainer.fit(module, train_dataloaders=loader)
+        assert trainer.global_step == 2 * 41  # optimizer steps, whatever the reads
+        return {k: v.clone() for k, v in module.fusion.state_dict().items()}
+
+    one, four = trained(1), trained(4)
+    for k in one:
+        torch.testing.assert_close(four[k], one[k], rtol=0, atol=0)

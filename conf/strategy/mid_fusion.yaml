@@ -7,6 +7,7 @@ modalities: [vision, tactile, proprio]
 stacking: cross_fit
 folds: 5
 net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
-optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001}
+optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
 epochs: 10
 batch_size: 5
+batches_per_read: 16       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)

@@ -11,6 +11,7 @@ net:
   arm: [100, 100, 100, 100]
   join: 100
   head: [100, 100, 100]
-optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001}
+optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
 epochs: 10
 batch_size: 32
+batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)

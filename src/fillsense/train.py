@@ -82,27 +82,27 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm.setup("fit")
     dm.save_split(run_dir / "split.json")
     save_run_info(run_dir, cfg, dm, modalities)
-    store = ModelStore(cfg.store_dir)
-    module, fit = build_strategy(cfg, dm, store, modalities)
-
     metrics_cb = FillMetrics(dm.class_names)
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
+    trains = s.kind in ("mid_fusion", "sensor_fusion")
     trainer = instantiate(
         cfg.trainer,
-        max_epochs=fit["max_epochs"] if fit else 1,
+        max_epochs=int(s.epochs) if trains else 1,
         logger=logger,
         callbacks=[metrics_cb, *callbacks],
         default_root_dir=str(run_dir),
     )
-    if fit:
+    store = ModelStore(cfg.store_dir)
+    module, train_loader = build_strategy(cfg, dm, store, modalities, world_size=trainer.world_size)
+    if train_loader is not None:
         # a run killed midway goes on from its last epoch (same run directory)
         last = run_dir / "checkpoints" / "last.ckpt"
         if last.exists():
             log.info("resuming from %s", last)
         trainer.fit(
             module,
-            train_dataloaders=fit["train"],
+            train_dataloaders=train_loader,
             val_dataloaders=dm.val_dataloader(),
             ckpt_path=str(last) if last.exists() else None,
         )
@@ -183,6 +183,8 @@ def attempt_isolated(
     from joblib.externals.loky import get_reusable_executor
     from joblib.externals.loky.process_executor import TerminatedWorkerError
 
+    cfg = cfg.copy()
+    OmegaConf.resolve(cfg)  # the child has no Hydra context for ${hydra:...}
     executor = get_reusable_executor(max_workers=1, timeout=300)
     try:
         return executor.submit(_attempt_in_child, cfg, run_dir, logging_cfg).result()

@@ -4,7 +4,6 @@ trained here. Everything that varies is in the composed config."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import lightning as L
 import numpy as np
@@ -107,7 +106,13 @@ def unimodal_net(
     net = instantiate(ucfg.net, **_net_inputs(modality, dm), num_classes=dm.num_classes)
 
     def train(net: nn.Module) -> None:
-        module = UnimodalModule(net=net, modality=modality, optimizer=instantiate(ucfg.optimizer))
+        rows_per_step = int(ucfg.batch_size)
+        module = UnimodalModule(
+            net=net,
+            modality=modality,
+            optimizer=instantiate(ucfg.optimizer),
+            step_rows=rows_per_step,
+        )
         # One device: the store trains under a file lock, which a DDP launch (the other ranks
         # re-run the script and would wait on that lock) cannot share; the unimodal nets are
         # small, and the ranks then find them in the store.
@@ -125,7 +130,10 @@ def unimodal_net(
         trainer.fit(
             module,
             train_dataloaders=dm.loader(
-                rows, shuffle=True, batch_size=int(ucfg.batch_size), modalities=[modality]
+                rows,
+                shuffle=True,
+                batch_size=rows_per_step * int(ucfg.batches_per_read),
+                modalities=[modality],
             ),
         )
 
@@ -196,11 +204,21 @@ def stacking_features(
 
 
 def build_strategy(
-    cfg: DictConfig, dm: FillDataModule, store: ModelStore, modalities: list[str]
-) -> tuple[Classifier, dict[str, Any] | None]:
-    """The module to evaluate, and what ``trainer.fit`` needs (None: nothing to train)."""
+    cfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modalities: list[str],
+    world_size: int = 1,
+) -> tuple[Classifier, DataLoader | None]:
+    """The module to evaluate, and the loader ``trainer.fit`` trains it on (None: nothing to
+    train)."""
     s = cfg.strategy
     mods = sorted(modalities)
+
+    def train_batch() -> int:
+        # DDP synchronises gradients once per forward of its wrapped module: one step per read
+        return int(s.batch_size) * (int(s.batches_per_read) if world_size == 1 else 1)
+
     if s.kind == "unimodal":
         (m,) = mods
         net = unimodal_net(cfg, dm, store, m, dm.train_rows)
@@ -208,11 +226,13 @@ def build_strategy(
     if s.kind == "sensor_fusion":
         L.seed_everything(int(cfg.seed), workers=True, verbose=False)
         net = instantiate(s.net, dims={m: dm.dims[m] for m in mods}, num_classes=dm.num_classes)
-        module = SensorFusionModule(net=net, modalities=mods, optimizer=instantiate(s.optimizer))
-        return module, {
-            "max_epochs": int(s.epochs),
-            "train": dm.loader(dm.train_rows, True, int(s.batch_size)),
-        }
+        module = SensorFusionModule(
+            net=net,
+            modalities=mods,
+            optimizer=instantiate(s.optimizer),
+            step_rows=int(s.batch_size),
+        )
+        return module, dm.loader(dm.train_rows, True, train_batch())
     nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in mods}
     if s.kind == "vote":
         return VoteModule(nets=nets, rule=s.rule), None
@@ -220,16 +240,18 @@ def build_strategy(
     labels = torch.from_numpy(dm.labels[dm.train_rows])
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     fusion = instantiate(s.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
-    module = MidFusionModule(nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer))
+    module = MidFusionModule(
+        nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer), step_rows=int(s.batch_size)
+    )
     ds = FeatureSet(feats, labels)
     loader = DataLoader(
         ds,
         batch_sampler=BatchSampler(
-            EpochShuffle(len(ds), int(cfg.seed)), int(s.batch_size), drop_last=False
+            EpochShuffle(len(ds), int(cfg.seed)), train_batch(), drop_last=False
         ),
         collate_fn=_identity,
     )
-    return module, {"max_epochs": int(s.epochs), "train": loader}
+    return module, loader
 
 
 def save_final(module: Classifier, run_dir: Path) -> Path:

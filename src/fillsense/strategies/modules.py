@@ -17,12 +17,34 @@ Batch = dict[str, torch.Tensor]
 
 
 class Classifier(L.LightningModule):
-    def __init__(self, optimizer: Callable | None = None) -> None:
+    """``step_rows``: rows per optimizer step. A training batch may hold several steps' rows
+    (the loader reads ``batches_per_read`` batches at once); they are stepped through one by
+    one, the same updates as one batch per step, while Lightning's fixed cost per batch,
+    larger than a tiny MLP's whole step, is paid once for all of them
+    (benchmarks/bench_train.py). Hence manual optimization."""
+
+    def __init__(self, optimizer: Callable | None = None, step_rows: int | None = None) -> None:
         super().__init__()
         self.optimizer_factory = optimizer
+        self.step_rows = step_rows
+        self.automatic_optimization = False
 
     def evaluate(self, batch: Batch) -> dict:
         raise NotImplementedError
+
+    def train_logits(self, batch: Batch) -> torch.Tensor:
+        raise NotImplementedError
+
+    def training_step(self, batch: Batch, batch_idx: int) -> None:
+        opt = self.optimizers()
+        n = len(batch["label"])
+        size = self.step_rows or n
+        for start in range(0, n, size):
+            part = {k: v[start : start + size] for k, v in batch.items()}
+            loss = self._train_loss(self.train_logits(part), part["label"])
+            opt.zero_grad()
+            self.manual_backward(loss)
+            opt.step()
 
     def validation_step(self, batch: Batch, batch_idx: int) -> dict:
         out = self.evaluate(batch)
@@ -36,7 +58,7 @@ class Classifier(L.LightningModule):
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         loss = F.cross_entropy(logits, labels)
         # Summed here, logged once per epoch: self.log on every step costs more than a tiny
-        # MLP's whole step (benchmarks/bench_train.py).
+        # MLP's whole step.
         self._epoch_loss = self._epoch_loss + loss.detach() * len(labels)
         self._epoch_count += len(labels)
         return loss
@@ -57,15 +79,22 @@ def _probs_record(logits: torch.Tensor) -> dict:
 class UnimodalModule(Classifier):
     """One sense, one net (the paper's CNN or MLP)."""
 
-    def __init__(self, *, net: nn.Module, modality: str, optimizer: Callable | None = None):
-        super().__init__(optimizer)
+    def __init__(
+        self,
+        *,
+        net: nn.Module,
+        modality: str,
+        optimizer: Callable | None = None,
+        step_rows: int | None = None,
+    ):
+        super().__init__(optimizer, step_rows)
         self.net, self.modality = net, modality
 
     def forward(self, batch: Batch) -> torch.Tensor:
         return self.net(batch[self.modality])
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._train_loss(self(batch), batch["label"])
+    def train_logits(self, batch: Batch) -> torch.Tensor:
+        return self(batch)
 
     def evaluate(self, batch: Batch) -> dict:
         return _probs_record(self(batch))
@@ -104,9 +133,14 @@ class MidFusionModule(Classifier):
     is evaluated on raw batches through the unimodal nets."""
 
     def __init__(
-        self, *, nets: dict[str, nn.Module], fusion: nn.Module, optimizer: Callable | None = None
+        self,
+        *,
+        nets: dict[str, nn.Module],
+        fusion: nn.Module,
+        optimizer: Callable | None = None,
+        step_rows: int | None = None,
     ) -> None:
-        super().__init__(optimizer)
+        super().__init__(optimizer, step_rows)
         self.nets = nn.ModuleDict(nets)
         for p in self.nets.parameters():
             p.requires_grad_(False)
@@ -122,8 +156,8 @@ class MidFusionModule(Classifier):
         ]
         return torch.cat(blocks, dim=1), per
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._train_loss(self.fusion(batch["features"]), batch["label"])
+    def train_logits(self, batch: Batch) -> torch.Tensor:
+        return self.fusion(batch["features"])
 
     def evaluate(self, batch: Batch) -> dict:
         feats, per = self.features(batch)
@@ -136,9 +170,14 @@ class SensorFusionModule(Classifier):
     """One net over the raw senses, trained end to end."""
 
     def __init__(
-        self, *, net: nn.Module, modalities: list[str], optimizer: Callable | None = None
+        self,
+        *,
+        net: nn.Module,
+        modalities: list[str],
+        optimizer: Callable | None = None,
+        step_rows: int | None = None,
     ) -> None:
-        super().__init__(optimizer)
+        super().__init__(optimizer, step_rows)
         self.net, self.modalities = net, sorted(modalities)
 
     def forward(self, batch: Batch) -> torch.Tensor:
@@ -153,8 +192,8 @@ class SensorFusionModule(Classifier):
                 inputs[m] = torch.zeros(len(batch["label"]), *shape)
         return self.net(inputs)
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._train_loss(self(batch), batch["label"])
+    def train_logits(self, batch: Batch) -> torch.Tensor:
+        return self(batch)
 
     def evaluate(self, batch: Batch) -> dict:
         return _probs_record(self(batch))

@@ -4,6 +4,7 @@ job at a time (so wall time is compute), once sharing one store and once with a 
 (each strategy trains every net it uses itself).
 
     python benchmarks/bench_sweep.py [--dataset DIR] [--seeds N] [--image-size PX]
+        [--stacking cross_fit in_sample]
 
 Nothing is shared across seeds, so the ratio for 1 seed is the ratio for 10.
 """
@@ -53,6 +54,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=REPO / "data" / "cache")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--stacking", nargs="+", default=["cross_fit", "in_sample"])
     ap.add_argument("--out", type=Path, default=REPO / "outputs" / "bench" / "sweep.json")
     args = ap.parse_args()
     if not (args.dataset / "manifest.csv").exists():
@@ -79,26 +81,41 @@ def main() -> None:
     )
     common = [*data, f"hydra.sweeper.params.seed='range(0,{args.seeds})'"]
     tmp = Path(tempfile.mkdtemp(prefix="fillsense-bench-sweep-"))
-    t_store, runs, nets_store = _sweep(tmp / "store_sweep", common, tmp / "store")
-    t_scratch, runs_s, nets_scratch = _sweep(tmp / "scratch_sweep", common, None)
-    res = {
-        "seeds": args.seeds,
-        "image_size": args.image_size,
-        "runs": [runs, runs_s],
-        "with_store_s": t_store,
-        "from_scratch_s": t_scratch,
-        "nets_trained_with_store": nets_store,
-        "nets_trained_from_scratch": nets_scratch,
-        "compute_ratio": t_scratch / t_store,
-    }
+    rows = []
+    # cross_fit (ours) trains fold nets that only mid fusion uses; in_sample is the paper's
+    for stacking in args.stacking:
+        extra = [*common, f"++strategy.stacking={stacking}"]
+        t_store, runs, nets_store = _sweep(
+            tmp / stacking / "store_sweep", extra, tmp / stacking / "store"
+        )
+        t_scratch, _, nets_scratch = _sweep(tmp / stacking / "scratch_sweep", extra, None)
+        rows.append(
+            {
+                "stacking": stacking,
+                "runs": runs,
+                "with_store_s": t_store,
+                "from_scratch_s": t_scratch,
+                "nets_trained_with_store": nets_store,
+                "nets_trained_from_scratch": nets_scratch,
+                "compute_ratio": t_scratch / t_store,
+            }
+        )
+    res = {"seeds": args.seeds, "image_size": args.image_size, "sweeps": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2))
-    print(f"{'paper sweep compute':<52}{'store':>10}{'scratch':>10}{'ratio':>8}")
     print(
-        f"{f'seconds, {runs} runs ({args.seeds} seeds, {args.image_size} px)':<52}"
-        f"{t_store:>10.0f}{t_scratch:>10.0f}{t_scratch / t_store:>8.2f}"
+        f"{f'paper sweep ({args.seeds} seeds, {args.image_size} px), one job at a time':<52}"
+        f"{'store':>10}{'scratch':>10}{'ratio':>8}"
     )
-    print(f"{'unimodal nets trained':<52}{nets_store:>10}{nets_scratch:>10}")
+    for r in rows:
+        print(
+            f"{'  seconds, ' + str(r['runs']) + ' runs, ' + r['stacking'] + ' stacking':<52}"
+            f"{r['with_store_s']:>10.0f}{r['from_scratch_s']:>10.0f}{r['compute_ratio']:>8.2f}"
+        )
+        print(
+            f"{'  unimodal nets trained':<52}{r['nets_trained_with_store']:>10}"
+            f"{r['nets_trained_from_scratch']:>10}"
+        )
     print(f"saved {args.out}")
 
 

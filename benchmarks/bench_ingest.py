@@ -67,6 +67,14 @@ def _used_frames(cache: Path, dataset: Path, topic: str) -> list[bytes]:
     return frames
 
 
+def _warm(dataset: Path) -> None:
+    """Read every bag once, so that no run is timed against a cold disk cache."""
+    for path in (dataset / "recordings").rglob("*.mcap"):
+        with open(path, "rb") as f:
+            while f.read(1 << 24):
+                pass
+
+
 def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
     from fillsense.ingest import ingest, ingest_settings
 
@@ -110,6 +118,7 @@ def main() -> None:
     rows = []
     hd = _simulate(work / "tiny_1080p", "scale.image_width=1920", "scale.image_height=1080")
     for name, ds in ((f"{dataset.name}", dataset), ("tiny at 1920x1080", hd)):
+        _warm(ds)
         t1, cache = _ingest_time(ds, 1)
         frames = _used_frames(cache, ds, topic)
         t0 = time.perf_counter()

@@ -93,7 +93,12 @@ def unimodal_net(
         "modality": modality,
         "fold": fold,
         "rows": store_key({"rows": rows.tolist()}),
-        "net": OmegaConf.to_container(ucfg, resolve=True),
+        # how many batches a read holds changes no weight (the same steps): not in the key
+        "net": {
+            k: v
+            for k, v in OmegaConf.to_container(ucfg, resolve=True).items()
+            if k != "batches_per_read"
+        },
     }
     key = store_key(material)
     if cfg.get("reuse_only") and not store.path(key).exists():

@@ -44,18 +44,8 @@ class FixedBox:
     def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
         return self.box
 
-    @property
-    def sizes(self):
-        return _Always(self.size)
-
-
-class _Always(dict):
-    def __init__(self, value) -> None:
-        super().__init__()
-        self.value = value
-
-    def __missing__(self, key):
-        return self.value
+    def frame_size(self, recording: str) -> tuple[int, int]:
+        return self.size
 
 
 def _recording_name(path: Path) -> str:

@@ -156,16 +156,17 @@ class FillDataModule(L.LightningDataModule):
         self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
         self.class_names = list(self.settings.class_names)
         self.cache: Path | None = None
+        self._prepared: Path | None = None  # the cache prepare_data built or found
 
     # -- Lightning hooks
     def prepare_data(self) -> None:
-        ingest(self.settings)
+        self._prepared = ingest(self.settings)
 
     def setup(self, stage: str | None = None) -> None:
         if self.cache is not None:
             return
-        _, _, key = plan(self.settings)
-        cache = self.settings.cache_dir / key
+        # prepare_data ran in this process (rank 0), or another rank's did: find the cache
+        cache = self._prepared or self.settings.cache_dir / plan(self.settings)[2]
         if not (cache / "meta.json").exists():
             cache = ingest(self.settings)  # used outside a Trainer: build it here
         self.cache = cache

@@ -30,6 +30,10 @@ class Boxes:
         self._by = by_recording
         self.sizes = sizes  # recording -> (width, height) of its annotated frames
 
+    def frame_size(self, recording: str) -> tuple[int, int]:
+        """(width, height) of the frames the recording's boxes were drawn on."""
+        return self.sizes[recording]
+
     @classmethod
     def load(cls, path: Path) -> Boxes:
         try:

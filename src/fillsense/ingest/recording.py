@@ -172,7 +172,7 @@ def ingest_recording(
                 continue
             try:
                 msg = lazy_msg.decode()
-                size = image_size(msg) or boxes.sizes[recording]
+                size = image_size(msg) or boxes.frame_size(recording)
                 images.append(
                     preprocess(
                         msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert

@@ -57,18 +57,19 @@ class Classifier(L.LightningModule):
 
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         loss = F.cross_entropy(logits, labels)
-        # Summed here, logged once per epoch: self.log on every step costs more than a tiny
-        # MLP's whole step.
-        self._epoch_loss = self._epoch_loss + loss.detach() * len(labels)
-        self._epoch_count += len(labels)
+        # Kept here, logged once per epoch: self.log on every step costs more than a tiny
+        # MLP's whole step (and a list append, unlike a tensor attribute, is free).
+        self._epoch_losses.append((loss.detach(), len(labels)))
         return loss
 
     def on_train_epoch_start(self) -> None:
-        self._epoch_loss, self._epoch_count = torch.zeros(()), 0
+        self._epoch_losses: list[tuple[torch.Tensor, int]] = []
 
     def on_train_epoch_end(self) -> None:
-        if self._epoch_count:
-            self.log("train/loss", self._epoch_loss / self._epoch_count)
+        if self._epoch_losses:
+            losses, counts = zip(*self._epoch_losses, strict=True)
+            weights = torch.tensor(counts, dtype=torch.float32)
+            self.log("train/loss", (torch.stack(losses) * weights).sum() / weights.sum())
 
 
 def _probs_record(logits: torch.Tensor) -> dict:

@@ -195,6 +195,7 @@ def test_ddp_sim_fit_on_two_cpu_processes(tiny_cache_cfg, tmp_path):
         "trainer=ddp_sim",
         "modalities=[tactile,proprio]",
         "strategy.epochs=1",
+        "strategy.batches_per_read=4",  # DDP: one step per read all the same
         f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
         f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
         f"store_dir={tmp_path / 'store'}",

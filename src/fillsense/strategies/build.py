@@ -221,7 +221,8 @@ def build_strategy(
     mods = sorted(modalities)
 
     def train_batch() -> int:
-        # DDP synchronises gradients once per forward of its wrapped module: one step per read
+        # Under DDP one step per read, so each step goes through DDP's own forward as DDP
+        # expects (a multi-GPU step is seldom bound by Lightning's per-batch cost anyway).
         return int(s.batch_size) * (int(s.batches_per_read) if world_size == 1 else 1)
 
     if s.kind == "unimodal":

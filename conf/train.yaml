@@ -16,7 +16,7 @@ modalities: null            # null: the strategy's own; a subset of >= 2 for fus
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
 reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
 # multirun: each job runs in a child process, so a killed job fails alone and the sweep goes
-# on. false for local multi-GPU DDP sweeps (Lightning re-launches the command line per rank).
+# on. Not where Lightning starts the DDP ranks itself (it re-runs the launcher's command line).
 isolate_jobs: true
 
 hydra:
@@ -29,4 +29,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir]
+        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir, isolate_jobs]

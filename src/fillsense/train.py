@@ -200,6 +200,20 @@ def attempt_isolated(
         return None, 1
 
 
+def starts_own_processes(trainer_cfg: DictConfig) -> bool:
+    """Whether Lightning will start the ranks itself (DDP on this machine): it re-runs the
+    launcher's command line for them, which an isolated child does not have. Under SLURM or
+    torchrun the ranks come from outside."""
+    if str(trainer_cfg.get("devices", 1)) == "1" and int(trainer_cfg.get("num_nodes", 1)) == 1:
+        return False
+    try:
+        trainer = instantiate(trainer_cfg, logger=False, enable_checkpointing=False)
+    except Exception:
+        return False  # the run itself will say what is wrong with the trainer config
+    env = getattr(trainer.strategy, "cluster_environment", None)
+    return trainer.world_size > 1 and not (env is not None and env.creates_processes_externally)
+
+
 @hydra.main(config_path=str(CONF_DIR), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
@@ -219,7 +233,11 @@ def main(cfg: DictConfig) -> float | None:
         )
         shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
     (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
-    if sweeping and cfg.isolate_jobs:
+    isolate = sweeping and cfg.isolate_jobs
+    if isolate and starts_own_processes(cfg.trainer):
+        log.info("the trainer starts its own DDP processes: the job runs in the launcher's process")
+        isolate = False
+    if isolate:
         logging_cfg = OmegaConf.to_container(hc.job_logging, resolve=True)
         metrics, status = attempt_isolated(cfg, run_dir, logging_cfg)
     else:

@@ -139,7 +139,7 @@ def main() -> None:
         )
 
     small = _simulate(work / "rss_small")
-    large = _simulate(work / "rss_large", "scale.move_s=[22.0,24.0]")
+    large = _simulate(work / "rss_large4", "scale.move_s=[52.0,54.0]")
     sizes = [
         sum(p.stat().st_size for p in (d / "recordings").rglob("*.mcap")) / 14 / 2**20
         for d in (small, large)

@@ -1,6 +1,6 @@
 """Training overhead: steps/s of each strategy's LightningModule against a plain PyTorch loop
-on the same net, batch size and batches, in the same process; and the share of the plain
-loop's time spent waiting for data.
+on the same net, batch size and batches, in the same process (best of 5 alternating
+repeats); and the share of the plain loop's time spent waiting for data.
 
     python benchmarks/bench_train.py [--dataset DIR] [--cache DIR] [--out results.json]
 """
@@ -22,6 +22,7 @@ from fillsense.config import compose_config
 from fillsense.data import build_datamodule
 
 REPO = Path(__file__).resolve().parents[1]
+REPEATS = 5
 
 
 def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
@@ -43,6 +44,15 @@ def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
             opt.step()
             steps += 1
     return time.perf_counter() - t0, steps, wait
+
+
+def _warm_up(module, loader, steps: int = 5) -> None:
+    """A few untimed steps, so that neither run pays for first-call set-up (allocator,
+    oneDNN kernel choice) that the other then skips."""
+    opt = module.configure_optimizers()
+    for _, batch in zip(range(steps), loader, strict=False):
+        F.cross_entropy(module.train_logits(batch), batch["label"]).backward()
+        opt.step()
 
 
 def _lightning(module, loader, epochs: int) -> tuple[float, int]:
@@ -163,9 +173,9 @@ def main() -> None:
             u["vision"],
             lambda: unimodal("vision"),
             loaders(*u["vision"], ["vision"]),
-            2,
+            3,
         ),
-        ("sensor fusion", (s_bs, s_read), sensor, loaders(s_bs, s_read), 2),
+        ("sensor fusion", (s_bs, s_read), sensor, loaders(s_bs, s_read), 3),
         ("mid fusion MLP", (m_bs, m_read), mid, (feat_loader(m_bs), feat_loader(m_bs * m_read)), 5),
     ]
     results = []
@@ -175,12 +185,21 @@ def main() -> None:
     )
     for label, (batch, per_read), build, (plain_loader, read_loader), epochs in cases:
         name = f"{label}, batch {batch} x {per_read} per read"
-        L.seed_everything(0, verbose=False)
-        tp, steps_p, wait = _plain(build(), plain_loader, epochs)
-        L.seed_everything(0, verbose=False)
-        tl, steps_l = _lightning(build(), read_loader, epochs)
-        assert steps_l == steps_p, (name, steps_l, steps_p)  # the same optimizer steps
-        t1 = _lightning(build(), plain_loader, epochs)[0] if per_read > 1 else tl
+        _warm_up(build(), plain_loader)
+        # Alternating repeats, best of each: noise on a shared machine only ever adds time.
+        tp = tl = t1 = float("inf")
+        for _ in range(REPEATS):
+            L.seed_everything(0, verbose=False)
+            t, steps_p, w = _plain(build(), plain_loader, epochs)
+            if t < tp:
+                tp, wait = t, w
+            L.seed_everything(0, verbose=False)
+            t, steps_l = _lightning(build(), read_loader, epochs)
+            assert steps_l == steps_p, (name, steps_l, steps_p)  # the same optimizer steps
+            tl = min(tl, t)
+            if per_read > 1:
+                t1 = min(t1, _lightning(build(), plain_loader, epochs)[0])
+        t1 = t1 if per_read > 1 else tl
         r = {
             "case": name,
             "lightning_steps_s": steps_l / tl,

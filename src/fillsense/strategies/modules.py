@@ -68,8 +68,9 @@ class Classifier(L.LightningModule):
     def on_train_epoch_end(self) -> None:
         if self._epoch_losses:
             losses, counts = zip(*self._epoch_losses, strict=True)
-            weights = torch.tensor(counts, dtype=torch.float32)
-            self.log("train/loss", (torch.stack(losses) * weights).sum() / weights.sum())
+            stacked = torch.stack(losses)
+            weights = torch.tensor(counts, dtype=stacked.dtype, device=stacked.device)
+            self.log("train/loss", (stacked * weights).sum() / weights.sum())
 
 
 def _probs_record(logits: torch.Tensor) -> dict:
@@ -152,8 +153,10 @@ class MidFusionModule(Classifier):
         n = len(batch["label"]) if "label" in batch else len(next(iter(per.values())))
         c = self.fusion[-1].out_features
         # A missing sense says nothing: a uniform distribution in its place.
+        device = self.fusion[-1].weight.device
         blocks = [
-            per[m] if m in per else torch.full((n, c), 1.0 / c) for m in sorted(self.nets.keys())
+            per[m] if m in per else torch.full((n, c), 1.0 / c, device=device)
+            for m in sorted(self.nets.keys())
         ]
         return torch.cat(blocks, dim=1), per
 
@@ -190,7 +193,7 @@ class SensorFusionModule(Classifier):
                 # A missing sense is fed as its training mean: zeros after normalisation.
                 d = self.net.dims[m]
                 shape = (3, d[0], d[1]) if m == "vision" else tuple(d)
-                inputs[m] = torch.zeros(len(batch["label"]), *shape)
+                inputs[m] = torch.zeros(len(batch["label"]), *shape, device=batch["label"].device)
         return self.net(inputs)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:

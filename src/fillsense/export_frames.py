@@ -28,9 +28,9 @@ from typing import Any
 import cv2
 
 from fillsense import __version__
-from fillsense.bags.reader import Bag, BagReadError
+from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.ingest.images import IMAGE_TYPES, ImageError, decode
-from fillsense.inspect import ConfigError, load_data_config, log_span, recording_name
+from fillsense.inspect import ConfigError, load_data_config, log_span
 
 DEFAULT_CATEGORIES = ("bottle", "spam", "can")
 JPEG_QUALITY = 95

@@ -32,7 +32,7 @@ from typing import Any
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from fillsense.bags.reader import Bag, BagReadError
+from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.ingest.fields import FieldError, MissingEntries, Source, sources_from_config
 from fillsense.ingest.images import IMAGE_TYPES, ImageError, decode
 
@@ -103,12 +103,6 @@ def streams_from_config(data_cfg: dict[str, Any]) -> list[Stream]:
 
 
 # ---------------------------------------------------------------- bags
-
-
-def recording_name(path: str | Path) -> str:
-    """A bag's recording id: the folder name, or the stem of a bare ``.mcap``."""
-    path = Path(path)
-    return path.stem if path.suffix == ".mcap" and not path.is_dir() else path.name
 
 
 def file_span(path: Path) -> tuple[int, int] | None:

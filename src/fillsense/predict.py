@@ -19,7 +19,7 @@ import torch
 from omegaconf import OmegaConf
 
 from fillsense.atomic import write_text
-from fillsense.bags.reader import Bag, BagReadError
+from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
 from fillsense.ingest import IngestError, ingest_settings
 from fillsense.ingest.annotations import AnnotationError, Boxes
@@ -46,10 +46,6 @@ class FixedBox:
 
     def frame_size(self, recording: str) -> tuple[int, int]:
         return self.size
-
-
-def _recording_name(path: Path) -> str:
-    return path.stem if path.is_file() else path.name
 
 
 def _settings(run: TrainedRun):
@@ -103,7 +99,7 @@ def predict(
     names = run.class_names
     out = []
     for path in recordings:
-        name = _recording_name(path)
+        name = recording_name(path)
         try:
             arrays, stats = ingest_recording(path, name, None, boxes, settings)
         except BagReadError as e:

@@ -33,6 +33,12 @@ class TopicInfo:
     serialization_format: str
 
 
+def recording_name(path: str | Path) -> str:
+    """A bag's recording id: the folder name, or the stem of a bare ``.mcap``."""
+    path = Path(path)
+    return path.stem if path.suffix == ".mcap" and not path.is_dir() else path.name
+
+
 def _split_index(path: Path) -> tuple:
     # rosbag2 numbers split files name_0.mcap, name_1.mcap, ... ; sort 10 after 9
     return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", path.name))

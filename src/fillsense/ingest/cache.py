@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fillsense import __version__
-from fillsense.bags.reader import BagReadError
+from fillsense.bags.reader import BagReadError, recording_name
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording
@@ -81,7 +81,7 @@ def find_recordings(dataset: Path) -> dict[str, Path]:
         if p.name.startswith("."):
             continue
         if p.is_dir() or p.suffix == ".mcap":
-            found[p.stem if p.is_file() else p.name] = p
+            found[recording_name(p)] = p
     return found
 
 

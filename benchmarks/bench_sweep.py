@@ -44,7 +44,7 @@ def _sweep(work: Path, common: list[str], store: Path | None) -> tuple[float, in
     if proc.returncode != 0:
         sys.exit(f"bench_sweep: the sweep failed:\n{proc.stderr[-3000:]}")
     runs = len(list(work.rglob("metrics.json")))
-    nets = len(list((store.glob if store else work.rglob)("*.pt" if store else "store/*.pt")))
+    nets = len(list(store.glob("*.pt") if store else work.rglob("store/*.pt")))
     return dt, runs, nets
 
 

@@ -8,6 +8,7 @@ repeats); and the share of the plain loop's time spent waiting for data.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import tempfile
 import time
@@ -46,15 +47,6 @@ def _plain(module, loader, epochs: int) -> tuple[float, int, float]:
     return time.perf_counter() - t0, steps, wait
 
 
-def _warm_up(module, loader, steps: int = 5) -> None:
-    """A few untimed steps, so that neither run pays for first-call set-up (allocator,
-    oneDNN kernel choice) that the other then skips."""
-    opt = module.configure_optimizers()
-    for _, batch in zip(range(steps), loader, strict=False):
-        F.cross_entropy(module.train_logits(batch), batch["label"]).backward()
-        opt.step()
-
-
 def _lightning(module, loader, epochs: int) -> tuple[float, int]:
     trainer = L.Trainer(
         accelerator="cpu",
@@ -73,7 +65,7 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 def main() -> None:
     from fillsense.data.datamodule import EpochShuffle
-    from fillsense.strategies.build import FeatureSet, _identity
+    from fillsense.strategies.build import FeatureSet, _identity, net_inputs
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -101,7 +93,7 @@ def main() -> None:
     def unimodal(m):
         net = instantiate(
             cfg.unimodal[m].net,
-            **({"image_size": dm.dims[m][0]} if m == "vision" else {"in_dim": dm.dims[m][0]}),
+            **net_inputs(m, dm.dims),
             num_classes=nc,
         )
         return UnimodalModule(
@@ -185,7 +177,9 @@ def main() -> None:
     )
     for label, (batch, per_read), build, (plain_loader, read_loader), epochs in cases:
         name = f"{label}, batch {batch} x {per_read} per read"
-        _warm_up(build(), plain_loader)
+        # a few untimed steps first, so that neither run pays for first-call set-up
+        # (allocator, oneDNN kernel choice) that the other then skips
+        _plain(build(), list(itertools.islice(plain_loader, 5)), 1)
         # Alternating repeats, best of each: noise on a shared machine only ever adds time.
         tp = tl = t1 = float("inf")
         for _ in range(REPEATS):

@@ -85,10 +85,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     metrics_cb = FillMetrics(dm.class_names)
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
-    trains = s.kind in ("mid_fusion", "sensor_fusion")
     trainer = instantiate(
         cfg.trainer,
-        max_epochs=int(s.epochs) if trains else 1,
+        max_epochs=int(s.get("epochs", 1)),  # strategies that train nothing have no epochs
         logger=logger,
         callbacks=[metrics_cb, *callbacks],
         default_root_dir=str(run_dir),

@@ -51,8 +51,9 @@ def check_strategy(strategy: DictConfig, modalities: list[str], available: list[
         )
 
 
-def _net_inputs(modality: str, dm: FillDataModule) -> dict[str, int]:
-    d = dm.dims[modality]
+def net_inputs(modality: str, dims: dict) -> dict[str, int]:
+    """The input keyword of a unimodal net builder: image side for the CNN, width for MLPs."""
+    d = dims[modality]
     return {"image_size": d[0]} if modality == "vision" else {"in_dim": d[0]}
 
 
@@ -108,7 +109,7 @@ def unimodal_net(
             f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
         )
     L.seed_everything(_seed_for(key), workers=True, verbose=False)
-    net = instantiate(ucfg.net, **_net_inputs(modality, dm), num_classes=dm.num_classes)
+    net = instantiate(ucfg.net, **net_inputs(modality, dm.dims), num_classes=dm.num_classes)
 
     def train(net: nn.Module) -> None:
         rows_per_step = int(ucfg.batch_size)
@@ -274,11 +275,8 @@ def module_skeleton(
     s = cfg.strategy
     mods = sorted(modalities)
 
-    def inputs(m: str) -> dict[str, int]:
-        return {"image_size": dims[m][0]} if m == "vision" else {"in_dim": dims[m][0]}
-
     def uni(m: str) -> nn.Module:
-        return instantiate(cfg.unimodal[m].net, **inputs(m), num_classes=num_classes)
+        return instantiate(cfg.unimodal[m].net, **net_inputs(m, dims), num_classes=num_classes)
 
     if s.kind == "unimodal":
         return UnimodalModule(net=uni(mods[0]), modality=mods[0])

@@ -182,6 +182,12 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
             train_config(tiny_cache_cfg, tmp_path / "empty", "hard_vote", ["reuse_only=true"]),
             tmp_path / "r",
         )
+    for strategy, bad, key in (
+        ("mid_fusion", "strategy.batches_per_read=0", "strategy.batches_per_read"),
+        ("soft_vote", "unimodal.tactile.batch_size=-1", "unimodal.tactile.batch_size"),
+    ):
+        with pytest.raises(StrategyError, match=rf"{key} must be a positive integer"):
+            run(train_config(tiny_cache_cfg, tmp_path, strategy, [bad]), tmp_path / "r")
     proc = run_cli("fillsense.train", "strategy=majority", f"hydra.run.dir={tmp_path / 'x'}")
     assert proc.returncode != 0 and "strategy/majority" in proc.stderr
     assert "soft_vote" in proc.stderr

@@ -76,7 +76,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
     modalities = sorted(cfg.modalities or s.modalities)
-    check_strategy(s, modalities, list(cfg.data.modalities))
+    check_strategy(s, modalities, list(cfg.data.modalities), cfg.unimodal)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")

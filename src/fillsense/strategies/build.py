@@ -31,7 +31,20 @@ class StrategyError(ValueError):
     """A strategy that cannot run with this config; says what to do."""
 
 
-def check_strategy(strategy: DictConfig, modalities: list[str], available: list[str]) -> None:
+def _check_batching(where: str, c: DictConfig) -> None:
+    for key in ("batch_size", "batches_per_read"):
+        v = c.get(key)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+            raise StrategyError(f"{where}.{key} must be a positive integer, got {v!r}")
+
+
+def check_strategy(
+    strategy: DictConfig,
+    modalities: list[str],
+    available: list[str],
+    unimodal: DictConfig | None = None,
+) -> None:
+    """Before any work: the strategy, its senses and the batching of every net it trains."""
     name, kind = strategy.name, strategy.kind
     if kind not in KINDS:
         raise StrategyError(f"strategy {name}: unknown kind {kind!r}; one of {KINDS}")
@@ -49,6 +62,10 @@ def check_strategy(strategy: DictConfig, modalities: list[str], available: list[
             f"{modalities}; pass e.g. modalities=[vision,tactile], or use "
             f"strategy={modalities[0] if modalities else 'tactile'}"
         )
+    _check_batching("strategy", strategy)
+    if unimodal is not None and kind != "sensor_fusion":  # sensor fusion trains no unimodal net
+        for m in modalities:
+            _check_batching(f"unimodal.{m}", unimodal[m])
 
 
 def net_inputs(modality: str, dims: dict) -> dict[str, int]:

@@ -22,7 +22,7 @@ from fillsense.strategies.modules import (
     UnimodalModule,
     VoteModule,
 )
-from fillsense.strategies.store import ModelStore, store_key
+from fillsense.strategies.store import ModelStore, store_key, versioned
 
 KINDS = ("unimodal", "vote", "mid_fusion", "sensor_fusion")
 
@@ -118,6 +118,9 @@ def unimodal_net(
             if k != "batches_per_read"
         },
     }
+    # the net's seed comes from what its weights depend on; the key adds the code's version
+    seed = _seed_for(store_key(material))
+    material = versioned(material)
     key = store_key(material)
     if cfg.get("reuse_only") and not store.path(key).exists():
         raise StrategyError(
@@ -125,7 +128,7 @@ def unimodal_net(
             f"this data and split in {store.root} (reuse_only=true); train it first with "
             f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
         )
-    L.seed_everything(_seed_for(key), workers=True, verbose=False)
+    L.seed_everything(seed, workers=True, verbose=False)
     net = instantiate(ucfg.net, **net_inputs(modality, dm.dims), num_classes=dm.num_classes)
 
     def train(net: nn.Module) -> None:
@@ -164,19 +167,32 @@ def unimodal_net(
 
 
 def _folds(dm: FillDataModule, rows: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
-    """k folds of the training rows; whole recordings per fold when the split is by
+    """k folds of the training rows, stratified by class as the outer split is (each class's
+    recordings, or samples, dealt round the folds in turn, so a fold net misses a class only
+    when that class has fewer than k of them); whole recordings per fold when the split is by
     recording, so no fold net has seen a neighbouring frame of the rows it predicts."""
     rng = np.random.default_rng(seed)
+    labels = dm.labels[rows]
     if dm.split_method == "recording":
-        groups = np.unique(dm.recordings[rows])
-        if len(groups) < k:
+        units = np.unique(dm.recordings[rows])
+        if len(units) < k:
             raise StrategyError(
                 f"stacking: cross_fit needs at least folds={k} training "
-                f"recordings, there are {len(groups)}; lower strategy.folds"
+                f"recordings, there are {len(units)}; lower strategy.folds"
             )
-        parts = np.array_split(rng.permutation(groups), k)
-        return [rows[np.isin(dm.recordings[rows], p)] for p in parts]
-    return [np.sort(p) for p in np.array_split(rng.permutation(rows), k)]
+        first = {r: i for i, r in reversed(list(enumerate(dm.recordings[rows])))}
+        unit_labels = labels[[first[u] for u in units]]
+    else:
+        units, unit_labels = rows, labels
+    fold_of = np.empty(len(units), int)
+    start = 0  # where the next class starts dealing: the folds stay even in size
+    for c in np.unique(unit_labels):
+        members = rng.permutation(np.flatnonzero(unit_labels == c))
+        fold_of[members] = (start + np.arange(len(members))) % k
+        start = (start + len(members)) % k
+    if dm.split_method == "recording":
+        return [rows[np.isin(dm.recordings[rows], units[fold_of == f])] for f in range(k)]
+    return [np.sort(units[fold_of == f]) for f in range(k)]
 
 
 class FeatureSet(torch.utils.data.Dataset):

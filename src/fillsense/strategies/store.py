@@ -17,11 +17,23 @@ from torch import nn
 
 log = logging.getLogger(__name__)
 
+# What a stored file holds and how it was made; raise it when a change of the training code or
+# of the stored format keeps the weights' shapes (so an old net would load without an error).
+STORE_FORMAT = 1
+
 
 def store_key(material: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()).hexdigest()[
         :20
     ]
+
+
+def versioned(material: dict[str, Any]) -> dict[str, Any]:
+    """``material`` with the fillsense version and the store format: a net stored by other
+    code is never reused."""
+    import fillsense
+
+    return {**material, "fillsense_version": fillsense.__version__, "store_format": STORE_FORMAT}
 
 
 class ModelStore:

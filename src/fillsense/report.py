@@ -9,8 +9,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +38,38 @@ class ReportError(ValueError):
     pass
 
 
+PROTOCOLS = {
+    "sample": "paper protocol (split=sample)",
+    "recording": "lifts held out (split=recording)",
+}
+SPLIT_KEY = "data.split.method"
+# Pooled over (seeds), or a column of their own (the senses): never a variant.
+NOT_VARIANTS = ("seed", "modalities")
+
+
+def _rank(key: str, known) -> int:
+    known = list(known)
+    return known.index(key) if key in known else len(known)
+
+
+def _protocol(split: str) -> str:
+    return PROTOCOLS.get(split, f"split={split}")
+
+
 def collect(sweep: Path) -> tuple[list[dict[str, Any]], list[dict[str, str]]]:
+    """The finished runs below ``sweep`` (their metrics.json) and the failed ones."""
     runs, failed = [], []
     for path in sorted(sweep.rglob("metrics.json")):
-        m = json.loads(path.read_text())
+        try:
+            m = json.loads(path.read_text())
+            for key in ("strategy", "modalities", "seed", "accuracy", "class_names"):
+                m[key]  # noqa: B018 - a metrics.json without them is not a run's
+        except (json.JSONDecodeError, KeyError) as e:
+            raise ReportError(
+                f"{path}: not a run's metrics.json ({type(e).__name__}: {e})"
+            ) from None
         m["run_dir"] = str(path.parent.relative_to(sweep))
+        m["path"] = path.parent
         runs.append(m)
     for path in sorted(sweep.rglob(FAILURE_MARKER)):
         if not (path.parent / "metrics.json").exists():
@@ -52,78 +80,258 @@ def collect(sweep: Path) -> tuple[list[dict[str, Any]], list[dict[str, str]]]:
     return runs, failed
 
 
-def _paper(strategy: str, modalities: list[str]) -> tuple[float, float] | None:
-    """The paper's number, where the run fuses what the paper fused (all three senses)."""
-    if strategy in ("vision", "tactile", "proprio") or sorted(modalities) == [
+def missing_runs(sweep: Path) -> list[str]:
+    """Run directories (Hydra's ``.hydra/``, or a started run's split.json) with neither
+    metrics.json nor FAILED.txt: killed without a marker, or still running."""
+    dirs = {p.parent for p in sweep.rglob(".hydra") if p.is_dir()}
+    dirs |= {p.parent for p in sweep.rglob("split.json")}
+    return sorted(
+        str(d.relative_to(sweep)) or "."
+        for d in dirs
+        if not (d / "metrics.json").exists() and not (d / FAILURE_MARKER).exists()
+    )
+
+
+def _flat(m: dict) -> dict[str, Any]:
+    """A run's config by dotted key (metrics.json's ``config``; older runs: the split only)."""
+    flat = dict(m.get("config") or {})
+    flat[SPLIT_KEY] = m.get("split", flat.get(SPLIT_KEY))
+    return flat
+
+
+def _value(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+
+
+def _follows_seed(seeds: list[int], values: list[str]) -> bool:
+    """Whether a key's value is one-to-one with the seed (``data.seed: ${seed}``): it differs
+    because the seed does, and is pooled with it."""
+    pairs = set(zip(seeds, values, strict=True))
+    return len(pairs) > 1 and len(pairs) == len(set(seeds)) == len(set(values))
+
+
+def variant_keys(runs: list[dict]) -> dict[str, list[str]]:
+    """Per strategy, the config keys whose values differ between its runs (split method,
+    stacking, image size, ...), less the seed and what follows it one-to-one: runs that
+    differ in any of them are never pooled."""
+    by_strategy: dict[str, list[dict]] = defaultdict(list)
+    for m in runs:
+        by_strategy[m["strategy"]].append(m)
+    out = {}
+    for strategy, ms in by_strategy.items():
+        flats = [_flat(m) for m in ms]
+        seeds = [int(m["seed"]) for m in ms]
+        keys = sorted(set().union(*flats) - set(NOT_VARIANTS))
+        out[strategy] = [
+            k
+            for k in keys
+            if len(set(values := [_value(f.get(k)) for f in flats])) > 1
+            and not _follows_seed(seeds, values)
+        ]
+    return out
+
+
+def variants(runs: list[dict]) -> dict[str, str]:
+    """Each run's variant (``run_dir`` -> ``"strategy.stacking=in_sample"``, "" where nothing
+    varies): what the report, and robustness, group by besides strategy, senses and split."""
+    keys = variant_keys(runs)
+    return {
+        m["run_dir"]: ", ".join(
+            f"{k}={_value(_flat(m).get(k))}" for k in keys[m["strategy"]] if k != SPLIT_KEY
+        )
+        for m in runs
+    }
+
+
+def _paper(strategy: str, modalities: list[str], flat: dict) -> tuple[float, float] | None:
+    """The paper's number, where the run is the paper's method: fusions of all three senses,
+    mid fusion trained in-sample (cross_fit is not what the paper measured)."""
+    if strategy not in ("vision", "tactile", "proprio") and sorted(modalities) != [
         "proprio",
         "tactile",
         "vision",
     ]:
-        return PAPER.get(strategy)
-    return None
+        return None
+    if strategy == "mid_fusion" and flat.get("strategy.stacking") != "in_sample":
+        return None
+    return PAPER.get(strategy)
 
 
-def _group_key(m: dict, vary_modalities: bool) -> tuple[str, str]:
-    return m["strategy"], "+".join(m["modalities"]) if vary_modalities else ""
+def lift_accuracy(run_dir: Path, class_names: list[str]) -> float | None:
+    """The share of held-out lifts whose samples' majority prediction is the lift's class
+    (a tie, or a majority of undecided votes, is wrong), from predictions.csv."""
+    path = run_dir / "predictions.csv"
+    if not path.exists():
+        return None
+    votes: dict[str, Counter] = defaultdict(Counter)
+    truth: dict[str, str] = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            votes[row["recording"]][row["pred"]] += 1
+            truth[row["recording"]] = row["label"]
+    right = 0
+    for rec, counts in votes.items():
+        (top, n), *rest = counts.most_common()
+        right += top == truth[rec] and not (rest and rest[0][1] == n)
+    return right / len(votes) if votes else None
 
 
-def summarise(runs: list[dict]) -> tuple[list[dict], bool]:
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    a = np.array(values) * 100
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+
+def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
+    """One row per strategy x senses x variant x split; seeds pooled, each seed once."""
+    variant = variants(runs)
+    keys = variant_keys(runs)
     by_strategy = defaultdict(set)
     for m in runs:
         by_strategy[m["strategy"]].add(tuple(m["modalities"]))
     vary = any(len(v) > 1 for v in by_strategy.values())
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for m in runs:
-        groups[_group_key(m, vary)].append(m)
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for m in sorted(runs, key=lambda m: m["run_dir"]):
+        mods = "+".join(m["modalities"]) if vary else ""
+        groups[(m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])].append(m)
 
     def order(key):
-        s, mods = key
-        return (ORDER.index(s) if s in ORDER else len(ORDER), s, mods)
+        s, mods, var, split = key
+        return (ORDER.index(s) if s in ORDER else len(ORDER), s, mods, var, split)
 
-    rows = []
+    rows, duplicates = [], []
     for key in sorted(groups, key=order):
-        ms = groups[key]
-        acc = np.array([m["accuracy"] for m in ms]) * 100
-        names = ms[0]["class_names"]
-        per = {c: float(np.mean([m["per_class_accuracy"][c] for m in ms]) * 100) for c in names}
-        cm = np.sum([np.array(m["confusion_matrix"]) for m in ms], axis=0)
-        und = [m["undecided_rate"] for m in ms if m.get("undecided_rate") is not None]
+        kept, first = [], {}
+        for m in groups[key]:
+            if m["seed"] in first:  # the same config and seed twice: counted once, said so
+                duplicates.append((m["run_dir"], first[m["seed"]]))
+                continue
+            first[m["seed"]] = m["run_dir"]
+            kept.append(m)
+        names = kept[0]["class_names"]
+        per, absent = {}, {}
+        for c in names:
+            vals = [m["per_class_accuracy"].get(c) for m in kept]
+            present = [v for v in vals if v is not None]
+            per[c] = float(np.mean(present)) * 100 if present else None
+            if len(present) < len(vals):
+                absent[c] = len(vals) - len(present)
+        lifts = [lift_accuracy(m["path"], names) for m in kept] if key[3] == "recording" else []
+        lifts = [x for x in lifts if x is not None]
+        und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
+        mean, std = _mean_std([m["accuracy"] for m in kept])
         rows.append(
             {
                 "strategy": key[0],
                 "modalities": key[1],
-                "n_runs": len(ms),
-                "mean": float(acc.mean()),
-                "std": float(acc.std(ddof=1)) if len(ms) > 1 else 0.0,
-                "seeds": sorted(m["seed"] for m in ms),
-                "paper": _paper(key[0], ms[0]["modalities"]),
+                "variant": key[2],
+                "split": key[3],
+                "protocol": _protocol(key[3]),
+                "n_runs": len(kept),
+                "mean": mean,
+                "std": std,
+                "seeds": sorted(m["seed"] for m in kept),
+                "lift": _mean_std(lifts) if lifts else None,
+                "paper": _paper(key[0], kept[0]["modalities"], _flat(kept[0])),
                 "per_class": per,
+                "absent": absent,
                 "class_names": names,
-                "confusion": cm,
+                "confusion": np.sum([np.array(m["confusion_matrix"]) for m in kept], axis=0),
                 "undecided": float(np.mean(und)) * 100 if und else None,
             }
         )
-    return rows, vary
+    grouping = {
+        "vary_modalities": vary,
+        "keys": sorted({k for ks in keys.values() for k in ks}),
+        "splits": sorted({r["split"] for r in rows}, key=lambda s: (_rank(s, PROTOCOLS), s)),
+        "duplicates": duplicates,
+    }
+    return rows, grouping
 
 
-def main_table(rows: list[dict], vary: bool) -> str:
-    head = (
-        f"{'strategy':<15}"
-        + (f"{'modalities':<24}" if vary else "")
-        + f"{'accuracy %':>16}{'runs':>6}{'paper %':>16}"
-    )
-    lines = [head, "-" * len(head)]
+def _pm(mean_std: tuple[float, float] | None, n: int | None = None) -> str:
+    if mean_std is None:
+        return "-"
+    return f"{mean_std[0]:.1f} ± {mean_std[1]:.1f}" + (f" ({n})" if n is not None else "")
+
+
+def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str]]]:
+    """The main table: strategy (x senses x variant) by protocol, side by side, with the
+    leakage gap (sample minus recording), per-lift accuracy and the paper's Table 1."""
+    splits = grouping["splits"]
+    lines: dict[tuple, dict[str, dict]] = defaultdict(dict)
     for r in rows:
-        paper = f"{r['paper'][0]:.1f} ± {r['paper'][1]:.1f}" if r["paper"] else "-"
-        lines.append(
-            f"{r['strategy']:<15}"
-            + (f"{r['modalities']:<24}" if vary else "")
-            + f"{r['mean']:>9.1f} ± {r['std']:<4.1f}{r['n_runs']:>6}{paper:>16}"
-        )
-    return "\n".join(lines)
+        lines[(r["strategy"], r["modalities"], r["variant"])][r["split"]] = r
+    any_variant = any(k[2] for k in lines)
+    both = "sample" in splits and "recording" in splits
+    header = ["strategy"] + (["senses"] if grouping["vary_modalities"] else [])
+    header += ["variant"] if any_variant else []
+    header += [f"{_protocol(s)} %" for s in splits]
+    header += ["leakage gap (sample - recording)"] if both else []
+    header += ["per lift % (split=recording)"] if "recording" in splits else []
+    header += ["paper Table 1 % (split=sample)"]
+    body = []
+    for (strategy, mods, var), by_split in lines.items():
+        cells = [strategy] + ([mods] if grouping["vary_modalities"] else [])
+        cells += [var or "-"] if any_variant else []
+        cells += [
+            _pm((by_split[s]["mean"], by_split[s]["std"]), by_split[s]["n_runs"])
+            if s in by_split
+            else "-"
+            for s in splits
+        ]
+        if both:
+            gap = (
+                by_split["sample"]["mean"] - by_split["recording"]["mean"]
+                if "sample" in by_split and "recording" in by_split
+                else None
+            )
+            cells.append("-" if gap is None else f"{gap:+.1f}")
+        if "recording" in splits:
+            cells.append(_pm(by_split["recording"]["lift"]) if "recording" in by_split else "-")
+        paper = next((r["paper"] for r in by_split.values() if r["paper"]), None)
+        cells.append(_pm(paper))
+        body.append(cells)
+    return header, body
 
 
-def _plots(sweep: Path, rows: list[dict]) -> list[str]:
+def _text_table(header: list[str], body: list[list[str]]) -> str:
+    widths = [max(len(row[i]) for row in [header, *body]) for i in range(len(header))]
+
+    def fmt(row: list[str]) -> str:
+        return "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()
+
+    rule = "-" * (sum(widths) + 2 * (len(widths) - 1))
+    return "\n".join([fmt(header), rule, *[fmt(r) for r in body]])
+
+
+def _md_table(header: list[str], body: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *["| " + " | ".join(r) + " |" for r in body],
+    ]
+
+
+def _tag(r: dict, several_splits: bool) -> str:
+    """A row's label: strategy (senses) [variant] and, where the sweep has several, split."""
+    return (
+        r["strategy"]
+        + (f" ({r['modalities']})" if r["modalities"] else "")
+        + (f" [{r['variant']}]" if r["variant"] else "")
+        + (f", split={r['split']}" if several_splits else "")
+    )
+
+
+def _file_tag(r: dict, several_splits: bool) -> str:
+    parts = [r["strategy"], r["modalities"], r["variant"], r["split"] if several_splits else ""]
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", "_".join(p for p in parts if p))
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.1f}"
+
+
+def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,32 +342,30 @@ def _plots(sweep: Path, rows: list[dict]) -> list[str]:
     fig, ax = plt.subplots(figsize=(max(9, 1.6 * len(names)), 4.5))
     width = 0.8 / len(rows)
     for i, r in enumerate(rows):
-        label = r["strategy"] + (f" ({r['modalities']})" if r["modalities"] else "")
         ax.bar(
             np.arange(len(names)) + i * width,
-            [r["per_class"][c] for c in names],
+            [np.nan if r["per_class"][c] is None else r["per_class"][c] for c in names],
             width,
-            label=label,
+            label=_tag(r, True),
         )
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=20)
     ax.set_ylabel("validation accuracy %")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("accuracy per class, mean over runs")
+    ax.set_title("accuracy per class, mean over runs (each row's split in the legend)")
     fig.tight_layout()
     with atomic_path(sweep / "per_class.png") as tmp:
         fig.savefig(tmp, dpi=120)
     plt.close(fig)
     written.append("per_class.png")
     for r in rows:
-        tag = r["strategy"] + (f"_{r['modalities']}" if r["modalities"] else "")
         fig = confusion_figure(
             r["confusion"],
             names,
             show="fraction",
-            title=f"{tag}: summed over {r['n_runs']} runs, row-normalised",
+            title=f"{_tag(r, True)}: summed over {r['n_runs']} runs, row-normalised",
         )
-        name = f"confusion_{tag}.png"
+        name = f"confusion_{_file_tag(r, several)}.png"
         with atomic_path(sweep / name) as tmp:
             fig.savefig(tmp, dpi=110)
         plt.close(fig)
@@ -171,23 +377,32 @@ def report(sweep: Path, plots: bool = True) -> str:
     if not sweep.is_dir():
         raise ReportError(f"{sweep}: no such sweep directory")
     runs, failed = collect(sweep)
+    missing = missing_runs(sweep)
     if not runs:
         raise ReportError(
             f"{sweep}: no finished run (no metrics.json below it)"
             + (f"; {len(failed)} failed runs" if failed else "")
+            + (f"; {len(missing)} runs without a result or failure marker" if missing else "")
         )
-    rows, vary = summarise(runs)
+    rows, grouping = summarise(runs)
     names = rows[0]["class_names"]
-    table = main_table(rows, vary)
+    several = len(grouping["splits"]) > 1
+    header, body = headline(rows, grouping)
+    table = _text_table(header, body)
     with atomic_path(sweep / "table.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
             [
                 "strategy",
                 "modalities",
+                "variant",
+                "split",
                 "mean_accuracy",
                 "std_accuracy",
                 "n_runs",
+                "seeds",
+                "per_lift_mean",
+                "per_lift_std",
                 "paper_mean",
                 "paper_std",
                 "undecided_rate",
@@ -198,61 +413,93 @@ def report(sweep: Path, plots: bool = True) -> str:
                 [
                     r["strategy"],
                     r["modalities"],
+                    r["variant"],
+                    r["split"],
                     f"{r['mean']:.2f}",
                     f"{r['std']:.2f}",
                     r["n_runs"],
+                    " ".join(map(str, r["seeds"])),
+                    *((f"{r['lift'][0]:.2f}", f"{r['lift'][1]:.2f}") if r["lift"] else ("", "")),
                     *(r["paper"] or ("", "")),
                     "" if r["undecided"] is None else f"{r['undecided']:.2f}",
                 ]
             )
     with atomic_path(sweep / "per_class.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["strategy", "modalities", *names])
+        w.writerow(["strategy", "modalities", "variant", "split", *names])
         for r in rows:
             w.writerow(
-                [r["strategy"], r["modalities"], *[f"{r['per_class'][c]:.2f}" for c in names]]
+                [r["strategy"], r["modalities"], r["variant"], r["split"]]
+                + ["" if r["per_class"][c] is None else f"{r['per_class'][c]:.2f}" for c in names]
             )
-    images = _plots(sweep, rows) if plots else []
+    images = _plots(sweep, rows, several) if plots else []
+    keys = [k for k in grouping["keys"] if k != SPLIT_KEY]
+    grouped = (
+        "Runs are grouped by strategy"
+        + (", senses" if grouping["vary_modalities"] else "")
+        + ", split"
+        + (
+            " and what else differs between their configs: " + ", ".join(f"`{k}`" for k in keys)
+            if keys
+            else "; nothing else differs between their configs"
+        )
+        + ". Seeds are pooled (mean ± std over runs; keys that follow the seed one-to-one, "
+        "such as `data.seed`, with them); a seed is counted once per group."
+    )
+    warnings = [
+        f"duplicate: `{a}` is the same config and seed as `{b}`: counted once"
+        for a, b in grouping["duplicates"]
+    ]
+    warnings += [
+        f"{_tag(r, several)}: no validation sample of {c} in {n} of {r['n_runs']} runs: "
+        "left out of that class's mean"
+        for r in rows
+        for c, n in r["absent"].items()
+    ]
     md = [
         f"# Sweep report: {sweep.name}",
         "",
-        f"{len(runs)} finished runs, {len(failed)} failed.",
+        f"{len(runs)} finished runs, {len(failed)} failed, {len(missing)} missing.",
         "",
-        "## Validation accuracy (mean ± std over runs; the paper's Table 1 beside)",
+        grouped,
         "",
-        "| strategy |" + (" modalities |" if vary else "") + " accuracy % | runs | paper % |",
-        "|---|" + ("---|" if vary else "") + "---|---|---|",
-    ]
-    for r in rows:
-        paper = f"{r['paper'][0]:.1f} ± {r['paper'][1]:.1f}" if r["paper"] else "-"
-        md.append(
-            f"| {r['strategy']} |"
-            + (f" {r['modalities']} |" if vary else "")
-            + f" {r['mean']:.1f} ± {r['std']:.1f} | {r['n_runs']} | {paper} |"
-        )
-    md += [
+        "## Validation accuracy by protocol (mean ± std over runs, runs in brackets)",
         "",
-        "## Accuracy per class (%)",
+        "`split=sample` is the paper's protocol (a random 80:20 split over samples: frames of "
+        "one lift on both sides); `split=recording` holds whole lifts out. The leakage gap is "
+        "what a net gains from having seen other frames of the validation lifts. Per lift: "
+        "the share of held-out lifts whose samples' majority vote is right. The paper's "
+        "Table 1 was measured under its protocol, with its method (mid fusion: in-sample "
+        "stacking).",
+        "",
+        *_md_table(header, body),
+        "",
+        "## Accuracy per class (%, each row's split)",
         "",
         "| strategy | " + " | ".join(names) + " |",
         "|---|" + "---|" * len(names),
     ]
     for r in rows:
-        tag = r["strategy"] + (f" ({r['modalities']})" if r["modalities"] else "")
-        md.append(f"| {tag} | " + " | ".join(f"{r['per_class'][c]:.1f}" for c in names) + " |")
+        md.append(
+            f"| {_tag(r, True)} | " + " | ".join(_pct(r["per_class"][c]) for c in names) + " |"
+        )
     und = [r for r in rows if r["undecided"] is not None]
     if und:
         md += ["", "## Hard vote: undecided (ties, counted as wrong)", ""]
-        md += [
-            f"- {r['strategy']} {r['modalities']}: {r['undecided']:.1f} % of samples" for r in und
-        ]
+        md += [f"- {_tag(r, True)}: {r['undecided']:.1f} % of samples" for r in und]
+    if warnings:
+        md += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
     md += ["", "## Failed runs", ""]
     md += [f"- `{f['run_dir']}`: {f['error']}" for f in failed] or ["none"]
+    md += ["", "## Missing runs (no metrics.json, no FAILED.txt: killed, or still running)", ""]
+    md += [f"- `{d}`" for d in missing] or ["none"]
     if images:
         md += ["", "## Figures", ""] + [f"![{i}]({i})" for i in images]
     write_text(sweep / "report.md", "\n".join(md) + "\n")
-    failed_lines = [f"FAILED {f['run_dir']}: {f['error']}" for f in failed]
-    return "\n".join([table, *failed_lines])
+    notes = [f"WARNING {w}" for w in warnings]
+    notes += [f"FAILED {f['run_dir']}: {f['error']}" for f in failed]
+    notes += [f"MISSING {d}: no metrics.json and no FAILED.txt" for d in missing]
+    return "\n".join([grouped, "", table, *notes])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,14 +25,31 @@ from fillsense.paths import CONF_DIR
 log = logging.getLogger("fillsense.train")
 
 
-def config_hash(cfg: DictConfig) -> str:
+def config_content(cfg: DictConfig) -> dict[str, Any]:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
     for where in ("store_dir", "reuse_only", "isolate_jobs"):  # how it runs changes no result
         content.pop(where, None)
+    return content
+
+
+def config_hash(cfg: DictConfig) -> str:
+    content = config_content(cfg)
     return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[
         :16
     ]
+
+
+def flat_config(content: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"data.split.method": "sample", ...}``: the config's leaves by dotted key (lists
+    are leaves), as metrics.json keeps them for the report to group runs by what differs."""
+    out: dict[str, Any] = {}
+    for k, v in content.items():
+        if isinstance(v, dict) and v:
+            out.update(flat_config(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> None:
@@ -64,6 +81,41 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
     )
 
 
+def _stamp_callback(stamp: dict[str, str]):
+    """A Lightning callback that writes ``stamp`` (config hash, data key) into every
+    checkpoint, so that a resume can tell its own run's checkpoint from another config's."""
+    import lightning as L
+
+    class ConfigStamp(L.Callback):
+        def on_save_checkpoint(self, trainer, pl_module, checkpoint) -> None:
+            checkpoint["fillsense"] = dict(stamp)
+
+    return ConfigStamp()
+
+
+def _resumable(last: Path, stamp: dict[str, str]) -> bool:
+    """Whether ``last`` is a checkpoint of this very config and data; another's is removed."""
+    import torch
+
+    if not last.exists():
+        return False
+    try:
+        found = torch.load(last, map_location="cpu", weights_only=True).get("fillsense")
+    except Exception as e:  # a truncated file: the kill came while it was written
+        found = f"unreadable ({type(e).__name__})"
+    if found == stamp:
+        return True
+    log.warning(
+        "%s is not a checkpoint of this config and data (its stamp: %s; this run: %s): "
+        "not resumed, training starts from scratch",
+        last,
+        found,
+        stamp,
+    )
+    shutil.rmtree(last.parent, ignore_errors=True)
+    return False
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import lightning as L
 
@@ -83,27 +135,29 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm.save_split(run_dir / "split.json")
     save_run_info(run_dir, cfg, dm, modalities)
     metrics_cb = FillMetrics(dm.class_names)
+    stamp = {"config_hash": config_hash(cfg), "cache": dm.meta["key"]}
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
     trainer = instantiate(
         cfg.trainer,
         max_epochs=int(s.get("epochs", 1)),  # strategies that train nothing have no epochs
         logger=logger,
-        callbacks=[metrics_cb, *callbacks],
+        callbacks=[metrics_cb, _stamp_callback(stamp), *callbacks],
         default_root_dir=str(run_dir),
     )
     store = ModelStore(cfg.store_dir)
     module, train_loader = build_strategy(cfg, dm, store, modalities, world_size=trainer.world_size)
     if train_loader is not None:
-        # a run killed midway goes on from its last epoch (same run directory)
+        # a run killed midway goes on from its last epoch (same run directory, same config)
         last = run_dir / "checkpoints" / "last.ckpt"
-        if last.exists():
+        resume = _resumable(last, stamp)
+        if resume:
             log.info("resuming from %s", last)
         trainer.fit(
             module,
             train_dataloaders=train_loader,
             val_dataloaders=dm.val_dataloader(),
-            ckpt_path=str(last) if last.exists() else None,
+            ckpt_path=str(last) if resume else None,
         )
     trainer.validate(module, dataloaders=dm.val_dataloader(), verbose=False)
     header = {
@@ -111,7 +165,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "modalities": modalities,
         "seed": int(cfg.seed),
         "split": dm.split_method,
-        "config_hash": config_hash(cfg),
+        "config_hash": stamp["config_hash"],
+        "config": flat_config(json.loads(json.dumps(config_content(cfg), default=str))),
     }
     if trainer.global_rank != 0:
         return {}
@@ -129,7 +184,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             },
             {
                 "hp/accuracy": metrics["accuracy"],
-                **{f"hp/acc_{c}": v for c, v in metrics["per_class_accuracy"].items()},
+                **{
+                    f"hp/acc_{c}": v
+                    for c, v in metrics["per_class_accuracy"].items()
+                    if v is not None  # no validation sample of that class
+                },
             },
         )
     log.info(
@@ -146,6 +205,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
 
 
 FAILURE_MARKER = "FAILED.txt"
+# What a run writes as its result; a run directory holds them for its current config or not at all.
+RESULTS = ("metrics.json", "predictions.csv", "model.json", "config.yaml", "normalisation.npz")
+
+
+def clear_results(run_dir: Path) -> None:
+    """Remove a run's result and checkpoints (another config's, or a failed run's)."""
+    for name in RESULTS:
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
 
 
 def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]:
@@ -156,7 +224,9 @@ def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]
     try:
         return run(cfg, run_dir), 0
     except Exception as e:
-        # The sweep goes on; the marker tells the report (and the user) what happened.
+        # The sweep goes on; the marker tells the report (and the user) what happened. A
+        # failed run has no result, even where it got as far as writing one.
+        (run_dir / "metrics.json").unlink(missing_ok=True)
         (run_dir / FAILURE_MARKER).write_text(traceback.format_exc())
         if isinstance(e, StrategyError | DataConfigError | IngestError):
             print(f"fillsense.train: error: {e}", file=sys.stderr)
@@ -228,9 +298,11 @@ def main(cfg: DictConfig) -> float | None:
             log.info("%s has metrics.json of this config: already done, skipped", run_dir)
             return previous["accuracy"]
         log.warning(
-            "%s holds a run of another config (data or settings changed): running again", run_dir
+            "%s holds a run of another config (data or settings changed): its result is "
+            "removed and the run starts again",
+            run_dir,
         )
-        shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
+        clear_results(run_dir)
     (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
     isolate = sweeping and cfg.isolate_jobs
     if isolate and starts_own_processes(cfg.trainer):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,8 @@ from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionM
 
 from fillsense.atomic import atomic_path
 from fillsense.strategies.voting import UNDECIDED
+
+log = logging.getLogger(__name__)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -60,13 +63,23 @@ class FillMetrics(L.Callback):
         label = r["label"]
         acc = float(self.accuracy(pred, label))
         per = self.per_class(pred, label)[:c].tolist()
+        # A class without a validation sample has no accuracy (torchmetrics says 0): None,
+        # which the report leaves out of its means.
+        support = torch.bincount(label, minlength=c)[:c].tolist()
+        absent = [n for n, k in zip(self.class_names, support, strict=True) if k == 0]
+        if absent:
+            log.warning(
+                "no validation sample of class %s: its accuracy is n/a", ", ".join(absent)
+            )
+        per = [None if k == 0 else v for v, k in zip(per, support, strict=True)]
         cm = self.confusion(pred, label)[:c].to(torch.int64)
         for metric in (self.accuracy, self.per_class, self.confusion):
             metric.reset()
         undecided = float((r["pred"] == UNDECIDED).float().mean())
         pl_module.log("val/accuracy", acc, sync_dist=False)
         for name, value in zip(self.class_names, per, strict=True):
-            pl_module.log(f"val_class/{name}", value, sync_dist=False)
+            if value is not None:
+                pl_module.log(f"val_class/{name}", value, sync_dist=False)
         self.result = {
             "n_val": int(len(label)),
             "accuracy": acc,

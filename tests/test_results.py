@@ -1,0 +1,323 @@
+"""Results that stay true after a change (issue #16): the paper's protocol is the paper's
+method, a run directory holds its current config's result or none, resumes and stored nets
+are of the same config and code, folds are stratified, absent classes are not 0 %."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_cli, train_config
+from fillsense.config import compose_config
+from fillsense.report import collect
+from fillsense.train import run
+
+
+def test_the_paper_experiment_runs_the_papers_mid_fusion():
+    """The paper trains its fusion net on the unimodal nets' own training outputs."""
+    for experiment in ("paper", "leakfree"):
+        cfg = compose_config("train", [f"experiment={experiment}", "strategy=mid_fusion"])
+        assert cfg.strategy.stacking == "in_sample", experiment
+    assert compose_config("train", ["strategy=mid_fusion"]).strategy.stacking == "cross_fit"
+    # the other strategies of the paper sweep compose as before
+    assert compose_config("train", ["experiment=paper", "strategy=tactile"]).strategy.kind == (
+        "unimodal"
+    )
+
+
+def test_cross_fit_folds_are_stratified_by_class():
+    """Every fold holds out recordings (or samples) of every class that has enough of them,
+    so no fold net misses a class."""
+    from fillsense.strategies.build import _folds
+
+    n_classes, per_class, frames = 7, 3, 4
+    recordings = np.repeat([f"r{i:02d}" for i in range(n_classes * per_class)], frames)
+    labels = np.repeat(np.arange(n_classes).repeat(per_class), frames)
+    rows = np.arange(len(labels))
+    for method in ("recording", "sample"):
+        dm = SimpleNamespace(split_method=method, recordings=recordings, labels=labels)
+        for seed in range(5):
+            folds = _folds(dm, rows, 3, seed)
+            assert np.array_equal(np.sort(np.concatenate(folds)), rows)
+            for held_out in folds:
+                assert set(labels[held_out]) == set(range(n_classes)), (method, seed)
+                fit = np.setdiff1d(rows, held_out)
+                assert set(labels[fit]) == set(range(n_classes))
+                if method == "recording":  # whole lifts stay on one side
+                    assert not set(recordings[held_out]) & set(recordings[fit])
+
+
+def test_the_model_store_key_holds_the_code_and_format_version(
+    tiny_cache_cfg, tmp_path, monkeypatch
+):
+    """A new fillsense version trains its nets again instead of reusing older ones."""
+    import fillsense
+    from fillsense.strategies import build, store
+
+    cfg = train_config(tiny_cache_cfg, tmp_path / "store", "tactile")
+    run(cfg, tmp_path / "a")
+    materials = [json.loads(p.read_text()) for p in (tmp_path / "store").glob("*.json")]
+    assert [(m["fillsense_version"], m["store_format"]) for m in materials] == [
+        (fillsense.__version__, store.STORE_FORMAT)
+    ]
+    trained = []
+    real = build.ModelStore.get_or_train
+
+    def spy(self, key, material, net, train):
+        out = real(self, key, material, net, train)
+        trained.extend(self.trained)
+        return out
+
+    monkeypatch.setattr(build.ModelStore, "get_or_train", spy)
+    run(cfg, tmp_path / "b")
+    assert trained == []  # the same version reuses
+    monkeypatch.setattr(fillsense, "__version__", "99.0.0")
+    run(cfg, tmp_path / "c")
+    assert len(trained) == 1  # another version trains its own
+    monkeypatch.setattr(fillsense, "__version__", fillsense.__version__)
+    monkeypatch.setattr(store, "STORE_FORMAT", store.STORE_FORMAT + 1)
+    run(cfg, tmp_path / "d")
+    assert len(trained) == 2  # so does another store format
+
+
+def _train_cli(cfg: dict, run_dir: Path, *extra: str):
+    return run_cli(
+        "fillsense.train",
+        f"data.dataset_dir={cfg['dataset_dir']}",
+        f"data.cache_dir={cfg['cache_dir']}",
+        f"store_dir={run_dir.parent / 'store'}",
+        f"hydra.run.dir={run_dir}",
+        "unimodal.tactile.epochs=2",
+        *extra,
+    )
+
+
+@pytest.mark.slow
+def test_a_failed_rerun_of_another_config_leaves_no_old_result(tiny_cache_cfg, tmp_path):
+    d = tmp_path / "run"
+    proc = _train_cli(tiny_cache_cfg, d, "strategy=tactile")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (d / "metrics.json").exists()
+    # the same directory, another config, which fails
+    proc = _train_cli(tiny_cache_cfg, d, "strategy=tactile", "unimodal.tactile.batch_size=0")
+    assert proc.returncode == 2 and "unimodal.tactile.batch_size" in proc.stderr
+    assert not (d / "metrics.json").exists() and not (d / "predictions.csv").exists()
+    runs, failed = collect(tmp_path)
+    assert runs == [] and [f["run_dir"] for f in failed] == ["run"]
+
+
+def _final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_only_from_its_own_configs_checkpoint(tiny_cache_cfg, tmp_path):
+    def cfg(lr: float):
+        return train_config(
+            tiny_cache_cfg,
+            tmp_path / "store",
+            "sensor_fusion",
+            ["modalities=[tactile,proprio]", "strategy.epochs=3", f"strategy.optimizer.lr={lr}"],
+        )
+
+    killed = tmp_path / "killed"
+    run(cfg(0.01), killed)
+    assert (killed / "checkpoints" / "last.ckpt").exists()
+    (killed / "metrics.json").unlink()  # as if killed after its last epoch's checkpoint
+    run(cfg(0.001), killed)  # another learning rate in the same directory
+    run(cfg(0.001), tmp_path / "fresh")
+    a, b = _final_weights(killed), _final_weights(tmp_path / "fresh")
+    assert all(torch.equal(a[k], b[k]) for k in b), "resumed from another config's checkpoint"
+    # and a checkpoint of the same config is still resumed: the same result as uninterrupted
+    (killed / "metrics.json").unlink()
+    ckpt = torch.load(killed / "checkpoints" / "last.ckpt", weights_only=True)
+    assert (
+        ckpt["fillsense"]["config_hash"]
+        == json.loads((tmp_path / "fresh" / "metrics.json").read_text())["config_hash"]
+    )
+    run(cfg(0.001), killed)
+    a = _final_weights(killed)
+    assert all(torch.equal(a[k], b[k]) for k in b)
+
+
+def test_a_class_absent_from_validation_is_not_zero_percent(caplog):
+    from fillsense.strategies.metrics import FillMetrics
+
+    names = ["a", "b", "c"]
+    cb = FillMetrics(names)
+    label = torch.tensor([0, 0, 1, 1])  # no "c" in the validation split
+    pred = torch.tensor([0, 1, 1, 1])
+    probs = torch.nn.functional.one_hot(pred, 3).float()
+    cb.records = [
+        {
+            "pred": pred,
+            "probs": probs,
+            "label": label,
+            "index": torch.arange(4),
+            "modality_probs": {},
+        }
+    ]
+    module = SimpleNamespace(log=lambda *a, **k: None, trainer=SimpleNamespace(world_size=1))
+    with caplog.at_level("WARNING"):
+        cb.on_validation_epoch_end(SimpleNamespace(logger=None), module)
+    per = cb.result["per_class_accuracy"]
+    assert per["a"] == 0.5 and per["b"] == 1.0 and per["c"] is None
+    assert "no validation sample of class c" in caplog.text
+
+
+NAMES = ["a", "b"]
+
+
+def _fake_run(
+    sweep: Path,
+    name: str,
+    strategy: str,
+    seed: int,
+    acc: float,
+    split: str = "sample",
+    lifts: dict[str, tuple[str, list[str]]] | None = None,
+    per_class: dict | None = None,
+    **config,
+) -> Path:
+    """A run directory as train writes it: metrics.json with its flat config, .hydra/, and
+    predictions.csv (``lifts``: recording -> (true class, predicted classes))."""
+    d = sweep / name
+    (d / ".hydra").mkdir(parents=True)
+    mods = ["tactile"] if strategy == "tactile" else ["proprio", "tactile", "vision"]
+    flat = {
+        "seed": seed,
+        "data.seed": seed,
+        "data.split.method": split,
+        "data.preprocess.image_size": 64,
+        "strategy.name": strategy,
+        **config,
+    }
+    (d / "metrics.json").write_text(
+        json.dumps(
+            {
+                "strategy": strategy,
+                "modalities": mods,
+                "seed": seed,
+                "split": split,
+                "config": flat,
+                "class_names": NAMES,
+                "n_val": 10,
+                "accuracy": acc,
+                "per_class_accuracy": per_class or {"a": acc, "b": acc},
+                "confusion_matrix": [[5, 0], [0, 5]],
+                "undecided_rate": None,
+            }
+        )
+    )
+    rows = ["index,recording,stamp_ns,label,pred"]
+    for rec, (label, preds) in (lifts or {}).items():
+        rows += [f"{i},{rec},{i},{label},{p}" for i, p in enumerate(preds)]
+    (d / "predictions.csv").write_text("\n".join(rows) + "\n")
+    return d
+
+
+def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
+    from fillsense.report import report
+
+    sweep = tmp_path / "sweep"
+    lifts = {  # majority right, majority wrong, a tie (wrong)
+        0: {"r1": ("a", ["a", "a", "b"]), "r2": ("b", ["a", "a", "b"]), "r3": ("b", ["a", "b"])},
+        1: {"r1": ("a", ["a"]), "r2": ("b", ["b", "b"]), "r3": ("b", ["b", "a", "b"])},
+    }
+    for seed, (s_acc, r_acc) in enumerate([(0.9, 0.5), (0.8, 0.3)]):
+        _fake_run(sweep, f"t_sample_{seed}", "tactile", seed, s_acc)
+        _fake_run(sweep, f"t_rec_{seed}", "tactile", seed, r_acc, "recording", lifts[seed])
+        for stacking, acc in (("in_sample", 0.95), ("cross_fit", 0.7)):
+            _fake_run(
+                sweep,
+                f"mid_{stacking}_{seed}",
+                "mid_fusion",
+                seed,
+                acc - 0.1 * seed,
+                **{"strategy.stacking": stacking},
+            )
+    # the same tactile config and seed again: counted once, and said so
+    _fake_run(sweep, "t_sample_0_again", "tactile", 0, 0.1)
+    # a run killed without a marker, and a failed one
+    (sweep / "killed" / ".hydra").mkdir(parents=True)
+    (sweep / "failed" / ".hydra").mkdir(parents=True)
+    (sweep / "failed" / "FAILED.txt").write_text("Traceback\nRuntimeError: boom\n")
+    # a class without a validation sample in one run: left out of its mean
+    _fake_run(
+        sweep,
+        "t_img128",
+        "tactile",
+        0,
+        0.6,
+        per_class={"a": 0.6, "b": None},
+        **{"data.preprocess.image_size": 128},
+    )
+    _fake_run(
+        sweep,
+        "t_img128_1",
+        "tactile",
+        1,
+        0.4,
+        per_class={"a": 0.4, "b": 0.2},
+        **{"data.preprocess.image_size": 128},
+    )
+
+    text = report(sweep, plots=False)
+    md = (sweep / "report.md").read_text()
+    assert "`data.preprocess.image_size`" in md and "`strategy.stacking`" in md
+    assert "`data.seed`" in md  # said to follow the seed, not a variant of its own
+    assert "data.seed=" not in text
+    assert "paper protocol (split=sample)" in text and "lifts held out (split=recording)" in text
+    with open(sweep / "table.csv") as f:
+        table = list(__import__("csv").DictReader(f))
+    key = {(r["strategy"], r["variant"], r["split"]): r for r in table}
+    tac = "data.preprocess.image_size=64"
+    assert set(key) == {
+        ("tactile", tac, "sample"),
+        ("tactile", tac, "recording"),
+        ("tactile", "data.preprocess.image_size=128", "sample"),
+        ("mid_fusion", "strategy.stacking=in_sample", "sample"),
+        ("mid_fusion", "strategy.stacking=cross_fit", "sample"),
+    }
+    sample = key[("tactile", tac, "sample")]
+    assert float(sample["mean_accuracy"]) == pytest.approx(85.0)  # 0.1 of the duplicate not in
+    assert sample["n_runs"] == "2" and sample["seeds"] == "0 1"
+    assert "t_sample_0_again" in md and "counted once" in md
+    rec = key[("tactile", tac, "recording")]
+    assert float(rec["mean_accuracy"]) == pytest.approx(40.0)
+    # per lift: seed 0 gets 1 of 3 lifts (r2 wrong, r3 a tie), seed 1 gets 3 of 3
+    assert float(rec["per_lift_mean"]) == pytest.approx(100 * (1 / 3 + 1) / 2, abs=0.01)
+    assert rec["paper_mean"] == "74.9" and sample["paper_mean"] == "74.9"
+    # the paper's mid fusion is in-sample stacking: cross_fit gets no paper number beside it
+    assert key[("mid_fusion", "strategy.stacking=in_sample", "sample")]["paper_mean"] == "90.6"
+    assert key[("mid_fusion", "strategy.stacking=cross_fit", "sample")]["paper_mean"] == ""
+    # the headline: both protocols side by side with the leakage gap (85 - 40)
+    line = next(ln for ln in text.splitlines() if ln.startswith("tactile") and tac in ln)
+    assert "85.0 ± 7.1 (2)" in line and "40.0 ± 14.1 (2)" in line and "+45.0" in line
+    assert "66.7 ± 47.1" in line and "74.9 ± 2.2" in line
+    # missing and failed runs are listed
+    assert "MISSING killed" in text and "FAILED failed: RuntimeError: boom" in text
+    assert "- `killed`" in md
+    with open(sweep / "per_class.csv") as f:
+        per = {(r["variant"], r["split"]): r for r in __import__("csv").DictReader(f)}
+    assert float(per[("data.preprocess.image_size=128", "sample")]["b"]) == pytest.approx(20.0)
+    assert "no validation sample of b in 1 of 2 runs" in md
+
+
+def test_report_of_one_protocol_says_which(tmp_path):
+    from fillsense.report import report
+
+    for seed in (0, 1):
+        _fake_run(tmp_path, f"r{seed}", "tactile", seed, 0.5, "recording", {"r1": ("a", ["a"])})
+    text = report(tmp_path, plots=True)
+    assert (
+        "lifts held out (split=recording)" in text
+        and "paper protocol" not in text.split("\n\n")[1].splitlines()[0]
+    )
+    assert "nothing else differs" in text
+    assert (tmp_path / "confusion_tactile.png").stat().st_size > 1000

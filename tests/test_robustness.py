@@ -81,3 +81,40 @@ def test_command_line_writes_table_and_curves(fusion_runs, tmp_path):
     assert "soft_vote" in text and "mid_fusion" in text and "missing" in text
     bad = run_cli("fillsense.robustness", str(tmp_path / "none"))
     assert bad.returncode == 2 and "no trained run" in bad.stderr
+
+
+@pytest.mark.slow
+def test_runs_over_other_senses_are_other_curves(fusion_runs, tiny_cache_cfg, tmp_path):
+    """Soft vote over two senses and over three are two models: never averaged into one
+    curve or line (#16)."""
+    three = tmp_path / "soft_vote3"
+    store = fusion_runs["soft_vote"].parent / "store"  # the tactile and proprio nets reused
+    run(train_config(tiny_cache_cfg, store, "soft_vote"), three)
+    proc = run_cli(
+        "fillsense.robustness",
+        str(fusion_runs["soft_vote"]),
+        str(three),
+        "--corrupt",
+        "tactile",
+        "--out",
+        str(tmp_path / "out"),
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [ln.split() for ln in proc.stdout.splitlines() if ln.startswith("soft_vote")]
+    gaussian = [ln for ln in lines if ln[3] == "gaussian" and ln[4] == "0.5"]
+    assert sorted(ln[1] for ln in gaussian) == ["proprio+tactile", "proprio+tactile+vision"]
+    two, three_ = (float(ln[5]) for ln in sorted(gaussian, key=lambda ln: ln[1]))
+    acc = {
+        d: [r for r in csv_rows(tmp_path / "out" / "robustness.csv") if r["modalities"] == d]
+        for d in ("proprio+tactile", "proprio+tactile+vision")
+    }
+    for value, d in ((two, "proprio+tactile"), (three_, "proprio+tactile+vision")):
+        (row,) = [r for r in acc[d] if r["corruption"] == "gaussian" and r["level"] == "0.5"]
+        assert value == pytest.approx(100 * float(row["accuracy"]), abs=0.05)
+
+
+def csv_rows(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))

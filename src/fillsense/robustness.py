@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -156,6 +157,35 @@ def _runs(paths: list[Path]) -> list[Path]:
     return found
 
 
+def run_variants(paths: list[Path]) -> dict[Path, str]:
+    """Each run's variant as the report groups it (what differs between the runs' configs
+    besides strategy, senses and seed, split included), from their metrics.json."""
+    from fillsense.report import variants
+
+    ms = []
+    for p in paths:
+        if (p / "metrics.json").exists():
+            m = json.loads((p / "metrics.json").read_text())
+            m["run_dir"] = str(p)
+            ms.append(m)
+    found = variants(ms) if ms else {}
+    return {p: found.get(str(p), "") for p in paths}
+
+
+def pooled(rows: list[dict]) -> dict[tuple, list[float]]:
+    """Accuracies pooled over seeds only: one curve per strategy, its senses and variant,
+    corrupted sense, corruption and level (soft vote over two senses is not three's)."""
+    out: dict[tuple, list[float]] = defaultdict(list)
+    for r in rows:
+        key = (r["strategy"], r["modalities"], r.get("variant", ""), r["corrupted"])
+        out[(*key, r["corruption"], r["level"])].append(r["accuracy"])
+    return out
+
+
+def _curve_label(strategy: str, modalities: str, variant: str, corrupted: str) -> str:
+    return f"{strategy} ({modalities}" + (f"; {variant}" if variant else "") + f"): {corrupted}"
+
+
 def _plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -164,14 +194,12 @@ def _plot(rows: list[dict], path: Path) -> None:
 
     kinds = [k for k in LEVELS if any(r["corruption"] == k for r in rows)]
     fig, axes = plt.subplots(1, len(kinds), figsize=(4 * len(kinds), 3.6), squeeze=False)
-    curves = defaultdict(lambda: defaultdict(list))
-    for r in rows:
-        if r["corruption"] != "missing":
-            curves[(r["corruption"], r["strategy"], r["corrupted"])][r["level"]].append(
-                r["accuracy"]
-            )
+    curves = defaultdict(dict)
+    for (*who, kind, level), accs in pooled(rows).items():
+        if kind != "missing":
+            curves[(kind, *who)][level] = accs
     for ax, kind in zip(axes[0], kinds, strict=True):
-        for (k, strategy, m), pts in sorted(curves.items()):
+        for (k, *who), pts in sorted(curves.items()):
             if k != kind:
                 continue
             levels = sorted(pts)
@@ -179,7 +207,7 @@ def _plot(rows: list[dict], path: Path) -> None:
                 levels,
                 [100 * np.mean(pts[x]) for x in levels],
                 marker="o",
-                label=f"{strategy}: {m}",
+                label=_curve_label(*who),
             )
         ax.set_title(kind)
         ax.set_xlabel("level")
@@ -216,10 +244,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         rows = []
-        for path in _runs(args.runs):
+        paths = _runs(args.runs)
+        variant = run_variants(paths)
+        for path in paths:
             run = load_run(path)
             mods = args.corrupt.split(",") if args.corrupt else run.modalities
-            rows += evaluate_run(run, mods)
+            rows += [{**r, "variant": variant[path]} for r in evaluate_run(run, mods)]
     except RunError as e:
         print(f"fillsense.robustness: error: {e}", file=sys.stderr)
         return 2
@@ -230,12 +260,14 @@ def main(argv: list[str] | None = None) -> int:
         w.writeheader()
         w.writerows(rows)
     _plot(rows, out / "robustness.png")
-    mean = defaultdict(list)
-    for r in rows:
-        mean[(r["strategy"], r["corrupted"], r["corruption"], r["level"])].append(r["accuracy"])
-    print(f"{'strategy':<15}{'corrupted':<10}{'corruption':<12}{'level':>7}{'accuracy %':>12}")
-    for (s, m, k, level), accs in mean.items():
-        print(f"{s:<15}{m:<10}{k:<12}{level:>7g}{100 * np.mean(accs):>12.1f}")
+    print(
+        f"{'strategy':<15}{'senses':<24}{'corrupted':<10}{'corruption':<12}{'level':>7}"
+        f"{'accuracy %':>12}  variant"
+    )
+    for (s, mods, var, m, k, level), accs in pooled(rows).items():
+        print(
+            f"{s:<15}{mods:<24}{m:<10}{k:<12}{level:>7g}{100 * np.mean(accs):>12.1f}  {var or '-'}"
+        )
     print(f"\nwritten: {out / 'robustness.csv'}, {out / 'robustness.png'}")
     return 0
 

@@ -321,3 +321,174 @@ def test_report_of_one_protocol_says_which(tmp_path):
     )
     assert "nothing else differs" in text
     assert (tmp_path / "confusion_tactile.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("strategy", ["sensor_fusion", "mid_fusion"])
+def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strategy):
+    """Under DDP each rank trains on its own half of the training rows (together all of
+    them), so an epoch takes half the steps of one process."""
+    import math
+    import os
+
+    probe = tmp_path / "probe"
+    tests = str(Path(__file__).parent)
+    proc = run_cli(
+        "fillsense.train",
+        f"strategy={strategy}",
+        "trainer=ddp_sim",
+        "modalities=[tactile,proprio]",
+        "strategy.epochs=2",
+        "strategy.batch_size=8",
+        *(["strategy.stacking=in_sample"] if strategy == "mid_fusion" else []),
+        "unimodal=paper",
+        "unimodal.tactile.epochs=1",
+        "unimodal.proprio.epochs=1",
+        f"+callbacks.probe={{_target_:probes.RowRecorder,out:'{probe}'}}",
+        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+        f"store_dir={tmp_path / 'store'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    train = json.loads((tmp_path / "run" / "split.json").read_text())["train"]
+    n, half = len(train), math.ceil(len(train) / 2)
+    ranks = [json.loads((probe / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert [r["world_size"] for r in ranks] == [2, 2]
+    for epoch in ("0", "1"):
+        seen = [r["epochs"][epoch] for r in ranks]
+        assert [s["n_rows"] for s in seen] == [half, half], (n, seen)
+        assert [s["batches"] for s in seen] == [math.ceil(half / 8)] * 2
+        assert math.ceil(half / 8) < math.ceil(n / 8)  # one process would take this many
+        if strategy == "sensor_fusion":
+            a, b = (set(s["rows"]) for s in seen)
+            assert a | b == set(train) and len(a & b) == 2 * half - n  # padding only
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["n_val"] == len(
+        json.loads((tmp_path / "run" / "split.json").read_text())["val"]
+    )
+
+
+@pytest.mark.slow
+def test_cross_fit_mid_fusion_can_be_evaluated_on_the_mean_of_its_fold_nets(
+    tiny_cache_cfg, tmp_path
+):
+    """``strategy.evaluate_with=fold_mean``: the fusion net sees at validation what it was
+    trained on, the fold nets' probabilities (their mean), not the full nets'; the run
+    loads back (predict, robustness) with its fold nets."""
+    from fillsense.runs import load_run
+    from fillsense.strategies.build import FoldMean, StrategyError
+
+    common = ["modalities=[tactile,proprio]", "strategy.folds=3", "data.split.method=sample"]
+    store = tmp_path / "store"
+    full = run(train_config(tiny_cache_cfg, store, "mid_fusion", common), tmp_path / "full")
+    cfg = train_config(
+        tiny_cache_cfg, store, "mid_fusion", [*common, "strategy.evaluate_with=fold_mean"]
+    )
+    mean = run(cfg, tmp_path / "mean")
+    assert mean["config"]["strategy.evaluate_with"] == "fold_mean"
+    trained = load_run(tmp_path / "mean")
+    nets = trained.module.nets
+    assert all(isinstance(nets[m], FoldMean) and len(nets[m].nets) == 3 for m in nets)
+    batch = {
+        "tactile": torch.randn(6, 15),
+        "proprio": torch.randn(6, 69),
+        "label": torch.zeros(6, dtype=torch.long),
+    }
+    with torch.no_grad():
+        for m in ("tactile", "proprio"):
+            folds = torch.stack([n(batch[m]).softmax(-1) for n in nets[m].nets]).mean(0)
+            assert torch.allclose(nets[m](batch[m]).softmax(-1), folds, atol=1e-6)
+        out = trained.module.evaluate(batch)
+    assert torch.allclose(
+        out["modality_probs"]["tactile"],
+        folds.new_tensor(0)
+        + torch.stack([n(batch["tactile"]).softmax(-1) for n in nets["tactile"].nets]).mean(0),
+        atol=1e-6,
+    )
+    # the same fold nets and fusion training, another evaluation: the store reused every net
+    assert full["n_val"] == mean["n_val"]
+    with pytest.raises(StrategyError, match="strategy.evaluate_with"):
+        run(
+            train_config(
+                tiny_cache_cfg,
+                store,
+                "mid_fusion",
+                [*common, "strategy.stacking=in_sample", "strategy.evaluate_with=fold_mean"],
+            ),
+            tmp_path / "bad",
+        )
+
+
+@pytest.mark.slow
+def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
+    """The demo's shape (``data.split.method=sample,recording`` in one sweep dir), tiny: the
+    report puts the two protocols side by side, never pools them, and its per-lift
+    accuracy is the majority vote over each held-out lift's predictions."""
+    import csv
+    from collections import Counter, defaultdict
+
+    from fillsense.report import report
+
+    sweep = tmp_path / "sweep"
+    proc = run_cli(
+        "fillsense.train",
+        "-m",
+        "strategy=tactile,proprio",
+        "data.split.method=sample,recording",
+        "seed=0,1",
+        "unimodal=paper",
+        "unimodal.tactile.epochs=2",
+        "unimodal.proprio.epochs=3",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
+        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+        f"store_dir={tmp_path / 'store'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = report(sweep, plots=False)
+    assert "nothing else differs" in text  # the split is a column, not a variant
+    with open(sweep / "table.csv") as f:
+        table = {(r["strategy"], r["split"]): r for r in csv.DictReader(f)}
+    assert set(table) == {(s, p) for s in ("tactile", "proprio") for p in ("sample", "recording")}
+    assert all(r["n_runs"] == "2" and r["seeds"] == "0 1" for r in table.values())
+    for strategy in ("tactile", "proprio"):
+        accs = {p: [] for p in ("sample", "recording")}
+        lifts = []
+        for d in sweep.iterdir():
+            if not (d / "metrics.json").exists():
+                continue
+            m = json.loads((d / "metrics.json").read_text())
+            if m["strategy"] != strategy:
+                continue
+            accs[m["split"]].append(100 * m["accuracy"])
+            if m["split"] == "recording":
+                votes, truth = defaultdict(Counter), {}
+                with open(d / "predictions.csv") as f:
+                    for row in csv.DictReader(f):
+                        votes[row["recording"]][row["pred"]] += 1
+                        truth[row["recording"]] = row["label"]
+                right = []
+                for rec, c in votes.items():
+                    top = c.most_common()
+                    right.append(
+                        top[0][0] == truth[rec] and (len(top) < 2 or top[1][1] < top[0][1])
+                    )
+                lifts.append(100 * np.mean(right))
+        for split, values in accs.items():
+            assert float(table[(strategy, split)]["mean_accuracy"]) == pytest.approx(
+                np.mean(values), abs=0.01
+            )
+        rec = table[(strategy, "recording")]
+        assert float(rec["per_lift_mean"]) == pytest.approx(np.mean(lifts), abs=0.01)
+        assert table[(strategy, "sample")]["per_lift_mean"] == ""
+        line = next(ln for ln in text.splitlines() if ln.startswith(strategy + " "))
+        gap = np.mean(accs["sample"]) - np.mean(accs["recording"])
+        assert f"{gap:+.1f}" in line and f"{np.mean(lifts):.1f} ±" in line
+    header = next(ln for ln in text.splitlines() if ln.startswith("strategy"))
+    assert header.index("paper protocol (split=sample)") < header.index(
+        "lifts held out (split=recording)"
+    )
+    assert "leakage gap" in header and "per lift % (split=recording)" in header

@@ -81,6 +81,20 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
     )
 
 
+def _fit_loaders(train, val):
+    """A LightningDataModule whose hooks call ``train()`` and ``val()`` for the loaders."""
+    import lightning as L
+
+    class _FitLoaders(L.LightningDataModule):
+        def train_dataloader(self):
+            return train()
+
+        def val_dataloader(self):
+            return val()
+
+    return _FitLoaders()
+
+
 def _stamp_callback(stamp: dict[str, str]):
     """A Lightning callback that writes ``stamp`` (config hash, data key) into every
     checkpoint, so that a resume can tell its own run's checkpoint from another config's."""
@@ -153,10 +167,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         resume = _resumable(last, stamp)
         if resume:
             log.info("resuming from %s", last)
+        # the loaders are built in Lightning's hooks, after DDP's process group is up, so
+        # that each rank trains on its own share of the rows
         trainer.fit(
             module,
-            train_dataloaders=train_loader,
-            val_dataloaders=dm.val_dataloader(),
+            datamodule=_fit_loaders(train_loader, dm.val_dataloader),
             ckpt_path=str(last) if resume else None,
         )
     trainer.validate(module, dataloaders=dm.val_dataloader(), verbose=False)

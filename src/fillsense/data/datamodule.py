@@ -65,6 +65,22 @@ class EpochShuffle(torch.utils.data.Sampler):
         return self.n
 
 
+def batch_sampler(dataset, shuffle: bool, batch_size: int, seed: int) -> BatchSampler:
+    """Batches of ``dataset``'s positions: under DDP (a process group is up, as it is once
+    Lightning calls a ``*_dataloader`` hook) this rank's own share, shuffled by seed and
+    epoch; else all of them, shuffled by seed and epoch (``EpochShuffle``) or in order. The
+    trainer configs set ``use_distributed_sampler: false``: Lightning would otherwise swap our
+    batch sampler for a per-sample one."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed)
+    elif shuffle:
+        sampler = EpochShuffle(len(dataset), seed)
+    else:
+        sampler = SequentialSampler(dataset)
+    return BatchSampler(sampler, batch_size, drop_last=False)
+
+
 class CachedSamples(torch.utils.data.Dataset):
     """Rows of the cache; fetched a batch at a time (``__getitems__``), which keeps the
     per-step overhead of tiny MLP batches low."""
@@ -245,21 +261,13 @@ class FillDataModule(L.LightningDataModule):
         modalities: list[str] | None = None,
     ):
         """Batches of the given cache rows (folds, subsets, prediction), with only the given
-        modalities read (default: all loaded ones)."""
+        modalities read (default: all loaded ones); under DDP, this rank's share of them
+        (``batch_sampler``: build it where Lightning asks for it, after the process group)."""
         ds = self.dataset(rows, modalities)
-        dist = torch.distributed
-        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-            # Under DDP each rank batches its own share (trainer: use_distributed_sampler
-            # false); Lightning would otherwise swap our batch sampler for a per-sample one.
-            sampler = DistributedSampler(ds, shuffle=shuffle, seed=self.seed)
-        elif shuffle:
-            sampler = EpochShuffle(len(ds), self.seed)
-        else:
-            sampler = SequentialSampler(ds)
         return DataLoader(
             ds,
             num_workers=self.num_workers,
-            batch_sampler=BatchSampler(sampler, batch_size or self.batch_size, drop_last=False),
+            batch_sampler=batch_sampler(ds, shuffle, batch_size or self.batch_size, self.seed),
             collate_fn=_batch_identity,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,

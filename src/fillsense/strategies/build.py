@@ -3,6 +3,7 @@ trained here. Everything that varies is in the composed config."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import lightning as L
@@ -11,10 +12,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torch.utils.data import BatchSampler, DataLoader
+from torch.utils.data import DataLoader
 
 from fillsense.data import FillDataModule
-from fillsense.data.datamodule import EpochShuffle
+from fillsense.data.datamodule import batch_sampler
 from fillsense.strategies.modules import (
     Classifier,
     MidFusionModule,
@@ -211,19 +212,50 @@ def _identity(batch):
     return batch
 
 
+class FoldMean(nn.Module):
+    """The mean of k nets' class probabilities (as log-probabilities, so that a softmax
+    gives the mean back): cross-fit mid fusion evaluated on the fold nets whose outputs it
+    was trained on (``strategy.evaluate_with: fold_mean``)."""
+
+    def __init__(self, nets: list[nn.Module]) -> None:
+        super().__init__()
+        self.nets = nn.ModuleList(nets)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        probs = torch.stack([net(x).softmax(-1) for net in self.nets]).mean(0)
+        return probs.clamp_min(1e-12).log()
+
+
+EVALUATE_WITH = ("full", "fold_mean")
+
+
+def _evaluate_with(s: DictConfig) -> str:
+    """mid fusion under cross_fit: evaluated through the unimodal nets trained on the whole
+    training split (``full``, the default) or the mean of the fold nets (``fold_mean``)."""
+    how = s.get("evaluate_with", "full")
+    if how not in EVALUATE_WITH:
+        raise StrategyError(f"strategy.evaluate_with must be one of {EVALUATE_WITH}, got {how!r}")
+    if how == "fold_mean" and s.get("stacking") != "cross_fit":
+        raise StrategyError(
+            "strategy.evaluate_with=fold_mean needs strategy.stacking=cross_fit (in_sample "
+            f"trains no fold nets), got stacking={s.get('stacking')!r}"
+        )
+    return how
+
+
 def stacking_features(
     cfg: DictConfig,
     dm: FillDataModule,
     store: ModelStore,
     modalities: list[str],
     nets: dict[str, nn.Module],
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, dict[str, list[nn.Module]]]:
     """Training inputs of the mid-fusion net: the unimodal outputs on the training rows,
     in-sample (the paper) or out-of-fold (cross_fit: each row predicted by nets that never
-    saw it)."""
+    saw it); and the fold nets of each sense (none in-sample)."""
     rows = dm.train_rows
     if cfg.strategy.stacking == "in_sample":
-        return torch.cat([predict_probs(nets[m], m, dm, rows) for m in modalities], 1)
+        return torch.cat([predict_probs(nets[m], m, dm, rows) for m in modalities], 1), {}
     if cfg.strategy.stacking != "cross_fit":
         raise StrategyError(
             f"strategy.stacking must be in_sample or cross_fit, got {cfg.strategy.stacking!r}"
@@ -231,15 +263,17 @@ def stacking_features(
     k = int(cfg.strategy.folds)
     feats = torch.zeros(len(rows), len(modalities) * dm.num_classes)
     position = {int(r): i for i, r in enumerate(rows)}
+    fold_nets: dict[str, list[nn.Module]] = {m: [] for m in modalities}
     for f, held_out in enumerate(_folds(dm, rows, k, int(cfg.seed))):
         fit_rows = np.setdiff1d(rows, held_out)
         at = torch.as_tensor([position[int(r)] for r in held_out])
         for j, m in enumerate(modalities):
             net = unimodal_net(cfg, dm, store, m, fit_rows, fold=(f, k))
+            fold_nets[m].append(net)
             feats[at, j * dm.num_classes : (j + 1) * dm.num_classes] = predict_probs(
                 net, m, dm, held_out
             )
-    return feats
+    return feats, fold_nets
 
 
 def build_strategy(
@@ -248,9 +282,10 @@ def build_strategy(
     store: ModelStore,
     modalities: list[str],
     world_size: int = 1,
-) -> tuple[Classifier, DataLoader | None]:
-    """The module to evaluate, and the loader ``trainer.fit`` trains it on (None: nothing to
-    train)."""
+) -> tuple[Classifier, Callable[[], DataLoader] | None]:
+    """The module to evaluate, and what makes the loader ``trainer.fit`` trains it on (None:
+    nothing to train). A factory, called in Lightning's ``train_dataloader`` hook: under DDP
+    the process group exists only then, and each rank's loader must batch its own share."""
     s = cfg.strategy
     mods = sorted(modalities)
 
@@ -272,11 +307,14 @@ def build_strategy(
             optimizer=instantiate(s.optimizer),
             step_rows=int(s.batch_size),
         )
-        return module, dm.loader(dm.train_rows, True, train_batch())
+        return module, lambda: dm.loader(dm.train_rows, True, train_batch())
     nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in mods}
     if s.kind == "vote":
         return VoteModule(nets=nets, rule=s.rule), None
-    feats = stacking_features(cfg, dm, store, mods, nets)
+    evaluate_with = _evaluate_with(s)
+    feats, fold_nets = stacking_features(cfg, dm, store, mods, nets)
+    if evaluate_with == "fold_mean":  # validation inputs like the training inputs
+        nets = {m: FoldMean(fold_nets[m]) for m in mods}
     labels = torch.from_numpy(dm.labels[dm.train_rows])
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     fusion = instantiate(s.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
@@ -284,13 +322,11 @@ def build_strategy(
         nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer), step_rows=int(s.batch_size)
     )
     ds = FeatureSet(feats, labels)
-    loader = DataLoader(
-        ds,
-        batch_sampler=BatchSampler(
-            EpochShuffle(len(ds), int(cfg.seed)), train_batch(), drop_last=False
-        ),
-        collate_fn=_identity,
-    )
+
+    def loader() -> DataLoader:
+        sampler = batch_sampler(ds, True, train_batch(), int(cfg.seed))
+        return DataLoader(ds, batch_sampler=sampler, collate_fn=_identity)
+
     return module, loader
 
 
@@ -319,5 +355,7 @@ def module_skeleton(
     nets = {m: uni(m) for m in mods}
     if s.kind == "vote":
         return VoteModule(nets=nets, rule=s.rule)
+    if _evaluate_with(s) == "fold_mean":
+        nets = {m: FoldMean([uni(m) for _ in range(int(s.folds))]) for m in mods}
     fusion = instantiate(s.net, in_dim=len(mods) * num_classes, num_classes=num_classes)
     return MidFusionModule(nets=nets, fusion=fusion)

@@ -92,6 +92,7 @@ def _train_cli(cfg: dict, run_dir: Path, *extra: str):
         f"data.cache_dir={cfg['cache_dir']}",
         f"store_dir={run_dir.parent / 'store'}",
         f"hydra.run.dir={run_dir}",
+        "unimodal=paper",  # the tiny data is too small for an inner split by recording
         "unimodal.tactile.epochs=2",
         *extra,
     )
@@ -107,6 +108,7 @@ def test_a_failed_rerun_of_another_config_leaves_no_old_result(tiny_cache_cfg, t
     proc = _train_cli(tiny_cache_cfg, d, "strategy=tactile", "unimodal.tactile.batch_size=0")
     assert proc.returncode == 2 and "unimodal.tactile.batch_size" in proc.stderr
     assert not (d / "metrics.json").exists() and not (d / "predictions.csv").exists()
+    assert not (d / "split.json").exists() and not list(d.glob("events.out.tfevents.*"))
     runs, failed = collect(tmp_path)
     assert runs == [] and [f["run_dir"] for f in failed] == ["run"]
 

@@ -221,13 +221,23 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
 
 FAILURE_MARKER = "FAILED.txt"
 # What a run writes as its result; a run directory holds them for its current config or not at all.
-RESULTS = ("metrics.json", "predictions.csv", "model.json", "config.yaml", "normalisation.npz")
+RESULTS = (
+    "metrics.json",
+    "predictions.csv",
+    "split.json",
+    "model.json",
+    "config.yaml",
+    "normalisation.npz",
+    "hparams.yaml",
+    "events.out.tfevents.*",  # TensorBoard: the old config's curves and hparams
+)
 
 
 def clear_results(run_dir: Path) -> None:
-    """Remove a run's result and checkpoints (another config's, or a failed run's)."""
-    for name in RESULTS:
-        (run_dir / name).unlink(missing_ok=True)
+    """Remove a run's result, TensorBoard events and checkpoints (another config's)."""
+    for pattern in RESULTS:
+        for path in run_dir.glob(pattern):
+            path.unlink(missing_ok=True)
     shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
 
 

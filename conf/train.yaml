@@ -2,7 +2,7 @@
 defaults:
   - _self_
   - data: simulated
-  - unimodal: paper
+  - unimodal: selected        # model selection + calibration; unimodal=paper: the paper's fixed epochs
   - strategy: tactile
   - trainer: cpu
   - logger: tensorboard

@@ -69,7 +69,12 @@ def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
     return cfg
 
 
+# The tiny dataset has 2 lifts per class: the recording split leaves one per class for
+# training, too few to carve an inner validation set from by recording, so the tiny runs use
+# the paper's recipe (fixed epochs). The default recipe (unimodal=selected) is tested on the
+# known-answer data (tests/test_known_answer.py) and on the tiny data under split=sample.
 TINY_TRAINING = [
+    "unimodal=paper",
     "unimodal.vision.epochs=2",
     "unimodal.tactile.epochs=2",
     "unimodal.proprio.epochs=3",
@@ -91,4 +96,35 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
         overrides.append("strategy.folds=2")
     if strategy not in ("mid_fusion", "sensor_fusion"):
         overrides.remove("strategy.epochs=2")
+    if any(o.startswith("unimodal=") for o in extra or []):
+        overrides.remove("unimodal=paper")  # the test picks its recipe
     return fillsense_config.compose_config("train", overrides + (extra or []))
+
+
+@pytest.fixture(scope="session")
+def known_answer(tmp_path_factory) -> dict:
+    """The known-answer recordings (tests/knownanswer.py: Gaussian features of another
+    robot's topics), their data config in a Hydra search path, the cache built once."""
+    import knownanswer
+    from fillsense.ingest import ingest, ingest_settings
+
+    root = tmp_path_factory.mktemp("knownanswer")
+    dataset = knownanswer.write_dataset(root / "dataset")
+    conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
+    data = knownanswer.data_config(dataset, root / "cache")
+    cache = ingest(ingest_settings(data), progress=False)
+    return {"root": root, "dataset": dataset, "conf": conf, "cache": cache, "data": data}
+
+
+def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None):
+    """The train config on the known-answer data (its data config found through Hydra)."""
+    return fillsense_config.compose_config(
+        "train",
+        [
+            f"hydra.searchpath=[file://{ka['conf']}]",
+            "data=knownanswer",
+            f"strategy={strategy}",
+            f"store_dir={ka['root'] / 'store'}",
+            *(extra or []),
+        ],
+    )

@@ -2,6 +2,9 @@
 # batch_size: rows per optimizer step. batches_per_read: batches the loader reads at once; they
 # are still stepped through one by one (the same updates), and Lightning's cost per batch, more
 # than a tiny MLP's step, is paid once for them. Adam fused: one kernel for all parameters.
+# No model selection, no calibration: fixed epochs, as in the paper (conf/unimodal/selected.yaml
+# is the default recipe).
+name: paper
 vision:
   net: {_target_: fillsense.nets.build_cnn, blocks: 8, channels: 16, dense: 64}
   optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}

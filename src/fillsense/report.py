@@ -373,6 +373,141 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     return written
 
 
+def calibration_summary(runs: list[dict]) -> list[dict]:
+    """Per strategy x senses x variant x split (the main table's groups; the unimodal
+    recipe is a variant): mean ECE and NLL over the runs that report them (a hard vote's
+    vote shares are no probabilities), each fused sense's mean ECE, and the reliability
+    bins summed over runs."""
+    variant = variants(runs)
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for m in sorted(runs, key=lambda m: m["run_dir"]):
+        if m.get("ece") is None or not m.get("reliability"):
+            continue
+        key = (m["strategy"], "+".join(m["modalities"]), variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
+        groups[key].append(m)
+
+    def order(key):
+        return (ORDER.index(key[0]) if key[0] in ORDER else len(ORDER), *key)
+
+    out = []
+    for key in sorted(groups, key=order):
+        ms = groups[key]
+        senses = sorted({s for m in ms for s in m.get("modality_calibration") or {}})
+        out.append(
+            {
+                "strategy": key[0],
+                "modalities": key[1],
+                "variant": key[2],
+                "split": key[3],
+                "n_runs": len(ms),
+                "ece": float(np.mean([m["ece"] for m in ms])),
+                "nll": float(np.mean([m["nll"] for m in ms])),
+                "sense_ece": {
+                    s: float(np.mean([m["modality_calibration"][s]["ece"] for m in ms]))
+                    for s in senses
+                },
+                "bins": {
+                    k: np.sum([np.array(m["reliability"][k], float) for m in ms], axis=0)
+                    for k in ("count", "confidence_sum", "correct")
+                },
+            }
+        )
+    return out
+
+
+def _calibration_tag(c: dict) -> str:
+    parts = [c["modalities"] if "+" in c["modalities"] else "", c["variant"], c["split"]]
+    return c["strategy"] + "".join(f" ({p})" for p in parts if p)
+
+
+def calibration_md(summary: list[dict]) -> list[str]:
+    """The report's calibration section: ECE and NLL per group, the fused senses' ECE."""
+    if not summary:
+        return []
+    md = [
+        "",
+        "## Calibration (validation; mean over runs)",
+        "",
+        "Expected calibration error (15 confidence bins, L1) and negative log-likelihood of the "
+        "strategy's class probabilities; for fusions also each fused sense's ECE. With "
+        "`unimodal=selected` each unimodal net is temperature-scaled on its inner validation "
+        "set. Hard votes output vote shares, not probabilities: not listed.",
+        "",
+        "| strategy | runs | ECE | NLL | senses' ECE |",
+        "|---|---|---|---|---|",
+    ]
+    for c in summary:
+        senses = ", ".join(f"{s} {v:.3f}" for s, v in c["sense_ece"].items()) or "-"
+        md.append(
+            f"| {_calibration_tag(c)} | {c['n_runs']} | {c['ece']:.3f} | {c['nll']:.3f} | "
+            f"{senses} |"
+        )
+    return md
+
+
+def write_calibration_csv(path: Path, summary: list[dict]) -> None:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["strategy", "modalities", "variant", "split", "n_runs", "ece", "nll", "senses_ece"]
+        )
+        for c in summary:
+            w.writerow(
+                [c["strategy"], c["modalities"], c["variant"], c["split"], c["n_runs"]]
+                + [f"{c['ece']:.4f}", f"{c['nll']:.4f}"]
+                + [" ".join(f"{s}={v:.4f}" for s, v in c["sense_ece"].items())]
+            )
+
+
+def reliability_figure(c: dict):
+    """A reliability diagram: accuracy against confidence per bin (bars), the diagonal, and
+    the share of samples per bin."""
+    from matplotlib import pyplot as plt
+
+    count, conf, correct = (c["bins"][k] for k in ("count", "confidence_sum", "correct"))
+    n = len(count)
+    edges = np.linspace(0, 1, n + 1)
+    used = count > 0
+    acc = np.divide(correct, count, out=np.zeros(n), where=used)
+    mean_conf = np.divide(conf, count, out=np.zeros(n), where=used)
+    fig, (ax, share) = plt.subplots(
+        2, 1, figsize=(4.6, 5.2), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+    )
+    ax.bar(edges[:-1], acc, width=1 / n, align="edge", edgecolor="k", alpha=0.75, label="accuracy")
+    ax.plot(mean_conf[used], acc[used], "o", color="C1", ms=3, label="mean confidence")
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
+    ax.set_ylabel("accuracy")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"{_calibration_tag(c)}\nECE {c['ece']:.3f}, NLL {c['nll']:.3f}", fontsize=8)
+    share.bar(edges[:-1], count / max(count.sum(), 1), width=1 / n, align="edge", color="C2")
+    share.set_xlabel("confidence")
+    share.set_ylabel("share")
+    fig.tight_layout()
+    return fig
+
+
+def reliability_plots(sweep: Path, summary: list[dict]) -> list[str]:
+    """One reliability_<group>.png per calibration group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    written = []
+    for c in summary:
+        tag = "_".join(p for p in (c["strategy"], c["modalities"], c["variant"], c["split"]) if p)
+        name = "reliability_" + "".join(ch if ch.isalnum() or ch in "-_+=." else "_" for ch in tag)
+        name += ".png"
+        fig = reliability_figure(c)
+        with atomic_path(sweep / name) as tmp:
+            fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        written.append(name)
+    return written
+
+
 def report(sweep: Path, plots: bool = True) -> str:
     if not sweep.is_dir():
         raise ReportError(f"{sweep}: no such sweep directory")
@@ -433,6 +568,9 @@ def report(sweep: Path, plots: bool = True) -> str:
                 + ["" if r["per_class"][c] is None else f"{r['per_class'][c]:.2f}" for c in names]
             )
     images = _plots(sweep, rows, several) if plots else []
+    calibrated = calibration_summary(runs)
+    write_calibration_csv(sweep / "calibration.csv", calibrated)
+    images += reliability_plots(sweep, calibrated) if plots else []
     keys = [k for k in grouping["keys"] if k != SPLIT_KEY]
     grouped = (
         "Runs are grouped by strategy"
@@ -487,6 +625,7 @@ def report(sweep: Path, plots: bool = True) -> str:
     if und:
         md += ["", "## Hard vote: undecided (ties, counted as wrong)", ""]
         md += [f"- {_tag(r, True)}: {r['undecided']:.1f} % of samples" for r in und]
+    md += calibration_md(calibrated)
     if warnings:
         md += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
     md += ["", "## Failed runs", ""]

@@ -159,7 +159,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         callbacks=[metrics_cb, _stamp_callback(stamp), *callbacks],
         default_root_dir=str(run_dir),
     )
-    store = ModelStore(cfg.store_dir)
+    # the nets the store trains for this run log their learning curves under it
+    store = ModelStore(cfg.store_dir, log_dir=run_dir if logger else None)
     module, train_loader = build_strategy(cfg, dm, store, modalities, world_size=trainer.world_size)
     if train_loader is not None:
         # a run killed midway goes on from its last epoch (same run directory, same config)
@@ -180,6 +181,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "modalities": modalities,
         "seed": int(cfg.seed),
         "split": dm.split_method,
+        "recipe": cfg.unimodal.get("name"),  # conf/unimodal/: paper or selected
         "config_hash": stamp["config_hash"],
         "config": flat_config(json.loads(json.dumps(config_content(cfg), default=str))),
     }
@@ -196,9 +198,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 "modalities": ",".join(modalities),
                 "seed": int(cfg.seed),
                 "split": dm.split_method,
+                "recipe": str(cfg.unimodal.get("name")),
             },
             {
                 "hp/accuracy": metrics["accuracy"],
+                **(
+                    {"hp/ece": metrics["ece"], "hp/nll": metrics["nll"]}
+                    if metrics["ece"] is not None
+                    else {}
+                ),
                 **{
                     f"hp/acc_{c}": v
                     for c, v in metrics["per_class_accuracy"].items()

@@ -245,6 +245,30 @@ class FillDataModule(L.LightningDataModule):
             "val": self.val_rows.tolist(),
         }
 
+    def inner_split(
+        self, rows: np.ndarray, fraction: float, seed: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """An inner validation set carved from ``rows`` (the training split, or a fold of it)
+        by the outer split's rule: whole recordings, stratified by class, under
+        ``split.method=recording``; random samples under ``sample``. Model selection reads
+        only these rows, never the outer validation split. Returns (fit rows, inner rows),
+        both cache row indices."""
+        if not 0 < fraction < 1:
+            raise DataConfigError(f"inner validation fraction must be in (0, 1), got {fraction}")
+        rows = np.asarray(rows)
+        if self.split_method == "recording":
+            fit, inner = recording_split(self.recordings[rows], self.labels[rows], fraction, seed)
+        else:
+            fit, inner = sample_split(len(rows), fraction, seed)
+        if len(fit) == 0 or len(inner) == 0:
+            raise DataConfigError(
+                f"the inner {self.split_method} split of {len(rows)} training samples left an "
+                "empty side (a class needs >= 2 training recordings to give one to it); use "
+                "more recordings, unimodal=paper (fixed epochs, no selection) or "
+                "data.split.method=sample"
+            )
+        return rows[fit], rows[inner]
+
     def save_split(self, path: str | os.PathLike) -> None:
         path = Path(path)
         write_text(path, json.dumps(self.split_info()))

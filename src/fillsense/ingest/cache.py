@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fillsense import __version__
+from fillsense.atomic import write_text
 from fillsense.bags.reader import BagReadError, recording_name
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
@@ -44,9 +45,49 @@ def _hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _file_key(path: Path) -> list:
+class FileDigests:
+    """Content digests (SHA-256) of the recordings' files, so that a cache key depends on what
+    the files hold, never on where they lie or when they were written: a copy of a dataset
+    in another folder, with new modification times, has the same key. Each file is hashed
+    once; the digest is remembered in ``<cache_dir>/shards/file_digests.json`` against the file's
+    path, size, modification and change times and inode, and read again only when one of
+    them changes."""
+
+    NAME = "file_digests.json"
+
+    def __init__(self, cache_dir: Path) -> None:
+        self.path = cache_dir / self.NAME
+        try:
+            self.known: dict[str, list] = json.loads(self.path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            self.known = {}
+        self.changed = False
+
+    def digest(self, file: Path) -> str:
+        st = file.stat()
+        # ctime too: a rewrite that restores the modification time still changes it
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+        where = str(file.resolve())
+        entry = self.known.get(where)
+        if entry is not None and entry[:-1] == stamp:
+            return entry[-1]
+        with open(file, "rb") as f:
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
+        self.known[where] = [*stamp, digest]
+        self.changed = True
+        return digest
+
+    def save(self) -> None:
+        if self.changed:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            write_text(self.path, json.dumps(self.known, indent=0, sort_keys=True))
+            self.changed = False
+
+
+def _file_key(path: Path, digests: FileDigests) -> list:
+    """The recording's files by name, size and content digest (no path, no time)."""
     files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+    return [[p.name, p.stat().st_size, digests.digest(p)] for p in files]
 
 
 def read_manifest(dataset: Path, class_names: tuple[str, ...]) -> dict[str, dict[str, str]]:
@@ -111,15 +152,18 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None, str]:
         except AnnotationError as e:
             raise IngestError(str(e)) from None
     settings_key = _hash([CACHE_FORMAT, s.fingerprint()])
+    digests = FileDigests(s.cache_dir / "shards")  # beside the per-recording shards
     jobs = []
     for rec, path in recordings.items():
         row = manifest[rec]
-        key = _hash([settings_key, rec, row, _file_key(path), boxes.digest(rec) if boxes else None])
+        files = _file_key(path, digests)
+        key = _hash([settings_key, rec, row, files, boxes.digest(rec) if boxes else None])
         jobs.append(
             RecordingJob(
                 rec, path, row["label"], row, s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
             )
         )
+    digests.save()
     return jobs, boxes, _hash([settings_key, [j.shard.name for j in jobs]])[:16]
 
 

@@ -3,6 +3,9 @@ trained here. Everything that varies is in the composed config."""
 
 from __future__ import annotations
 
+import logging
+import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,12 +13,17 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader
 
 from fillsense.data import FillDataModule
 from fillsense.data.datamodule import batch_sampler
+from fillsense.ingest import DataConfigError
+from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
+from fillsense.strategies.metrics import LearningCurve
 from fillsense.strategies.modules import (
     Classifier,
     MidFusionModule,
@@ -26,6 +34,7 @@ from fillsense.strategies.modules import (
 from fillsense.strategies.store import ModelStore, store_key, versioned
 
 KINDS = ("unimodal", "vote", "mid_fusion", "sensor_fusion")
+log = logging.getLogger(__name__)
 
 
 class StrategyError(ValueError):
@@ -67,12 +76,43 @@ def check_strategy(
     if unimodal is not None and kind != "sensor_fusion":  # sensor fusion trains no unimodal net
         for m in modalities:
             _check_batching(f"unimodal.{m}", unimodal[m])
+            _check_selection(f"unimodal.{m}", unimodal[m])
+
+
+def _check_selection(where: str, c: DictConfig) -> None:
+    """The model-selection keys of a unimodal recipe (conf/unimodal/selected.yaml)."""
+    sel = c.get("selection")
+    if sel is None:
+        if c.get("calibrate"):
+            raise StrategyError(
+                f"{where}.calibrate needs {where}.selection: the temperature is fitted on the "
+                "inner validation set that selection carves from the training split"
+            )
+        return
+    fraction = sel.get("inner_fraction")
+    if not isinstance(fraction, float) or not 0 < fraction < 1:
+        raise StrategyError(f"{where}.selection.inner_fraction must be in (0, 1), got {fraction!r}")
+    patience = sel.get("patience")
+    if not isinstance(patience, int) or isinstance(patience, bool) or patience < 1:
+        raise StrategyError(
+            f"{where}.selection.patience must be a positive integer, got {patience!r}"
+        )
+    if sel.get("monitor") not in ("loss", "accuracy"):
+        raise StrategyError(
+            f"{where}.selection.monitor must be loss or accuracy, got {sel.get('monitor')!r}"
+        )
 
 
 def net_inputs(modality: str, dims: dict) -> dict[str, int]:
     """The input keyword of a unimodal net builder: image side for the CNN, width for MLPs."""
     d = dims[modality]
     return {"image_size": d[0]} if modality == "vision" else {"in_dim": d[0]}
+
+
+def class_prior(labels: np.ndarray, num_classes: int) -> torch.Tensor:
+    """Class frequencies of ``labels`` (the training split's): the product vote's prior."""
+    counts = np.bincount(labels, minlength=num_classes).astype(np.float64)
+    return torch.from_numpy(counts / counts.sum())
 
 
 def _seed_for(key: str) -> int:
@@ -83,15 +123,21 @@ def trainer_for(cfg: DictConfig, **overrides) -> L.Trainer:
     return instantiate(cfg.trainer, **overrides)
 
 
-def predict_probs(
+def predict_logits(
     net: nn.Module, modality: str, dm: FillDataModule, rows: np.ndarray
 ) -> torch.Tensor:
     net.eval()
     out = []
     with torch.no_grad():
         for batch in dm.loader(rows, shuffle=False, batch_size=256, modalities=[modality]):
-            out.append(net(batch[modality]).softmax(-1))
+            out.append(net(batch[modality]))
     return torch.cat(out) if out else torch.zeros(0, dm.num_classes)
+
+
+def predict_probs(
+    net: nn.Module, modality: str, dm: FillDataModule, rows: np.ndarray
+) -> torch.Tensor:
+    return predict_logits(net, modality, dm, rows).softmax(-1)
 
 
 def unimodal_net(
@@ -130,41 +176,140 @@ def unimodal_net(
             f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
         )
     L.seed_everything(seed, workers=True, verbose=False)
-    net = instantiate(ucfg.net, **net_inputs(modality, dm.dims), num_classes=dm.num_classes)
+    net = unimodal_skeleton(ucfg, modality, dm.dims, dm.num_classes)
+    name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
     def train(net: nn.Module) -> None:
-        rows_per_step = int(ucfg.batch_size)
-        module = UnimodalModule(
-            net=net,
-            modality=modality,
-            optimizer=instantiate(ucfg.optimizer),
-            step_rows=rows_per_step,
+        _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
+
+    return store.get_or_train(key, material, net, train)
+
+
+def unimodal_skeleton(ucfg: DictConfig, modality: str, dims: dict, num_classes: int) -> nn.Module:
+    """The recipe's untrained net of ``modality``; wrapped in a temperature when the recipe
+    calibrates (``calibrate: true``), so that the temperature is stored with the weights."""
+    net = instantiate(ucfg.net, **net_inputs(modality, dims), num_classes=num_classes)
+    return TemperatureScaled(net) if ucfg.get("calibrate") else net
+
+
+def _train_unimodal(
+    cfg: DictConfig,
+    ucfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modality: str,
+    rows: np.ndarray,
+    net: nn.Module,
+    seed: int,
+    name: str,
+) -> None:
+    """Train ``net`` on ``rows`` by the recipe ``ucfg``. With ``selection`` an inner validation
+    set is carved from ``rows`` (``FillDataModule.inner_split``): the net is fitted on the
+    rest, Lightning's EarlyStopping and ModelCheckpoint watch the inner metric, the best
+    epoch's weights are kept, and with ``calibrate`` the temperature is fitted on the inner
+    rows. Learning curves go to TensorBoard under the run that trains the net
+    (``<run>/nets/<name>/``)."""
+    sel = ucfg.get("selection")
+    calibrated = isinstance(net, TemperatureScaled)
+    base = net.net if calibrated else net
+    rows_per_step = int(ucfg.batch_size)
+    fit_rows, inner = rows, None
+    if sel is not None:
+        try:
+            fit_rows, inner = dm.inner_split(rows, float(sel.inner_fraction), seed)
+        except DataConfigError as e:
+            raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
+    module = UnimodalModule(
+        net=base,
+        modality=modality,
+        optimizer=instantiate(ucfg.optimizer),
+        step_rows=rows_per_step,
+        lr_schedule=instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None,
+    )
+    callbacks: list = []
+    best = ckpt_dir = None
+    best_epoch = None
+    if inner is not None:
+        monitor, mode = f"inner/{sel.monitor}", "max" if sel.monitor == "accuracy" else "min"
+        ckpt_dir = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=store.root))
+        best = ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="best",
+            monitor=monitor,
+            mode=mode,
+            save_top_k=1,
+            save_last=False,
+            save_weights_only=True,
         )
-        # One device: the store trains under a file lock, which a DDP launch (the other ranks
-        # re-run the script and would wait on that lock) cannot share; the unimodal nets are
-        # small, and the ranks then find them in the store.
-        trainer = trainer_for(
-            cfg,
-            max_epochs=int(ucfg.epochs),
-            logger=False,
-            enable_checkpointing=False,
-            enable_model_summary=False,
-            callbacks=[],
-            devices=1,
-            num_nodes=1,
-            strategy="auto",
+        callbacks = [
+            LearningCurve("inner"),
+            EarlyStopping(
+                monitor=monitor,
+                mode=mode,
+                patience=int(sel.patience),
+                min_delta=float(sel.get("min_delta", 0.0)),
+            ),
+            best,
+        ]
+    logger = (
+        TensorBoardLogger(
+            save_dir=str(store.log_dir), name="nets", version=name, default_hp_metric=False
         )
+        if store.log_dir is not None
+        else False
+    )
+    # One device: the store trains under a file lock, which a DDP launch (the other ranks
+    # re-run the script and would wait on that lock) cannot share; the unimodal nets are
+    # small, and the ranks then find them in the store.
+    trainer = trainer_for(
+        cfg,
+        max_epochs=int(ucfg.epochs),
+        logger=logger,
+        enable_checkpointing=best is not None,
+        enable_model_summary=False,
+        callbacks=callbacks,
+        devices=1,
+        num_nodes=1,
+        strategy="auto",
+    )
+    try:
         trainer.fit(
             module,
             train_dataloaders=dm.loader(
-                rows,
+                fit_rows,
                 shuffle=True,
                 batch_size=rows_per_step * int(ucfg.batches_per_read),
                 modalities=[modality],
             ),
+            val_dataloaders=(
+                dm.loader(inner, shuffle=False, batch_size=1024, modalities=[modality])
+                if inner is not None
+                else None
+            ),
         )
-
-    return store.get_or_train(key, material, net, train)
+        if best is not None:
+            kept = torch.load(best.best_model_path, weights_only=True, map_location="cpu")
+            module.load_state_dict(kept["state_dict"])
+            best_epoch = int(kept["epoch"])
+    finally:
+        if ckpt_dir is not None:
+            shutil.rmtree(ckpt_dir, ignore_errors=True)
+    if inner is None:
+        return
+    logits = predict_logits(base, modality, dm, inner)
+    labels = torch.from_numpy(dm.labels[inner])
+    before = calibration(logits.softmax(-1), labels)
+    summary = {"best_epoch": best_epoch, "epochs_run": trainer.current_epoch}
+    if calibrated:
+        t = fit_temperature(logits, labels)
+        net.temperature.fill_(t)
+        after = calibration((logits / t).softmax(-1), labels)
+        summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
+    log.info("%s: %s", name, summary)
+    if logger:
+        for k, v in summary.items():
+            logger.experiment.add_scalar(f"selection/{k}", v, 0)
+        logger.experiment.flush()
 
 
 def _folds(dm: FillDataModule, rows: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
@@ -310,7 +455,10 @@ def build_strategy(
         return module, lambda: dm.loader(dm.train_rows, True, train_batch())
     nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in mods}
     if s.kind == "vote":
-        return VoteModule(nets=nets, rule=s.rule), None
+        prior = (
+            class_prior(dm.labels[dm.train_rows], dm.num_classes) if s.rule == "product" else None
+        )
+        return VoteModule(nets=nets, rule=s.rule, prior=prior), None
     evaluate_with = _evaluate_with(s)
     feats, fold_nets = stacking_features(cfg, dm, store, mods, nets)
     if evaluate_with == "fold_mean":  # validation inputs like the training inputs
@@ -345,7 +493,7 @@ def module_skeleton(
     mods = sorted(modalities)
 
     def uni(m: str) -> nn.Module:
-        return instantiate(cfg.unimodal[m].net, **net_inputs(m, dims), num_classes=num_classes)
+        return unimodal_skeleton(cfg.unimodal[m], m, dims, num_classes)
 
     if s.kind == "unimodal":
         return UnimodalModule(net=uni(mods[0]), modality=mods[0])
@@ -354,7 +502,9 @@ def module_skeleton(
         return SensorFusionModule(net=net, modalities=mods)
     nets = {m: uni(m) for m in mods}
     if s.kind == "vote":
-        return VoteModule(nets=nets, rule=s.rule)
+        # the prior is a buffer of the checkpoint: a placeholder until it is loaded
+        prior = torch.full((num_classes,), 1.0 / num_classes) if s.rule == "product" else None
+        return VoteModule(nets=nets, rule=s.rule, prior=prior)
     if _evaluate_with(s) == "fold_mean":
         nets = {m: FoldMean([uni(m) for _ in range(int(s.folds))]) for m in mods}
     fusion = instantiate(s.net, in_dim=len(mods) * num_classes, num_classes=num_classes)

@@ -1,5 +1,6 @@
 """The metrics every strategy shares: accuracy (an undecided vote counts as wrong), accuracy
-per class and the confusion matrix, logged to TensorBoard and kept for metrics.json."""
+per class, the confusion matrix and the calibration of the class probabilities (ECE, NLL,
+reliability bins), logged to TensorBoard and kept for metrics.json."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
 from fillsense.atomic import atomic_path
+from fillsense.strategies.calibration import calibration
 from fillsense.strategies.voting import UNDECIDED
 
 log = logging.getLogger(__name__)
@@ -23,6 +25,40 @@ log = logging.getLogger(__name__)
 def _atomic_write(path: Path, write) -> None:
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         write(f)
+
+
+def _scores_are_probabilities(pl_module) -> bool:
+    """A hard vote's scores are vote shares, not class probabilities: no ECE or NLL."""
+    return getattr(pl_module, "rule", None) != "hard"
+
+
+class LearningCurve(L.Callback):
+    """``<prefix>/loss`` (NLL), ``<prefix>/accuracy`` and ``<prefix>/ece`` of each validation
+    epoch, logged where EarlyStopping and ModelCheckpoint read them (the inner validation
+    set of a unimodal net's model selection)."""
+
+    def __init__(self, prefix: str) -> None:
+        self.prefix = prefix
+        self._probs: list[torch.Tensor] = []
+        self._labels: list[torch.Tensor] = []
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:
+        self._probs, self._labels = [], []
+
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+    ) -> None:
+        self._probs.append(outputs["probs"].detach().float().cpu())
+        self._labels.append(outputs["label"].detach().cpu())
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if not self._probs:
+            return
+        probs, labels = torch.cat(self._probs), torch.cat(self._labels)
+        cal = calibration(probs, labels)
+        accuracy = float((probs.argmax(-1) == labels).float().mean())
+        for name, value in (("loss", cal["nll"]), ("accuracy", accuracy), ("ece", cal["ece"])):
+            pl_module.log(f"{self.prefix}/{name}", value, sync_dist=False)
 
 
 class FillMetrics(L.Callback):
@@ -68,15 +104,23 @@ class FillMetrics(L.Callback):
         support = torch.bincount(label, minlength=c)[:c].tolist()
         absent = [n for n, k in zip(self.class_names, support, strict=True) if k == 0]
         if absent:
-            log.warning(
-                "no validation sample of class %s: its accuracy is n/a", ", ".join(absent)
-            )
+            log.warning("no validation sample of class %s: its accuracy is n/a", ", ".join(absent))
         per = [None if k == 0 else v for v, k in zip(per, support, strict=True)]
         cm = self.confusion(pred, label)[:c].to(torch.int64)
         for metric in (self.accuracy, self.per_class, self.confusion):
             metric.reset()
         undecided = float((r["pred"] == UNDECIDED).float().mean())
         pl_module.log("val/accuracy", acc, sync_dist=False)
+        cal = (
+            calibration(r["probs"].float(), label) if _scores_are_probabilities(pl_module) else None
+        )
+        if cal is not None:
+            pl_module.log("val/ece", cal["ece"], sync_dist=False)
+            pl_module.log("val/nll", cal["nll"], sync_dist=False)
+        per_sense = {
+            m: {k: v for k, v in calibration(p.float(), label).items() if k != "reliability"}
+            for m, p in r["modality_probs"].items()
+        }
         for name, value in zip(self.class_names, per, strict=True):
             if value is not None:
                 pl_module.log(f"val_class/{name}", value, sync_dist=False)
@@ -87,6 +131,8 @@ class FillMetrics(L.Callback):
             "confusion_matrix": cm[:, :c].tolist(),
             "undecided_count": int(cm[:, c].sum()) if cm.shape[1] > c else 0,
             "undecided_fraction": undecided,
+            "calibration": cal,
+            "modality_calibration": per_sense,
             "records": r,
         }
         self._log_confusion(trainer, cm[:, :c].numpy())
@@ -147,6 +193,12 @@ class FillMetrics(L.Callback):
             "per_class_accuracy": r["per_class_accuracy"],
             "confusion_matrix": r["confusion_matrix"],
             "undecided_rate": r["undecided_fraction"] if has_undecided else None,
+            # calibration of the strategy's class probabilities (None for a hard vote, whose
+            # scores are vote shares), and of each fused sense's
+            "ece": None if r["calibration"] is None else r["calibration"]["ece"],
+            "nll": None if r["calibration"] is None else r["calibration"]["nll"],
+            "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
+            "modality_calibration": r["modality_calibration"],
         }
         _atomic_write(run_dir / "metrics.json", lambda f: json.dump(metrics, f, indent=2))
         rec = r["records"]

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from fillsense.strategies.voting import hard_vote, soft_vote
+from fillsense.strategies.voting import VOTE_RULES, hard_vote, product_vote, soft_vote
 
 Batch = dict[str, torch.Tensor]
 
@@ -21,11 +21,18 @@ class Classifier(L.LightningModule):
     (the loader reads ``batches_per_read`` batches at once); they are stepped through one by
     one, the same updates as one batch per step, while Lightning's fixed cost per batch,
     larger than a tiny MLP's whole step, is paid once for all of them
-    (benchmarks/bench_train.py). Hence manual optimization."""
+    (benchmarks/bench_train.py). Hence manual optimization, and ``lr_schedule`` (a factory
+    of a torch scheduler over the optimizer) is stepped here once per epoch."""
 
-    def __init__(self, optimizer: Callable | None = None, step_rows: int | None = None) -> None:
+    def __init__(
+        self,
+        optimizer: Callable | None = None,
+        step_rows: int | None = None,
+        lr_schedule: Callable | None = None,
+    ) -> None:
         super().__init__()
         self.optimizer_factory = optimizer
+        self.lr_schedule_factory = lr_schedule
         self.step_rows = step_rows
         self.automatic_optimization = False
 
@@ -53,7 +60,10 @@ class Classifier(L.LightningModule):
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
-        return self.optimizer_factory(params)
+        optimizer = self.optimizer_factory(params)
+        if self.lr_schedule_factory is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": self.lr_schedule_factory(optimizer)}
 
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         loss = F.cross_entropy(logits, labels)
@@ -71,6 +81,8 @@ class Classifier(L.LightningModule):
             stacked = torch.stack(losses)
             weights = torch.tensor(counts, dtype=stacked.dtype, device=stacked.device)
             self.log("train/loss", (stacked * weights).sum() / weights.sum())
+        if (schedule := self.lr_schedulers()) is not None:
+            schedule.step()  # manual optimization: Lightning leaves it to the module
 
 
 def _probs_record(logits: torch.Tensor) -> dict:
@@ -88,8 +100,9 @@ class UnimodalModule(Classifier):
         modality: str,
         optimizer: Callable | None = None,
         step_rows: int | None = None,
+        lr_schedule: Callable | None = None,
     ):
-        super().__init__(optimizer, step_rows)
+        super().__init__(optimizer, step_rows, lr_schedule)
         self.net, self.modality = net, modality
 
     def forward(self, batch: Batch) -> torch.Tensor:
@@ -108,14 +121,22 @@ def _modality_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor
 
 
 class VoteModule(Classifier):
-    """Hard (one vote per sense, ties undecided) or soft (summed probabilities) voting over
-    trained unimodal nets."""
+    """Hard (one vote per sense, ties undecided), soft (summed probabilities) or product
+    (summed log-probabilities minus (n-1) log priors: the posterior of senses independent
+    given the class) voting over trained unimodal nets. ``prior``: the class frequencies of
+    the training split, which the product rule needs (a buffer: saved with the run)."""
 
-    def __init__(self, *, nets: dict[str, nn.Module], rule: str) -> None:
+    def __init__(
+        self, *, nets: dict[str, nn.Module], rule: str, prior: torch.Tensor | None = None
+    ) -> None:
         super().__init__()
-        if rule not in ("hard", "soft"):
-            raise ValueError(f"rule must be hard or soft, got {rule!r}")
+        if rule not in VOTE_RULES:
+            raise ValueError(f"rule must be one of {VOTE_RULES}, got {rule!r}")
         self.nets, self.rule = nn.ModuleDict(nets), rule
+        if rule == "product":
+            if prior is None:
+                raise ValueError("the product rule needs the class prior (training split)")
+            self.register_buffer("log_prior", prior.double().clamp_min(1e-12).log().float())
 
     def evaluate(self, batch: Batch) -> dict:
         per = _modality_probs(self.nets, batch)
@@ -123,6 +144,9 @@ class VoteModule(Classifier):
         if self.rule == "hard":
             pred = hard_vote(stacked.argmax(-1), stacked.shape[-1])
             scores = F.one_hot(stacked.argmax(-1), stacked.shape[-1]).float().mean(0)
+        elif self.rule == "product":
+            scores = product_vote(stacked, self.log_prior)
+            pred = scores.argmax(-1)
         else:
             pred = soft_vote(stacked)
             scores = stacked.mean(0)

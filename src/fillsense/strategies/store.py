@@ -37,8 +37,12 @@ def versioned(material: dict[str, Any]) -> dict[str, Any]:
 
 
 class ModelStore:
-    def __init__(self, root: str | os.PathLike) -> None:
+    def __init__(self, root: str | os.PathLike, log_dir: str | os.PathLike | None = None) -> None:
+        """``log_dir``: where the nets this store trains write their learning curves
+        (TensorBoard, ``<log_dir>/nets/<net>/``): the run directory of the run that trains
+        them; None writes none."""
         self.root = Path(root)
+        self.log_dir = Path(log_dir) if log_dir is not None else None
         self.root.mkdir(parents=True, exist_ok=True)
         self.trained: list[str] = []
         self.reused: list[str] = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 UNDECIDED = -1
+VOTE_RULES = ("hard", "soft", "product")
 
 
 def hard_vote(preds: torch.Tensor, num_classes: int) -> torch.Tensor:
@@ -20,3 +21,13 @@ def hard_vote(preds: torch.Tensor, num_classes: int) -> torch.Tensor:
 def soft_vote(probs: torch.Tensor) -> torch.Tensor:
     """``probs`` (modalities, N, C) -> (N,) argmax of the summed probabilities."""
     return probs.sum(0).argmax(1)
+
+
+def product_vote(probs: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+    """``probs`` (modalities, N, C) calibrated posteriors p(c | x_m) -> (N, C) the fused
+    posterior of senses that are independent given the class (a product of experts):
+    p(c | x_1..x_n) ~ prod_m p(c | x_m) / p(c)^(n-1), normalised. With n = 1 it is that
+    sense's own posterior, so a missing sense leaves the rule consistent."""
+    n = probs.shape[0]
+    log_post = probs.clamp_min(1e-12).log().sum(0) - (n - 1) * log_prior.to(probs.dtype)
+    return log_post.log_softmax(-1).exp()

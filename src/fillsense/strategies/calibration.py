@@ -1,0 +1,85 @@
+"""Calibrated class probabilities: temperature scaling (Guo et al. 2017) of a trained net on
+held-out rows, and the calibration measures every run reports (expected calibration error,
+negative log-likelihood, reliability bins)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+from torchmetrics.functional.classification import multiclass_calibration_error
+
+N_BINS = 15  # confidence bins of the ECE and of the reliability diagram
+EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
+
+
+class TemperatureScaled(nn.Module):
+    """``net``'s logits divided by one scalar temperature (a buffer: stored with the weights,
+    1 until ``fit_temperature`` sets it). The argmax, hence the accuracy, is unchanged."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+        self.register_buffer("temperature", torch.ones(()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x) / self.temperature
+
+
+def fit_temperature(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    """The temperature that minimises the negative log-likelihood of ``labels`` under
+    ``softmax(logits / T)``; optimised over log T (so T > 0) with L-BFGS."""
+    if len(labels) == 0:
+        raise ValueError("temperature scaling needs at least one held-out row")
+    logits, labels = logits.detach().double(), labels.detach()
+    log_t = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([log_t], lr=0.5, max_iter=100, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = F.cross_entropy(logits / log_t.exp(), labels)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    t = float(log_t.detach().exp())
+    if not torch.isfinite(torch.tensor(t)):
+        raise ValueError("temperature scaling diverged (non-finite temperature)")
+    return min(max(t, 1e-2), 1e2)
+
+
+def nll(probs: torch.Tensor, labels: torch.Tensor) -> float:
+    """Mean negative log-likelihood of the true class."""
+    return float(F.nll_loss(probs.clamp_min(EPS).log(), labels))
+
+
+def ece(probs: torch.Tensor, labels: torch.Tensor) -> float:
+    """Expected calibration error (L1, ``N_BINS`` equal-width confidence bins; torchmetrics)."""
+    return float(
+        multiclass_calibration_error(probs, labels, probs.shape[-1], n_bins=N_BINS, norm="l1")
+    )
+
+
+def reliability_bins(probs: torch.Tensor, labels: torch.Tensor) -> dict[str, list]:
+    """Per confidence bin (the ECE's bins): sample count, summed confidence, correct count;
+    sums, so that runs add up (the report's reliability diagram)."""
+    conf, pred = probs.max(-1)
+    # bin i holds confidences in (i/N, (i+1)/N], as torchmetrics bins them
+    idx = (torch.ceil(conf * N_BINS).long() - 1).clamp(0, N_BINS - 1)
+    count = torch.bincount(idx, minlength=N_BINS)
+    conf_sum = torch.zeros(N_BINS, dtype=torch.float64).index_add_(0, idx, conf.double())
+    correct = torch.bincount(idx, weights=(pred == labels).double(), minlength=N_BINS)
+    return {
+        "count": count.tolist(),
+        "confidence_sum": [round(float(v), 6) for v in conf_sum],
+        "correct": [int(v) for v in correct],
+    }
+
+
+def calibration(probs: torch.Tensor, labels: torch.Tensor) -> dict:
+    """ECE, NLL and the reliability bins of class probabilities ``probs`` (N x C)."""
+    return {
+        "ece": ece(probs, labels),
+        "nll": nll(probs, labels),
+        "reliability": reliability_bins(probs, labels),
+    }

@@ -1,0 +1,45 @@
+"""A known answer (issue #12): bags of another robot (one WrenchStamped per finger, a
+30-joint JointState of which the config reads 10) with class-conditional Gaussian features,
+whose Bayes-optimal accuracy the test computes. With the default recipe every unimodal net
+and the best fusion come within 3 points of it and do not fall below a logistic regression
+fitted on the same cached features and split."""
+
+from __future__ import annotations
+
+import pytest
+
+import knownanswer
+from conftest import known_answer_config
+from fillsense.data import build_datamodule
+from fillsense.train import run
+
+BAYES_MARGIN = 0.03  # the issue's target
+# "not below a logistic regression": on ~1100 validation samples two good classifiers that
+# disagree on ~8 % of them differ by ~0.8 points (one standard error) by chance alone
+LOGISTIC_MARGIN = 0.015
+
+
+@pytest.mark.slow
+def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_path):
+    dm = build_datamodule({**known_answer["data"], "seed": 0})
+    dm.setup("fit")
+    ref = {
+        "tactile": knownanswer.validation_reference(dm, ["tactile"]),
+        "proprio": knownanswer.validation_reference(dm, ["proprio"]),
+        "fusion": knownanswer.validation_reference(dm, ["proprio", "tactile"]),
+    }
+    got = {}
+    for strategy in ("tactile", "proprio", "product_vote", "soft_vote", "sensor_fusion"):
+        mods = [] if strategy in ("tactile", "proprio") else ["modalities=[tactile,proprio]"]
+        cfg = known_answer_config(known_answer, strategy, ["~logger", *mods])
+        got[strategy] = run(cfg, tmp_path / strategy)["accuracy"]
+    table = {s: round(100 * a, 1) for s, a in got.items()}
+    print("known answer:", ref, table)
+    for sense in ("tactile", "proprio"):
+        assert got[sense] >= ref[sense]["bayes"] - BAYES_MARGIN, (sense, ref, table)
+        assert got[sense] >= ref[sense]["logistic"] - LOGISTIC_MARGIN, (sense, ref, table)
+    best = max(got[s] for s in ("product_vote", "soft_vote", "sensor_fusion"))
+    assert best >= ref["fusion"]["bayes"] - BAYES_MARGIN, (ref, table)
+    assert best >= ref["fusion"]["logistic"] - LOGISTIC_MARGIN, (ref, table)
+    # the Bayes-consistent vote on senses independent given the class
+    assert got["product_vote"] >= ref["fusion"]["bayes"] - BAYES_MARGIN, (ref, table)

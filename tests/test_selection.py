@@ -158,6 +158,17 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     assert 0 <= metrics["ece"] <= 1 and metrics["nll"] > 0
     assert sum(metrics["reliability"]["count"]) == metrics["n_val"]
     assert set(metrics["modality_calibration"]) == {"proprio", "tactile"}
+    # the run loads back with its prior and temperatures: robustness gives its accuracy,
+    # and answers without a sense
+    from fillsense.robustness import evaluate_run
+    from fillsense.runs import load_run
+
+    trained = load_run(tmp_path / "run")
+    assert trained.module.log_prior.exp().sum().item() == pytest.approx(1.0)
+    rows = evaluate_run(trained, ["tactile"])
+    zero = [r for r in rows if r["level"] == 0.0 and r["corruption"] == "gaussian"]
+    assert zero[0]["accuracy"] == pytest.approx(metrics["accuracy"], abs=1e-6)
+    assert any(r["corruption"] == "missing" for r in rows)
     # the paper recipe trains its fixed epochs: no inner split, no temperature
     paper = train_config(tiny_cache_cfg, store, "tactile", ["data.split.method=sample"])
     run(paper, tmp_path / "paper")

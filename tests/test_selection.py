@@ -227,3 +227,39 @@ def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_da
     from fillsense.ingest.cache import plan
 
     assert plan(ingest_settings(data_config(copy, tmp_path / "cache1")))[2] != keys[1]
+
+
+def test_report_calibration_section_and_reliability_diagram(tmp_path):
+    """Runs of two recipes: one calibration row each (the recipe is a variant), the bins
+    summed over seeds, a hard vote left out, one reliability diagram per row."""
+    from fillsense.report import calibration_md, calibration_summary, reliability_plots
+
+    def metrics(recipe, seed, strategy="tactile", ece_=0.1):
+        return {
+            "run_dir": f"{recipe}/{strategy}/{seed}",
+            "strategy": strategy,
+            "modalities": [strategy] if strategy == "tactile" else ["proprio", "tactile"],
+            "seed": seed,
+            "split": "recording",
+            "config": {"unimodal.name": recipe, "seed": seed},
+            "ece": None if strategy == "hard_vote" else ece_,
+            "nll": 1.0,
+            "reliability": None
+            if strategy == "hard_vote"
+            else {"count": [0, 2, 3], "confidence_sum": [0, 0.8, 2.4], "correct": [0, 1, 3]},
+            "modality_calibration": {},
+        }
+
+    runs = [metrics(r, s, ece_=0.1 * (s + 1)) for r in ("paper", "selected") for s in (0, 1)]
+    runs += [metrics("selected", 0, "hard_vote")]
+    summary = calibration_summary(runs)
+    assert [(c["strategy"], c["variant"]) for c in summary] == [
+        ("tactile", "unimodal.name=paper"),
+        ("tactile", "unimodal.name=selected"),
+    ]
+    assert summary[0]["ece"] == pytest.approx(0.15)
+    assert summary[0]["bins"]["count"].tolist() == [0, 4, 6]
+    md = "\n".join(calibration_md(summary))
+    assert "unimodal.name=selected" in md and "0.150" in md and "hard_vote" not in md
+    written = reliability_plots(tmp_path, summary)
+    assert len(written) == 2 and all((tmp_path / w).stat().st_size > 5000 for w in written)

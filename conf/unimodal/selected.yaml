@@ -26,7 +26,7 @@ tactile:
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0}
+  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0}
   calibrate: true
 proprio:
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -35,5 +35,5 @@ proprio:
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0}
+  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0}
   calibrate: true

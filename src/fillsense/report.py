@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import re
 import sys
@@ -324,7 +325,10 @@ def _tag(r: dict, several_splits: bool) -> str:
 
 def _file_tag(r: dict, several_splits: bool) -> str:
     parts = [r["strategy"], r["modalities"], r["variant"], r["split"] if several_splits else ""]
-    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", "_".join(p for p in parts if p))
+    tag = re.sub(r"[^A-Za-z0-9_.=+-]+", "_", "_".join(p for p in parts if p))
+    if len(tag) > 120:  # many varying keys (two recipes): a file name has at most 255 bytes
+        tag = f"{tag[:100]}_{hashlib.sha256(tag.encode()).hexdigest()[:10]}"
+    return tag
 
 
 def _pct(v: float | None) -> str:
@@ -383,7 +387,8 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
     for m in sorted(runs, key=lambda m: m["run_dir"]):
         if m.get("ece") is None or not m.get("reliability"):
             continue
-        key = (m["strategy"], "+".join(m["modalities"]), variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
+        mods = "+".join(m["modalities"]) if len(m["modalities"]) > 1 else ""  # a fusion's
+        key = (m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
         groups[key].append(m)
 
     def order(key):
@@ -416,7 +421,7 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
 
 
 def _calibration_tag(c: dict) -> str:
-    parts = [c["modalities"] if "+" in c["modalities"] else "", c["variant"], c["split"]]
+    parts = [c["modalities"], c["variant"], c["split"]]
     return c["strategy"] + "".join(f" ({p})" for p in parts if p)
 
 
@@ -496,10 +501,9 @@ def reliability_plots(sweep: Path, summary: list[dict]) -> list[str]:
     from matplotlib import pyplot as plt
 
     written = []
+    several = len({c["split"] for c in summary}) > 1
     for c in summary:
-        tag = "_".join(p for p in (c["strategy"], c["modalities"], c["variant"], c["split"]) if p)
-        name = "reliability_" + "".join(ch if ch.isalnum() or ch in "-_+=." else "_" for ch in tag)
-        name += ".png"
+        name = f"reliability_{_file_tag(c, several)}.png"
         fig = reliability_figure(c)
         with atomic_path(sweep / name) as tmp:
             fig.savefig(tmp, dpi=110)

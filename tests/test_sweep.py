@@ -158,3 +158,34 @@ def test_sweep_with_a_killed_and_a_raising_job(tiny_cache_cfg: dict, tmp_path: P
     assert len(runs) == 4 and not failed
     log = next(killed.glob("*.log")).read_text()
     assert "resuming from" in log and "last.ckpt" in log
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Path, launcher: str):
+    """The first command on a fresh dataset is a multirun: each job runs in an isolated
+    child, where the ingestion starts its own worker processes; concurrent jobs that need
+    the same cache build it once (the other waits on the lock and reads it)."""
+    sweep, cache = tmp_path / "sweep", tmp_path / "cache"
+    proc = run_cli(
+        "fillsense.train",
+        "-m",
+        "strategy=tactile",
+        "seed=0,1",
+        f"hydra/launcher={launcher}",
+        *(["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []),
+        f"hydra.sweep.dir={sweep}",
+        f"data.dataset_dir={tiny_dataset}",
+        f"data.cache_dir={cache}",
+        "data.ingest_workers=2",
+        f"store_dir={tmp_path / 'store'}",
+        *TINY_TRAINING[:4],
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not list(sweep.rglob("FAILED.txt")), [p.read_text()[-2000:] for p in sweep.rglob("FAILED.txt")]
+    runs, failed = collect(sweep)
+    assert sorted(m["seed"] for m in runs) == [0, 1] and not failed
+    logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
+    assert logs.count("ingested 14 recordings (14 built)") == 1, logs[-3000:]
+    assert logs.count("is up to date") == 1, logs[-3000:]
+    assert len(list(cache.glob("*/meta.json"))) == 1

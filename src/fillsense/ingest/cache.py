@@ -9,20 +9,20 @@ import csv
 import hashlib
 import json
 import logging
-import multiprocessing as mp
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from joblib.externals.loky import ProcessPoolExecutor
 from tqdm import tqdm
 
 from fillsense import __version__
-from fillsense.atomic import write_text
+from fillsense.atomic import file_lock, write_text
 from fillsense.bags.reader import BagReadError, recording_name
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
@@ -196,6 +196,22 @@ def ingest(s: IngestSettings, progress: bool = True) -> Path:
         log.info("cache %s is up to date", final)
         return final
     (s.cache_dir / "shards").mkdir(parents=True, exist_ok=True)
+    # Concurrent sweep jobs that need this cache build it once: the others wait here.
+    with file_lock(s.cache_dir / "shards" / f".{key}.lock"):
+        if (final / "meta.json").exists():
+            log.info("cache %s is up to date (built by another process)", final)
+            return final
+        return _build(jobs, boxes, s, final, key, progress)
+
+
+def _build(
+    jobs: list[RecordingJob],
+    boxes: Boxes | None,
+    s: IngestSettings,
+    final: Path,
+    key: str,
+    progress: bool,
+) -> Path:
     todo = [j for j in jobs if not j.shard.exists()]
     started = time.perf_counter()
     if todo:
@@ -223,7 +239,10 @@ def _run(todo: list[RecordingJob], boxes: Boxes | None, s: IngestSettings, progr
                 _report(j, _build_shard(j, boxes, s))
                 bar.update()
             return
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        # loky's pool, not multiprocessing's: it starts from any process, a sweep job's
+        # isolated child included (a loky worker, whose start method "loky" a spawned
+        # multiprocessing child cannot set, so every such pool broke there)
+        with ProcessPoolExecutor(workers) as pool:
             futures = {pool.submit(_build_shard, j, boxes, s): j for j in todo}
             for fut in as_completed(futures):
                 _report(futures[fut], fut.result())

@@ -3,7 +3,6 @@ keyed by a hash of what determines them, trained once under a file lock, written
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import logging
@@ -14,6 +13,8 @@ from typing import Any
 
 import torch
 from torch import nn
+
+from fillsense.atomic import file_lock
 
 log = logging.getLogger(__name__)
 
@@ -56,20 +57,16 @@ class ModelStore:
         """Load ``net``'s weights from the store, or train it (``train(net)``) and store them.
         A second process asking for the same key waits on the lock and then reuses."""
         path = self.path(key)
-        with open(self.root / f"{key}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                if path.exists():
-                    net.load_state_dict(torch.load(path, weights_only=True))
-                    self.reused.append(key)
-                    return net
-                log.info("training unimodal net %s (%s)", key, material.get("modality"))
-                train(net)
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                torch.save(net.state_dict(), tmp)
-                (self.root / f"{key}.json").write_text(json.dumps(material, indent=1, default=str))
-                os.replace(tmp, path)
-                self.trained.append(key)
+        with file_lock(self.root / f"{key}.lock"):
+            if path.exists():
+                net.load_state_dict(torch.load(path, weights_only=True))
+                self.reused.append(key)
                 return net
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+            log.info("training unimodal net %s (%s)", key, material.get("modality"))
+            train(net)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            torch.save(net.state_dict(), tmp)
+            (self.root / f"{key}.json").write_text(json.dumps(material, indent=1, default=str))
+            os.replace(tmp, path)
+            self.trained.append(key)
+            return net

@@ -24,13 +24,14 @@ fills: {empty: 0.0, half: 0.5, full: 1.0}   # share of the content mass
 containers:
   bottle:   # 0.5 l PET water bottle, side grasp
     {kind: bottle, size: [0.033, 0.033, 0.21], grasp: side, mass_empty: 0.015,
-     content_full: 0.5, liquid: true, visual_fill: {empty: 0.0, half: 0.45, full: 0.88}}
+     content_full: 0.5, liquid: true, visual_fill: {empty: 0.0, half: 0.45, full: 0.88},
+     stiffness: {empty: 700.0, half: 2500.0, full: 12000.0}}   # N/m across the grip: capped water stiffens PET
   spam:     # YCB potted meat can (box 0.05 x 0.097 x 0.082 m, 370 g full), top grasp
     {kind: spam, size: [0.05, 0.097, 0.082], grasp: top, mass_empty: 0.03,
-     content_full: 0.34, liquid: false}
+     content_full: 0.34, liquid: false, stiffness: {empty: 25000.0, full: 50000.0}}   # steel
   can:      # YCB tomato soup can (r 0.033, h 0.101 m, 349 g full), side grasp
     {kind: can, size: [0.033, 0.033, 0.101], grasp: side, mass_empty: 0.045,
-     content_full: 0.304, liquid: false}
+     content_full: 0.304, liquid: false, stiffness: {empty: 20000.0, full: 50000.0}}
 
 topics:     # NICOL-like names; the data config maps them to modalities
   image: /head_camera/color/image_raw/compressed
@@ -84,18 +85,24 @@ grip:
   slosh_mass_fraction: {half: 0.35, full: 0.05}
 tactile:
   sensor_ids: [0, 1, 2, 3, 4]     # thumb, index, middle, ring, little
-  contact_prob:                   # chance that each finger touches, per grasp type
-    side: [1.0, 1.0, 1.0, 0.8, 0.4]
-    top: [1.0, 1.0, 1.0, 1.0, 0.5]
-  sensed_load_share: [0.4, 0.9]   # share of the load on the fingertip sensors (rest: palm)
-  finger_angle_sd_deg: 20.0
+  contact_prob:                   # chance that a finger within reach of the wall closes on it
+    side: [1.0, 1.0, 1.0, 1.0, 0.95]
+    top: [1.0, 1.0, 1.0, 1.0, 0.95]
+  finger_spacing_m: 0.024         # the four fingers spread this far apart along the wall: a
+  edge_margin_m: 0.008            #   finger past an edge (+ margin) misses: the short can loses
+                                  #   its little finger more often than the tall bottle
+  placement_sd_m: 0.01            # top grasp: where along the box the hand lands
+  normal_spread: 30.0             # Dirichlet concentration of the fingers' normal shares
+  sensed_load_share: [0.8, 0.9]   # share of the load on the fingertip sensors (rest: phalanges)
+  load_spread: 40.0               # the load follows the normal shares with this concentration
+  finger_angle_sd_deg: 10.0      # how each fingertip sits on the wall, per episode
   placement_wobble: 0.35           # normal force shifts as the fingers settle while moving
   counts_per_newton: 100.0
   gain_spread: 0.25
   offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets (the hand's)
-  episode_offset_sd_counts: 40.0  # and a re-zeroing error per episode
-  noise_sd_counts: 35.0            # per sample; with the wobble, what keeps tactile near 75 %
-  drift_sd_counts_per_s: 4.0
+  episode_offset_sd_counts: 12.0  # and a re-zeroing error per episode (tared open hand)
+  noise_sd_counts: 20.0           # per sample, each axis
+  drift_sd_counts_per_s: 1.5
   dropout_prob: 0.003             # a message that lacks one sensor (absent from the array)
 proprio:
   shoulder: [0.0, -0.30, 0.38]    # right shoulder in the table frame (m)
@@ -104,20 +111,29 @@ proprio:
   upper_arm_kg: 1.6
   forearm_kg: 1.2
   hand_kg: 0.6
-  friction_nm: [0.3, 0.8]
+  friction_nm: [0.3, 0.8]         # per joint, drawn once for the robot
+  roll_sd_rad: 0.03               # the planner's roll habits, per episode
   viscous_nms: 0.5
-  effort_noise_sd: 12.0           # the paper's weakest sense: motor currents are noisy
+  effort_noise_sd: 2.5            # motor-current noise, N m: hides light payloads
   effort_offset_sd: 1.0           # per joint, the robot's calibration
-  effort_episode_offset_sd: 0.3   # thermal drift per episode
-  position_noise_rad: 0.1         # backlash and encoder noise of the cheap joints
+  effort_episode_offset_sd: 0.3   # arm motors' thermal drift per episode
+  position_noise_rad: 0.1         # arm joints: backlash of the cheap gearboxes
   velocity_noise_rads: 1.0
+  finger_wrap_rad:                # a finger's three joints closed on the reference width:
+    cylinder: [0.45, 0.65, 0.5]   #   a curved wall is wrapped by all three,
+    box: [0.85, 0.2, 0.1]         #   a flat face is met with the first
+  finger_reference_width_m: 0.066 # narrower (or squeezed in) walls close the fingers further
+  finger_free_rad: [1.2, 1.5, 1.1]   # a finger that meets nothing closes fully
+  finger_placement_sd_rad: 0.01   # how each finger settles on the wall, per episode
+  finger_position_noise_rad: 0.12 # backlash of the small finger joints
   finger_effort_per_n: 0.05
-  finger_effort_noise_sd: 0.8
+  finger_effort_noise_sd: 0.4
+  finger_effort_drift_sd: 0.02
 vision:
-  light_gain: [0.75, 1.2]
-  light_tint_sd: 0.05
+  light_gain: [0.85, 1.15]           # per episode: one lab, its lamps and the daylight
+  light_tint_sd: 0.03
   flicker: 0.1
-  water_line_visibility: [0.0, 1.0]   # per-episode lighting of the water line
+  water_line_visibility: [0.2, 1.0]   # per-episode lighting of the water line
   visibility_swing: 0.4
   dent_depth_m: 0.003                 # an empty container gives a little under the grip
   hold_tilt_rad: 0.06

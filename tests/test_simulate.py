@@ -270,6 +270,68 @@ def test_top_and_side_grasps_load_different_axes(sim_cfg: dict, tmp_path: Path):
     assert ratio(top) > 1.5 and ratio(side) < 1 / 1.5
 
 
+def _held_fingers(settings, container: str, fill: str, seed: int) -> dict[str, np.ndarray]:
+    """Noise-free finger joint angles, grip force and sensed load of one episode while it is
+    carried (physics only, nothing written)."""
+    ep = Episode(EpisodeSpec("r", f"{container}_{fill}", container, fill, seed, 0), settings)
+    t = ep.stamps["joints"]
+    carried = ep.motion.at(t, "carried") > 0.99
+    normal = ep.motion.at(t, "normal")
+    angles = ep.arm.finger_angles(ep.motion.at(t, "closure"), normal)
+    return {"angles": angles[carried].reshape(-1, 5, 3), "normal": normal[carried], "ep": ep}
+
+
+def test_the_container_shape_and_stiffness_reach_the_fingers(sim_cfg: dict):
+    settings, _ = settings_from_config(sim_cfg)
+    seeds = range(20, 40)
+    thumb_and_index = {
+        (c, f): np.mean([_held_fingers(settings, c, f, s)["angles"][:, :2].mean() for s in seeds])
+        for c, f in (("bottle", "empty"), ("bottle", "full"), ("can", "full"), ("spam", "full"))
+    }
+    # An empty bottle gives under the grip: the fingers close further than on a full one,
+    # while a steel can of the same width hardly gives.
+    gives = thumb_and_index["bottle", "empty"] - thumb_and_index["bottle", "full"]
+    assert gives > 0.02, thumb_and_index
+    assert abs(thumb_and_index["can", "full"] - thumb_and_index["bottle", "full"]) < gives / 2
+    # A flat face is met with the first joint, a curved wall is wrapped by all three.
+    box = _held_fingers(settings, "spam", "full", 20)["angles"][:, 1].mean(0)
+    cyl = _held_fingers(settings, "can", "full", 20)["angles"][:, 1].mean(0)
+    assert box[0] > cyl[0] and box[2] < cyl[2]
+    # How far an empty bottle gives follows how hard the hand grips it in that lift.
+    lifts = [_held_fingers(settings, "bottle", "empty", s) for s in seeds]
+    grip = [b["normal"].mean() for b in lifts]
+    thumb = [b["angles"][:, 0].mean() for b in lifts]
+    assert np.corrcoef(grip, thumb)[0, 1] > 0.8
+
+
+def test_the_short_can_loses_the_little_finger_more_often_than_the_tall_bottle(sim_cfg: dict):
+    settings, _ = settings_from_config(sim_cfg)
+    touching = {
+        c: np.mean(
+            [_held_fingers(settings, c, "full", s)["ep"].fingers.touching for s in range(40)], 0
+        )
+        for c in ("bottle", "can")
+    }
+    assert touching["bottle"][0] == touching["can"][0] == 1.0  # the thumb always opposes
+    assert touching["can"][4] < touching["bottle"][4] - 0.2
+
+
+def test_the_sensed_load_is_consistent_across_lifts(sim_cfg: dict):
+    """The fingertips carry most of m (g + a) in every lift: the sensed vertical shear of
+    a full bottle never falls to a half bottle's, whatever the grip or finger placement."""
+    settings, _ = settings_from_config(sim_cfg)
+
+    def vertical_shear(fill: str, seed: int) -> float:
+        ep = Episode(EpisodeSpec("r", f"bottle_{fill}", "bottle", fill, seed, 0), settings)
+        t = ep.stamps["tactile"]
+        forces = ep.fingers.forces(ep.motion, t)[ep.motion.at(t, "carried") > 0.99]
+        return float(np.abs(forces[..., :2]).sum(-1).sum(-1).mean())
+
+    half = [vertical_shear("half", s) for s in range(30)]
+    full = [vertical_shear("full", s) for s in range(30)]
+    assert min(full) > max(half)
+
+
 # --------------------------------------------------------------------------- seeds
 
 

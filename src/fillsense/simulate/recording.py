@@ -113,9 +113,16 @@ class Episode:
         fill_level = s.fills[spec.fill]
         self.motion: Motion = plan_motion(rng, c, spec.fill, fill_level, s.episode, s.grip)
         self.fingers = FingertipSensors(
-            rng, c.grasp, s.tactile, np.random.default_rng([s.hardware_seed, 1])
+            rng, c, self.motion.grasp_height, s.tactile, np.random.default_rng([s.hardware_seed, 1])
         )
-        self.arm = Arm(rng, c, s.arm, np.random.default_rng([s.hardware_seed, 2]))
+        self.arm = Arm(
+            rng,
+            c,
+            spec.fill,
+            self.fingers.touching,
+            s.arm,
+            np.random.default_rng([s.hardware_seed, 2]),
+        )
         v, tm = s.vision, s.timing
         self.light = (
             rng.uniform(*v.light_gain),

@@ -26,15 +26,22 @@ class ArmKnobs:
     upper_arm_kg: float
     forearm_kg: float
     hand_kg: float
-    friction_nm: tuple[float, float]  # Coulomb friction per joint
+    friction_nm: tuple[float, float]  # Coulomb friction per joint, the same in every recording
+    roll_sd_rad: float  # the planner's roll habits (upper arm, forearm, wrist), per episode
     viscous_nms: float
     effort_noise_sd: float  # motor-current noise, N m
     effort_offset_sd: float  # calibration offset per joint, the same in every recording
     effort_episode_offset_sd: float  # drift per episode, N m
-    position_noise_rad: float
+    position_noise_rad: float  # arm joints
     velocity_noise_rads: float
+    finger_wrap_rad: dict  # per shape, the three joints of a finger closed on the reference width
+    finger_reference_width_m: float
+    finger_free_rad: tuple[float, float, float]  # a finger that meets nothing closes this far
+    finger_placement_sd_rad: float  # how each finger settles on the wall, per episode
+    finger_position_noise_rad: float
     finger_effort_per_n: float  # finger motor effort per newton of grip
     finger_effort_noise_sd: float
+    finger_effort_drift_sd: float  # the small finger motors drift less per episode
 
 
 class Arm:
@@ -42,22 +49,35 @@ class Arm:
         self,
         rng: np.random.Generator,
         container: Container,
+        fill: str,
+        touching: np.ndarray,
         knobs: ArmKnobs,
         hardware: np.random.Generator,
     ) -> None:
         k = knobs
-        self.knobs, self.container = k, container
+        self.knobs, self.container, self.fill = k, container, fill
         n = len(JOINT_NAMES)
-        self.friction = rng.uniform(*k.friction_nm, n)
+        # Joint friction belongs to the robot's gearboxes, the same in every recording.
+        self.friction = hardware.uniform(*k.friction_nm, n)
         # Motor calibration offsets belong to the robot; episodes add thermal drift.
-        self.offset = hardware.normal(0, k.effort_offset_sd, n) + rng.normal(
-            0, k.effort_episode_offset_sd, n
-        )
-        self.roll = rng.normal(0, 0.1, 3)  # upper-arm, forearm, wrist roll habits
+        drift = np.r_[np.full(8, k.effort_episode_offset_sd), np.full(15, k.finger_effort_drift_sd)]
+        self.offset = hardware.normal(0, k.effort_offset_sd, n) + rng.normal(0, 1, n) * drift
+        self.roll = rng.normal(0, k.roll_sd_rad, 3)  # upper-arm, forearm, wrist roll habits
+        self.touching = np.asarray(touching, bool)
+        self.placement = rng.normal(0, k.finger_placement_sd_rad, len(FINGERS))
         self.noise_seed = int(rng.integers(2**31))
-        # Fingers close until they meet the container; a finger that misses it closes fully.
-        self.closed_angle = np.array([0.5, 0.7, 0.5]) * (0.066 / container.grip_width) ** 0.5
-        self.free_angle = np.array([1.2, 1.5, 1.1])
+
+    def finger_angles(self, closure: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """(n, 15) finger joint angles. A finger on the wall wraps a curved wall with all three
+        joints and meets a flat face with the first; a narrower wall, or one the grip squeezes
+        in (an empty bottle), closes it further. A finger that misses closes fully."""
+        k = self.knobs
+        width = self.container.grip_width - self.container.squeeze(normal, self.fill)
+        wrap = np.asarray(k.finger_wrap_rad[self.container.shape], float)
+        on = (k.finger_reference_width_m / width)[:, None, None] * wrap + self.placement[:, None]
+        free = np.broadcast_to(np.asarray(k.finger_free_rad, float), on.shape)
+        angles = np.where(self.touching[None, :, None], on, free).reshape(len(closure), -1)
+        return closure[:, None] * angles
 
     def _kinematics(self, palm: np.ndarray):
         k = self.knobs
@@ -90,16 +110,12 @@ class Arm:
         n = len(stamps)
         wrist_pitch = -(pitch - bend) + (-np.pi / 2 if self.container.grasp == "top" else 0.0)
         closure = motion.at(stamps, "closure")
-        fingers = np.where(
-            np.repeat(finger_normal.mean(0) > 0.05, 3)[None, :] | (closure[:, None] < 0.6),
-            np.tile(self.closed_angle, 5),
-            np.tile(self.free_angle, 5),
-        )
+        fingers = self.finger_angles(closure, motion.at(stamps, "normal"))
         pos = np.zeros((n, len(JOINT_NAMES)))
         pos[:, 0], pos[:, 1], pos[:, 3] = yaw, pitch, bend
         pos[:, 2], pos[:, 4], pos[:, 7] = self.roll
         pos[:, 5], pos[:, 6] = wrist_pitch, -yaw * 0.3
-        pos[:, 8:] = closure[:, None] * fingers
+        pos[:, 8:] = fingers
         dt = np.gradient(stamps)
         vel = np.gradient(pos, axis=0) / dt[:, None]
 
@@ -131,6 +147,7 @@ class Arm:
         rng = np.random.default_rng(self.noise_seed)
         noise_sd = np.r_[np.full(8, k.effort_noise_sd), np.full(15, k.finger_effort_noise_sd)]
         eff = eff + self.offset + rng.normal(0, 1, eff.shape) * noise_sd
-        pos = pos + rng.normal(0, k.position_noise_rad, pos.shape)
+        pos_sd = np.r_[np.full(8, k.position_noise_rad), np.full(15, k.finger_position_noise_rad)]
+        pos = pos + rng.normal(0, 1, pos.shape) * pos_sd
         vel = vel + rng.normal(0, k.velocity_noise_rads, vel.shape)
         return pos, vel, eff

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fillsense.simulate.containers import Container
 from fillsense.simulate.motion import Motion
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
@@ -16,9 +17,15 @@ class TactileKnobs:
     """Contact mechanics and sensor imperfections. Ranges are drawn per episode."""
 
     sensor_ids: tuple[int, ...]
-    # Probability that each finger (thumb..little) touches the container, per grasp type.
+    # Probability that a finger within reach of the wall closes onto it, per grasp type
+    # (thumb..little); a finger beyond the wall's edge never touches.
     contact_prob: dict
+    finger_spacing_m: float  # between neighbouring fingers along the hand
+    edge_margin_m: float  # a fingertip closer than this to the wall's edge slides off
+    placement_sd_m: float  # where along the wall the hand lands, per episode
+    normal_spread: float  # Dirichlet concentration of the fingers' normal-force shares
     sensed_load_share: tuple[float, float]  # rest is carried by palm/phalanges
+    load_spread: float  # Dirichlet concentration of the load around the normal shares
     finger_angle_sd_deg: float  # fingertip rotation on the surface
     placement_wobble: float  # normal-force shifts while moving
     counts_per_newton: float
@@ -36,20 +43,35 @@ class FingertipSensors:
     def __init__(
         self,
         rng: np.random.Generator,
-        grasp: str,
+        container: Container,
+        grasp_height: float,
         knobs: TactileKnobs,
         hardware: np.random.Generator,
     ) -> None:
         k = knobs
         self.knobs = k
-        self.grasp = grasp
+        self.grasp = container.grasp
         n = len(FINGERS)
-        self.touching = rng.uniform(size=n) < np.asarray(k.contact_prob[grasp])
+        # Where each finger lands on the wall: the four fingers spread along the hand around
+        # the grasp point (up the side of a standing container, along a box's long side); the
+        # thumb opposes them at the grasp point. A short can leaves the little finger below
+        # its bottom more often than a tall bottle does.
+        if container.grasp == "side":
+            centre, lo, hi = grasp_height, 0.0, container.contact_span
+        else:
+            half = container.contact_span / 2
+            centre, lo, hi = rng.normal(0, k.placement_sd_m), -half, half
+        along = centre + k.finger_spacing_m * np.array([0.0, 1.5, 0.5, -0.5, -1.5])
+        along[0] = centre
+        reach = (along >= lo + k.edge_margin_m) & (along <= hi - k.edge_margin_m)
+        self.touching = reach & (rng.uniform(size=n) < np.asarray(k.contact_prob[container.grasp]))
         self.touching[0] = True  # the thumb opposes the fingers in both grasps
-        others = rng.dirichlet(np.full(n - 1, 3.0)) * self.touching[1:]
+        # The thumb balances the fingers' push; the fingers share theirs unevenly.
+        others = rng.dirichlet(np.full(n - 1, k.normal_spread)) * self.touching[1:]
         others = others / others.sum() if others.sum() > 0 else others
         self.normal_share = np.r_[0.5, 0.5 * others]
-        load = rng.dirichlet(np.full(n, 3.0)) * self.touching
+        # Friction-held contacts carry the load roughly in proportion to how hard they press.
+        load = rng.dirichlet(k.load_spread * self.normal_share + 1e-3) * self.touching
         self.load_share = load / load.sum() * rng.uniform(*k.sensed_load_share)
         self.angle = np.deg2rad(rng.normal(0, k.finger_angle_sd_deg, n))
         self.wobble_f = rng.uniform(0.1, 0.5, n)

@@ -110,7 +110,7 @@ def test_unreadable_bag_and_unwritable_out(tiny_dataset, tmp_path, capsys):
     good = tiny_dataset / "recordings" / REC
     cut = tmp_path / "cut.mcap"
     data = (good / f"{REC}_0.mcap").read_bytes()
-    cut.write_bytes(data[: len(data) // 2])
+    cut.write_bytes(data[:3000])  # cut inside its first chunk (a later cut: its prefix is read)
     assert main([str(good), str(cut), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "cut.mcap" in err and "corrupt or truncated" in err

@@ -401,3 +401,85 @@ def test_ingest_command_line_builds_then_reuses(tiny_dataset: Path, tmp_path: Pa
     assert again.returncode == 0 and "is up to date" in again.stderr + again.stdout
     bad = run_cli("fillsense.ingest", *args, "data.dataset_dir=/nonexistent")
     assert bad.returncode == 2 and "/nonexistent does not exist" in bad.stderr
+
+
+def _damage(ds: Path, source: Path, recording: str, keep: float | int) -> Path:
+    """Replace ``recording``'s symlinked bag by a copy whose .mcap is cut after ``keep``
+    bytes (a share of the file when a float): a robot that lost power while recording."""
+    (ds / "recordings" / recording).unlink()
+    shutil.copytree(source / "recordings" / recording, ds / "recordings" / recording)
+    mcap = ds / "recordings" / recording / f"{recording}_0.mcap"
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(len(data) * keep) if isinstance(keep, float) else keep])
+    return mcap
+
+
+def _subset(tiny_dataset: Path, dst: Path, n: int = 4) -> tuple[Path, list[str]]:
+    recs = [r["recording"] for r in _manifest(tiny_dataset)][:n]
+    return _copy_dataset(tiny_dataset, dst, recs), recs
+
+
+def test_a_truncated_bag_gives_its_valid_prefix(tiny_dataset: Path, tmp_path: Path, caplog):
+    ds, recs = _subset(tiny_dataset, tmp_path / "ds")
+    full = ingest(
+        ingest_settings(data_config(ds, tmp_path / "c0", ["data.ingest_workers=1"])), progress=False
+    )
+    victim = recs[1]
+    _damage(ds, tiny_dataset, victim, 0.6)  # no summary, no footer, a cut chunk
+    cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=1"])
+    with caplog.at_level("WARNING"):
+        cache = ingest(ingest_settings(cfg), progress=False)
+    assert any(
+        "truncated MCAP" in r.getMessage() and victim in r.getMessage() for r in caplog.records
+    )
+    meta, before = (
+        json.loads((cache / "meta.json").read_text()),
+        json.loads((full / "meta.json").read_text()),
+    )
+    stats = meta["recordings"][victim]
+    ((file, lost),) = stats["truncated"].items()
+    assert file.endswith(f"{victim}_0.mcap") and lost["lost_bytes"] > 0 and lost["valid_bytes"] > 0
+    # metadata.yaml counts the messages: what the cut cost, per topic
+    assert set(lost["lost_messages"]) == set(Bag(ds / "recordings" / victim).topics)
+    assert all(n > 0 for n in lost["lost_messages"].values())
+    assert 0 < stats["kept"] < before["recordings"][victim]["kept"]
+    assert meta["skipped"] == {} and set(meta["recordings"]) == set(recs)
+    # the prefix's samples are the first ones of the whole recording, unchanged
+    with open(cache / "index.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["recording"] == victim]
+    with open(full / "index.csv") as f:
+        whole = [r for r in csv.DictReader(f) if r["recording"] == victim]
+    assert [r["stamp_ns"] for r in rows] == [r["stamp_ns"] for r in whole[: len(rows)]]
+    a, b = np.load(cache / "tactile.npy"), np.load(full / "tactile.npy")
+    assert np.array_equal(
+        a[[int(r["index"]) for r in rows]], b[[int(r["index"]) for r in whole[: len(rows)]]]
+    )
+
+
+def test_bad_recordings_fail_together_or_are_skipped(tiny_dataset: Path, tmp_path: Path, caplog):
+    ds, recs = _subset(tiny_dataset, tmp_path / "ds")
+    bad = recs[0], recs[2]
+    for r in bad:
+        _damage(ds, tiny_dataset, r, 3000)  # cut inside its first chunk: nothing to recover
+    cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=2"])
+    with pytest.raises(IngestError) as err:
+        ingest(ingest_settings(cfg), progress=False)
+    message = str(err.value)
+    assert "2 of 4 recordings" in message and "on_bad_recording=skip" in message
+    for r in bad:
+        assert f"{r}_0.mcap" in message and "first complete chunk" in message
+    assert not list((tmp_path / "cache").glob("*/meta.json"))  # never a partial cache
+
+    skip = data_config(
+        ds, tmp_path / "cache", ["data.ingest_workers=2", "data.on_bad_recording=skip"]
+    )
+    with caplog.at_level("WARNING"):
+        cache = ingest(ingest_settings(skip), progress=False)
+    assert any("left out 2 bad recording" in r.getMessage() for r in caplog.records)
+    meta = json.loads((cache / "meta.json").read_text())
+    assert sorted(meta["skipped"]) == sorted(bad) and set(meta["recordings"]) == {recs[1], recs[3]}
+    with open(cache / "index.csv") as f:
+        assert {r["recording"] for r in csv.DictReader(f)} == {recs[1], recs[3]}
+    assert ingest(ingest_settings(skip), progress=False) == cache  # the same cache again
+    with pytest.raises(DataConfigError, match="on_bad_recording"):
+        ingest_settings(data_config(ds, tmp_path / "cache", ["data.on_bad_recording=ignore"]))

@@ -133,30 +133,45 @@ def test_truncated_bag_is_reported_and_the_others_still_inspected(capsys, tiny_d
     folder = tmp_path / "rec_0000"
     shutil.copytree(src, folder)
     mcap = folder / "rec_0000_0.mcap"
-    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) // 2])
     bare = tmp_path / "cut.mcap"
     shutil.copy(mcap, bare)
+    broken = tmp_path / "broken.mcap"  # cut inside its first chunk: nothing to recover
+    broken.write_bytes(data[:3000])
 
-    code, report = run_json(capsys, folder, bare, BAGS / "cdr_test", tmp_path / "nothing")
+    code, report = run_json(capsys, folder, bare, broken, BAGS / "cdr_test", tmp_path / "nothing")
     assert code == 1
     by_path = {i["path"]: i for i in report["items"]}
-    (problem,) = by_path[str(folder)]["problems"]
-    assert "corrupt or truncated" in problem and "rec_0000_0.mcap" in problem
+    # a truncated bag is read up to its cut, as ingestion reads it: a warning, not a problem
+    cut = by_path[str(folder)]
+    assert cut["ok"] and not cut["problems"], cut["problems"]
+    (warning,) = cut["warnings"]
+    assert "truncated MCAP" in warning and "rec_0000_0.mcap" in warning and "lost" in warning
+    lost = cut["truncated"][str(mcap)]
+    assert lost["lost_bytes"] > 0 and all(n > 0 for n in lost["lost_messages"].values())
     # the folder's metadata still gives its topics
     meta = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     counts = {
         t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]
     }
-    assert {k: v[1] for k, v in topics_of(by_path[str(folder)]).items()} == counts
-    assert "corrupt or truncated" in by_path[str(bare)]["error"]
-    assert "cut.mcap" in by_path[str(bare)]["error"]
+    assert {k: v[1] for k, v in topics_of(cut).items()} == counts
+    assert cut["duration_s"] > 0
+    # a bare .mcap has no metadata.yaml: its topics are those of the valid prefix
+    alone = by_path[str(bare)]
+    assert alone["ok"] and alone["error"] is None
+    assert set(topics_of(alone)) == set(counts)
+    assert all(0 < v[1] < counts[k] for k, v in topics_of(alone).items())
+    assert "first complete chunk" in by_path[str(broken)]["error"]
+    assert "broken.mcap" in by_path[str(broken)]["error"]
     assert "no such bag" in by_path[str(tmp_path / "nothing")]["error"]
     assert by_path[str(BAGS / "cdr_test")]["topics"]  # inspected after the broken ones
 
-    main([str(folder), str(bare)])
+    main([str(folder), str(bare), str(broken)])
     out = capsys.readouterr().out
-    assert f"ERROR: {mcap}: corrupt or truncated MCAP" in out
-    assert f"ERROR: {bare}: corrupt or truncated MCAP" in out
+    assert f"WARNING: {mcap}: truncated MCAP" in out
+    assert f"WARNING: {bare}: truncated MCAP" in out
+    assert f"ERROR: {broken}: corrupt or truncated MCAP before its first complete chunk" in out
 
 
 def test_tiny_dataset_fits_the_simulated_config(tiny_dataset, data_cfg):

@@ -54,8 +54,12 @@ def test_header_time_base_needs_a_header():
 def test_truncated_and_missing_files_name_the_file(tmp_path: Path):
     data = (ROSBAG2 / "talker" / "talker.mcap").read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(BagReadError, match=r"cut\.mcap.*(corrupt|truncated|summary)"):
+    cut.write_bytes(data[: len(data) // 2])  # the messages, not the summary: all are read
+    bag = Bag(cut)
+    assert len(list(bag.messages(["/topic"], time_base="log"))) == 10
+    assert bag.truncated[str(cut)]["lost_bytes"] > 0 and "truncated MCAP" in bag.damage()[0]
+    cut.write_bytes(data[:400])  # inside the first message: nothing to read
+    with pytest.raises(BagReadError, match=r"cut\.mcap.*truncated.*first complete chunk"):
         list(Bag(cut).messages(["/topic"], time_base="log"))
     with pytest.raises(BagReadError, match="no such bag"):
         Bag(tmp_path / "nothing")

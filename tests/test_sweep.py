@@ -182,10 +182,39 @@ def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Pat
         *TINY_TRAINING[:4],
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert not list(sweep.rglob("FAILED.txt")), [p.read_text()[-2000:] for p in sweep.rglob("FAILED.txt")]
+    assert not list(sweep.rglob("FAILED.txt")), [
+        p.read_text()[-2000:] for p in sweep.rglob("FAILED.txt")
+    ]
     runs, failed = collect(sweep)
     assert sorted(m["seed"] for m in runs) == [0, 1] and not failed
     logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
     assert logs.count("ingested 14 recordings (14 built)") == 1, logs[-3000:]
     assert logs.count("is up to date") == 1, logs[-3000:]
     assert len(list(cache.glob("*/meta.json"))) == 1
+
+
+def test_report_lists_the_recordings_a_cache_left_out(tmp_path: Path):
+    for seed in (0, 1):
+        d = tmp_path / f"strategy=tactile,seed={seed}"
+        d.mkdir()
+        d.joinpath("metrics.json").write_text(
+            json.dumps(
+                {
+                    "strategy": "tactile",
+                    "modalities": ["tactile"],
+                    "seed": seed,
+                    "split": "recording",
+                    "class_names": ["a", "b"],
+                    "n_val": 10,
+                    "accuracy": 0.5,
+                    "per_class_accuracy": {"a": 0.5, "b": 0.5},
+                    "confusion_matrix": [[3, 2], [3, 2]],
+                    "undecided_rate": None,
+                    "skipped_recordings": {"rec_0007": "rec_0007_0.mcap: corrupt"},
+                }
+            )
+        )
+    text = report(tmp_path, plots=False)
+    assert "LEFT OUT rec_0007 (2 runs): rec_0007_0.mcap: corrupt" in text
+    md = (tmp_path / "report.md").read_text()
+    assert "## Recordings left out" in md and "`rec_0007` (2 runs)" in md

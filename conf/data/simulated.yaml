@@ -58,6 +58,10 @@ split:
 seed: ${oc.select:seed,0}
 
 ingest_workers: 2
+on_bad_recording: fail     # a recording that cannot be read (corrupt, cut before its first chunk):
+                           #   fail lists every bad one in one error; skip leaves them out with a
+                           #   warning (listed in meta.json and the report). A truncated MCAP is not
+                           #   bad: its valid prefix is read, the lost tail counted in meta.json.
 batch_size: 32
 num_workers: 0
 pin_memory: false

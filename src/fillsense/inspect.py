@@ -271,12 +271,25 @@ def inspect_bag(
     files = [{"name": p.name, "bytes": p.stat().st_size} for p in bag.files]
     rep["files"] = files
     rep["bytes"] = sum(f["bytes"] for f in files)
-    spans, file_errors = [], []
+    spans, file_errors, cut = [], [], False
     for p in bag.files:
         try:
             spans.append(file_span(p))
         except BagReadError as e:
+            if bag.has_summary(p):
+                file_errors.append(str(e))
+            else:
+                cut = True  # truncated: what ingestion does, its valid prefix is read
+    if cut and not file_errors:
+        try:
+            readable = [t.name for t in bag.topics.values() if t.serialization_format == "cdr"]
+            times = [lt for _, _, lt, _ in bag.messages(readable, time_base="log")]
+            if times:
+                spans.append((min(times), max(times)))
+        except BagReadError as e:
             file_errors.append(str(e))
+    rep["truncated"] = bag.truncated
+    rep["warnings"] = bag.damage()
     problems += file_errors
     spans = [s for s in spans if s is not None]
     span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else _metadata_span(bag)
@@ -495,6 +508,7 @@ def format_bag(rep: dict[str, Any], data_name: str | None = None) -> list[str]:
     prefixes = tuple(_prefix(s) for s in rep["streams"])
     other = [p for p in rep["problems"] if not prefixes or not p.startswith(prefixes)]
     lines += [f"  ERROR: {p}" for p in other]
+    lines += [f"  WARNING: {w}" for w in rep.get("warnings", [])]
     lines.append("  OK" if rep["ok"] else f"  FAILED: {len(rep['problems'])} problem(s)")
     return lines
 
@@ -535,11 +549,14 @@ def format_dataset(
             counts = [str(sum(t["count"] for t in b["topics"]))]
         dur = f"{b['duration_s']:.1f} s" if b.get("duration_s") is not None else "-"
         status = "OK" if b["ok"] else f"{len(b['problems'])} problem(s)"
+        if b["ok"] and b.get("truncated"):
+            status = "OK (truncated)"
         rows.append([b["recording"], dur, *counts, str(b["annotated_images"]), status])
         notes += [f"    {b['recording']}: {p}" for p in b["problems"]]
+        notes += [f"    {b['recording']}: WARNING: {w}" for w in b.get("warnings", [])]
     lines += _table(rows, right=range(1, len(rows[0]) - 1))
     if notes:
-        lines += ["  problems:", *notes]
+        lines += ["  problems and warnings:", *notes]
     return lines
 
 

@@ -512,6 +512,15 @@ def reliability_plots(sweep: Path, summary: list[dict]) -> list[str]:
     return written
 
 
+def _skipped(runs: list[dict]) -> dict[str, tuple[int, str]]:
+    """The bad recordings the runs' caches left out: recording -> (runs, error)."""
+    out: dict[str, tuple[int, str]] = {}
+    for m in runs:
+        for rec, error in (m.get("skipped_recordings") or {}).items():
+            out[rec] = (out.get(rec, (0, error))[0] + 1, error)
+    return dict(sorted(out.items()))
+
+
 def report(sweep: Path, plots: bool = True) -> str:
     if not sweep.is_dir():
         raise ReportError(f"{sweep}: no such sweep directory")
@@ -632,6 +641,10 @@ def report(sweep: Path, plots: bool = True) -> str:
     md += calibration_md(calibrated)
     if warnings:
         md += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
+    skipped = _skipped(runs)
+    if skipped:
+        md += ["", "## Recordings left out (bad, `data.on_bad_recording=skip`)", ""]
+        md += [f"- `{rec}` ({n} runs): {error}" for rec, (n, error) in skipped.items()]
     md += ["", "## Failed runs", ""]
     md += [f"- `{f['run_dir']}`: {f['error']}" for f in failed] or ["none"]
     md += ["", "## Missing runs (no metrics.json, no FAILED.txt: killed, or still running)", ""]
@@ -640,6 +653,7 @@ def report(sweep: Path, plots: bool = True) -> str:
         md += ["", "## Figures", ""] + [f"![{i}]({i})" for i in images]
     write_text(sweep / "report.md", "\n".join(md) + "\n")
     notes = [f"WARNING {w}" for w in warnings]
+    notes += [f"LEFT OUT {rec} ({n} runs): {error}" for rec, (n, error) in skipped.items()]
     notes += [f"FAILED {f['run_dir']}: {f['error']}" for f in failed]
     notes += [f"MISSING {d}: no metrics.json and no FAILED.txt" for d in missing]
     return "\n".join([grouped, "", table, *notes])

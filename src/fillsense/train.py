@@ -182,6 +182,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "seed": int(cfg.seed),
         "split": dm.split_method,
         "recipe": cfg.unimodal.get("name"),  # conf/unimodal/: paper or selected
+        # bad recordings its cache left out (data.on_bad_recording=skip), with their errors
+        "skipped_recordings": dm.meta.get("skipped", {}),
         "config_hash": stamp["config_hash"],
         "config": flat_config(json.loads(json.dumps(config_content(cfg), default=str))),
     }

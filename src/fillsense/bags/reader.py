@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import struct
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,7 @@ from typing import Any
 
 import yaml
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory, McapROS2DecodeError
 
 from fillsense.bags.fastcdr import fast_decoder, has_leading_header, peek_stamp
@@ -23,6 +24,20 @@ _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 class BagReadError(ValueError):
     """A bag that cannot be read as asked; the message names the file or topic."""
+
+
+# what the mcap reader raises on a damaged file
+_MCAP_ERRORS = (McapError, struct.error, ValueError, EOFError)
+_DECODE_ERRORS = (
+    McapError,
+    McapROS2DecodeError,
+    struct.error,
+    ValueError,
+    EOFError,
+    IndexError,
+    KeyError,
+    UnicodeDecodeError,
+)
 
 
 @dataclass(frozen=True)
@@ -50,6 +65,9 @@ class Bag:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.metadata: dict[str, Any] | None = None
+        # file -> what was lost of a truncated MCAP (no summary or footer, e.g. the robot lost
+        # power): its valid prefix, the chunks before the cut, is read as `mcap recover` would
+        self.truncated: dict[str, dict[str, Any]] = {}
         if self.path.is_file():
             if self.path.suffix != ".mcap":
                 raise BagReadError(f"{self.path}: not an .mcap file or a rosbag2 folder")
@@ -107,15 +125,17 @@ class Bag:
         out: dict[str, TopicInfo] = {}
         for path in self.files:
             with self._open(path) as f:
-                try:
-                    summary = make_reader(f).get_summary()
-                except (McapError, struct.error, ValueError, EOFError) as e:
-                    raise self._corrupt(path, e) from None
-                if summary is None:
-                    raise BagReadError(
-                        f"{path}: MCAP file has no summary (truncated or still "
-                        "being recorded); run `mcap recover` on it"
-                    )
+                summary = self._summary(make_reader(f))
+                if summary is None:  # truncated: the topics of its valid prefix
+                    for _, (schema, channel, _) in self.prefix(path, f):
+                        prev = out.get(channel.topic)
+                        out[channel.topic] = TopicInfo(
+                            channel.topic,
+                            schema.name if schema else "?",
+                            (prev.count if prev else 0) + 1,
+                            channel.message_encoding,
+                        )
+                    continue
                 stats = summary.statistics.channel_message_counts if summary.statistics else {}
                 for cid, ch in summary.channels.items():
                     schema = summary.schemas.get(ch.schema_id)
@@ -125,6 +145,70 @@ class Bag:
                         ch.topic, schema.name if schema else "?", count, ch.message_encoding
                     )
         return out
+
+    def has_summary(self, path: Path) -> bool:
+        """Whether the file has a readable summary; one without is read up to its cut."""
+        with self._open(path) as f:
+            return self._summary(make_reader(f)) is not None
+
+    @staticmethod
+    def _summary(reader):
+        """The file's summary, or None where it has none or no readable footer (truncated)."""
+        try:
+            return reader.get_summary()
+        except _MCAP_ERRORS:
+            return None
+
+    def prefix(self, path: Path, f) -> Iterator[tuple[int, tuple]]:
+        """``(end offset, (schema, channel, message))`` of a file without a summary, read
+        linearly up to the first record that is cut or damaged; what follows is the lost
+        tail, recorded in ``self.truncated``. A file without one complete chunk is corrupt."""
+        size = path.stat().st_size
+        f.seek(0)
+        valid, read = 0, 0
+        try:
+            for item in NonSeekingReader(f).iter_messages(log_time_order=False):
+                valid, read = f.tell(), read + 1
+                yield valid, item
+        except _MCAP_ERRORS as e:
+            why = f"{type(e).__name__}: {e}" if str(e) else "the file ends inside a record"
+            if not read:
+                raise BagReadError(
+                    f"{path}: corrupt or truncated MCAP before its first complete chunk "
+                    f"({why}); nothing can be recovered: re-copy the file"
+                ) from None
+            self.truncated[str(path)] = {
+                "valid_bytes": valid,
+                "lost_bytes": size - valid,
+                "messages_read": read,
+                "error": why,
+            }
+            return
+        if valid < size and str(path) not in self.truncated:
+            # no summary but the records end cleanly: a recording that was still going
+            self.truncated[str(path)] = {
+                "valid_bytes": valid,
+                "lost_bytes": size - valid,
+                "messages_read": read,
+                "error": "no summary or footer",
+            }
+
+    def damage(self) -> list[str]:
+        """One line per truncated file: what was read and what was lost."""
+        lines = []
+        for file, t in self.truncated.items():
+            lost = t.get("lost_messages")
+            what = (
+                ", ".join(f"{n} on {topic}" for topic, n in lost.items() if n)
+                if lost
+                else "message count unknown (no metadata.yaml counts)"
+            )
+            lines.append(
+                f"{file}: truncated MCAP ({t['error']}): read the valid prefix, "
+                f"{t['valid_bytes']} bytes; lost the tail of {t['lost_bytes']} bytes "
+                f"(messages: {what or 'none of the topics read'})"
+            )
+        return lines
 
     @staticmethod
     def _open(path: Path):
@@ -168,13 +252,18 @@ class Bag:
             raise BagReadError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
         topics, lazy = list(topics), set(lazy)
         self.check_topics(topics)
+        wanted, counts = set(topics), Counter()
         for path in self.files:
             with self._open(path) as f:
                 decoders: dict[int, tuple[Callable, bool]] = {}
+                reader = make_reader(f)
+                if self._summary(reader) is None:
+                    records = (item for _, item in self.prefix(path, f) if item[1].topic in wanted)
+                else:
+                    records = reader.iter_messages(topics=topics, log_time_order=False)
                 try:
-                    for schema, channel, msg in make_reader(f).iter_messages(
-                        topics=topics, log_time_order=False
-                    ):
+                    for schema, channel, msg in records:
+                        counts[channel.topic] += 1
                         if channel.message_encoding != "cdr":
                             raise BagReadError(
                                 f"{path}: topic {channel.topic} is encoded as "
@@ -205,17 +294,18 @@ class Bag:
                         yield channel.topic, t, msg.log_time, message
                 except BagReadError:
                     raise
-                except (
-                    McapError,
-                    McapROS2DecodeError,
-                    struct.error,
-                    ValueError,
-                    EOFError,
-                    IndexError,
-                    KeyError,
-                    UnicodeDecodeError,
-                ) as e:
+                except _DECODE_ERRORS as e:
                     raise self._corrupt(path, e) from None
+        if self.truncated:
+            # how many messages of each topic read were lost, where metadata.yaml counts them
+            lost = {
+                t: max(self.topics[t].count - counts[t], 0)
+                for t in topics
+                if self.metadata is not None
+            }
+            for t in self.truncated.values():
+                if lost:
+                    t["lost_messages"] = lost
 
     @staticmethod
     def _decoder(schema, path: Path, topic: str) -> tuple[Callable, bool]:

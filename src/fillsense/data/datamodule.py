@@ -132,6 +132,7 @@ class FillDataModule(L.LightningDataModule):
         split: dict | None = None,
         seed: int = 0,
         ingest_workers: int = 1,
+        on_bad_recording: str = "fail",
         batch_size: int = 32,
         num_workers: int = 0,
         pin_memory: bool = False,
@@ -149,6 +150,7 @@ class FillDataModule(L.LightningDataModule):
             "sync": sync or {},
             "preprocess": preprocess or {},
             "ingest_workers": ingest_workers,
+            "on_bad_recording": on_bad_recording,
         }
         self.settings = ingest_settings(self.data_cfg)
         split = dict(split or {})

@@ -29,6 +29,13 @@ def summary(cache: Path) -> str:
     ]
     lines += [f"  {c:<14}{labels.get(c, 0):>7}" for c in meta["class_names"]]
     lines += [f"  dropped: {k}: {v}" for k, v in sorted(dropped.items())]
+    for rec, stats in meta["recordings"].items():
+        for file, t in stats.get("truncated", {}).items():
+            lines.append(
+                f"  truncated: {rec}: {file}: valid prefix read, the last "
+                f"{t['lost_bytes']} bytes lost"
+            )
+    lines += [f"  left out (bad): {r}: {e}" for r, e in meta.get("skipped", {}).items()]
     return "\n".join(lines)
 
 

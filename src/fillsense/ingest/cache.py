@@ -164,7 +164,15 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None, str]:
             )
         )
     digests.save()
-    return jobs, boxes, _hash([settings_key, [j.shard.name for j in jobs]])[:16]
+    return jobs, boxes, _cache_key(s, jobs, {})
+
+
+def _cache_key(s: IngestSettings, kept: list[RecordingJob], skipped: dict[str, str]) -> str:
+    """The assembled cache's key: its shards, and the recordings left out as bad."""
+    names: list[Any] = [j.shard.name for j in kept]
+    if skipped:
+        names.append({"skipped": sorted(skipped)})
+    return _hash([_hash([CACHE_FORMAT, s.fingerprint()]), names])[:16]
 
 
 def _build_shard(job: RecordingJob, boxes: Boxes | None, s: IngestSettings) -> dict:
@@ -214,13 +222,33 @@ def _build(
 ) -> Path:
     todo = [j for j in jobs if not j.shard.exists()]
     started = time.perf_counter()
-    if todo:
-        _run(todo, boxes, s, progress)
-    stats = _assemble(jobs, s, final, key)
+    bad = _run(todo, boxes, s, progress) if todo else {}
+    if bad:
+        listed = "\n".join(f"  {rec}: {error}" for rec, error in sorted(bad.items()))
+        if s.on_bad_recording == "fail" or len(bad) == len(jobs):
+            raise IngestError(
+                f"{len(bad)} of {len(jobs)} recordings of {s.dataset_dir} cannot be ingested:\n"
+                f"{listed}\nre-copy or remove them"
+                + (
+                    ", or set data.on_bad_recording=skip to leave them out"
+                    if len(bad) < len(jobs)
+                    else " (no recording could be ingested)"
+                )
+            )
+        log.warning(
+            "left out %d bad recording(s) (data.on_bad_recording=skip):\n%s", len(bad), listed
+        )
+        jobs = [j for j in jobs if j.recording not in bad]
+        key = _cache_key(s, jobs, bad)
+        final = s.cache_dir / key
+        if (final / "meta.json").exists():
+            log.info("cache %s is up to date", final)
+            return final
+    stats = _assemble(jobs, s, final, key, bad)
     log.info(
         "ingested %d recordings (%d built) into %s in %.1f s: %d samples",
         len(jobs),
-        len(todo),
+        len(todo) - len(bad),
         final,
         time.perf_counter() - started,
         stats["samples"],
@@ -228,25 +256,37 @@ def _build(
     return final
 
 
-def _run(todo: list[RecordingJob], boxes: Boxes | None, s: IngestSettings, progress: bool) -> None:
+def _run(
+    todo: list[RecordingJob], boxes: Boxes | None, s: IngestSettings, progress: bool
+) -> dict[str, str]:
+    """Build the shards of ``todo``; returns the bad recordings with their errors (all of
+    them: one bad recording does not stop the others)."""
     bar = tqdm(
         total=len(todo), desc="ingesting", unit="rec", disable=not progress, dynamic_ncols=True
     )
+    bad: dict[str, str] = {}
     try:
         workers = min(s.workers, len(todo))
         if workers == 1:
             for j in todo:
-                _report(j, _build_shard(j, boxes, s))
+                try:
+                    _report(j, _build_shard(j, boxes, s))
+                except IngestError as e:
+                    bad[j.recording] = str(e)
                 bar.update()
-            return
+            return bad
         # loky's pool, not multiprocessing's: it starts from any process, a sweep job's
         # isolated child included (a loky worker, whose start method "loky" a spawned
         # multiprocessing child cannot set, so every such pool broke there)
         with ProcessPoolExecutor(workers) as pool:
             futures = {pool.submit(_build_shard, j, boxes, s): j for j in todo}
             for fut in as_completed(futures):
-                _report(futures[fut], fut.result())
+                try:
+                    _report(futures[fut], fut.result())
+                except IngestError as e:
+                    bad[futures[fut].recording] = str(e)
                 bar.update()
+        return bad
     finally:
         bar.close()
 
@@ -262,7 +302,9 @@ def _report(job: RecordingJob, stats: dict) -> None:
     )
 
 
-def _assemble(jobs: list[RecordingJob], s: IngestSettings, final: Path, key: str) -> dict:
+def _assemble(
+    jobs: list[RecordingJob], s: IngestSettings, final: Path, key: str, skipped: dict[str, str]
+) -> dict:
     tmp = s.cache_dir / f".{key}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -330,6 +372,8 @@ def _assemble(jobs: list[RecordingJob], s: IngestSettings, final: Path, key: str
             "dataset_dir": str(s.dataset_dir),
             "settings": s.fingerprint(),
             "recordings": per_rec,
+            # bad recordings left out (data.on_bad_recording=skip), with their errors
+            "skipped": skipped,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
         try:

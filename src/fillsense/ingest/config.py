@@ -10,6 +10,7 @@ from fillsense.ingest.fields import FieldError, Source, sources_from_config
 
 MODALITIES = ("vision", "tactile", "proprio")
 HELD_METHODS = ("force", "manifest", "none")
+ON_BAD_RECORDING = ("fail", "skip")
 
 
 class DataConfigError(ValueError):
@@ -46,11 +47,12 @@ class IngestSettings:
     invert: bool
     box_tolerance_ms: float
     workers: int
+    on_bad_recording: str = "fail"  # fail | skip; the cache key names what was skipped
 
     def fingerprint(self) -> dict[str, Any]:
         """Everything that changes what ingestion produces (not where, not how fast)."""
         d = asdict(self)
-        for k in ("dataset_dir", "cache_dir", "workers"):
+        for k in ("dataset_dir", "cache_dir", "workers", "on_bad_recording"):
             d.pop(k)
         return d
 
@@ -140,6 +142,11 @@ def ingest_settings(data: dict) -> IngestSettings:
     workers = data.get("ingest_workers", 1)
     if not isinstance(workers, int) or workers < 1:
         raise DataConfigError(f"data.ingest_workers must be an integer >= 1, got {workers!r}")
+    on_bad = data.get("on_bad_recording", "fail")
+    if on_bad not in ON_BAD_RECORDING:
+        raise DataConfigError(
+            f"data.on_bad_recording must be one of {list(ON_BAD_RECORDING)}, got {on_bad!r}"
+        )
     return IngestSettings(
         dataset_dir=Path(str(data.get("dataset_dir"))).expanduser(),
         cache_dir=Path(str(data.get("cache_dir", "data/cache"))).expanduser(),
@@ -158,4 +165,5 @@ def ingest_settings(data: dict) -> IngestSettings:
         invert=bool(pre.get("invert", True)),
         box_tolerance_ms=float(pre.get("box_tolerance_ms", 400.0)),
         workers=workers,
+        on_bad_recording=on_bad,
     )

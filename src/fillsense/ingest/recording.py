@@ -207,12 +207,17 @@ def ingest_recording(
             if k == 0:
                 out[f"stamp_{m}"] = t[j]
         out[m] = np.concatenate(parts, axis=1).astype(np.float32)
+    for line in bag.damage():
+        log.warning("%s: %s", recording, line)
+        warnings.append(line)
     stats = {
         "lead": total,
         "kept": len(lead_ns),
         "dropped": {k: v for k, v in dropped.items() if v},
         "warnings": warnings,
     }
+    if bag.truncated:
+        stats["truncated"] = bag.truncated  # per file: valid prefix, lost tail
     return out, stats
 
 

@@ -268,3 +268,41 @@ def test_json_cli_is_parseable(tmp_path):
     report = json.loads(proc.stdout)
     assert Path(report["items"][0]["path"]) == BAGS / "cdr_test"
     assert topics_of(report["items"][0]) == expected_topics("cdr_test")
+
+
+def test_data_config_by_path_outside_the_checkout(capsys, tiny_dataset, tmp_path):
+    """A robot's data config kept in its own folder: --data takes its path."""
+    from fillsense.paths import CONF_DIR
+
+    text = (Path(CONF_DIR) / "data" / "simulated.yaml").read_text()
+    robot = tmp_path / "robot" / "conf" / "data"
+    robot.mkdir(parents=True)
+    (robot / "arm.yaml").write_text(text.replace("/right/AllSensors", "/left/AllSensors"))
+    cfg = load_data_config(str(robot / "arm.yaml"))
+    assert cfg["streams"]["tactile"]["sources"][0]["topic"] == "/left/AllSensors"
+    code, report = run_json(
+        capsys, str(tiny_dataset / "recordings" / "rec_0000"), "--data", str(robot / "arm.yaml")
+    )
+    assert code == 1
+    (item,) = report["items"]
+    assert any("/left/AllSensors" in p and "MISSING" in p for p in item["problems"])
+    with pytest.raises(Exception, match=r"nowhere\.yaml: no such data config file"):
+        load_data_config(str(tmp_path / "nowhere.yaml"))
+
+    from fillsense.export_frames import main as export_main
+
+    camera = robot / "cam.yaml"
+    camera.write_text(text.replace(CAMERA, "/other/camera"))
+    assert (
+        export_main(
+            [
+                str(tiny_dataset / "recordings" / "rec_0000"),
+                "--out",
+                str(tmp_path / "o"),
+                "--data",
+                str(camera),
+            ]
+        )
+        == 2
+    )
+    assert "/other/camera" in capsys.readouterr().err

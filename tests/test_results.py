@@ -172,7 +172,17 @@ def test_a_class_absent_from_validation_is_not_zero_percent(caplog):
     assert "no validation sample of class c" in caplog.text
 
 
-NAMES = ["a", "b"]
+# the paper's seven classes (the report puts its Table 1 beside runs of these only)
+NAMES = [
+    "bottle_empty",
+    "bottle_half",
+    "bottle_full",
+    "spam_empty",
+    "spam_full",
+    "can_empty",
+    "can_full",
+]
+A, B = NAMES[:2]
 
 
 def _fake_run(
@@ -210,8 +220,8 @@ def _fake_run(
                 "class_names": NAMES,
                 "n_val": 10,
                 "accuracy": acc,
-                "per_class_accuracy": per_class or {"a": acc, "b": acc},
-                "confusion_matrix": [[5, 0], [0, 5]],
+                "per_class_accuracy": dict.fromkeys(NAMES, acc) | (per_class or {}),
+                "confusion_matrix": (5 * np.eye(len(NAMES), dtype=int)).tolist(),
                 "undecided_rate": None,
             }
         )
@@ -228,8 +238,8 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
 
     sweep = tmp_path / "sweep"
     lifts = {  # majority right, majority wrong, a tie (wrong)
-        0: {"r1": ("a", ["a", "a", "b"]), "r2": ("b", ["a", "a", "b"]), "r3": ("b", ["a", "b"])},
-        1: {"r1": ("a", ["a"]), "r2": ("b", ["b", "b"]), "r3": ("b", ["b", "a", "b"])},
+        0: {"r1": (A, [A, A, B]), "r2": (B, [A, A, B]), "r3": (B, [A, B])},
+        1: {"r1": (A, [A]), "r2": (B, [B, B]), "r3": (B, [B, A, B])},
     }
     for seed, (s_acc, r_acc) in enumerate([(0.9, 0.5), (0.8, 0.3)]):
         _fake_run(sweep, f"t_sample_{seed}", "tactile", seed, s_acc)
@@ -256,7 +266,7 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
         "tactile",
         0,
         0.6,
-        per_class={"a": 0.6, "b": None},
+        per_class={A: 0.6, B: None},
         **{"data.preprocess.image_size": 128},
     )
     _fake_run(
@@ -265,7 +275,7 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
         "tactile",
         1,
         0.4,
-        per_class={"a": 0.4, "b": 0.2},
+        per_class={A: 0.4, B: 0.2},
         **{"data.preprocess.image_size": 128},
     )
 
@@ -307,15 +317,15 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
     assert "- `killed`" in md
     with open(sweep / "per_class.csv") as f:
         per = {(r["variant"], r["split"]): r for r in __import__("csv").DictReader(f)}
-    assert float(per[("data.preprocess.image_size=128", "sample")]["b"]) == pytest.approx(20.0)
-    assert "no validation sample of b in 1 of 2 runs" in md
+    assert float(per[("data.preprocess.image_size=128", "sample")][B]) == pytest.approx(20.0)
+    assert f"no validation sample of {B} in 1 of 2 runs" in md
 
 
 def test_report_of_one_protocol_says_which(tmp_path):
     from fillsense.report import report
 
     for seed in (0, 1):
-        _fake_run(tmp_path, f"r{seed}", "tactile", seed, 0.5, "recording", {"r1": ("a", ["a"])})
+        _fake_run(tmp_path, f"r{seed}", "tactile", seed, 0.5, "recording", {"r1": (A, [A])})
     text = report(tmp_path, plots=True)
     assert (
         "lifts held out (split=recording)" in text

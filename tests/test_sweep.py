@@ -72,8 +72,11 @@ def test_report_of_an_empty_sweep_is_a_clear_error(tmp_path: Path):
     assert proc.returncode == 2 and "no finished run" in proc.stderr
 
 
-def test_report_numbers_are_the_runs_means(tmp_path: Path):
-    names = ["a", "b"]
+@pytest.mark.parametrize("paper_classes", [True, False])
+def test_report_numbers_are_the_runs_means(tmp_path: Path, paper_classes: bool):
+    from fillsense.report import PAPER_CLASSES
+
+    names = sorted(PAPER_CLASSES) if paper_classes else ["a", "b"]
     for i, (strategy, acc) in enumerate([("tactile", 0.5), ("tactile", 0.7), ("soft_vote", 0.9)]):
         d = tmp_path / f"strategy={strategy},seed={i}"
         d.mkdir()
@@ -89,15 +92,17 @@ def test_report_numbers_are_the_runs_means(tmp_path: Path):
                     "class_names": names,
                     "n_val": 10,
                     "accuracy": acc,
-                    "per_class_accuracy": {"a": acc, "b": acc},
-                    "confusion_matrix": [[5, 0], [0, 5]],
+                    "per_class_accuracy": dict.fromkeys(names, acc),
+                    "confusion_matrix": (np.eye(len(names), dtype=int) * 5).tolist(),
                     "undecided_rate": None,
                 }
             )
         )
     text = report(tmp_path, plots=False)
     assert "60.0 ± 14.1" in text and "90.0 ± 0.0" in text
-    assert "83.5 ± 4.9" in text  # the paper's soft-vote number beside ours
+    # the paper's soft-vote number beside ours, only where the classes are the paper's
+    assert ("83.5 ± 4.9" in text) == paper_classes
+    assert ("paper Table 1" in text) == paper_classes
 
 
 @pytest.mark.slow

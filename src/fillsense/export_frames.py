@@ -251,7 +251,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--every-nth", type=int, default=None, help="default: the data config's every_nth"
     )
     parser.add_argument("--topic", help="camera topic (default: the data config's vision topic)")
-    parser.add_argument("--data", default="simulated", help="data config name (conf/data/)")
+    parser.add_argument(
+        "--data",
+        default="simulated",
+        help="data config: a name in conf/data/, or a path to a .yaml file",
+    )
     parser.add_argument("--start-s", type=float, help="seconds after the bag's start")
     parser.add_argument("--end-s", type=float, help="seconds after the bag's start")
     parser.add_argument(

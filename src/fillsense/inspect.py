@@ -50,15 +50,32 @@ class ConfigError(ValueError):
 
 
 def load_data_config(name: str) -> dict[str, Any]:
-    """The data config ``conf/data/<name>.yaml`` composed by Hydra, as a plain dict."""
-    from hydra.errors import MissingConfigException
+    """The data config ``conf/data/<name>.yaml``, or a path to one (a robot's config kept
+    outside the checkout: ``--data ~/robot/conf/data/arm.yaml``), composed by Hydra, as a
+    plain dict."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException, MissingConfigException
     from omegaconf import OmegaConf
 
     from fillsense.config import compose_config
     from fillsense.paths import CONF_DIR
 
+    path = Path(name).expanduser()
+    if path.suffix in (".yaml", ".yml") or len(path.parts) > 1:
+        if not path.is_file():
+            raise ConfigError(f"--data {name}: no such data config file")
+        try:
+            with initialize_config_dir(str(path.resolve().parent), version_base="1.3"):
+                # under its package, as Hydra composes data=<name>: ${oc.select:seed,0} looks
+                # for the root's seed, not its own
+                cfg = OmegaConf.create({"data": compose(path.stem)})
+        except (HydraException, OSError, ValueError) as e:
+            raise ConfigError(f"--data {name}: cannot load it as a data config ({e})") from None
+    else:
+        cfg = None
     try:
-        cfg = compose_config("data/" + name)
+        if cfg is None:
+            cfg = compose_config("data/" + name)
     except MissingConfigException:
         known = sorted(p.stem for p in (Path(CONF_DIR) / "data").glob("*.yaml"))
         raise ConfigError(
@@ -587,7 +604,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--data",
         default="simulated",
-        help="data config name (conf/data/NAME.yaml), default simulated; 'none': no checks",
+        help="data config: a name (conf/data/NAME.yaml) or a path to a .yaml file; default "
+        "simulated; 'none': no checks",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("-v", "--verbose", action="store_true", help="datasets: every bag in full")

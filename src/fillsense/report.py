@@ -31,6 +31,18 @@ PAPER = {
     "mid_fusion": (90.6, 3.7),
     "sensor_fusion": (82.8, 6.8),
 }
+# The paper's seven classes (conf/data/simulated.yaml): Table 1 is beside runs of these only.
+PAPER_CLASSES = frozenset(
+    [
+        "bottle_empty",
+        "bottle_half",
+        "bottle_full",
+        "spam_empty",
+        "spam_full",
+        "can_empty",
+        "can_full",
+    ]
+)
 ORDER = ["tactile", "proprio", "vision", "hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
 FAILURE_MARKER = "FAILED.txt"
 
@@ -144,9 +156,14 @@ def variants(runs: list[dict]) -> dict[str, str]:
     }
 
 
-def _paper(strategy: str, modalities: list[str], flat: dict) -> tuple[float, float] | None:
-    """The paper's number, where the run is the paper's method: fusions of all three senses,
-    mid fusion trained in-sample (cross_fit is not what the paper measured)."""
+def _paper(
+    strategy: str, modalities: list[str], flat: dict, class_names: list[str]
+) -> tuple[float, float] | None:
+    """The paper's number, where the run is the paper's task (its seven classes) and method:
+    fusions of all three senses, mid fusion trained in-sample (cross_fit is not what the
+    paper measured)."""
+    if set(class_names) != PAPER_CLASSES or len(class_names) != len(PAPER_CLASSES):
+        return None
     if strategy not in ("vision", "tactile", "proprio") and sorted(modalities) != [
         "proprio",
         "tactile",
@@ -232,7 +249,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "std": std,
                 "seeds": sorted(m["seed"] for m in kept),
                 "lift": _mean_std(lifts) if lifts else None,
-                "paper": _paper(key[0], kept[0]["modalities"], _flat(kept[0])),
+                "paper": _paper(key[0], kept[0]["modalities"], _flat(kept[0]), names),
                 "per_class": per,
                 "absent": absent,
                 "class_names": names,
@@ -269,7 +286,9 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
     header += [f"{_protocol(s)} %" for s in splits]
     header += ["leakage gap (sample - recording)"] if both else []
     header += ["per lift % (split=recording)"] if "recording" in splits else []
-    header += ["paper Table 1 % (split=sample)"]
+    # the paper's column only where some row is the paper's task and method
+    with_paper = any(r["paper"] for r in rows)
+    header += ["paper Table 1 % (split=sample)"] if with_paper else []
     body = []
     for (strategy, mods, var), by_split in lines.items():
         cells = [strategy] + ([mods] if grouping["vary_modalities"] else [])
@@ -290,7 +309,7 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
         if "recording" in splits:
             cells.append(_pm(by_split["recording"]["lift"]) if "recording" in by_split else "-")
         paper = next((r["paper"] for r in by_split.values() if r["paper"]), None)
-        cells.append(_pm(paper))
+        cells += [_pm(paper)] if with_paper else []
         body.append(cells)
     return header, body
 

@@ -134,14 +134,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import lightning as L
 
     from fillsense.data import build_datamodule
-    from fillsense.strategies.build import build_strategy, check_strategy, save_final
+    from fillsense.strategies.build import (
+        build_strategy,
+        check_strategy,
+        save_final,
+        strategy_modalities,
+    )
     from fillsense.strategies.metrics import FillMetrics
     from fillsense.strategies.store import ModelStore
 
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
-    modalities = sorted(cfg.modalities or s.modalities)
+    modalities = strategy_modalities(s, cfg.modalities, list(cfg.data.modalities))
     check_strategy(s, modalities, list(cfg.data.modalities), cfg.unimodal)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()

@@ -48,6 +48,30 @@ def _check_batching(where: str, c: DictConfig) -> None:
             raise StrategyError(f"{where}.{key} must be a positive integer, got {v!r}")
 
 
+def strategy_modalities(
+    strategy: DictConfig, requested: list[str] | None, available: list[str]
+) -> list[str]:
+    """The senses a run uses: ``modalities=[...]`` where given, else the strategy's own; a
+    fusion whose default includes senses the data does not have fuses the data's (a dataset
+    of touch and joints: ``strategy=soft_vote`` fuses those two), and says so."""
+    if requested:
+        return sorted(requested)
+    own = list(strategy.modalities)
+    absent = [m for m in own if m not in available]
+    kept = [m for m in own if m in available]
+    if strategy.kind != "unimodal" and absent and len(kept) >= 2:
+        log.info(
+            "strategy %s: the data has no %s (data.modalities = %s): it fuses %s "
+            "(modalities=[...] picks others)",
+            strategy.name,
+            ", ".join(absent),
+            list(available),
+            ", ".join(sorted(kept)),
+        )
+        return sorted(kept)
+    return sorted(own)
+
+
 def check_strategy(
     strategy: DictConfig,
     modalities: list[str],

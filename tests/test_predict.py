@@ -98,3 +98,26 @@ def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
         load_run(broken)
     with pytest.raises(RunError, match="no trained run"):
         load_run(tmp_path / "nothing_here")
+
+
+def test_a_sweep_over_both_splits_gives_a_lifts_held_out_run(tmp_path: Path):
+    from fillsense.runs import pick_run
+
+    for name, split, acc in (
+        ("s0", "sample", 0.9),
+        ("r0", "recording", 0.5),
+        ("r1", "recording", 0.6),
+    ):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "model.json").write_text("{}")
+        (d / "metrics.json").write_text(
+            json.dumps({"strategy": "tactile", "split": split, "accuracy": acc})
+        )
+    path, why = pick_run(tmp_path)
+    assert path == tmp_path / "r1"
+    assert "split=recording" in why and "not the 1 sample-split runs" in why
+    (tmp_path / "r0" / "metrics.json").unlink()
+    (tmp_path / "r1" / "metrics.json").unlink()
+    path, why = pick_run(tmp_path, "tactile")  # one split only: its best
+    assert path == tmp_path / "s0" and "sample-split" not in why

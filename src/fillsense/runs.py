@@ -24,6 +24,7 @@ class TrainedRun:
     info: dict
     module: torch.nn.Module
     norm: dict[str, tuple[np.ndarray, np.ndarray]]
+    picked: str = "the run given"  # why this run, where a sweep directory was given
 
     @property
     def modalities(self) -> list[str]:
@@ -36,28 +37,46 @@ class TrainedRun:
 
 def find_run(path: Path, strategy: str | None = None) -> Path:
     """``path`` itself, or the best finished run of that strategy below a sweep directory."""
+    return pick_run(path, strategy)[0]
+
+
+def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
+    """``find_run`` and why it picked that run. In a sweep over both splits the best
+    validation accuracy is a sample-split run's, which saw other frames of its validation
+    lifts (leaky): the lifts-held-out runs (``data.split.method=recording``) are preferred."""
     if (path / "model.json").exists():
-        return path
-    best, best_acc = None, -1.0
+        return path, "the run given"
+    runs = []
     for m in sorted(path.rglob("metrics.json")):
         info = json.loads(m.read_text())
         if strategy and info.get("strategy") != strategy:
             continue
-        if (m.parent / "model.json").exists() and info["accuracy"] > best_acc:
-            best, best_acc = m.parent, info["accuracy"]
-    if best is None:
+        if (m.parent / "model.json").exists():
+            runs.append((m.parent, info))
+    if not runs:
         raise RunError(
             f"{path}: no trained run (model.json + checkpoints/final.pt)"
             + (f" of strategy {strategy}" if strategy else "")
             + "; train one with python -m fillsense.train"
         )
-    return best
+    splits = {info.get("split") for _, info in runs}
+    held_out = [r for r in runs if r[1].get("split") == "recording"]
+    pool = held_out or runs
+    best, info = max(pool, key=lambda r: r[1]["accuracy"])  # the first of equals
+    why = f"the best of {len(pool)} runs" + (f" of {strategy}" if strategy else "")
+    why += f" (validation accuracy {info['accuracy']:.4f}, split={info.get('split')})"
+    if held_out and len(splits) > 1:
+        why += (
+            f"; of the lifts-held-out runs (split=recording), not the {len(runs) - len(pool)} "
+            "sample-split runs, whose accuracy is inflated by frames of their validation lifts"
+        )
+    return best, why
 
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
     from fillsense.strategies.build import module_skeleton
 
-    path = find_run(Path(path), strategy)
+    path, picked = pick_run(Path(path), strategy)
     try:
         info = json.loads((path / "model.json").read_text())
         cfg = OmegaConf.load(path / "config.yaml")
@@ -81,4 +100,4 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
             "the config or fillsense changed since it was trained"
         ) from None
     module.eval()
-    return TrainedRun(path=path, cfg=cfg, info=info, module=module, norm=norm)
+    return TrainedRun(path=path, cfg=cfg, info=info, module=module, norm=norm, picked=picked)

@@ -130,19 +130,19 @@ proprio:
   finger_effort_noise_sd: 0.4
   finger_effort_drift_sd: 0.02
 vision:
-  light_gain: [0.85, 1.15]           # per episode: one lab, its lamps and the daylight
-  light_tint_sd: 0.03
-  flicker: 0.1
+  light_gain: [0.9, 1.1]             # per episode: one lab, its lamps and the daylight
+  light_tint_sd: 0.02
+  flicker: 0.2                        # frame to frame
   water_line_visibility: [0.2, 1.0]   # per-episode lighting of the water line
   visibility_swing: 0.4
   dent_depth_m: 0.003                 # an empty container gives a little under the grip
   hold_tilt_rad: 0.06
   renderer:
     bottle_alpha: 0.15
-    water_tint_alpha: 0.06           # how much water shows through the bottle
-    water_line_contrast: 0.3
+    water_tint_alpha: 0.25           # how much water shows through the bottle
+    water_line_contrast: 0.5
     specular: 0.5
-    noise_sigma: 8.0
+    noise_sigma: 12.0
     n_clutter: 3
     dent_scale: 1.0
 

@@ -7,4 +7,5 @@ hydra:
   run:
     dir: outputs/ingest/${now:%Y-%m-%d_%H-%M-%S}
   job:
+    name: ingest           # its log: <run dir>/ingest.log (each recording's line is there)
     chdir: false

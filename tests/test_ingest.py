@@ -396,8 +396,10 @@ def test_ingest_command_line_builds_then_reuses(tiny_dataset: Path, tmp_path: Pa
     first = run_cli("fillsense.ingest", *args)
     assert first.returncode == 0, first.stderr[-2000:]
     assert "samples from 14 recordings" in first.stdout and "dropped: not held" in first.stdout
-    assert "kept" in first.stderr + first.stdout  # per-recording log lines
-    again = run_cli("fillsense.ingest", *args)
+    # a quiet console: the per-recording lines are in the log, with hydra.verbose=true on it too
+    assert "kept" not in first.stderr + first.stdout
+    assert "kept" in (tmp_path / "logs" / "ingest.log").read_text()
+    again = run_cli("fillsense.ingest", *args, "hydra.verbose=true")
     assert again.returncode == 0 and "is up to date" in again.stderr + again.stdout
     bad = run_cli("fillsense.ingest", *args, "data.dataset_dir=/nonexistent")
     assert bad.returncode == 2 and "/nonexistent does not exist" in bad.stderr

@@ -167,7 +167,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
     assert epoch_at_kill < 39
     again = subprocess.run(cmd(killed), cwd=REPO, capture_output=True, text=True)
     assert again.returncode == 0, again.stderr[-2000:]
-    assert "resuming from" in again.stdout + again.stderr
+    assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log
     a = __import__("json").loads((tmp_path / "whole" / "metrics.json").read_text())
     b = __import__("json").loads((killed / "metrics.json").read_text())
     for key in ("accuracy", "per_class_accuracy", "confusion_matrix", "n_val"):

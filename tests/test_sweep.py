@@ -192,7 +192,13 @@ def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Pat
     ]
     runs, failed = collect(sweep)
     assert sorted(m["seed"] for m in runs) == [0, 1] and not failed
+    # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job;
+    # the details (Lightning's lines among them) are in each job's train.log
+    console = [ln for ln in (proc.stdout + proc.stderr).split("\n") if ln.strip()]
+    assert len(console) <= 8, "\n".join(console)
+    assert sum(line.startswith("[job ") and "accuracy" in line for line in console) == 2
     logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
+    assert "GPU available" in logs and "training unimodal net" in logs
     assert logs.count("ingested 14 recordings (14 built)") == 1, logs[-3000:]
     assert logs.count("is up to date") == 1, logs[-3000:]
     assert len(list(cache.glob("*/meta.json"))) == 1

@@ -11,6 +11,7 @@ import logging.config
 import re
 import shutil
 import sys
+import time
 import traceback
 from pathlib import Path
 from typing import Any
@@ -276,15 +277,18 @@ def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]
 
 
 def _attempt_in_child(
-    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None
+    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None, verbose: bool = False
 ) -> tuple[dict[str, Any] | None, int]:
+    from fillsense.console import quiet_console
+
     if logging_cfg:
         logging.config.dictConfig(logging_cfg)  # the job's own log file, as in the parent
+    quiet_console(verbose)
     return attempt(cfg, run_dir)
 
 
 def attempt_isolated(
-    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None
+    cfg: DictConfig, run_dir: Path, logging_cfg: dict | None, verbose: bool = False
 ) -> tuple[dict[str, Any] | None, int]:
     """``attempt`` in a child process, so that a killed run (the out-of-memory killer picks
     the process that holds the data) fails alone: a launcher loses the whole sweep when one
@@ -296,7 +300,7 @@ def attempt_isolated(
     OmegaConf.resolve(cfg)  # the child has no Hydra context for ${hydra:...}
     executor = get_reusable_executor(max_workers=1, timeout=300)
     try:
-        return executor.submit(_attempt_in_child, cfg, run_dir, logging_cfg).result()
+        return executor.submit(_attempt_in_child, cfg, run_dir, logging_cfg, verbose).result()
     except TerminatedWorkerError as e:
         codes = re.search(r"exit codes of the workers are \{([^}]*)\}", str(e))
         message = (
@@ -327,15 +331,25 @@ def starts_own_processes(trainer_cfg: DictConfig) -> bool:
 def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
+    from fillsense.console import quiet_console
+
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     sweeping = hc.mode == RunMode.MULTIRUN
+    verbose = bool(hc.verbose)  # hydra.verbose=true (or a logger's name): details on the console
+    quiet_console(verbose)
+    started = time.perf_counter()
     done = run_dir / "metrics.json"
     if done.exists():
         previous = json.loads(done.read_text())
         if previous.get("config_hash") == config_hash(cfg):
             # a re-run of the same sweep resumes: finished runs are kept as they are
             log.info("%s has metrics.json of this config: already done, skipped", run_dir)
+            print(
+                f"{cfg.strategy.name} seed={cfg.seed}: accuracy {previous['accuracy']:.4f} "
+                f"(already done, kept: {run_dir})",
+                flush=True,
+            )
             return previous["accuracy"]
         log.warning(
             "%s holds a run of another config (data or settings changed): its result is "
@@ -350,7 +364,7 @@ def main(cfg: DictConfig) -> float | None:
         isolate = False
     if isolate:
         logging_cfg = OmegaConf.to_container(hc.job_logging, resolve=True)
-        metrics, status = attempt_isolated(cfg, run_dir, logging_cfg)
+        metrics, status = attempt_isolated(cfg, run_dir, logging_cfg, verbose)
     else:
         metrics, status = attempt(cfg, run_dir)
     if status:
@@ -358,9 +372,12 @@ def main(cfg: DictConfig) -> float | None:
             return None
         sys.exit(status)
     if metrics:
+        job = f"[job {hc.job.num}] " if sweeping else ""
         print(
-            f"{cfg.strategy.name} seed={cfg.seed}: accuracy {metrics['accuracy']:.4f} "
-            f"(n_val {metrics['n_val']})"
+            f"{job}{cfg.strategy.name} seed={cfg.seed}: accuracy {metrics['accuracy']:.4f} "
+            f"(n_val {metrics['n_val']}) in {time.perf_counter() - started:.1f} s; "
+            f"details in {run_dir / 'train.log'}",
+            flush=True,
         )
         return metrics["accuracy"]
     return None

@@ -41,8 +41,14 @@ def summary(cache: Path) -> str:
 
 @hydra.main(config_path=str(CONF_DIR), config_name="ingest", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from fillsense.console import quiet_console
     from fillsense.ingest import DataConfigError, IngestError, ingest, ingest_settings
 
+    # the progress bar and the summary; each recording's line is in ingest.log
+    # (hydra.verbose=true: on the console too)
+    quiet_console(bool(HydraConfig.get().verbose), lightning=False)
     try:
         cache = ingest(ingest_settings(OmegaConf.to_container(cfg.data, resolve=True)))
     except (DataConfigError, IngestError) as e:

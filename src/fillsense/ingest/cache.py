@@ -262,7 +262,11 @@ def _run(
     """Build the shards of ``todo``; returns the bad recordings with their errors (all of
     them: one bad recording does not stop the others)."""
     bar = tqdm(
-        total=len(todo), desc="ingesting", unit="rec", disable=not progress, dynamic_ncols=True
+        total=len(todo),
+        desc="ingesting",
+        unit="rec",
+        disable=True if not progress else None,  # None: only on a terminal, never in a log
+        dynamic_ncols=True,
     )
     bad: dict[str, str] = {}
     try:

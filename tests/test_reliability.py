@@ -57,7 +57,8 @@ def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(
 
 def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
     """Truncated and bit-flipped copies of a simulated bag: the reader raises BagReadError
-    (naming the file) or reads what is intact; nothing else escapes and nothing hangs."""
+    (naming the file), reads the valid prefix of a cut file and says so (``Bag.truncated``),
+    or reads what is intact; nothing else escapes and nothing hangs."""
     rec = sorted((tiny_dataset / "recordings").iterdir())[0]
     data = (rec / f"{rec.name}_0.mcap").read_bytes()
     rng = np.random.default_rng(0)
@@ -66,10 +67,11 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
         "/right/open_manipulator_p/joint_states",
         "/head_camera/color/image_raw/compressed",
     ]
-    outcomes = {"error": 0, "read": 0}
+    outcomes: dict[tuple[str, str], int] = {}
     for i in range(40):
         broken = bytearray(data)
-        if i % 2 == 0:
+        kind = "cut" if i % 2 == 0 else "flip"
+        if kind == "cut":
             broken = broken[: int(rng.integers(1, len(data)))]
         else:
             for pos in rng.integers(0, len(data), 8):
@@ -83,12 +85,16 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
                 if topic in bag.topics:
                     for _ in bag.messages([topic], time_base="log"):
                         pass
-            outcomes["read"] += 1
+            result = "prefix" if bag.truncated else "read"
         except BagReadError as e:
             assert path.name in str(e)
-            outcomes["error"] += 1
+            result = "error"
+        outcomes[kind, result] = outcomes.get((kind, result), 0) + 1
         assert time.perf_counter() - started < 10
-    assert outcomes["error"] >= 20
+    # a cut file is never read as if it were whole
+    assert outcomes.get(("cut", "read"), 0) == 0, outcomes
+    assert outcomes.get(("cut", "prefix"), 0) >= 5, outcomes
+    # a flipped bit mostly lands in a JPEG payload, which the reader passes on undecoded
 
 
 @pytest.mark.slow

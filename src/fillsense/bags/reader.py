@@ -15,6 +15,7 @@ import yaml
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory, McapROS2DecodeError
+from zstandard import ZstdError
 
 from fillsense.bags.fastcdr import fast_decoder, has_leading_header, peek_stamp
 
@@ -26,10 +27,11 @@ class BagReadError(ValueError):
     """A bag that cannot be read as asked; the message names the file or topic."""
 
 
-# what the mcap reader raises on a damaged file
-_MCAP_ERRORS = (McapError, struct.error, ValueError, EOFError)
+# what the mcap reader raises on a damaged file (a damaged zstd chunk: the decompressor's own)
+_MCAP_ERRORS = (McapError, struct.error, ValueError, EOFError, ZstdError)
 _DECODE_ERRORS = (
     McapError,
+    ZstdError,
     McapROS2DecodeError,
     struct.error,
     ValueError,

@@ -485,3 +485,75 @@ def test_bad_recordings_fail_together_or_are_skipped(tiny_dataset: Path, tmp_pat
     assert ingest(ingest_settings(skip), progress=False) == cache  # the same cache again
     with pytest.raises(DataConfigError, match="on_bad_recording"):
         ingest_settings(data_config(ds, tmp_path / "cache", ["data.on_bad_recording=ignore"]))
+
+
+def _rewrite_with_rosbags(src: Path, dst: Path, recordings: list[str], storage: str) -> Path:
+    """``recordings`` of the dataset ``src`` written again by an independent writer, rosbags'
+    (message definitions from its typestore), in ``storage``: the same messages, bytes and
+    log times."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    _copy_dataset(src, dst, recordings)
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    for rec in recordings:
+        (dst / "recordings" / rec).unlink()
+        store = get_typestore(Stores.ROS2_HUMBLE)
+        with (
+            open(src / "recordings" / rec / f"{rec}_0.mcap", "rb") as f,
+            Writer(dst / "recordings" / rec, version=8, storage_plugin=plugin) as w,
+        ):
+            conns = {}
+            for schema, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+                if ch.id not in conns:
+                    store.register(get_types_from_msg(schema.data.decode(), schema.name))
+                    conns[ch.id] = w.add_connection(ch.topic, schema.name, typestore=store)
+                w.write(conns[ch.id], msg.log_time, msg.data)
+    return dst
+
+
+def test_sqlite3_bags_give_the_same_cache_as_mcap_bags(tiny_dataset: Path, tmp_path: Path):
+    """ROS 2 Humble records sqlite3 (.db3) by default: read through rosbags, the same
+    messages give the same samples as MCAP bags, whichever wrote them."""
+    recs = [r["recording"] for r in _manifest(tiny_dataset)][:3]
+    caches = {}
+    for storage in ("sqlite3", "mcap"):
+        ds = _rewrite_with_rosbags(tiny_dataset, tmp_path / storage, recs, storage)
+        suffix = ".db3" if storage == "sqlite3" else ".mcap"
+        assert [p.suffix for p in (ds / "recordings" / recs[0]).glob(f"*{suffix}")] == [suffix]
+        cfg = data_config(ds, tmp_path / f"cache_{storage}", ["data.ingest_workers=1"])
+        caches[storage] = ingest(ingest_settings(cfg), progress=False)
+    ds = _copy_dataset(tiny_dataset, tmp_path / "simulated", recs)
+    cfg = data_config(ds, tmp_path / "cache_simulated", ["data.ingest_workers=1"])
+    caches["simulated"] = ingest(ingest_settings(cfg), progress=False)
+    ref = caches["simulated"]
+    with open(ref / "index.csv") as f:
+        index = f.read()
+    for storage in ("sqlite3", "mcap"):
+        with open(caches[storage] / "index.csv") as f:
+            assert f.read() == index, storage
+        for m in ("vision", "tactile", "proprio"):
+            assert np.array_equal(np.load(caches[storage] / f"{m}.npy"), np.load(ref / f"{m}.npy"))
+    bag = Bag(tmp_path / "sqlite3" / "recordings" / recs[0])
+    assert bag.storage == "sqlite3"
+    # annotating: the same frames from either storage
+    from fillsense.export_frames import export_frames
+    from fillsense.inspect import inspect_bag
+
+    topic = "/head_camera/color/image_raw/compressed"
+    coco = {
+        name: export_frames(
+            [path], tmp_path / f"frames_{name}", topic=topic, every_nth=10, log=lambda s: None
+        )
+        for name, path in (
+            ("sqlite3", bag.path),
+            ("simulated", tiny_dataset / "recordings" / recs[0]),
+        )
+    }
+    assert [i["stamp_ns"] for i in coco["sqlite3"]["images"]] == [
+        i["stamp_ns"] for i in coco["simulated"]["images"]
+    ]
+    assert inspect_bag(bag.path)["ok"]
+    with pytest.raises(BagReadError, match=r"\.db3: a sqlite3 bag is read as its folder"):
+        Bag(bag.files[0])

@@ -159,7 +159,8 @@ def log_span(bag: Bag) -> tuple[int, int] | None:
     """(first, last) log time of the bag: the MCAP summaries of all its files (they hold the
     times messages were logged; rosbag2's metadata.yaml has been seen to hold only the last
     split file's), else metadata.yaml. Raises BagReadError for a corrupt or truncated file."""
-    spans = [s for s in (file_span(p) for p in bag.files) if s is not None]
+    mcaps = bag.files if bag.storage == "mcap" else []  # sqlite3: metadata.yaml's span
+    spans = [s for s in (file_span(p) for p in mcaps) if s is not None]
     if spans:
         return min(s[0] for s in spans), max(s[1] for s in spans)
     return _metadata_span(bag)
@@ -289,7 +290,7 @@ def inspect_bag(
     rep["files"] = files
     rep["bytes"] = sum(f["bytes"] for f in files)
     spans, file_errors, cut = [], [], False
-    for p in bag.files:
+    for p in bag.files if bag.storage == "mcap" else []:  # sqlite3: metadata.yaml's span
         try:
             spans.append(file_span(p))
         except BagReadError as e:

@@ -20,6 +20,9 @@ from zstandard import ZstdError
 from fillsense.bags.fastcdr import fast_decoder, has_leading_header, peek_stamp
 
 TIME_BASES = ("header", "log")
+# rosbag2 storages: mcap (the default since ROS 2 Iron), sqlite3 (Humble's default, read with
+# the rosbags library)
+STORAGES = ("mcap", "sqlite3")
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
@@ -67,10 +70,16 @@ class Bag:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.metadata: dict[str, Any] | None = None
+        self.storage = "mcap"  # or sqlite3 (metadata.yaml: storage_identifier)
         # file -> what was lost of a truncated MCAP (no summary or footer, e.g. the robot lost
         # power): its valid prefix, the chunks before the cut, is read as `mcap recover` would
         self.truncated: dict[str, dict[str, Any]] = {}
         if self.path.is_file():
+            if self.path.suffix == ".db3":
+                raise BagReadError(
+                    f"{self.path}: a sqlite3 bag is read as its folder, with metadata.yaml: "
+                    f"pass {self.path.parent}"
+                )
             if self.path.suffix != ".mcap":
                 raise BagReadError(f"{self.path}: not an .mcap file or a rosbag2 folder")
             self.files = [self.path]
@@ -96,10 +105,11 @@ class Bag:
         except (yaml.YAMLError, KeyError, TypeError) as e:
             raise BagReadError(f"{meta}: not a rosbag2 metadata file ({e})") from None
         self.metadata = info
-        if info.get("storage_identifier", "mcap") != "mcap":
+        self.storage = info.get("storage_identifier", "mcap")
+        if self.storage not in STORAGES:
             raise BagReadError(
-                f"{meta}: storage {info['storage_identifier']!r}; fillsense reads "
-                "mcap bags (convert with `ros2 bag convert`)"
+                f"{meta}: storage {self.storage!r}; fillsense reads {list(STORAGES)} bags "
+                "(convert with `ros2 bag convert`)"
             )
         if info.get("compression_mode"):
             raise BagReadError(
@@ -254,50 +264,44 @@ class Bag:
             raise BagReadError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
         topics, lazy = list(topics), set(lazy)
         self.check_topics(topics)
-        wanted, counts = set(topics), Counter()
-        for path in self.files:
-            with self._open(path) as f:
-                decoders: dict[int, tuple[Callable, bool]] = {}
-                reader = make_reader(f)
-                if self._summary(reader) is None:
-                    records = (item for _, item in self.prefix(path, f) if item[1].topic in wanted)
-                else:
-                    records = reader.iter_messages(topics=topics, log_time_order=False)
-                try:
-                    for schema, channel, msg in records:
-                        counts[channel.topic] += 1
-                        if channel.message_encoding != "cdr":
+        counts: Counter = Counter()
+        for path, records in self._sources(topics):  # an MCAP file, or a sqlite3 bag
+            decoders: dict[int, tuple[Callable, bool]] = {}
+            try:
+                for schema, channel, msg in records:
+                    counts[channel.topic] += 1
+                    if channel.message_encoding != "cdr":
+                        raise BagReadError(
+                            f"{path}: topic {channel.topic} is encoded as "
+                            f"{channel.message_encoding!r}; fillsense decodes cdr only"
+                        )
+                    if channel.id not in decoders:
+                        decoders[channel.id] = self._decoder(schema, path, channel.topic)
+                    decode, leading_header = decoders[channel.id]
+                    if channel.topic in lazy:
+                        message: Any = LazyMessage(msg.data, decode)
+                        if time_base == "header" and leading_header:
+                            yield channel.topic, peek_stamp(msg.data), msg.log_time, message
+                            continue
+                        decoded = message.decode()
+                    else:
+                        message = decoded = decode(msg.data)
+                    if time_base == "log":
+                        t = msg.log_time
+                    else:
+                        try:
+                            stamp = decoded.header.stamp
+                        except AttributeError:
                             raise BagReadError(
-                                f"{path}: topic {channel.topic} is encoded as "
-                                f"{channel.message_encoding!r}; fillsense decodes cdr only"
-                            )
-                        if channel.id not in decoders:
-                            decoders[channel.id] = self._decoder(schema, path, channel.topic)
-                        decode, leading_header = decoders[channel.id]
-                        if channel.topic in lazy:
-                            message: Any = LazyMessage(msg.data, decode)
-                            if time_base == "header" and leading_header:
-                                yield channel.topic, peek_stamp(msg.data), msg.log_time, message
-                                continue
-                            decoded = message.decode()
-                        else:
-                            message = decoded = decode(msg.data)
-                        if time_base == "log":
-                            t = msg.log_time
-                        else:
-                            try:
-                                stamp = decoded.header.stamp
-                            except AttributeError:
-                                raise BagReadError(
-                                    f"{path}: topic {channel.topic} has no header.stamp; use "
-                                    "time_base: log for it"
-                                ) from None
-                            t = stamp.sec * 1_000_000_000 + stamp.nanosec
-                        yield channel.topic, t, msg.log_time, message
-                except BagReadError:
-                    raise
-                except _DECODE_ERRORS as e:
-                    raise self._corrupt(path, e) from None
+                                f"{path}: topic {channel.topic} has no header.stamp; use "
+                                "time_base: log for it"
+                            ) from None
+                        t = stamp.sec * 1_000_000_000 + stamp.nanosec
+                    yield channel.topic, t, msg.log_time, message
+            except BagReadError:
+                raise
+            except _DECODE_ERRORS as e:
+                raise self._corrupt(path, e) from None
         if self.truncated:
             # how many messages of each topic read were lost, where metadata.yaml counts them
             lost = {
@@ -308,6 +312,80 @@ class Bag:
             for t in self.truncated.values():
                 if lost:
                     t["lost_messages"] = lost
+
+    def _sources(self, topics: list[str]) -> Iterator[tuple[Path, Iterator[tuple]]]:
+        """``(path, records)``: ``(schema, channel, message)`` of ``topics``, in the order
+        they were written, per MCAP file (read up to its cut where truncated) or for the
+        whole sqlite3 bag."""
+        wanted = set(topics)
+        if self.storage == "sqlite3":
+            yield self.path, self._sqlite3_records(wanted)
+            return
+        for path in self.files:
+            with self._open(path) as f:
+                reader = make_reader(f)
+                if self._summary(reader) is None:
+                    yield (
+                        path,
+                        (item for _, item in self.prefix(path, f) if item[1].topic in wanted),
+                    )
+                else:
+                    yield path, reader.iter_messages(topics=topics, log_time_order=False)
+
+    def _sqlite3_records(self, wanted: set[str]) -> Iterator[tuple]:
+        """A sqlite3 bag's messages through ``rosbags`` (no ROS install), as MCAP records:
+        the same CDR bytes, the same decoders."""
+        from mcap.records import Channel, Message, Schema
+        from rosbags.rosbag2 import Reader, ReaderError
+
+        try:
+            with Reader(self.path) as reader:
+                conns = [c for c in reader.connections if c.topic in wanted]
+                schemas, channels = {}, {}
+                for c in conns:
+                    text = self._definition(c.msgtype, c.msgdef, c.topic)
+                    schemas[c.id] = Schema(
+                        id=c.id, name=c.msgtype, encoding="ros2msg", data=text.encode()
+                    )
+                    fmt = self.topics[c.topic].serialization_format
+                    channels[c.id] = Channel(
+                        id=c.id, topic=c.topic, message_encoding=fmt, metadata={}, schema_id=c.id
+                    )
+                for c, log_time, raw in reader.messages(connections=conns):
+                    msg = Message(
+                        channel_id=c.id,
+                        log_time=log_time,
+                        data=bytes(raw),
+                        publish_time=log_time,
+                        sequence=0,
+                    )
+                    yield schemas[c.id], channels[c.id], msg
+        except ReaderError as e:
+            raise BagReadError(f"{self.path}: cannot read the sqlite3 bag ({e})") from None
+
+    def _definition(self, msgtype: str, msgdef: Any, topic: str) -> str:
+        """The ros2msg text of ``msgtype``: the bag's own (rosbag2 stores it since Iron),
+        else fillsense's (the types it writes), else the standard ROS 2 Humble types'."""
+        text = getattr(msgdef, "data", msgdef) or ""
+        if text.strip():
+            return text
+        from fillsense.bags import msgdefs
+
+        try:
+            return msgdefs.msgdef(msgtype)
+        except KeyError:
+            pass
+        from rosbags.typesys import Stores, get_typestore
+
+        try:
+            return get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(msgtype, ros_version=2)[0]
+        except Exception:  # noqa: BLE001 - rosbags raises several kinds for an unknown type
+            raise BagReadError(
+                f"{self.path}: topic {topic}: the bag does not carry the definition of "
+                f"{msgtype} (ROS 2 Humble's sqlite3 bags store none) and it is not a standard "
+                "type; record with ROS 2 Iron or later, or convert the bag to mcap with "
+                "`ros2 bag convert`"
+            ) from None
 
     @staticmethod
     def _decoder(schema, path: Path, topic: str) -> tuple[Callable, bool]:

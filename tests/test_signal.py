@@ -6,7 +6,6 @@ compliance through the sensors consistently across lifts, this fails."""
 from __future__ import annotations
 
 import csv
-from pathlib import Path
 
 import numpy as np
 import pytest

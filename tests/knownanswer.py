@@ -13,11 +13,15 @@ from __future__ import annotations
 import csv
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
 
 from fillsense.bags import BagWriter
+
+if TYPE_CHECKING:
+    import torch
 
 CLASSES = ["empty", "quarter", "half", "full"]
 RECORDINGS_PER_CLASS = [14, 12, 10, 12]  # unequal priors: the product vote's prior term matters
@@ -103,19 +107,31 @@ def validation_reference(dm, senses: list[str]) -> dict[str, float]:
         return torch.cat([batch[s] for s in senses], 1).double()
 
     x, y = features(dm.train_rows), torch.from_numpy(dm.labels[dm.train_rows])
-    lr = torch.nn.Linear(x.shape[1], len(CLASSES)).double()
-    opt = torch.optim.LBFGS(lr.parameters(), max_iter=500, line_search_fn="strong_wolfe")
+    lr = logistic_regression(x, y, len(CLASSES), l2=1e-4)
+    with torch.no_grad():
+        logistic = float((lr(features(dm.val_rows)).argmax(1).numpy() == labels).mean())
+    return {"bayes": bayes, "logistic": logistic}
+
+
+def logistic_regression(
+    x: torch.Tensor, y: torch.Tensor, classes: int, l2: float, max_iter: int = 500
+) -> torch.nn.Linear:
+    """Multinomial logistic regression with an L2 penalty on the weights, fitted by L-BFGS:
+    the simple baseline a net is held against on the same features."""
+    import torch
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(x.shape[1], classes).to(x.dtype)
+    opt = torch.optim.LBFGS(model.parameters(), max_iter=max_iter, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
-        loss = torch.nn.functional.cross_entropy(lr(x), y) + 1e-4 * lr.weight.pow(2).sum()
+        loss = torch.nn.functional.cross_entropy(model(x), y) + l2 * model.weight.pow(2).sum()
         loss.backward()
         return loss
 
     opt.step(closure)
-    with torch.no_grad():
-        logistic = float((lr(features(dm.val_rows)).argmax(1).numpy() == labels).mean())
-    return {"bayes": bayes, "logistic": logistic}
+    return model
 
 
 def _stamp(ns: int) -> dict:

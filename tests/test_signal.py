@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from conftest import data_config, run_cli
+from knownanswer import logistic_regression
 
 PER_CLASS = 5  # lifts per class: 5 folds, each holding out one lift of every class
 
@@ -49,23 +50,6 @@ def touch_and_joints(tmp_path_factory) -> dict:
     }
 
 
-def logistic_regression(x: np.ndarray, y: np.ndarray, classes: int) -> torch.nn.Linear:
-    """Multinomial logistic regression with a small L2 penalty, fitted by L-BFGS."""
-    torch.manual_seed(0)
-    xt, yt = torch.tensor(x, dtype=torch.float32), torch.tensor(y)
-    model = torch.nn.Linear(x.shape[1], classes)
-    opt = torch.optim.LBFGS(model.parameters(), max_iter=300, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = torch.nn.functional.cross_entropy(model(xt), yt) + 1e-3 * model.weight.pow(2).sum()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    return model
-
-
 def lifts_held_out_accuracy(x: np.ndarray, y: np.ndarray, rec: np.ndarray, classes: int):
     """Mean accuracy over folds that each hold out one whole lift of every class."""
     rng = np.random.default_rng(0)
@@ -79,7 +63,8 @@ def lifts_held_out_accuracy(x: np.ndarray, y: np.ndarray, rec: np.ndarray, class
     for k in range(PER_CLASS):
         tr, va = fold != k, fold == k
         mean, std = x[tr].mean(0), x[tr].std(0) + 1e-6
-        model = logistic_regression((x[tr] - mean) / std, y[tr], classes)
+        xt = torch.tensor((x[tr] - mean) / std, dtype=torch.float32)
+        model = logistic_regression(xt, torch.tensor(y[tr]), classes, l2=1e-3, max_iter=300)
         with torch.no_grad():
             pred = model(torch.tensor((x[va] - mean) / std, dtype=torch.float32)).argmax(1)
         accs.append(float((pred.numpy() == y[va]).mean()))

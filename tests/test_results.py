@@ -14,7 +14,7 @@ import torch
 
 from conftest import run_cli, train_config
 from fillsense.config import compose_config
-from fillsense.report import collect
+from fillsense.report import PAPER_CLASSES, collect
 from fillsense.train import run
 
 
@@ -173,15 +173,7 @@ def test_a_class_absent_from_validation_is_not_zero_percent(caplog):
 
 
 # the paper's seven classes (the report puts its Table 1 beside runs of these only)
-NAMES = [
-    "bottle_empty",
-    "bottle_half",
-    "bottle_full",
-    "spam_empty",
-    "spam_full",
-    "can_empty",
-    "can_full",
-]
+NAMES = list(PAPER_CLASSES)
 A, B = NAMES[:2]
 
 

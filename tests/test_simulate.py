@@ -15,6 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from conftest import run_cli
+from fillsense.report import PAPER_CLASSES
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.dataset import (
     SimConfigError,
@@ -30,15 +31,7 @@ TOPICS = {
     "tactile": "/right/AllSensors",
     "joints": "/right/open_manipulator_p/joint_states",
 }
-LABELS = {
-    "bottle_empty",
-    "bottle_half",
-    "bottle_full",
-    "spam_empty",
-    "spam_full",
-    "can_empty",
-    "can_full",
-}
+LABELS = set(PAPER_CLASSES)  # the simulator's default classes are the paper's
 
 
 def stamp_ns(msg) -> int:

@@ -32,16 +32,14 @@ PAPER = {
     "sensor_fusion": (82.8, 6.8),
 }
 # The paper's seven classes (conf/data/simulated.yaml): Table 1 is beside runs of these only.
-PAPER_CLASSES = frozenset(
-    [
-        "bottle_empty",
-        "bottle_half",
-        "bottle_full",
-        "spam_empty",
-        "spam_full",
-        "can_empty",
-        "can_full",
-    ]
+PAPER_CLASSES = (
+    "bottle_empty",
+    "bottle_half",
+    "bottle_full",
+    "spam_empty",
+    "spam_full",
+    "can_empty",
+    "can_full",
 )
 ORDER = ["tactile", "proprio", "vision", "hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
 FAILURE_MARKER = "FAILED.txt"
@@ -162,7 +160,7 @@ def _paper(
     """The paper's number, where the run is the paper's task (its seven classes) and method:
     fusions of all three senses, mid fusion trained in-sample (cross_fit is not what the
     paper measured)."""
-    if set(class_names) != PAPER_CLASSES or len(class_names) != len(PAPER_CLASSES):
+    if set(class_names) != set(PAPER_CLASSES) or len(class_names) != len(PAPER_CLASSES):
         return None
     if strategy not in ("vision", "tactile", "proprio") and sorted(modalities) != [
         "proprio",

@@ -360,6 +360,13 @@ def test_unknown_scale_names_the_choices(tmp_path: Path):
     assert "scale/huge" in proc.stderr and "tiny" in proc.stderr
 
 
+def test_a_fill_without_a_wall_stiffness_names_the_key(sim_cfg: dict):
+    cfg = json.loads(json.dumps(sim_cfg))
+    del cfg["containers"]["bottle"]["stiffness"]["half"]
+    with pytest.raises(SimConfigError, match=r"containers\.bottle\.stiffness has no value"):
+        settings_from_config(cfg)
+
+
 @pytest.mark.parametrize(
     "override, message",
     [

@@ -90,6 +90,11 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
                 f"classes[{i}] ({spec.label}): unknown fill {spec.fill!r}; "
                 f"known: {sorted(cfg['fills'])}"
             )
+        if spec.fill not in containers[spec.container].stiffness:
+            raise SimConfigError(
+                f"classes[{i}] ({spec.label}): containers.{spec.container}.stiffness has no "
+                f"value for fill {spec.fill!r}; add one (N/m across the grip)"
+            )
         classes.append(spec)
     if len({c.label for c in classes}) != len(classes):
         raise SimConfigError("classes: labels must be unique")

@@ -62,7 +62,6 @@ class FingertipSensors:
             half = container.contact_span / 2
             centre, lo, hi = rng.normal(0, k.placement_sd_m), -half, half
         along = centre + k.finger_spacing_m * np.array([0.0, 1.5, 0.5, -0.5, -1.5])
-        along[0] = centre
         reach = (along >= lo + k.edge_margin_m) & (along <= hi - k.edge_margin_m)
         self.touching = reach & (rng.uniform(size=n) < np.asarray(k.contact_prob[container.grasp]))
         self.touching[0] = True  # the thumb opposes the fingers in both grasps

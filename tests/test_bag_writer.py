@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
+from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from fillsense.bags import MSGDEFS, BagWriteError, BagWriter
+from fillsense.bags.fastcdr import fast_encoder
 from fillsense.bags.msgdefs import SEPARATOR
 
 
@@ -116,3 +118,52 @@ def test_a_failed_recording_leaves_no_metadata(tmp_path: Path):
     # the MCAP itself is still closed properly (valid end magic), so it can be inspected
     with open(tmp_path / "bag" / "bag_0.mcap", "rb") as f:
         assert len(list(make_reader(f).iter_messages())) == 1
+
+
+def test_fast_encoders_write_the_bytes_of_mcap_ros2s_encoder():
+    rng = np.random.default_rng(0)
+    for msgtype, make in (
+        (
+            "sensor_msgs/msg/JointState",
+            lambda n, frame: {
+                "header": {
+                    "stamp": {"sec": int(rng.integers(2**31)), "nanosec": 7},
+                    "frame_id": frame,
+                },
+                "name": [f"j{i}" * (i % 3 + 1) for i in range(n)],
+                "position": rng.normal(size=n).tolist(),
+                "velocity": rng.normal(size=n).tolist(),
+                "effort": rng.normal(size=n).tolist(),
+            },
+        ),
+        (
+            "sensor_pkg/msg/AllSensors",
+            lambda n, frame: {
+                "header": {
+                    "stamp": {"sec": 5, "nanosec": int(rng.integers(10**9))},
+                    "frame_id": frame,
+                },
+                "length": n,
+                "data": [
+                    {
+                        "id": int(i),
+                        "fx": int(rng.integers(-5000, 5000)),
+                        "fy": -3,
+                        "fz": 2**40,
+                        "abs": float(rng.random()),
+                        "yaw": -1.5,
+                        "pitch": 0.25,
+                        "is_present": bool(i % 2),
+                        "is_3d": True,
+                    }
+                    for i in range(n)
+                ],
+            },
+        ),
+    ):
+        generic = serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+        fast = fast_encoder(msgtype)
+        for n in (0, 1, 2, 5, 23):
+            for frame in ("", "a", "right_hand", "head_camera_color_optical_frame"):
+                msg = make(n, frame)
+                assert fast(msg) == generic(msg), (msgtype, n, frame)

@@ -158,3 +158,95 @@ def has_leading_header(schema_text: str) -> bool:
 def peek_stamp(data: bytes) -> int:
     sec, nanosec = _STAMP.unpack_from(data, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+class _Out:
+    """CDR (little-endian) writer: alignment counts from the end of the 4-byte encapsulation
+    header, as the decoder's ``_Buf`` does."""
+
+    __slots__ = ("parts", "pos")
+
+    def __init__(self) -> None:
+        self.parts, self.pos = [b"\x00\x01\x00\x00"], 0
+
+    def align(self, n: int) -> None:
+        r = self.pos % n
+        if r:
+            self.raw(b"\x00" * (n - r))
+
+    def raw(self, b: bytes) -> None:
+        self.parts.append(b)
+        self.pos += len(b)
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self.raw(_U32.pack(v))
+
+    def string(self, s: str) -> None:
+        b = s.encode() + b"\x00"
+        self.u32(len(b))
+        self.raw(b)
+
+    def header(self, h: dict) -> None:
+        self.raw(_STAMP.pack(h["stamp"]["sec"], h["stamp"]["nanosec"]))
+        self.string(h["frame_id"])
+
+    def f64_array(self, values) -> None:
+        a = np.asarray(values, "<f8")
+        self.u32(len(a))
+        if len(a):
+            self.align(8)
+            self.raw(a.tobytes())
+
+    def bytes(self) -> bytes:
+        return b"".join(self.parts)
+
+
+def _encode_joint_state(msg: dict) -> bytes:
+    out = _Out()
+    out.header(msg["header"])
+    out.u32(len(msg["name"]))
+    for name in msg["name"]:
+        out.string(name)
+    for key in ("position", "velocity", "effort"):
+        out.f64_array(msg[key])
+    return out.bytes()
+
+
+_SENSOR = struct.Struct("<qqqddd??")
+
+
+def _encode_all_sensors(msg: dict) -> bytes:
+    out = _Out()
+    out.header(msg["header"])
+    out.raw(struct.pack("<b", msg["length"]))
+    out.u32(len(msg["data"]))
+    for s in msg["data"]:
+        out.raw(struct.pack("<b", s["id"]))
+        out.align(8)
+        out.raw(
+            _SENSOR.pack(
+                s["fx"],
+                s["fy"],
+                s["fz"],
+                s["abs"],
+                s["yaw"],
+                s["pitch"],
+                s["is_present"],
+                s["is_3d"],
+            )
+        )
+    return out.bytes()
+
+
+# The simulator writes these at 40-50 Hz; mcap_ros2's generic encoder packs them field by field
+# and cost a sixth of the simulation. Byte-identical to it (tests/test_bag_writer.py).
+_FAST_ENCODERS: dict[str, Callable[[dict], bytes]] = {
+    "sensor_msgs/msg/JointState": _encode_joint_state,
+    "sensor_pkg/msg/AllSensors": _encode_all_sensors,
+}
+
+
+def fast_encoder(name: str) -> Callable[[dict], bytes] | None:
+    """The fast encoder of a known message type (its definition is ours, in MSGDEFS)."""
+    return _FAST_ENCODERS.get(name)

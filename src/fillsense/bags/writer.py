@@ -16,6 +16,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 
 from fillsense import __version__
+from fillsense.bags.fastcdr import fast_encoder
 from fillsense.bags.msgdefs import _PRIMITIVES, MSGDEFS, fields
 
 # What `ros2 bag record` stores for a default sensor-data subscription.
@@ -112,7 +113,9 @@ class BagWriter:
         self._types[topic] = msgtype
         self._counts.setdefault(topic, 0)
         if msgtype not in self._encoders:
-            self._encoders[msgtype] = serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+            self._encoders[msgtype] = (
+                fast_encoder(msgtype) or serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+            )
 
     def _open_file(self) -> None:
         path = self.dir / f"{self.dir.name}_{len(self._files)}.mcap"

@@ -133,14 +133,16 @@ vision:
   light_gain: [0.9, 1.1]             # per episode: one lab, its lamps and the daylight
   light_tint_sd: 0.02
   flicker: 0.2                        # frame to frame
-  water_line_visibility: [0.2, 1.0]   # per-episode lighting of the water line
-  visibility_swing: 0.4
-  dent_depth_m: 0.003                 # an empty container gives a little under the grip
+  water_line_visibility: [0.5, 1.0]   # per-episode lighting of the water line and tint (scales
+                                      # the renderer's water_tint_alpha and line contrast)
+  visibility_swing: 0.4               # how much it changes as the bottle moves
   hold_tilt_rad: 0.06
+  # The dent under the fingertips is physics, not a knob: half the grip's squeeze
+  # (normal force / containers.*.stiffness) at the hold's median force.
   renderer:
     bottle_alpha: 0.15
-    water_tint_alpha: 0.25           # how much water shows through the bottle
-    water_line_contrast: 0.5
+    water_tint_alpha: 0.35           # how much water shows through the bottle
+    water_line_contrast: 0.6
     specular: 0.5
     noise_sigma: 12.0
     n_clutter: 3

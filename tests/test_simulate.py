@@ -424,3 +424,27 @@ def test_a_failing_episode_leaves_no_dataset(sim_cfg: dict, tmp_path: Path, monk
     with pytest.raises(RuntimeError, match="disk full"):
         simulate_dataset(cfg)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_dent_the_camera_sees_is_the_walls_squeeze(sim_cfg: dict):
+    """Only the compliant empty bottle dents visibly; steel, card and water-filled PET do not,
+    whatever their label says."""
+    settings, _ = settings_from_config(sim_cfg)
+    dent = {
+        (c, f): np.mean(
+            [
+                Episode(EpisodeSpec("r", f"{c}_{f}", c, f, s, 0), settings).look.dent_depth
+                for s in range(4)
+            ]
+        )
+        for c, fills in (
+            ("bottle", ("empty", "half", "full")),
+            ("spam", ("empty", "full")),
+            ("can", ("empty", "full")),
+        )
+        for f in fills
+    }
+    assert dent["bottle", "empty"] > 2e-3 and dent["bottle", "empty"] > 2.5 * dent["bottle", "half"]
+    assert dent["bottle", "half"] > dent["bottle", "full"]
+    for c in ("spam", "can"):
+        assert dent[c, "empty"] < 3e-4 and dent[c, "full"] < dent[c, "empty"]

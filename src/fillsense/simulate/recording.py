@@ -32,7 +32,6 @@ class VisionKnobs:
     flicker: float
     water_line_visibility: tuple[float, float]  # per-episode base
     visibility_swing: float  # changes as the bottle moves
-    dent_depth_m: float  # empty container under grip
     hold_tilt_rad: float
     renderer: dict  # SceneRenderer keyword args
 
@@ -135,11 +134,14 @@ class Episode:
         self.yaw = (
             float(rng.uniform(-np.pi, np.pi)) if c.kind != "spam" else float(rng.normal(0, 0.2))
         )
+        held = self.motion.contact >= 0.5
         self.look = ContainerLook(
             kind=c.kind,
             size=c.size,
             fill_fraction=c.visual_fill.get(spec.fill, 0.0),
-            dent_depth=v.dent_depth_m * (1 - fill_level),
+            # Each wall gives half the squeeze at the hold's typical grip force: several mm for
+            # an empty PET bottle, nothing visible for water-stiffened PET, steel or card.
+            dent_depth=float(c.squeeze(np.median(self.motion.normal[held]), spec.fill)) / 2,
         )
         # One lab: the table, wall and clutter are the same in every recording.
         self.render_seed = int(np.random.SeedSequence([s.hardware_seed, 3]).generate_state(1)[0])

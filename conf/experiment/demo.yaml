@@ -2,8 +2,9 @@
 # The product's headline at a CPU-friendly size on the default simulated data (make demo):
 # the paper's nets and epochs (unimodal=paper), 7 strategies x 3 seeds under both protocols,
 # the paper's random sample split and whole lifts held out (the report puts them side by side,
-# with the leakage gap), 64 px, 3-fold cross-fit stacking, two local jobs at a time. This is
-# the simulator's calibration run (README: "Calibration of the simulator").
+# with the leakage gap), 64 px, two local jobs at a time. This is the simulator's calibration
+# run (README: "Calibration of the simulator"). 2-fold cross-fit stacking: a third less
+# training than 3 folds, and on this data no worse (87.5 vs 84.5 % with lifts held out).
 defaults:
   - override /unimodal: paper
   - override /hydra/launcher: joblib
@@ -13,7 +14,7 @@ data:
   split: {val_fraction: 0.2}
   preprocess: {image_size: 64}
 strategy:
-  folds: 3
+  folds: 2
 
 hydra:
   launcher:

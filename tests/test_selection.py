@@ -145,12 +145,17 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     )
     metrics = run(cfg, tmp_path / "run")
     curves = _scalars(tmp_path / "run")
-    assert sorted(n.split("_")[0] for n in curves) == ["proprio", "tactile"]
-    for name, tags in curves.items():
+    selected = {n: t for n, t in curves.items() if not n.endswith("_refit")}
+    assert sorted(n.split("_")[0] for n in selected) == ["proprio", "tactile"]
+    for name, tags in selected.items():
         epochs = len(tags["train/loss"])
         assert 1 <= epochs <= 6
         assert len(tags["inner/loss"]) == len(tags["inner/accuracy"]) == epochs, name
         assert tags["selection/temperature"][0] > 0
+        # refit on the whole training split for the selected epochs: its own curve
+        refit = curves[f"{name}_refit"]
+        assert len(refit["train/loss"]) == tags["selection/best_epoch"][0] + 1, name
+        assert not any(t.startswith("inner/") for t in refit), name
     for pt in store.glob("*.pt"):
         state = torch.load(pt, weights_only=True)
         assert state["temperature"].item() != 1.0  # fitted, and stored with the net

@@ -4,7 +4,9 @@
 # evaluation); each net trains for at most `epochs`, EarlyStopping stops it when the inner
 # `monitor` has not improved for `patience` epochs and ModelCheckpoint keeps its best epoch;
 # then one temperature per net is fitted on the inner set (calibrated probabilities for the
-# votes and the stacking) and stored with the net. AdamW: decoupled weight decay; the
+# votes and the stacking) and stored with the net. refit: the same initial weights are then
+# trained on the whole training split for the selected number of epochs (keeping the
+# temperature), so the kept net has seen every training lift. AdamW: decoupled weight decay; the
 # learning rate follows a cosine over the epochs. batch_size / batches_per_read as in
 # conf/unimodal/paper.yaml. The MLPs: half the paper's learning rate on twice its batch (a
 # steadier inner loss for the early stopping to read; measured on the known-answer data of
@@ -17,7 +19,7 @@ vision:
   epochs: 30             # at most
   batch_size: 32
   batches_per_read: 1
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 5, min_delta: 0.0}
+  selection: {inner_fraction: 0.2, monitor: loss, patience: 5, min_delta: 0.0, refit: true}
   calibrate: true
 tactile:
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -26,7 +28,7 @@ tactile:
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0}
+  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
   calibrate: true
 proprio:
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -35,5 +37,5 @@ proprio:
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0}
+  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
   calibrate: true

@@ -125,6 +125,10 @@ def _check_selection(where: str, c: DictConfig) -> None:
         raise StrategyError(
             f"{where}.selection.monitor must be loss or accuracy, got {sel.get('monitor')!r}"
         )
+    if not isinstance(sel.get("refit", False), bool):
+        raise StrategyError(
+            f"{where}.selection.refit must be true or false, got {sel.get('refit')!r}"
+        )
 
 
 def net_inputs(modality: str, dims: dict) -> dict[str, int]:
@@ -236,20 +240,15 @@ def _train_unimodal(
     sel = ucfg.get("selection")
     calibrated = isinstance(net, TemperatureScaled)
     base = net.net if calibrated else net
-    rows_per_step = int(ucfg.batch_size)
     fit_rows, inner = rows, None
     if sel is not None:
         try:
             fit_rows, inner = dm.inner_split(rows, float(sel.inner_fraction), seed)
         except DataConfigError as e:
             raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
-    module = UnimodalModule(
-        net=base,
-        modality=modality,
-        optimizer=instantiate(ucfg.optimizer),
-        step_rows=rows_per_step,
-        lr_schedule=instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None,
-    )
+    refit = inner is not None and bool(sel.get("refit", False))
+    initial = {k: v.clone() for k, v in base.state_dict().items()} if refit else None
+    module = _unimodal_module(ucfg, base, modality)
     callbacks: list = []
     best = ckpt_dir = None
     best_epoch = None
@@ -275,36 +274,12 @@ def _train_unimodal(
             ),
             best,
         ]
-    logger = (
-        TensorBoardLogger(
-            save_dir=str(store.log_dir), name="nets", version=name, default_hp_metric=False
-        )
-        if store.log_dir is not None
-        else False
-    )
-    # One device: the store trains under a file lock, which a DDP launch (the other ranks
-    # re-run the script and would wait on that lock) cannot share; the unimodal nets are
-    # small, and the ranks then find them in the store.
-    trainer = trainer_for(
-        cfg,
-        max_epochs=int(ucfg.epochs),
-        logger=logger,
-        enable_checkpointing=best is not None,
-        enable_model_summary=False,
-        callbacks=callbacks,
-        devices=1,
-        num_nodes=1,
-        strategy="auto",
-    )
+    logger = _net_logger(store, name)
+    trainer = _unimodal_trainer(cfg, int(ucfg.epochs), logger, callbacks)
     try:
         trainer.fit(
             module,
-            train_dataloaders=dm.loader(
-                fit_rows,
-                shuffle=True,
-                batch_size=rows_per_step * int(ucfg.batches_per_read),
-                modalities=[modality],
-            ),
+            train_dataloaders=_train_loader(ucfg, dm, fit_rows, modality),
             val_dataloaders=(
                 dm.loader(inner, shuffle=False, batch_size=1024, modalities=[modality])
                 if inner is not None
@@ -329,11 +304,68 @@ def _train_unimodal(
         net.temperature.fill_(t)
         after = calibration((logits / t).softmax(-1), labels)
         summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
+    if refit:
+        # The selected net saw only the fit rows: with lifts held out, a fifth fewer lifts is
+        # a fifth fewer of what generalises. The same initial weights are trained again on
+        # all the training rows for the selected number of epochs, on the same learning-rate
+        # schedule; the temperature fitted on the inner rows is kept (the refit net has seen
+        # them, and its bigger training set makes it no less calibrated on new lifts).
+        base.load_state_dict(initial)
+        _unimodal_trainer(cfg, best_epoch + 1, _net_logger(store, f"{name}_refit"), []).fit(
+            _unimodal_module(ucfg, base, modality),
+            train_dataloaders=_train_loader(ucfg, dm, rows, modality),
+        )
+        summary["refit_epochs"] = best_epoch + 1
     log.info("%s: %s", name, summary)
     if logger:
         for k, v in summary.items():
             logger.experiment.add_scalar(f"selection/{k}", v, 0)
         logger.experiment.flush()
+
+
+def _net_logger(store: ModelStore, version: str) -> TensorBoardLogger | bool:
+    """Learning curves of a net the store trains, under the run that trains it."""
+    if store.log_dir is None:
+        return False
+    return TensorBoardLogger(
+        save_dir=str(store.log_dir), name="nets", version=version, default_hp_metric=False
+    )
+
+
+def _unimodal_module(ucfg: DictConfig, base: nn.Module, modality: str) -> UnimodalModule:
+    return UnimodalModule(
+        net=base,
+        modality=modality,
+        optimizer=instantiate(ucfg.optimizer),
+        step_rows=int(ucfg.batch_size),
+        lr_schedule=instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None,
+    )
+
+
+def _unimodal_trainer(cfg: DictConfig, epochs: int, logger, callbacks: list) -> L.Trainer:
+    # One device: the store trains under a file lock, which a DDP launch (the other ranks
+    # re-run the script and would wait on that lock) cannot share; the unimodal nets are
+    # small, and the ranks then find them in the store.
+    return trainer_for(
+        cfg,
+        max_epochs=epochs,
+        logger=logger,
+        enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in callbacks),
+        enable_model_summary=False,
+        callbacks=callbacks,
+        devices=1,
+        num_nodes=1,
+        strategy="auto",
+    )
+
+
+def _train_loader(ucfg: DictConfig, dm: FillDataModule, rows: np.ndarray, modality: str):
+    return dm.loader(
+        rows,
+        shuffle=True,
+        batch_size=int(ucfg.batch_size) * int(ucfg.batches_per_read),
+        modalities=[modality],
+    )
 
 
 def _folds(dm: FillDataModule, rows: np.ndarray, k: int, seed: int) -> list[np.ndarray]:

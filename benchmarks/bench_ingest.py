@@ -76,10 +76,10 @@ def _warm(dataset: Path) -> None:
 
 
 def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
-    from fillsense.ingest import ingest, ingest_settings
+    from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     with tempfile.TemporaryDirectory() as tmp:
-        s = ingest_settings(_cfg(dataset, Path(tmp), workers))
+        s = ingest_settings(parse_data_config(_cfg(dataset, Path(tmp), workers)))
         t0 = time.perf_counter()
         cache = ingest(s, progress=False)
         dt = time.perf_counter() - t0
@@ -92,9 +92,9 @@ def _peak_rss_mb(dataset: Path) -> float:
     code = (
         "import tempfile, resource;"
         "from fillsense.config import data_config; from fillsense.ingest import ingest, "
-        "ingest_settings; from pathlib import Path;"
-        f"ingest(ingest_settings(data_config(Path('{dataset}'), Path(tempfile.mkdtemp()),"
-        "['data.ingest_workers=1'])), progress=False);"
+        "ingest_settings, parse_data_config; from pathlib import Path;"
+        f"d = data_config(Path('{dataset}'), Path(tempfile.mkdtemp()), ['data.ingest_workers=1']);"
+        "ingest(ingest_settings(parse_data_config(d)), progress=False);"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )
     out = subprocess.run(

@@ -64,8 +64,9 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 
 def main() -> None:
+    from fillsense.data import identity_collate
     from fillsense.data.datamodule import EpochShuffle
-    from fillsense.strategies.build import FeatureSet, _identity, net_inputs
+    from fillsense.strategies.build import FeatureSet, net_inputs
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -130,7 +131,7 @@ def main() -> None:
         return torch.utils.data.DataLoader(
             feats,
             batch_sampler=torch.utils.data.BatchSampler(EpochShuffle(len(feats), 0), batch, False),
-            collate_fn=_identity,
+            collate_fn=identity_collate,
         )
 
     def loaders(batch: int, per_read: int, modalities=None):

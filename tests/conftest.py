@@ -62,10 +62,10 @@ data_config = fillsense_config.data_config
 @pytest.fixture(scope="session")
 def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
     """Data config of the tiny dataset, its cache built once per session."""
-    from fillsense.ingest import ingest, ingest_settings
+    from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     cfg = data_config(tiny_dataset, tmp_path_factory.mktemp("cache"))
-    ingest(ingest_settings(cfg), progress=False)
+    ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     return cfg
 
 
@@ -106,13 +106,13 @@ def known_answer(tmp_path_factory) -> dict:
     """The known-answer recordings (tests/knownanswer.py: Gaussian features of another
     robot's topics), their data config in a Hydra search path, the cache built once."""
     import knownanswer
-    from fillsense.ingest import ingest, ingest_settings
+    from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     root = tmp_path_factory.mktemp("knownanswer")
     dataset = knownanswer.write_dataset(root / "dataset")
     conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
     data = knownanswer.data_config(dataset, root / "cache")
-    cache = ingest(ingest_settings(data), progress=False)
+    cache = ingest(ingest_settings(parse_data_config(data)), progress=False)
     return {"root": root, "dataset": dataset, "conf": conf, "cache": cache, "data": data}
 
 

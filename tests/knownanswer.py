@@ -200,7 +200,7 @@ def write_dataset(out: Path) -> Path:
 def data_config(dataset: Path, cache: Path) -> dict:
     """This robot's data config (the format of conf/data/simulated.yaml)."""
     return {
-        "_target_": "fillsense.data.FillDataModule",
+        "_target_": "fillsense.data.FillDataModule.from_config",
         "dataset_dir": str(dataset),
         "cache_dir": str(cache),
         "modalities": ["tactile", "proprio"],
@@ -219,12 +219,27 @@ def data_config(dataset: Path, cache: Path) -> dict:
             },
         },
         "time_base": "header",
-        "held": {"method": "none"},
+        "held": {  # always held; the thresholds apply to method force only
+            "method": "none",
+            "modality": "tactile",
+            "baseline_s": 0.25,
+            "on_threshold": 150.0,
+            "off_threshold": 100.0,
+            "min_duration_s": 0.5,
+            "smooth_s": 0.1,
+        },
         "sync": {"lead": "proprio", "slop_ms": 5.0, "window_ms": 0.0},
-        "preprocess": {},
+        "preprocess": {  # no camera: these change nothing
+            "image_size": 64,
+            "margin": 0.15,
+            "invert": True,
+            "box_tolerance_ms": 400.0,
+            "fixed_box": None,
+        },
         "split": {"method": "recording", "val_fraction": 0.2},
         "seed": "${oc.select:seed,0}",
         "ingest_workers": 2,
+        "on_bad_recording": "fail",
         "batch_size": 32,
         "num_workers": 0,
         "pin_memory": False,

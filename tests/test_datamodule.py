@@ -10,11 +10,11 @@ import pytest
 from hydra.utils import instantiate
 
 from fillsense.data import FillDataModule
-from fillsense.ingest import DataConfigError
+from fillsense.ingest import DataConfigError, parse_data_config
 
 
 def _dm(cfg: dict, **changes) -> FillDataModule:
-    dm = instantiate(cfg | changes | {"_target_": "fillsense.data.FillDataModule"}, _convert_="all")
+    dm = instantiate(cfg | changes, _convert_="all")
     dm.prepare_data()
     dm.setup("fit")
     return dm
@@ -70,7 +70,9 @@ def test_only_the_modalities_a_strategy_loads_are_served(tiny_cache_cfg: dict):
     assert set(dm.arrays) == {"tactile"}
     assert set(next(iter(dm.val_dataloader()))) == {"tactile", "label", "index"}
     assert dm.dims == {"tactile": (15,)} and dm.num_classes == 7
-    kwargs = {k: v for k, v in tiny_cache_cfg.items() if k != "_target_"}
-    kwargs |= {"modalities": ["tactile", "proprio"], "sync": {"lead": None, "slop_ms": 40}}
+    cfg = tiny_cache_cfg | {
+        "modalities": ["tactile", "proprio"],
+        "sync": tiny_cache_cfg["sync"] | {"lead": None},
+    }
     with pytest.raises(DataConfigError, match=r"\['vision'\] are needed.*add them"):
-        FillDataModule(**kwargs, load=["vision"])
+        FillDataModule(parse_data_config(cfg), load=["vision"])

@@ -13,7 +13,7 @@ import pytest
 from conftest import FIXTURES, run_cli
 from fillsense.bags import BagWriter
 from fillsense.bags.reader import Bag
-from fillsense.export_frames import export_frames, select_frames
+from fillsense.export_frames import export_frames
 
 CAMERA = "/head_camera/color/image_raw/compressed"
 REC = "rec_0002"
@@ -193,8 +193,3 @@ def test_raw_images_out_of_order_and_merging(tmp_path):
         int(stamps[20]),
     ]
     assert json.loads((out / "annotations.json").read_text()) == coco
-
-
-def test_select_frames_orders_by_stamp():
-    assert select_frames([30, 10, 20, 40, 0], 2) == {4: 0, 2: 2, 3: 4}
-    assert select_frames([], 10) == {}

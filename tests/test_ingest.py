@@ -13,7 +13,13 @@ import pytest
 from conftest import FIXTURES, data_config
 from fillsense.bags import BagWriter
 from fillsense.bags.reader import Bag, BagReadError
-from fillsense.ingest import DataConfigError, IngestError, ingest, ingest_settings
+from fillsense.ingest import (
+    DataConfigError,
+    IngestError,
+    ingest,
+    ingest_settings,
+    parse_data_config,
+)
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.held import force_windows
 from fillsense.ingest.images import reduction_for, square_crop
@@ -52,7 +58,7 @@ def test_match_nearest_uses_each_partner_once_and_respects_slop():
 
 
 def test_force_held_windows_match_the_ground_truth(tiny_cache_cfg: dict, tiny_dataset: Path):
-    s = ingest_settings(tiny_cache_cfg)
+    s = ingest_settings(parse_data_config(tiny_cache_cfg))
     src = s.sources["tactile"][0]
     ious = []
     for row in _manifest(tiny_dataset):
@@ -108,7 +114,7 @@ def test_boxes_interpolate_between_annotated_frames(tmp_path: Path):
 
 
 def test_cache_contents_follow_the_config(tiny_cache_cfg: dict):
-    s = ingest_settings(tiny_cache_cfg)
+    s = ingest_settings(parse_data_config(tiny_cache_cfg))
     cache = ingest(s, progress=False)
     meta = json.loads((cache / "meta.json").read_text())
     assert meta["dims"] == {"vision": [64, 64, 3], "tactile": [15], "proprio": [69]}
@@ -144,13 +150,15 @@ def test_cache_contents_follow_the_config(tiny_cache_cfg: dict):
 
 
 def test_second_run_reuses_and_a_changed_option_rebuilds(tiny_cache_cfg: dict):
-    s = ingest_settings(tiny_cache_cfg)
+    s = ingest_settings(parse_data_config(tiny_cache_cfg))
     cache = ingest(s, progress=False)
     mtime = (cache / "meta.json").stat().st_mtime_ns
     assert ingest(s, progress=False) == cache
     assert (cache / "meta.json").stat().st_mtime_ns == mtime
     other = ingest_settings(
-        tiny_cache_cfg | {"preprocess": tiny_cache_cfg["preprocess"] | {"invert": False}}
+        parse_data_config(
+            tiny_cache_cfg | {"preprocess": tiny_cache_cfg["preprocess"] | {"invert": False}}
+        )
     )
     cache2 = ingest(other, progress=False)
     assert cache2 != cache
@@ -168,7 +176,7 @@ def test_a_failed_ingestion_leaves_no_cache(tiny_dataset: Path, tmp_path: Path):
     mcap.write_bytes(mcap.read_bytes()[:20000])
     cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=1"])
     with pytest.raises(IngestError, match=rf"{victim}_0\.mcap.*(corrupt|truncated)"):
-        ingest(ingest_settings(cfg), progress=False)
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     leftovers = [p.name for p in (tmp_path / "cache").iterdir() if p.name != "shards"]
     assert leftovers == []
     assert not list((tmp_path / "cache" / "shards").glob(f"{victim}-*"))
@@ -183,29 +191,29 @@ def test_manifest_problems_are_errors(tiny_dataset: Path, tmp_path: Path):
         w.writerows(rows[1:])
     cfg = data_config(ds, tmp_path / "cache")
     with pytest.raises(IngestError, match=rf"no row for recording\(s\) \['{rows[0]['recording']}'"):
-        ingest(ingest_settings(cfg), progress=False)
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     rows[1]["label"] = "bottle_quarter"
     with open(ds / "manifest.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     with pytest.raises(IngestError, match=r"manifest.csv:3: recording .* 'bottle_quarter'"):
-        ingest(ingest_settings(cfg), progress=False)
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
 
 
 def test_bad_data_configs_name_the_key(tiny_dataset: Path, tmp_path: Path):
     cfg = data_config(tiny_dataset, tmp_path)
     with pytest.raises(DataConfigError, match=r"data.modalities must be a non-empty subset"):
-        ingest_settings(cfg | {"modalities": ["smell"]})
+        ingest_settings(parse_data_config(cfg | {"modalities": ["smell"]}))
     with pytest.raises(DataConfigError, match=r"data.held.method must be one of"):
-        ingest_settings(cfg | {"held": {"method": "magic"}})
+        ingest_settings(parse_data_config(cfg | {"held": cfg["held"] | {"method": "magic"}}))
     with pytest.raises(DataConfigError, match=r"data.sync.lead='vision' is not a selected"):
-        ingest_settings(cfg | {"modalities": ["tactile", "proprio"]})
+        ingest_settings(parse_data_config(cfg | {"modalities": ["tactile", "proprio"]}))
     bad_src = cfg["streams"] | {
         "tactile": {"sources": [{"topic": "/t", "fields": ["fx"], "array": "data"}]}
     }
     with pytest.raises(DataConfigError, match=r"sources\[0\]: array, key and keys go together"):
-        ingest_settings(cfg | {"streams": bad_src})
+        ingest_settings(parse_data_config(cfg | {"streams": bad_src}))
 
 
 # --------------------------------------------------------------------------- recordings
@@ -216,7 +224,7 @@ def _one(tiny_dataset: Path, tmp_path: Path, cfg_changes: dict, rec_index: int =
     cfg = data_config(tiny_dataset, tmp_path)
     for k, v in cfg_changes.items():
         cfg[k] = v
-    s = ingest_settings(cfg)
+    s = ingest_settings(parse_data_config(cfg))
     boxes = Boxes.load(tiny_dataset / "annotations.json") if s.vision_topic else None
     return ingest_recording(
         tiny_dataset / "recordings" / row["recording"], row["recording"], row, boxes, s
@@ -267,7 +275,7 @@ def test_manifest_held_window_and_no_held_filter(tiny_dataset: Path, tmp_path: P
     arrays, _ = _one(tiny_dataset, tmp_path, {"held": cfg["held"] | {"method": "manifest"}})
     assert arrays["lead_ns"].min() >= int(row["held_start_ns"])
     assert arrays["lead_ns"].max() <= int(row["held_end_ns"])
-    everything, stats = _one(tiny_dataset, tmp_path, {"held": {"method": "none"}})
+    everything, stats = _one(tiny_dataset, tmp_path, {"held": cfg["held"] | {"method": "none"}})
     assert len(everything["lead_ns"]) > len(arrays["lead_ns"])
     assert "not held" not in stats["dropped"] and stats["dropped"]["no box"] > 0
 
@@ -285,15 +293,17 @@ def test_thresholds_that_never_fire_say_what_to_change(tiny_dataset: Path, tmp_p
 def test_non_cdr_bag_is_refused(tmp_path: Path):
     cfg = data_config(tmp_path, tmp_path)
     s = ingest_settings(
-        cfg
-        | {
-            "modalities": ["tactile"],
-            "held": {"method": "none"},
-            "sync": {"lead": None, "slop_ms": 40},
-            "streams": {
-                "tactile": {"sources": [{"topic": "/test_topic", "fields": ["int32_value"]}]}
-            },
-        }
+        parse_data_config(
+            cfg
+            | {
+                "modalities": ["tactile"],
+                "held": cfg["held"] | {"method": "none"},
+                "sync": cfg["sync"] | {"lead": None},
+                "streams": {
+                    "tactile": {"sources": [{"topic": "/test_topic", "fields": ["int32_value"]}]}
+                },
+            }
+        )
     )
     with pytest.raises(BagReadError, match="/test_topic is serialized as 'wrong_format'"):
         ingest_recording(FIXTURES / "rosbag2" / "wrong_rmw_test", "w", {}, None, s)
@@ -346,23 +356,25 @@ def _wrench_bag(
 def _wrench_settings(tmp_path: Path):
     cfg = data_config(tmp_path, tmp_path)
     return ingest_settings(
-        cfg
-        | {
-            "modalities": ["tactile", "proprio"],
-            "held": {"method": "none"},
-            "sync": {"lead": None, "slop_ms": 3.0},
-            "streams": {
-                "tactile": {
-                    "sources": [
-                        {"topic": f"{f}/wrench", "fields": ["wrench.force.x", "wrench.force.y"]}
-                        for f in ("/thumb", "/index")
-                    ]
+        parse_data_config(
+            cfg
+            | {
+                "modalities": ["tactile", "proprio"],
+                "held": cfg["held"] | {"method": "none"},
+                "sync": cfg["sync"] | {"lead": None, "slop_ms": 3.0},
+                "streams": {
+                    "tactile": {
+                        "sources": [
+                            {"topic": f"{f}/wrench", "fields": ["wrench.force.x", "wrench.force.y"]}
+                            for f in ("/thumb", "/index")
+                        ]
+                    },
+                    "proprio": {
+                        "sources": [{"topic": "/joints", "names": ["a"], "fields": ["position"]}]
+                    },
                 },
-                "proprio": {
-                    "sources": [{"topic": "/joints", "names": ["a"], "fields": ["position"]}]
-                },
-            },
-        }
+            }
+        )
     )
 
 
@@ -424,13 +436,16 @@ def _subset(tiny_dataset: Path, dst: Path, n: int = 4) -> tuple[Path, list[str]]
 def test_a_truncated_bag_gives_its_valid_prefix(tiny_dataset: Path, tmp_path: Path, caplog):
     ds, recs = _subset(tiny_dataset, tmp_path / "ds")
     full = ingest(
-        ingest_settings(data_config(ds, tmp_path / "c0", ["data.ingest_workers=1"])), progress=False
+        ingest_settings(
+            parse_data_config(data_config(ds, tmp_path / "c0", ["data.ingest_workers=1"]))
+        ),
+        progress=False,
     )
     victim = recs[1]
     _damage(ds, tiny_dataset, victim, 0.6)  # no summary, no footer, a cut chunk
     cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=1"])
     with caplog.at_level("WARNING"):
-        cache = ingest(ingest_settings(cfg), progress=False)
+        cache = ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     assert any(
         "truncated MCAP" in r.getMessage() and victim in r.getMessage() for r in caplog.records
     )
@@ -465,7 +480,7 @@ def test_bad_recordings_fail_together_or_are_skipped(tiny_dataset: Path, tmp_pat
         _damage(ds, tiny_dataset, r, 3000)  # cut inside its first chunk: nothing to recover
     cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=2"])
     with pytest.raises(IngestError) as err:
-        ingest(ingest_settings(cfg), progress=False)
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     message = str(err.value)
     assert "2 of 4 recordings" in message and "on_bad_recording=skip" in message
     for r in bad:
@@ -476,15 +491,19 @@ def test_bad_recordings_fail_together_or_are_skipped(tiny_dataset: Path, tmp_pat
         ds, tmp_path / "cache", ["data.ingest_workers=2", "data.on_bad_recording=skip"]
     )
     with caplog.at_level("WARNING"):
-        cache = ingest(ingest_settings(skip), progress=False)
+        cache = ingest(ingest_settings(parse_data_config(skip)), progress=False)
     assert any("left out 2 bad recording" in r.getMessage() for r in caplog.records)
     meta = json.loads((cache / "meta.json").read_text())
     assert sorted(meta["skipped"]) == sorted(bad) and set(meta["recordings"]) == {recs[1], recs[3]}
     with open(cache / "index.csv") as f:
         assert {r["recording"] for r in csv.DictReader(f)} == {recs[1], recs[3]}
-    assert ingest(ingest_settings(skip), progress=False) == cache  # the same cache again
+    assert (
+        ingest(ingest_settings(parse_data_config(skip)), progress=False) == cache
+    )  # the same cache again
     with pytest.raises(DataConfigError, match="on_bad_recording"):
-        ingest_settings(data_config(ds, tmp_path / "cache", ["data.on_bad_recording=ignore"]))
+        ingest_settings(
+            parse_data_config(data_config(ds, tmp_path / "cache", ["data.on_bad_recording=ignore"]))
+        )
 
 
 def _rewrite_with_rosbags(src: Path, dst: Path, recordings: list[str], storage: str) -> Path:
@@ -523,10 +542,10 @@ def test_sqlite3_bags_give_the_same_cache_as_mcap_bags(tiny_dataset: Path, tmp_p
         suffix = ".db3" if storage == "sqlite3" else ".mcap"
         assert [p.suffix for p in (ds / "recordings" / recs[0]).glob(f"*{suffix}")] == [suffix]
         cfg = data_config(ds, tmp_path / f"cache_{storage}", ["data.ingest_workers=1"])
-        caches[storage] = ingest(ingest_settings(cfg), progress=False)
+        caches[storage] = ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     ds = _copy_dataset(tiny_dataset, tmp_path / "simulated", recs)
     cfg = data_config(ds, tmp_path / "cache_simulated", ["data.ingest_workers=1"])
-    caches["simulated"] = ingest(ingest_settings(cfg), progress=False)
+    caches["simulated"] = ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     ref = caches["simulated"]
     with open(ref / "index.csv") as f:
         index = f.read()

@@ -15,7 +15,9 @@ import yaml
 from mcap.reader import make_reader
 
 from conftest import FIXTURES, run_cli
-from fillsense.inspect import format_report, inspect_paths, load_data_config, main
+from fillsense.config import load_data_config
+from fillsense.ingest import parse_data_config
+from fillsense.inspect import format_report, inspect_paths, main
 
 BAGS = FIXTURES / "rosbag2"
 CAMERA = "/head_camera/color/image_raw/compressed"
@@ -176,7 +178,7 @@ def test_truncated_bag_is_reported_and_the_others_still_inspected(capsys, tiny_d
 
 def test_tiny_dataset_fits_the_simulated_config(tiny_dataset, data_cfg):
     started = time.perf_counter()
-    report = inspect_paths([tiny_dataset], data_cfg, "simulated")
+    report = inspect_paths([tiny_dataset], parse_data_config(data_cfg), "simulated")
     assert time.perf_counter() - started < 5
     assert report["ok"], format_report(report)
     (ds,) = report["items"]
@@ -220,7 +222,7 @@ def test_missing_joint_name_is_named(tiny_dataset, tmp_path, data_cfg):
     cfg = copy.deepcopy(data_cfg)
     (proprio,) = cfg["streams"]["proprio"]["sources"]
     proprio["names"] = [*proprio["names"][:3], "r_joint99"]
-    report = inspect_paths([bag], cfg, "override")
+    report = inspect_paths([bag], parse_data_config(cfg), "override")
     assert not report["ok"]
     streams = {s["stream"]: s for s in report["items"][0]["streams"]}
     assert streams["proprio"]["missing"] == ["name 'r_joint99'"]
@@ -232,7 +234,8 @@ def test_missing_joint_name_is_named(tiny_dataset, tmp_path, data_cfg):
     (tactile,) = cfg["streams"]["tactile"]["sources"]
     tactile["keys"] = [0, 1, 7]
     tactile["fields"] = ["fx", "torque"]
-    streams = {s["stream"]: s for s in inspect_paths([bag], cfg)["items"][0]["streams"]}
+    report = inspect_paths([bag], parse_data_config(cfg))
+    streams = {s["stream"]: s for s in report["items"][0]["streams"]}
     assert streams["tactile"]["missing"] == ["id 7", "field 'torque'"]
 
 

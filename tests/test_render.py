@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import functools
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 
+from conftest import compose_config
 from fillsense.simulate.camera import FisheyeCamera
-from fillsense.simulate.render import ContainerLook, FrameState, SceneRenderer
+from fillsense.simulate.render import ContainerLook, FrameState, RendererKnobs, SceneRenderer
 
 CAM = FisheyeCamera(width=640, height=360)
 LOOKS = {
@@ -16,6 +20,16 @@ LOOKS = {
     "spam": ContainerLook("spam", (0.05, 0.097, 0.082), 0.0, 0.003),
 }
 HAND_AWAY = (0.30, -0.40, 0.25)  # where the motion starts, out of the container's way
+
+
+@functools.cache
+def _shipped_knobs() -> RendererKnobs:
+    return RendererKnobs(**compose_config("simulate")["vision"]["renderer"])
+
+
+def make_renderer(seed: int, **changes) -> SceneRenderer:
+    """A renderer with the knobs of conf/simulate.yaml, but for ``changes``."""
+    return SceneRenderer(camera=CAM, seed=seed, knobs=replace(_shipped_knobs(), **changes))
 
 
 def make_state(
@@ -55,13 +69,13 @@ def make_state(
 
 @pytest.fixture(scope="module")
 def renderer() -> SceneRenderer:
-    return SceneRenderer(camera=CAM, seed=7)
+    return make_renderer(7)
 
 
 @pytest.fixture(scope="module")
 def clean() -> SceneRenderer:
     """No sensor noise: pixel comparisons between frames."""
-    return SceneRenderer(camera=CAM, seed=7, noise_sigma=0.0)
+    return make_renderer(7, noise_sigma=0.0)
 
 
 # ------------------------------------------------------------------------ camera
@@ -138,12 +152,12 @@ def test_container_out_of_view_has_no_box(renderer, pos):
 
 def test_same_seed_same_images_other_seed_other_background():
     state = make_state("bottle", PLACES["lifted"])
-    a, b = (SceneRenderer(camera=CAM, seed=3) for _ in range(2))
+    a, b = (make_renderer(3) for _ in range(2))
     first = [r.render(LOOKS["bottle"], state).image for r in (a, b)]
     second = [r.render(LOOKS["bottle"], state).image for r in (a, b)]
     assert np.array_equal(*first) and np.array_equal(*second)
     assert not np.array_equal(first[0], second[0])  # the sensor noise moves on
-    other = SceneRenderer(camera=CAM, seed=4).render(LOOKS["bottle"], state).image
+    other = make_renderer(4).render(LOOKS["bottle"], state).image
     assert np.abs(other.astype(int) - first[0]).mean() > 5
 
 
@@ -167,9 +181,7 @@ def test_water_line_shows_only_when_visible(clean):
 def test_can_fill_does_not_show():
     state = make_state("can", PLACES["lifted"])
     images = [
-        SceneRenderer(camera=CAM, seed=5)
-        .render(ContainerLook("can", (0.033, 0.033, 0.101), fill, 0.0), state)
-        .image
+        make_renderer(5).render(ContainerLook("can", (0.033, 0.033, 0.101), fill, 0.0), state).image
         for fill in (0.0, 0.9)
     ]
     assert np.array_equal(*images)
@@ -178,7 +190,7 @@ def test_can_fill_does_not_show():
 @pytest.mark.parametrize("kind", ["can", "spam"])
 def test_grip_dent_changes_the_look_slightly(kind):
     """Amplified (dent_scale) so that it shows at 640x360 past the fingers."""
-    r = SceneRenderer(camera=CAM, seed=7, noise_sigma=0.0, dent_scale=3.0)
+    r = make_renderer(7, noise_sigma=0.0, dent_scale=3.0)
     state = make_state(kind, PLACES["lifted"])
     dented = r.render(LOOKS[kind], state, with_mask=True)
     firm = r.render(ContainerLook(kind, LOOKS[kind].size, 0.0, 0.0), state, with_mask=True)

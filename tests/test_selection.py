@@ -15,7 +15,7 @@ import torch
 from conftest import train_config
 from fillsense.config import compose_config
 from fillsense.data import build_datamodule
-from fillsense.ingest import ingest, ingest_settings
+from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
 from fillsense.nets import build_mlp
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.calibration import TemperatureScaled, ece, fit_temperature
@@ -193,7 +193,7 @@ def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_da
     keys, results = [], []
     for i, ds in enumerate((tiny_dataset, copy)):
         cfg = data_config(ds, tmp_path / f"cache{i}")
-        keys.append(ingest(ingest_settings(cfg), progress=False).name)
+        keys.append(ingest(ingest_settings(parse_data_config(cfg)), progress=False).name)
         c = compose_config(
             "train",
             [
@@ -224,9 +224,8 @@ def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_da
     data[-100] ^= 0xFF
     bag.write_bytes(bytes(data))
     os.utime(bag, ns=(1_500_000_000_000_000_000, 1_500_000_000_000_000_000))
-    from fillsense.ingest.cache import plan
-
-    assert plan(ingest_settings(data_config(copy, tmp_path / "cache1")))[2] != keys[1]
+    settings = ingest_settings(parse_data_config(data_config(copy, tmp_path / "cache1")))
+    assert cache_key(settings) != keys[1]
 
 
 def test_report_calibration_section_and_reliability_diagram(tmp_path):

@@ -20,7 +20,7 @@ PER_CLASS = 5  # lifts per class: 5 folds, each holding out one lift of every cl
 @pytest.fixture(scope="module")
 def touch_and_joints(tmp_path_factory) -> dict:
     """A small default-physics dataset, ingested without vision (joints lead the sync)."""
-    from fillsense.ingest import ingest, ingest_settings
+    from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     root = tmp_path_factory.mktemp("signal")
     proc = run_cli(
@@ -37,7 +37,7 @@ def touch_and_joints(tmp_path_factory) -> dict:
     cfg = data_config(
         root / "ds", root / "cache", ["data.modalities=[tactile,proprio]", "data.sync.lead=null"]
     )
-    cache = ingest(ingest_settings(cfg), progress=False)
+    cache = ingest(ingest_settings(parse_data_config(cfg)), progress=False)
     with open(cache / "index.csv") as f:
         rows = list(csv.DictReader(f))
     names = cfg["class_names"]

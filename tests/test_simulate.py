@@ -186,7 +186,9 @@ def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
     for spec in specs[:4]:
         ep = Episode(spec, settings)
         renderer = SceneRenderer(
-            camera=FisheyeCamera(**settings.camera), seed=ep.render_seed, **settings.vision.renderer
+            camera=FisheyeCamera(**settings.camera),
+            seed=ep.render_seed,
+            knobs=settings.vision.renderer,
         )
         checked = 0
         for i, t in enumerate(ep.stamps["image"]):

@@ -245,9 +245,10 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
     import lightning as L
     from torch.utils.data import BatchSampler, DataLoader
 
+    from fillsense.data import identity_collate
     from fillsense.data.datamodule import EpochShuffle
     from fillsense.nets import build_mlp
-    from fillsense.strategies.build import FeatureSet, _identity
+    from fillsense.strategies.build import FeatureSet
     from fillsense.strategies.modules import MidFusionModule
 
     g = torch.Generator().manual_seed(0)
@@ -264,7 +265,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         loader = DataLoader(
             ds,
             batch_sampler=BatchSampler(EpochShuffle(len(ds), 3), 5 * per_read, drop_last=False),
-            collate_fn=_identity,
+            collate_fn=identity_collate,
         )
         trainer = L.Trainer(
             accelerator="cpu",

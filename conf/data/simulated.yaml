@@ -1,7 +1,7 @@
 # The simulated NICOL-like recordings (python -m fillsense.simulate). For your own robot, copy
 # this file to conf/data/<robot>.yaml and change the topics and fields: this mapping is the
 # interface between your bags and fillsense.
-_target_: fillsense.data.FillDataModule
+_target_: fillsense.data.FillDataModule.from_config
 dataset_dir: data/simulated/demo        # recordings/, manifest.csv, annotations.json
 cache_dir: data/cache
 modalities: [vision, tactile, proprio]  # what is ingested and served

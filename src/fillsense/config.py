@@ -6,8 +6,10 @@ from pathlib import Path
 from typing import Any
 
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.ingest.data_config import DataConfigError
 from fillsense.paths import CONF_DIR
 
 
@@ -25,3 +27,32 @@ def data_config(
         "ingest", [f"data.dataset_dir={dataset}", f"data.cache_dir={cache}", *(overrides or [])]
     )
     return OmegaConf.to_container(cfg.data, resolve=True)
+
+
+def load_data_config(name: str) -> dict[str, Any]:
+    """The data config ``conf/data/<name>.yaml``, or a path to one (a robot's config kept
+    outside the checkout: ``--data ~/robot/conf/data/arm.yaml``), composed by Hydra, as a
+    plain dict (``parse_data_config`` checks it)."""
+    path = Path(name).expanduser()
+    if path.suffix in (".yaml", ".yml") or len(path.parts) > 1:
+        if not path.is_file():
+            raise DataConfigError(f"--data {name}: no such data config file")
+        try:
+            with initialize_config_dir(str(path.resolve().parent), version_base="1.3"):
+                # under its package, as Hydra composes data=<name>: ${oc.select:seed,0} looks
+                # for the root's seed, not its own
+                cfg = OmegaConf.create({"data": compose(path.stem)})
+        except (HydraException, OSError, ValueError) as e:
+            raise DataConfigError(f"--data {name}: cannot load it as a data config ({e})") from None
+    else:
+        try:
+            cfg = compose_config("data/" + name)
+        except MissingConfigException:
+            known = sorted(p.stem for p in (Path(CONF_DIR) / "data").glob("*.yaml"))
+            raise DataConfigError(
+                f"no data config {name!r} in {Path(CONF_DIR) / 'data'}; known: {known}"
+            ) from None
+    # A group file composes under its package: {"data": {...}}.
+    if list(cfg.keys()) == ["data"]:
+        cfg = cfg["data"]
+    return OmegaConf.to_container(cfg, resolve=True)

@@ -5,8 +5,9 @@ Writes every n-th frame of the camera topic of each bag as ``DIR/images/<recordi
 and the container categories. Load both into CVAT or Label Studio, draw the container boxes and
 export COCO: that file (same ``file_name`` scheme) is the dataset's ``annotations.json``.
 
-The frames are the ones ingestion uses: ``frame_index`` counts every message of the camera topic
-in header-stamp order from 0, and a frame is exported when ``frame_index % every_nth == 0``.
+The frames are the ones ingestion uses (``fillsense.bags.frames``): ``frame_index`` counts every
+message of the camera topic in header-stamp order from 0 (equal stamps in bag order), and a
+frame is exported when ``frame_index % every_nth == 0``.
 ``--start-s``/``--end-s`` keep only those of the frames whose header stamp lies that many
 seconds after the bag's start (its first log time); the frame indices do not change.
 
@@ -28,9 +29,13 @@ from typing import Any
 import cv2
 
 from fillsense import __version__
+from fillsense.atomic import write_bytes
+from fillsense.bags.frames import every_nth_frame
 from fillsense.bags.reader import Bag, BagReadError, recording_name
+from fillsense.bags.spans import log_span
+from fillsense.config import load_data_config
+from fillsense.ingest.data_config import DataConfigError, parse_data_config
 from fillsense.ingest.images import IMAGE_TYPES, ImageError, decode
-from fillsense.inspect import ConfigError, load_data_config, log_span
 
 DEFAULT_CATEGORIES = ("bottle", "spam", "can")
 JPEG_QUALITY = 95
@@ -39,28 +44,6 @@ _JPEG_MAGIC = b"\xff\xd8"
 
 class ExportError(ValueError):
     """Something that stops the export; the message names the bag, topic or folder."""
-
-
-def write_atomic(path: Path, data: bytes, fsync: bool = False) -> None:
-    """Write ``data`` to a temporary name next to ``path``, then rename it into place."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def select_frames(stamps: Sequence[int], every_nth: int) -> dict[int, int]:
-    """``{position in the bag: frame_index}`` of the frames to export, where ``stamps`` are the
-    camera messages' header stamps in the order the bag yields them. Ties keep bag order."""
-    order = sorted(range(len(stamps)), key=lambda i: (stamps[i], i))
-    return {pos: idx for idx, pos in enumerate(order) if idx % every_nth == 0}
 
 
 def _jpeg(msg: Any, bag: Path, topic: str, stamp: int) -> tuple[bytes, int, int]:
@@ -164,7 +147,7 @@ def export_frames(
             t0 = log_span(bag)[0] if stamps and (start_s, end_s) != (None, None) else 0
         except BagReadError as e:
             raise ExportError(f"{e} (reading camera topic {topic})") from None
-        chosen = select_frames(stamps, every_nth)
+        chosen = every_nth_frame(stamps, every_nth)
         lo = None if start_s is None else t0 + round(start_s * 1e9)
         hi = None if end_s is None else t0 + round(end_s * 1e9)
         chosen = {
@@ -194,7 +177,7 @@ def export_frames(
                     )
                     continue
                 data, width, height = _jpeg(msg, bag.path, topic, stamp)
-                write_atomic(rec_dir / f"{stamp}.jpg", data)
+                write_bytes(rec_dir / f"{stamp}.jpg", data)
                 written[stamp] = {
                     "file_name": f"{rec}/{stamp}.jpg",
                     "width": width,
@@ -231,7 +214,7 @@ def export_frames(
         ],
     }
     try:
-        write_atomic(ann_path, json.dumps(coco, indent=1).encode(), fsync=True)
+        write_bytes(ann_path, json.dumps(coco, indent=1).encode(), fsync=True)
     except OSError as e:
         raise ExportError(f"{ann_path}: cannot write ({e.strerror})") from None
     extra = f" ({len(kept)} of other recordings kept)" if kept else ""
@@ -267,11 +250,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         topic, every_nth = args.topic, args.every_nth
         if topic is None or every_nth is None:
-            vision = (load_data_config(args.data).get("streams") or {}).get("vision") or {}
-            topic = topic or vision.get("topic")
-            every_nth = every_nth if every_nth is not None else vision.get("every_nth", 1)
-            if not topic:
-                raise ExportError(f"data config {args.data!r} has no streams.vision.topic")
+            camera = parse_data_config(load_data_config(args.data)).streams.get("vision")
+            if camera is None:
+                raise ExportError(
+                    f"data config {args.data!r} has no streams.vision: pass --topic and --every-nth"
+                )
+            topic = topic or camera.topic
+            every_nth = every_nth if every_nth is not None else camera.every_nth
         export_frames(
             args.bags,
             args.out,
@@ -281,7 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             end_s=args.end_s,
             categories=args.categories.split(","),
         )
-    except (ExportError, ConfigError) as e:
+    except (ExportError, DataConfigError) as e:
         print(f"fillsense.export_frames: error: {e}", file=sys.stderr)
         return 2
     return 0

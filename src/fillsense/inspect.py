@@ -10,8 +10,9 @@ Nothing is decoded except a first message of each configured topic (rates come f
 bag's metadata and the MCAP summaries). Exit code 0 when every path is readable and fits the
 config, 1 otherwise, 2 for a bad command line or data config.
 
-Library use: ``inspect_paths(paths, load_data_config("simulated"))`` returns the report as a
-dict (what ``--json`` prints); ``format_report(report)`` renders it as text.
+Library use: ``inspect_paths(paths, parse_data_config(load_data_config("simulated")))``
+returns the report as a dict (what ``--json`` prints); ``format_report(report)`` renders it as
+text.
 """
 
 from __future__ import annotations
@@ -19,21 +20,19 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import struct
 import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from itertools import islice
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-
 from fillsense.bags.reader import Bag, BagReadError, recording_name
-from fillsense.ingest.fields import FieldError, MissingEntries, Source, sources_from_config
+from fillsense.bags.spans import file_span, metadata_span
+from fillsense.config import load_data_config
+from fillsense.ingest.data_config import DataConfig, DataConfigError, Topic, parse_data_config
+from fillsense.ingest.fields import FieldError, MissingEntries, Source
 from fillsense.ingest.images import IMAGE_TYPES, ImageError, decode
 
 # A first message that lacks a selected name/key is compared with up to this many messages in
@@ -42,128 +41,7 @@ LOOKAHEAD_MESSAGES = 10
 NO_CONFIG = "none"
 
 
-class ConfigError(ValueError):
-    """A data config that cannot be loaded or does not describe streams."""
-
-
-# ---------------------------------------------------------------- data config
-
-
-def load_data_config(name: str) -> dict[str, Any]:
-    """The data config ``conf/data/<name>.yaml``, or a path to one (a robot's config kept
-    outside the checkout: ``--data ~/robot/conf/data/arm.yaml``), composed by Hydra, as a
-    plain dict."""
-    from hydra import compose, initialize_config_dir
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf import OmegaConf
-
-    from fillsense.config import compose_config
-    from fillsense.paths import CONF_DIR
-
-    path = Path(name).expanduser()
-    if path.suffix in (".yaml", ".yml") or len(path.parts) > 1:
-        if not path.is_file():
-            raise ConfigError(f"--data {name}: no such data config file")
-        try:
-            with initialize_config_dir(str(path.resolve().parent), version_base="1.3"):
-                # under its package, as Hydra composes data=<name>: ${oc.select:seed,0} looks
-                # for the root's seed, not its own
-                cfg = OmegaConf.create({"data": compose(path.stem)})
-        except (HydraException, OSError, ValueError) as e:
-            raise ConfigError(f"--data {name}: cannot load it as a data config ({e})") from None
-    else:
-        cfg = None
-    try:
-        if cfg is None:
-            cfg = compose_config("data/" + name)
-    except MissingConfigException:
-        known = sorted(p.stem for p in (Path(CONF_DIR) / "data").glob("*.yaml"))
-        raise ConfigError(
-            f"no data config {name!r} in {Path(CONF_DIR) / 'data'}; known: {known}"
-        ) from None
-    # A group file composes under its package: {"data": {...}}.
-    if list(cfg.keys()) == ["data"]:
-        cfg = cfg["data"]
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
-@dataclass(frozen=True)
-class Stream:
-    """One configured topic: the camera (``source`` None) or a tactile/proprio source."""
-
-    name: str  # vision, tactile, proprio, or tactile[1] where a modality has several sources
-    topic: str
-    source: Source | None = None
-
-
-def streams_from_config(data_cfg: dict[str, Any]) -> list[Stream]:
-    """Every topic the data config reads, in config order."""
-    streams = data_cfg.get("streams")
-    if not isinstance(streams, dict) or not streams:
-        raise ConfigError("data.streams: the data config lists no streams")
-    out = []
-    for modality, scfg in streams.items():
-        scfg = dict(scfg or {})
-        if scfg.get("sources") is not None:
-            try:
-                srcs = sources_from_config(modality, scfg)
-            except FieldError as e:
-                raise ConfigError(str(e)) from None
-            for i, src in enumerate(srcs):
-                name = modality if len(srcs) == 1 else f"{modality}[{i}]"
-                out.append(Stream(name, src.topic, src))
-        elif scfg.get("topic"):
-            out.append(Stream(modality, scfg["topic"]))
-        else:
-            raise ConfigError(f"data.streams.{modality}: needs a topic or a list of sources")
-    return out
-
-
 # ---------------------------------------------------------------- bags
-
-
-def file_span(path: Path) -> tuple[int, int] | None:
-    """(first, last) log time in one MCAP file from its summary statistics; None where the
-    summary has no statistics. Raises BagReadError for a corrupt or truncated file."""
-    try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except OSError as e:
-        raise BagReadError(f"{path}: cannot open ({e.strerror})") from None
-    except (McapError, struct.error, ValueError, EOFError) as e:
-        raise BagReadError(
-            f"{path}: corrupt or truncated MCAP ({type(e).__name__}: {e}); "
-            "re-copy the file, or try `mcap recover`"
-        ) from None
-    if summary is None:
-        raise BagReadError(
-            f"{path}: MCAP file has no summary (truncated or still being recorded); "
-            "run `mcap recover` on it"
-        )
-    st = summary.statistics
-    if st is None or not st.message_count:
-        return None
-    return st.message_start_time, st.message_end_time
-
-
-def _metadata_span(bag: Bag) -> tuple[int, int] | None:
-    meta = bag.metadata or {}
-    try:
-        start = int(meta["starting_time"]["nanoseconds_since_epoch"])
-        return start, start + int(meta["duration"]["nanoseconds"])
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
-def log_span(bag: Bag) -> tuple[int, int] | None:
-    """(first, last) log time of the bag: the MCAP summaries of all its files (they hold the
-    times messages were logged; rosbag2's metadata.yaml has been seen to hold only the last
-    split file's), else metadata.yaml. Raises BagReadError for a corrupt or truncated file."""
-    mcaps = bag.files if bag.storage == "mcap" else []  # sqlite3: metadata.yaml's span
-    spans = [s for s in (file_span(p) for p in mcaps) if s is not None]
-    if spans:
-        return min(s[0] for s in spans), max(s[1] for s in spans)
-    return _metadata_span(bag)
 
 
 def iso_utc(ns: int) -> str:
@@ -195,7 +73,7 @@ def _lacks(src: Source, msg: Any) -> list[str]:
 
 
 def _check_stream(
-    bag: Bag, stream: Stream, time_base: str | None, decode_first: bool = True
+    bag: Bag, stream: Topic, time_base: str | None, decode_first: bool = True
 ) -> dict[str, Any]:
     info = bag.topics.get(stream.topic)
     out: dict[str, Any] = {
@@ -263,14 +141,10 @@ def _prefix(stream_report: dict[str, Any]) -> str:
     return f"{stream_report['stream']} ({stream_report['topic']}): "
 
 
-def inspect_bag(
-    path: str | Path, data_cfg: dict[str, Any] | None = None, streams: list[Stream] | None = None
-) -> dict[str, Any]:
+def inspect_bag(path: str | Path, data: DataConfig | None = None) -> dict[str, Any]:
     """Report on one bag (a rosbag2 folder or a bare ``.mcap``); never raises BagReadError:
     what cannot be read is in ``problems`` (and ``error`` when the bag cannot be opened)."""
     path = Path(path)
-    if streams is None and data_cfg is not None:
-        streams = streams_from_config(data_cfg)
     rep: dict[str, Any] = {
         "kind": "bag",
         "path": str(path),
@@ -310,7 +184,7 @@ def inspect_bag(
     rep["warnings"] = bag.damage()
     problems += file_errors
     spans = [s for s in spans if s is not None]
-    span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else _metadata_span(bag)
+    span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else metadata_span(bag)
     seconds = (span[1] - span[0]) / 1e9 if span else None
     rep.update(
         start_ns=span[0] if span else None,
@@ -335,9 +209,8 @@ def inspect_bag(
         except BagReadError as e:
             problems.append(str(e))
     rep["streams"] = []
-    time_base = (data_cfg or {}).get("time_base")
-    for stream in streams or []:
-        s = _check_stream(bag, stream, time_base, decode_first=not file_errors)
+    for stream in data.topics() if data else []:
+        s = _check_stream(bag, stream, data.time_base, decode_first=not file_errors)
         rep["streams"].append(s)
         problems.extend(_prefix(s) + p for p in s["problems"])
     rep["problems"] = list(dict.fromkeys(problems))  # same message via two checks: once
@@ -360,13 +233,9 @@ def _bag_paths(rec_dir: Path) -> list[Path]:
     )
 
 
-def inspect_dataset(
-    path: str | Path, data_cfg: dict[str, Any] | None = None, streams: list[Stream] | None = None
-) -> dict[str, Any]:
+def inspect_dataset(path: str | Path, data: DataConfig | None = None) -> dict[str, Any]:
     """Report on a dataset folder: recordings/, manifest.csv, annotations.json."""
     path = Path(path)
-    if streams is None and data_cfg is not None:
-        streams = streams_from_config(data_cfg)
     problems: list[str] = []
     bag_paths = _bag_paths(path / "recordings")
     names = [recording_name(p) for p in bag_paths]
@@ -384,7 +253,7 @@ def inspect_dataset(
         problems.append(f"{manifest}: missing")
     listed = [r["recording"] for r in rows]
     labels = Counter(r.get("label") or "?" for r in rows)
-    class_names = list((data_cfg or {}).get("class_names") or [])
+    class_names = list(data.class_names) if data else []
     if class_names and (unknown := sorted(set(labels) - set(class_names))):
         problems.append(f"{manifest}: labels not in the data config's class_names: {unknown}")
     order = {c: i for i, c in enumerate(class_names)}
@@ -399,7 +268,7 @@ def inspect_dataset(
             annotated.update(str(im.get("recording", "?")) for im in images)
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             problems.append(f"{ann}: not a COCO file ({type(e).__name__}: {e})")
-    elif "vision" in ((data_cfg or {}).get("modalities") or []):
+    elif data and data.vision:
         problems.append(f"{ann}: missing (the vision stream needs container boxes)")
 
     unlisted = [n for n in names if n not in set(listed)]
@@ -417,7 +286,7 @@ def inspect_dataset(
 
     bags = []
     for p in bag_paths:
-        rep = inspect_bag(p, data_cfg, streams)
+        rep = inspect_bag(p, data)
         rep["annotated_images"] = annotated.get(rep["recording"], 0)
         bags.append(rep)
     return {
@@ -436,17 +305,14 @@ def inspect_dataset(
 
 
 def inspect_paths(
-    paths: Sequence[str | Path], data_cfg: dict[str, Any] | None, data_name: str | None = None
+    paths: Sequence[str | Path], data: DataConfig | None, data_name: str | None = None
 ) -> dict[str, Any]:
-    """Report on bags and dataset folders; ``data_cfg`` None: no stream checks."""
-    streams = streams_from_config(data_cfg) if data_cfg is not None else []
-    items = [
-        (inspect_dataset if is_dataset(p) else inspect_bag)(p, data_cfg, streams) for p in paths
-    ]
+    """Report on bags and dataset folders; ``data`` None: no stream checks."""
+    items = [(inspect_dataset if is_dataset(p) else inspect_bag)(p, data) for p in paths]
     return {
         "data_config": data_name,
-        "time_base": (data_cfg or {}).get("time_base"),
-        "streams": [{"stream": s.name, "topic": s.topic} for s in streams],
+        "time_base": data.time_base if data else None,
+        "streams": [{"stream": s.name, "topic": s.topic} for s in (data.topics() if data else [])],
         "ok": all(i["ok"] for i in items),
         "items": items,
     }
@@ -612,9 +478,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("-v", "--verbose", action="store_true", help="datasets: every bag in full")
     args = parser.parse_args(argv)
     try:
-        data_cfg = None if args.data == NO_CONFIG else load_data_config(args.data)
-        report = inspect_paths(args.paths, data_cfg, None if data_cfg is None else args.data)
-    except ConfigError as e:
+        data = None if args.data == NO_CONFIG else parse_data_config(load_data_config(args.data))
+        report = inspect_paths(args.paths, data, None if data is None else args.data)
+    except DataConfigError as e:
         print(f"fillsense.inspect: error: {e}", file=sys.stderr)
         return 2
     if args.json:

@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 from fillsense.atomic import write_text
 from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
-from fillsense.ingest import IngestError, ingest_settings
+from fillsense.ingest import IngestError, ingest_settings, parse_data_config
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.images import decode
 from fillsense.ingest.recording import ingest_recording
@@ -49,16 +49,16 @@ class FixedBox:
 
 
 def _settings(run: TrainedRun):
-    data = OmegaConf.to_container(run.cfg.data, resolve=True)
-    held = data.get("held") or {}
-    if held.get("method") == "manifest":
+    raw = OmegaConf.to_container(run.cfg.data, resolve=True)
+    data = parse_data_config(raw)
+    if data.held.method == "manifest":
         # a new recording has no manifest row: find the held phase from the fingertips
-        method = "force" if "tactile" in data["modalities"] else "none"
+        method = "force" if "tactile" in data.modalities else "none"
         log.warning(
             "the run used data.held.method=manifest; new recordings have no manifest, using %s",
             method,
         )
-        data["held"] = {**held, "method": method}
+        data = parse_data_config({**raw, "held": {**raw["held"], "method": method}})
     return ingest_settings(data)
 
 

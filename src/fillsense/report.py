@@ -20,6 +20,7 @@ import numpy as np
 
 from fillsense.atomic import atomic_path, write_text
 from fillsense.plots import confusion_figure
+from fillsense.run_files import FAILURE_MARKER
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
 PAPER = {
@@ -42,7 +43,6 @@ PAPER_CLASSES = (
     "can_full",
 )
 ORDER = ["tactile", "proprio", "vision", "hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
-FAILURE_MARKER = "FAILED.txt"
 
 
 class ReportError(ValueError):

@@ -4,7 +4,6 @@ checkpoints and TensorBoard events into the run directory."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import logging.config
@@ -21,7 +20,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.hashing import json_digest
 from fillsense.paths import CONF_DIR
+from fillsense.run_files import FAILURE_MARKER
 
 log = logging.getLogger("fillsense.train")
 
@@ -36,9 +37,7 @@ def config_content(cfg: DictConfig) -> dict[str, Any]:
 
 def config_hash(cfg: DictConfig) -> str:
     content = config_content(cfg)
-    return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[
-        :16
-    ]
+    return json_digest(content)[:16]
 
 
 def flat_config(content: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -235,7 +234,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     return metrics
 
 
-FAILURE_MARKER = "FAILED.txt"
 # What a run writes as its result; a run directory holds them for its current config or not at all.
 RESULTS = (
     "metrics.json",

@@ -20,14 +20,21 @@ from torch.utils.data import (
 )
 
 from fillsense.atomic import write_text
-from fillsense.data.splits import SPLIT_METHODS, recording_split, sample_split
-from fillsense.ingest import DataConfigError, ingest, ingest_settings
-from fillsense.ingest.cache import plan
+from fillsense.data.splits import recording_split, sample_split
+from fillsense.ingest import (
+    DataConfig,
+    DataConfigError,
+    cache_key,
+    ingest,
+    ingest_settings,
+    parse_data_config,
+)
 
 log = logging.getLogger(__name__)
 
 
-def _batch_identity(batch):
+def identity_collate(batch):
+    """Datasets here fetch whole batches (``__getitems__``): nothing is left to collate."""
     return batch
 
 
@@ -114,67 +121,32 @@ class CachedSamples(torch.utils.data.Dataset):
 
 
 class FillDataModule(L.LightningDataModule):
-    """Every key of the data config is a keyword argument. ``load`` picks the modalities a
-    strategy needs (default: all of ``modalities``); only those are read."""
+    """The samples of a parsed data config. ``load`` picks the modalities a strategy needs
+    (default: all of ``modalities``); only those are read. The data config's ``_target_``
+    is ``from_config``, which parses the config's keys first."""
 
-    def __init__(
-        self,
-        *,
-        dataset_dir: str,
-        cache_dir: str,
-        modalities: list[str],
-        class_names: list[str],
-        streams: dict,
-        time_base: str = "header",
-        held: dict | None = None,
-        sync: dict | None = None,
-        preprocess: dict | None = None,
-        split: dict | None = None,
-        seed: int = 0,
-        ingest_workers: int = 1,
-        on_bad_recording: str = "fail",
-        batch_size: int = 32,
-        num_workers: int = 0,
-        pin_memory: bool = False,
-        load: list[str] | None = None,
-    ) -> None:
+    def __init__(self, config: DataConfig, load: list[str] | None = None) -> None:
         super().__init__()
-        self.data_cfg = {
-            "dataset_dir": dataset_dir,
-            "cache_dir": cache_dir,
-            "modalities": list(modalities),
-            "class_names": list(class_names),
-            "streams": streams,
-            "time_base": time_base,
-            "held": held or {},
-            "sync": sync or {},
-            "preprocess": preprocess or {},
-            "ingest_workers": ingest_workers,
-            "on_bad_recording": on_bad_recording,
-        }
-        self.settings = ingest_settings(self.data_cfg)
-        split = dict(split or {})
-        self.split_method = split.get("method", "recording")
-        self.val_fraction = float(split.get("val_fraction", 0.2))
-        if self.split_method not in SPLIT_METHODS:
-            raise DataConfigError(
-                f"data.split.method must be one of {SPLIT_METHODS}, got {self.split_method!r}"
-            )
-        if not 0 < self.val_fraction < 1:
-            raise DataConfigError(
-                f"data.split.val_fraction must be in (0, 1), got {self.val_fraction}"
-            )
-        self.load = list(load or self.settings.modalities)
-        if missing := [m for m in self.load if m not in self.settings.modalities]:
+        self.config = config
+        self.settings = ingest_settings(config)
+        self.split_method = config.split.method
+        self.val_fraction = config.split.val_fraction
+        self.load = list(load or config.modalities)
+        if missing := [m for m in self.load if m not in config.modalities]:
             raise DataConfigError(
                 f"modalities {missing} are needed but data.modalities is "
-                f"{list(self.settings.modalities)}; add them to the data config"
+                f"{list(config.modalities)}; add them to the data config"
             )
-        self.seed, self.batch_size = int(seed), int(batch_size)
-        self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
-        self.class_names = list(self.settings.class_names)
+        self.seed, self.batch_size = config.seed, config.batch_size
+        self.num_workers, self.pin_memory = config.num_workers, config.pin_memory
+        self.class_names = list(config.class_names)
         self.cache: Path | None = None
         self._prepared: Path | None = None  # the cache prepare_data built or found
+
+    @classmethod
+    def from_config(cls, load: list[str] | None = None, **data: Any) -> FillDataModule:
+        """Every key of the data config as a keyword argument (what Hydra passes)."""
+        return cls(parse_data_config(data), load=load)
 
     # -- Lightning hooks
     def prepare_data(self) -> None:
@@ -184,7 +156,7 @@ class FillDataModule(L.LightningDataModule):
         if self.cache is not None:
             return
         # prepare_data ran in this process (rank 0), or another rank's did: find the cache
-        cache = self._prepared or self.settings.cache_dir / plan(self.settings)[2]
+        cache = self._prepared or self.settings.cache_dir / cache_key(self.settings)
         if not (cache / "meta.json").exists():
             cache = ingest(self.settings)  # used outside a Trainer: build it here
         self.cache = cache
@@ -294,7 +266,7 @@ class FillDataModule(L.LightningDataModule):
             ds,
             num_workers=self.num_workers,
             batch_sampler=batch_sampler(ds, shuffle, batch_size or self.batch_size, self.seed),
-            collate_fn=_batch_identity,
+            collate_fn=identity_collate,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
         )

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-SPLIT_METHODS = ("recording", "sample")
-
 
 def recording_split(
     recordings: np.ndarray, labels: np.ndarray, val_fraction: float, seed: int

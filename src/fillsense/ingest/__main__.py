@@ -44,13 +44,20 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     from fillsense.console import quiet_console
-    from fillsense.ingest import DataConfigError, IngestError, ingest, ingest_settings
+    from fillsense.ingest import (
+        DataConfigError,
+        IngestError,
+        ingest,
+        ingest_settings,
+        parse_data_config,
+    )
 
     # the progress bar and the summary; each recording's line is in ingest.log
     # (hydra.verbose=true: on the console too)
     quiet_console(bool(HydraConfig.get().verbose), lightning=False)
     try:
-        cache = ingest(ingest_settings(OmegaConf.to_container(cfg.data, resolve=True)))
+        data = parse_data_config(OmegaConf.to_container(cfg.data, resolve=True))
+        cache = ingest(ingest_settings(data))
     except (DataConfigError, IngestError) as e:
         print(f"fillsense.ingest: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -24,6 +24,7 @@ from tqdm import tqdm
 from fillsense import __version__
 from fillsense.atomic import file_lock, write_text
 from fillsense.bags.reader import BagReadError, recording_name
+from fillsense.hashing import json_digest
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording
@@ -39,10 +40,6 @@ class RecordingJob:
     label: str
     row: dict[str, str]
     shard: Path
-
-
-def _hash(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
 class FileDigests:
@@ -126,8 +123,9 @@ def find_recordings(dataset: Path) -> dict[str, Path]:
     return found
 
 
-def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None, str]:
-    """The jobs, the boxes, and the key of the assembled cache."""
+def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None]:
+    """One job per recording (its shard named by the recording's content and the settings),
+    and the container boxes."""
     dataset = s.dataset_dir
     if not dataset.is_dir():
         raise IngestError(
@@ -151,28 +149,34 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None, str]:
             boxes = Boxes.load(dataset / "annotations.json")
         except AnnotationError as e:
             raise IngestError(str(e)) from None
-    settings_key = _hash([CACHE_FORMAT, s.fingerprint()])
+    settings_key = json_digest([CACHE_FORMAT, s.fingerprint()])
     digests = FileDigests(s.cache_dir / "shards")  # beside the per-recording shards
     jobs = []
     for rec, path in recordings.items():
         row = manifest[rec]
         files = _file_key(path, digests)
-        key = _hash([settings_key, rec, row, files, boxes.digest(rec) if boxes else None])
+        key = json_digest([settings_key, rec, row, files, boxes.digest(rec) if boxes else None])
         jobs.append(
             RecordingJob(
                 rec, path, row["label"], row, s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
             )
         )
     digests.save()
-    return jobs, boxes, _cache_key(s, jobs, {})
+    return jobs, boxes
 
 
-def _cache_key(s: IngestSettings, kept: list[RecordingJob], skipped: dict[str, str]) -> str:
+def cache_key(s: IngestSettings) -> str:
+    """The key of the cache ``ingest(s)`` builds or finds, ``s.cache_dir / key`` (with every
+    recording: one left out as bad under ``on_bad_recording=skip`` gives another key)."""
+    return _assembled_key(s, plan(s)[0], {})
+
+
+def _assembled_key(s: IngestSettings, kept: list[RecordingJob], skipped: dict[str, str]) -> str:
     """The assembled cache's key: its shards, and the recordings left out as bad."""
     names: list[Any] = [j.shard.name for j in kept]
     if skipped:
         names.append({"skipped": sorted(skipped)})
-    return _hash([_hash([CACHE_FORMAT, s.fingerprint()]), names])[:16]
+    return json_digest([json_digest([CACHE_FORMAT, s.fingerprint()]), names])[:16]
 
 
 def _build_shard(job: RecordingJob, boxes: Boxes | None, s: IngestSettings) -> dict:
@@ -198,7 +202,8 @@ def _load_shard(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 def ingest(s: IngestSettings, progress: bool = True) -> Path:
     """Build (or reuse) the cache for ``s``; returns its directory."""
-    jobs, boxes, key = plan(s)
+    jobs, boxes = plan(s)
+    key = _assembled_key(s, jobs, {})
     final = s.cache_dir / key
     if (final / "meta.json").exists():
         log.info("cache %s is up to date", final)
@@ -239,7 +244,7 @@ def _build(
             "left out %d bad recording(s) (data.on_bad_recording=skip):\n%s", len(bad), listed
         )
         jobs = [j for j in jobs if j.recording not in bad]
-        key = _cache_key(s, jobs, bad)
+        key = _assembled_key(s, jobs, bad)
         final = s.cache_dir / key
         if (final / "meta.json").exists():
             log.info("cache %s is up to date", final)

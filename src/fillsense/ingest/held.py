@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from fillsense.ingest.config import HeldSettings
+from fillsense.ingest.data_config import HeldConfig
 
 
-def force_windows(t_ns: np.ndarray, values: np.ndarray, h: HeldSettings) -> list[tuple[int, int]]:
+def force_windows(t_ns: np.ndarray, values: np.ndarray, h: HeldConfig) -> list[tuple[int, int]]:
     """Held windows (start_ns, end_ns) from a force stream ``values`` (n, d) at ``t_ns``.
 
     Each channel's zero is the median of the first and of the last ``baseline_s`` (the hand is

@@ -1,5 +1,6 @@
-"""One recording: stream the configured topics, keep the held phase, synchronise every sense
-to the lead, preprocess the camera frames. Returns arrays and the counts of what was dropped."""
+"""One recording, in stages: read the configured topics, pick the camera frames, find the
+held phase, align every sense to the lead, crop the camera frames. Returns arrays and the
+counts of what was dropped."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from fillsense.bags.frames import every_nth_frame
 from fillsense.bags.reader import Bag
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.config import IngestSettings
@@ -21,13 +23,17 @@ from fillsense.ingest.sync import match_nearest, window_mean
 
 log = logging.getLogger(__name__)
 
+SourceKey = tuple[str, str]  # (modality, topic)
+
 
 class IngestError(ValueError):
     """A recording that cannot be ingested; the message names it and what to do."""
 
 
 @dataclass
-class Stream:
+class SourceSamples:
+    """One source's vectors as they are read, with their stamps."""
+
     source: Source
     t: list[int] = field(default_factory=list)
     values: list[np.ndarray] = field(default_factory=list)
@@ -38,20 +44,36 @@ class Stream:
         return t, v
 
 
-def _sorted(t: np.ndarray, *rest, what: str, rec: str, warnings: list[str]):
-    if len(t) > 1 and np.any(np.diff(t) < 0):
-        msg = (
-            f"{rec}: {what} stamps are not monotonic ({int(np.sum(np.diff(t) < 0))} steps "
-            "back); sorted by stamp"
-        )
-        log.warning(msg)
-        warnings.append(msg)
-        order = np.argsort(t, kind="stable")
-        return (
-            t[order],
-            *[r[order] if isinstance(r, np.ndarray) else [r[i] for i in order] for r in rest],
-        )
-    return (t, *rest)
+@dataclass
+class Read:
+    """What the read stage gathered: every source's samples, the camera's stamps in bag
+    order and the frames of the every-n-th rule taken on the way (valid while the stamps
+    never go back)."""
+
+    samples: dict[str, list[SourceSamples]]  # modality -> one per source
+    frame_stamps: list[int]
+    frames_on_the_way: dict[int, tuple[int, Any]]  # bag position -> (stamp, lazy message)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The kept lead samples and, for each of them, the matched sample of every source:
+    filtered together, so they never fall out of step."""
+
+    lead_t: np.ndarray  # every lead sample's stamp
+    lead: np.ndarray  # positions in lead_t of the kept samples
+    partners: dict[SourceKey, np.ndarray]  # per source: its sample for each kept one
+
+    def keep(self, ok: np.ndarray) -> Alignment:
+        """Only the kept samples where ``ok`` (a mask or positions), partners with them."""
+        return Alignment(self.lead_t, self.lead[ok], {k: v[ok] for k, v in self.partners.items()})
+
+    def paired(self, key: SourceKey, samples: np.ndarray) -> Alignment:
+        return Alignment(self.lead_t, self.lead, {**self.partners, key: samples})
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self.lead_t[self.lead]
 
 
 def ingest_recording(
@@ -63,24 +85,55 @@ def ingest_recording(
 ) -> tuple[dict, dict]:
     """Arrays {"lead_ns", "vision", <modality>, "stamp_<modality>"} and stats."""
     bag = Bag(bag_path)
-    streams = {m: [Stream(src) for src in s.sources[m]] for m in s.sources}
-    by_topic: dict[str, list[Stream]] = {}
-    for ss in streams.values():
-        for st in ss:
-            by_topic.setdefault(st.source.topic, []).append(st)
-    topics = list(by_topic) + ([s.vision_topic] if s.vision_topic else [])
-    bag.check_topics(topics)
-
     dropped: Counter = Counter()
     warnings: list[str] = []
-    frames: list[tuple[int, Any]] = []  # every n-th camera frame in arrival order
-    frame_stamps: list[int] = []
-    lazy = [s.vision_topic] if s.vision_topic else []
-    for topic, t, _, msg in bag.messages(topics, time_base=s.time_base, lazy=lazy):
+    read = _read(bag, s, dropped)
+    frames = _camera_frames(bag, read, s, recording, warnings) if s.vision_topic else []
+    arrays = _source_arrays(read, dropped, bag_path, recording, warnings)
+    windows = _held_windows(s, arrays, held_row, bag_path, recording)
+    aligned = _align(s, arrays, frames, windows, dropped)
+    total = len(aligned.lead_t)
+    images = None
+    if s.vision_topic:
+        images, aligned = _crops(frames, aligned, boxes, s, recording, dropped)
+    if len(aligned.lead) == 0:
+        raise IngestError(
+            f"{recording}: no sample left after filtering ({total} lead samples; "
+            f"dropped: {_fmt(dropped)}); check data.held thresholds, "
+            "data.sync.slop_ms and the annotations"
+        )
+    out = _samples(aligned, arrays, images, s)
+    for line in bag.damage():
+        log.warning("%s: %s", recording, line)
+        warnings.append(line)
+    stats = {
+        "lead": total,
+        "kept": len(aligned.lead),
+        "dropped": {k: v for k, v in dropped.items() if v},
+        "warnings": warnings,
+    }
+    if bag.truncated:
+        stats["truncated"] = bag.truncated  # per file: valid prefix, lost tail
+    return out, stats
+
+
+def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
+    """One pass over the configured topics; a message that lacks a selected entry or holds a
+    non-finite value is dropped and counted."""
+    samples = {m: [SourceSamples(src) for src in s.sources[m]] for m in s.sources}
+    by_topic: dict[str, list[SourceSamples]] = {}
+    for ss in samples.values():
+        for st in ss:
+            by_topic.setdefault(st.source.topic, []).append(st)
+    camera = [s.vision_topic] if s.vision_topic else []
+    topics = list(by_topic) + camera
+    bag.check_topics(topics)
+    read = Read(samples, [], {})
+    for topic, t, _, msg in bag.messages(topics, time_base=s.time_base, lazy=camera):
         if topic == s.vision_topic:
-            if len(frame_stamps) % s.every_nth == 0:
-                frames.append((t, msg))
-            frame_stamps.append(t)
+            if len(read.frame_stamps) % s.every_nth == 0:
+                read.frames_on_the_way[len(read.frame_stamps)] = (t, msg)
+            read.frame_stamps.append(t)
             continue
         for st in by_topic[topic]:
             try:
@@ -90,41 +143,49 @@ def ingest_recording(
                 continue
             except FieldError as e:
                 raise IngestError(
-                    f"{bag_path}: {e} (fix the field path in the data config)"
+                    f"{bag.path}: {e} (fix the field path in the data config)"
                 ) from None
             if not np.all(np.isfinite(vec)):
                 dropped[f"non-finite values ({topic})"] += 1
                 continue
             if st.values and len(vec) != len(st.values[0]):
                 raise IngestError(
-                    f"{bag_path}: topic {topic} gives vectors of {len(vec)} and "
+                    f"{bag.path}: topic {topic} gives vectors of {len(vec)} and "
                     f"{len(st.values[0])} values; select fixed names/keys"
                 )
             st.t.append(t)
             st.values.append(vec)
+    return read
 
-    if s.vision_topic:
-        fs = np.asarray(frame_stamps, np.int64)
-        if len(fs) > 1 and np.any(np.diff(fs) < 0):
-            # arrival order was not stamp order: pick every n-th frame by stamp, second pass
-            fs_sorted = np.sort(fs)
-            wanted = set(fs_sorted[:: s.every_nth].tolist())
-            msg = (
-                f"{recording}: camera stamps are not monotonic; sorted by stamp and "
-                "read the camera topic again"
-            )
-            log.warning(msg)
-            warnings.append(msg)
-            frames = sorted(
-                (
-                    (t, m)
-                    for _, t, _, m in bag.messages([s.vision_topic], time_base=s.time_base)
-                    if t in wanted
-                ),
-                key=lambda f: f[0],
-            )
+
+def _camera_frames(
+    bag: Bag, read: Read, s: IngestSettings, recording: str, warnings: list[str]
+) -> list[tuple[int, Any]]:
+    """The used camera frames (``fillsense.bags.frames``), as (stamp, lazy message) in
+    frame-index order; where stamps went back, the camera topic is read again for them."""
+    picked = every_nth_frame(read.frame_stamps, s.every_nth)
+    if list(picked) == list(read.frames_on_the_way):
+        return list(read.frames_on_the_way.values())
+    msg = (
+        f"{recording}: camera stamps are not monotonic; sorted by stamp and "
+        "read the camera topic again"
+    )
+    log.warning(msg)
+    warnings.append(msg)
+    found = {}
+    camera = bag.messages([s.vision_topic], time_base=s.time_base, lazy=[s.vision_topic])
+    for pos, (_, t, _, m) in enumerate(camera):
+        if pos in picked:
+            found[pos] = (t, m)
+    return [found[pos] for pos in picked]
+
+
+def _source_arrays(
+    read: Read, dropped: Counter, bag_path: Path, recording: str, warnings: list[str]
+) -> dict[SourceKey, tuple[np.ndarray, np.ndarray]]:
+    """Every source's (stamps, vectors), sorted by stamp."""
     arrays = {}
-    for m, ss in streams.items():
+    for m, ss in read.samples.items():
         for st in ss:
             t, v = st.arrays()
             if len(t) == 0:
@@ -133,99 +194,23 @@ def ingest_recording(
                 )
             t, v = _sorted(t, v, what=st.source.topic, rec=recording, warnings=warnings)
             arrays[(m, st.source.topic)] = (t, v)
+    return arrays
 
-    windows = _held_windows(s, arrays, streams, held_row, bag_path, recording)
 
-    # The lead: the camera's every n-th frame, else the lowest-rate selected sense.
-    if s.vision_topic and s.lead == "vision":
-        lead_t = np.array([t for t, _ in frames], np.int64)
-        lead_key = None
-    else:
-        lead_mod = s.lead or min(streams, key=lambda m: len(arrays[(m, s.sources[m][0].topic)][0]))
-        lead_key = (lead_mod, s.sources[lead_mod][0].topic)
-        lead_t = arrays[lead_key][0]
-    total = len(lead_t)
-    keep = inside(lead_t, windows)
-    dropped["not held"] += int((~keep).sum())
-    idx = np.flatnonzero(keep)
-
-    partners = {}
-    for key, (t, _) in arrays.items():
-        if key == lead_key:
-            partners[key] = idx
-            continue
-        j = match_nearest(lead_t[idx], t, s.slop_ms * 1e6)
-        ok = j >= 0
-        dropped[f"no {key[1]} within {s.slop_ms:g} ms"] += int((~ok).sum())
-        idx, j = idx[ok], j[ok]
-        partners = {k: v[ok] for k, v in partners.items()}
-        partners[key] = j
-
-    images = None
-    if s.vision_topic:
-        images, good = [], []
-        for pos, i in enumerate(idx):
-            t, lazy_msg = frames[i]
-            box = boxes.lookup(recording, t, s.box_tolerance_ms * 1e6) if boxes else None
-            if box is None:
-                dropped["no box"] += 1
-                continue
-            try:
-                msg = lazy_msg.decode()
-                size = image_size(msg) or boxes.frame_size(recording)
-                images.append(
-                    preprocess(
-                        msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert
-                    )
-                )
-            except ImageError as e:
-                dropped["undecodable image"] += 1
-                log.warning("%s: frame %d dropped: %s", recording, t, e)
-                continue
-            good.append(pos)
-        good = np.asarray(good, np.int64)
-        idx = idx[good]
-        partners = {k: v[good] for k, v in partners.items()}
-
-    if len(idx) == 0:
-        raise IngestError(
-            f"{recording}: no sample left after filtering ({total} lead samples; "
-            f"dropped: {_fmt(dropped)}); check data.held thresholds, "
-            "data.sync.slop_ms and the annotations"
+def _sorted(t: np.ndarray, v: np.ndarray, what: str, rec: str, warnings: list[str]):
+    if len(t) > 1 and np.any(np.diff(t) < 0):
+        msg = (
+            f"{rec}: {what} stamps are not monotonic ({int(np.sum(np.diff(t) < 0))} steps "
+            "back); sorted by stamp"
         )
-    lead_ns = lead_t[idx]
-    out: dict[str, np.ndarray] = {"lead_ns": lead_ns}
-    if images is not None:
-        out["vision"] = np.stack(images).astype(np.uint8)
-        out["stamp_vision"] = lead_ns
-    for m, ss in streams.items():
-        parts = []
-        for k, st in enumerate(ss):
-            t, v = arrays[(m, st.source.topic)]
-            j = partners[(m, st.source.topic)]
-            parts.append(window_mean(v, t, t[j], s.window_ms * 1e6) if s.window_ms > 0 else v[j])
-            if k == 0:
-                out[f"stamp_{m}"] = t[j]
-        out[m] = np.concatenate(parts, axis=1).astype(np.float32)
-    for line in bag.damage():
-        log.warning("%s: %s", recording, line)
-        warnings.append(line)
-    stats = {
-        "lead": total,
-        "kept": len(lead_ns),
-        "dropped": {k: v for k, v in dropped.items() if v},
-        "warnings": warnings,
-    }
-    if bag.truncated:
-        stats["truncated"] = bag.truncated  # per file: valid prefix, lost tail
-    return out, stats
+        log.warning(msg)
+        warnings.append(msg)
+        order = np.argsort(t, kind="stable")
+        return t[order], v[order]
+    return t, v
 
 
-def _fmt(dropped: Counter) -> str:
-    return ", ".join(f"{k} {v}" for k, v in dropped.items() if v) or "nothing"
-
-
-def _held_windows(s: IngestSettings, arrays, streams, held_row, bag_path, recording):
+def _held_windows(s: IngestSettings, arrays, held_row, bag_path, recording):
     h = s.held
     if h.method == "none":
         return [(np.iinfo(np.int64).min, np.iinfo(np.int64).max)]
@@ -237,13 +222,107 @@ def _held_windows(s: IngestSettings, arrays, streams, held_row, bag_path, record
                 f"{recording}: data.held.method=manifest needs held_start_ns and "
                 "held_end_ns in its manifest.csv row"
             ) from None
-    t, v = arrays[(h.modality, streams[h.modality][0].source.topic)]
+    topic = s.sources[h.modality][0].topic
+    t, v = arrays[(h.modality, topic)]
     windows = force_windows(t, v, h)
     if not windows:
         raise IngestError(
-            f"{bag_path}: the force on {streams[h.modality][0].source.topic} "
+            f"{bag_path}: the force on {topic} "
             f"never exceeds data.held.on_threshold={h.on_threshold:g} for "
             f"{h.min_duration_s:g} s: lower the threshold, or use "
             "data.held.method=manifest"
         )
     return windows
+
+
+def _align(
+    s: IngestSettings,
+    arrays: dict[SourceKey, tuple[np.ndarray, np.ndarray]],
+    frames: list[tuple[int, Any]],
+    windows: list[tuple[int, int]],
+    dropped: Counter,
+) -> Alignment:
+    """The lead (the used camera frames, else the lowest-rate selected sense) inside the held
+    windows, each paired with the nearest sample of every source within the slop; a lead
+    sample without a partner is dropped."""
+    if s.vision_topic and s.lead == "vision":
+        lead_t = np.array([t for t, _ in frames], np.int64)
+        lead_key = None
+    else:
+        lead_mod = s.lead or min(
+            s.sources, key=lambda m: len(arrays[(m, s.sources[m][0].topic)][0])
+        )
+        lead_key = (lead_mod, s.sources[lead_mod][0].topic)
+        lead_t = arrays[lead_key][0]
+    keep = inside(lead_t, windows)
+    dropped["not held"] += int((~keep).sum())
+    aligned = Alignment(lead_t, np.flatnonzero(keep), {})
+    for key, (t, _) in arrays.items():
+        if key == lead_key:
+            aligned = aligned.paired(key, aligned.lead)
+            continue
+        j = match_nearest(aligned.stamps, t, s.slop_ms * 1e6)
+        ok = j >= 0
+        dropped[f"no {key[1]} within {s.slop_ms:g} ms"] += int((~ok).sum())
+        aligned = aligned.keep(ok).paired(key, j[ok])
+    return aligned
+
+
+def _crops(
+    frames: list[tuple[int, Any]],
+    aligned: Alignment,
+    boxes: Boxes | None,
+    s: IngestSettings,
+    recording: str,
+    dropped: Counter,
+) -> tuple[list[np.ndarray], Alignment]:
+    """The container crop of each aligned camera frame; a frame without a box or that does
+    not decode is dropped, with its partners."""
+    images, good = [], []
+    for pos, i in enumerate(aligned.lead):
+        t, lazy_msg = frames[i]
+        box = boxes.lookup(recording, t, s.box_tolerance_ms * 1e6) if boxes else None
+        if box is None:
+            dropped["no box"] += 1
+            continue
+        try:
+            msg = lazy_msg.decode()
+            size = image_size(msg) or boxes.frame_size(recording)
+            images.append(
+                preprocess(msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert)
+            )
+        except ImageError as e:
+            dropped["undecodable image"] += 1
+            log.warning("%s: frame %d dropped: %s", recording, t, e)
+            continue
+        good.append(pos)
+    return images, aligned.keep(np.asarray(good, np.int64))
+
+
+def _samples(
+    aligned: Alignment,
+    arrays: dict[SourceKey, tuple[np.ndarray, np.ndarray]],
+    images: list[np.ndarray] | None,
+    s: IngestSettings,
+) -> dict[str, np.ndarray]:
+    """The recording's samples: each sense's vectors (its sources concatenated, averaged over
+    the window where one is set) and stamps."""
+    lead_ns = aligned.stamps
+    out: dict[str, np.ndarray] = {"lead_ns": lead_ns}
+    if images is not None:
+        out["vision"] = np.stack(images).astype(np.uint8)
+        out["stamp_vision"] = lead_ns
+    for m, sources in s.sources.items():
+        parts = []
+        for k, src in enumerate(sources):
+            t, v = arrays[(m, src.topic)]
+            j = aligned.partners[(m, src.topic)]
+            parts.append(window_mean(v, t, t[j], s.window_ms * 1e6) if s.window_ms > 0 else v[j])
+            if k == 0:
+                out[f"stamp_{m}"] = t[j]
+        out[m] = np.concatenate(parts, axis=1).astype(np.float32)
+    return out
+
+
+def _fmt(dropped: Counter) -> str:
+    return ", ".join(f"{k} {v}" for k, v in dropped.items() if v) or "nothing"

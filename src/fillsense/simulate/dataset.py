@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import logging
 import multiprocessing as mp
@@ -19,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fillsense import __version__
+from fillsense.hashing import json_digest
 from fillsense.simulate.containers import ClassSpec, build_containers
 from fillsense.simulate.motion import EpisodeKnobs, GripKnobs
 from fillsense.simulate.recording import (
@@ -29,6 +29,7 @@ from fillsense.simulate.recording import (
     VisionKnobs,
     write_recording,
 )
+from fillsense.simulate.render import RendererKnobs
 from fillsense.simulate.robot import ArmKnobs
 from fillsense.simulate.tactile import TactileKnobs
 
@@ -57,6 +58,8 @@ def _knobs(cls, cfg: dict, key: str):
     unknown = set(cfg) - names
     if unknown:
         raise SimConfigError(f"{key}: unknown setting(s) {sorted(unknown)}; known: {sorted(names)}")
+    if missing := sorted(names - set(cfg)):
+        raise SimConfigError(f"{key}: missing setting(s) {missing} (see conf/simulate.yaml)")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
 
 
@@ -102,6 +105,7 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     if not isinstance(every, int) or every < 1:
         raise SimConfigError(f"annotate.every_nth must be an integer >= 1, got {every!r}")
     vision = dict(cfg["vision"])
+    vision["renderer"] = _knobs(RendererKnobs, vision["renderer"], "vision.renderer")
     settings = SimSettings(
         containers=containers,
         fills={k: float(v) for k, v in cfg["fills"].items()},
@@ -156,7 +160,7 @@ def config_hash(cfg: dict) -> str:
         for k, v in cfg.items()
         if k not in ("workers", "skip_existing", "overwrite", "out_dir", "hydra")
     }
-    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+    return json_digest(keep)[:16]
 
 
 def _check_writable(out_dir: Path) -> None:

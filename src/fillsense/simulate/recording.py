@@ -9,10 +9,11 @@ import cv2
 import numpy as np
 
 from fillsense.bags import BagWriter
+from fillsense.bags.frames import every_nth_frame
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.containers import Container, G
 from fillsense.simulate.motion import EpisodeKnobs, GripKnobs, Motion, plan_motion
-from fillsense.simulate.render import ContainerLook, FrameState, SceneRenderer
+from fillsense.simulate.render import ContainerLook, FrameState, RendererKnobs, SceneRenderer
 from fillsense.simulate.robot import JOINT_NAMES, Arm, ArmKnobs
 from fillsense.simulate.tactile import FingertipSensors, TactileKnobs
 
@@ -34,7 +35,7 @@ class VisionKnobs:
     visibility_swing: float  # changes as the bottle moves
     dent_depth_m: float  # empty container under grip
     hold_tilt_rad: float
-    renderer: dict  # SceneRenderer keyword args
+    renderer: RendererKnobs
 
 
 @dataclass(frozen=True)
@@ -230,7 +231,7 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
     cv2.setNumThreads(1)
     ep = Episode(spec, s)
     camera = FisheyeCamera(**s.camera)
-    renderer = SceneRenderer(camera=camera, seed=ep.render_seed, **s.vision.renderer)
+    renderer = SceneRenderer(camera=camera, seed=ep.render_seed, knobs=s.vision.renderer)
     _, counts, present = ep.tactile()
     pos, vel, eff = ep.joints()
     ids = s.tactile.sensor_ids
@@ -244,6 +245,7 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
         for i, t in enumerate(ep.log_ns[name])
     ]
     events.sort()
+    annotated = every_nth_frame(ep.stamp_ns["image"], s.annotate_every_nth)  # ingestion's frames
     frames = []
     with BagWriter(
         recordings_dir / spec.recording,
@@ -266,13 +268,13 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
                     _header(stamp, "head_camera_color_optical_frame"),
                 )
                 if (
-                    i % s.annotate_every_nth == 0
+                    i in annotated
                     and held0 - margin <= t <= held1 + margin
                     and out.bbox is not None
                 ):
                     frames.append(
                         {
-                            "frame_index": i,
+                            "frame_index": annotated[i],
                             "stamp_ns": stamp,
                             "bbox": [round(float(x), 2) for x in out.bbox],
                         }

@@ -409,41 +409,46 @@ def _box_faces(
     return faces
 
 
+@dataclass(frozen=True)
+class RendererKnobs:
+    """How the camera sees the scene (``conf/simulate.yaml: vision.renderer``).
+
+    bottle_alpha: how visible the clear PET shell is (alpha towards white).
+    water_tint_alpha: how much the water tints/darkens what is behind it.
+    water_line_contrast: max opacity of the dark meniscus line; both it and the tint are
+        scaled by the frame's ``water_line_visibility``.
+    specular: strength of the highlight stripe on the bottle.
+    noise_sigma: sensor noise, grey levels (pre-drawn tiles, shifted per frame).
+    n_clutter: objects on the table away from the working area.
+    dent_scale: multiplies ``ContainerLook.dent_depth`` in the drawing.
+    """
+
+    bottle_alpha: float
+    water_tint_alpha: float
+    water_line_contrast: float
+    specular: float
+    noise_sigma: float
+    n_clutter: int
+    dent_scale: float
+
+
 class SceneRenderer:
     """Renders one episode's head-camera frames.
 
     Args:
         camera: the head camera.
         seed: per episode: table texture, wall colour, clutter, bottle label/cap, noise.
-        bottle_alpha: how visible the clear PET shell is (alpha towards white), 0.15.
-        water_tint_alpha: how much the water tints/darkens what is behind it, 0.12.
-        water_line_contrast: max opacity of the dark meniscus line, 0.6; both it and the
-            tint are scaled by the frame's ``water_line_visibility``.
-        specular: strength of the highlight stripe on the bottle, 0.5.
-        noise_sigma: sensor noise, grey levels, 3.0 (pre-drawn tiles, shifted per frame).
-        n_clutter: objects on the table away from the working area, 3.
-        dent_scale: multiplies ``ContainerLook.dent_depth`` in the drawing, 1.0.
+        knobs: the renderer's settings.
     """
 
-    def __init__(
-        self,
-        *,
-        camera: FisheyeCamera,
-        seed: int,
-        bottle_alpha: float = 0.15,
-        water_tint_alpha: float = 0.12,
-        water_line_contrast: float = 0.6,
-        specular: float = 0.5,
-        noise_sigma: float = 3.0,
-        n_clutter: int = 3,
-        dent_scale: float = 1.0,
-    ) -> None:
+    def __init__(self, *, camera: FisheyeCamera, seed: int, knobs: RendererKnobs) -> None:
         self.camera = camera
-        self.bottle_alpha = bottle_alpha
-        self.water_tint_alpha = water_tint_alpha
-        self.water_line_contrast = water_line_contrast
-        self.specular = specular
-        self.dent_scale = dent_scale
+        self.bottle_alpha = knobs.bottle_alpha
+        self.water_tint_alpha = knobs.water_tint_alpha
+        self.water_line_contrast = knobs.water_line_contrast
+        self.specular = knobs.specular
+        self.dent_scale = knobs.dent_scale
+        noise_sigma = knobs.noise_sigma
         self._eye = np.asarray(camera.position, float)
         self._line = max(1, round(camera.width / 700))
         # Separate streams: the scene a seed gives does not depend on the image size.
@@ -452,7 +457,7 @@ class SceneRenderer:
         )
         self._label = LABEL_COLOURS[scene.integers(len(LABEL_COLOURS))]
         self._cap = CAP_COLOURS[scene.integers(len(CAP_COLOURS))]
-        self._background = self._build_background(scene, wood, blotch, n_clutter)
+        self._background = self._build_background(scene, wood, blotch, knobs.n_clutter)
         self._vignette: tuple[tuple[float, float, float], np.ndarray] | None = None
         pad = 32
         self._noise = (

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader
 
-from fillsense.data import FillDataModule
+from fillsense.data import FillDataModule, identity_collate
 from fillsense.data.datamodule import batch_sampler
 from fillsense.ingest import DataConfigError
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
@@ -377,10 +377,6 @@ class FeatureSet(torch.utils.data.Dataset):
         return {"features": self.features[i], "label": self.labels[i]}
 
 
-def _identity(batch):
-    return batch
-
-
 class FoldMean(nn.Module):
     """The mean of k nets' class probabilities (as log-probabilities, so that a softmax
     gives the mean back): cross-fit mid fusion evaluated on the fold nets whose outputs it
@@ -497,7 +493,7 @@ def build_strategy(
 
     def loader() -> DataLoader:
         sampler = batch_sampler(ds, True, train_batch(), int(cfg.seed))
-        return DataLoader(ds, batch_sampler=sampler, collate_fn=_identity)
+        return DataLoader(ds, batch_sampler=sampler, collate_fn=identity_collate)
 
     return module, loader
 

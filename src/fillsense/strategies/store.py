@@ -3,7 +3,6 @@ keyed by a hash of what determines them, trained once under a file lock, written
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -15,6 +14,7 @@ import torch
 from torch import nn
 
 from fillsense.atomic import file_lock
+from fillsense.hashing import json_digest
 
 log = logging.getLogger(__name__)
 
@@ -24,9 +24,7 @@ STORE_FORMAT = 1
 
 
 def store_key(material: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()).hexdigest()[
-        :20
-    ]
+    return json_digest(material)[:20]
 
 
 def versioned(material: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,298 @@
+"""The data config (``conf/data/<robot>.yaml``), parsed once into frozen dataclasses.
+
+The YAML is the only place that gives a key its value: every key is required and an unknown
+one is an error, so a config that leaves a key out (or misspells it) fails naming it instead
+of silently getting another pipeline. Ingestion, the DataModule, inspect, export_frames and
+predict all read this object; ``parse_data_config`` is the one way to get it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from fillsense.ingest.fields import FieldError, Source, sources_from_config
+
+MODALITIES = ("vision", "tactile", "proprio")
+HELD_METHODS = ("force", "manifest", "none")
+TIME_BASES = ("header", "log")
+ON_BAD_RECORDING = ("fail", "skip")
+SPLIT_METHODS = ("recording", "sample")
+# Hydra's key: it names what the config builds (the DataModule), no setting of the data.
+HYDRA_TARGET = "_target_"
+
+
+class DataConfigError(ValueError):
+    """A data config that cannot work; the message names the key and what to do."""
+
+
+@dataclass(frozen=True)
+class ImageStream:
+    """A camera topic (CompressedImage or Image): every n-th frame by header stamp."""
+
+    topic: str
+    every_nth: int
+
+
+@dataclass(frozen=True)
+class VectorStream:
+    """Numbers from one or more topics, concatenated in the order of ``sources``."""
+
+    sources: tuple[Source, ...]
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic the config reads, named for reports: the camera (``source`` None) or one
+    source of a vector sense (``tactile[1]`` where a sense has several)."""
+
+    name: str
+    topic: str
+    source: Source | None
+
+
+@dataclass(frozen=True)
+class HeldConfig:
+    method: str
+    modality: str
+    baseline_s: float
+    on_threshold: float
+    off_threshold: float
+    min_duration_s: float
+    smooth_s: float
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    lead: str | None
+    slop_ms: float
+    window_ms: float
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    image_size: int
+    margin: float
+    invert: bool
+    box_tolerance_ms: float
+    fixed_box: tuple[float, float, float, float] | None
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    method: str
+    val_fraction: float
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    dataset_dir: Path
+    cache_dir: Path
+    modalities: tuple[str, ...]  # the selected senses, in MODALITIES order
+    class_names: tuple[str, ...]
+    streams: dict[str, ImageStream | VectorStream]  # every configured sense, config order
+    time_base: str
+    held: HeldConfig
+    sync: SyncConfig
+    preprocess: PreprocessConfig
+    split: SplitConfig
+    seed: int
+    ingest_workers: int
+    on_bad_recording: str
+    batch_size: int
+    num_workers: int
+    pin_memory: bool
+
+    @property
+    def vision(self) -> ImageStream | None:
+        """The camera stream when vision is selected."""
+        return self.streams["vision"] if "vision" in self.modalities else None
+
+    def topics(self) -> list[Topic]:
+        """Every topic of every configured stream, in config order (what inspect checks)."""
+        out = []
+        for name, stream in self.streams.items():
+            if isinstance(stream, ImageStream):
+                out.append(Topic(name, stream.topic, None))
+                continue
+            many = len(stream.sources) > 1
+            for i, src in enumerate(stream.sources):
+                out.append(Topic(f"{name}[{i}]" if many else name, src.topic, src))
+        return out
+
+
+def _section(cfg: Any, where: str, cls) -> dict[str, Any]:
+    """``cfg`` as a dict with exactly the keys of ``cls``: a missing or unknown key is an
+    error naming it."""
+    if not isinstance(cfg, dict):
+        raise DataConfigError(f"{where} must be a mapping, got {cfg!r}")
+    names = [f.name for f in fields(cls)]
+    if unknown := sorted(set(cfg) - set(names)):
+        raise DataConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
+    if missing := [n for n in names if n not in cfg]:
+        raise DataConfigError(
+            f"{where}: missing key(s) {missing}: every key is required (see "
+            "conf/data/simulated.yaml for each one's meaning)"
+        )
+    return cfg
+
+
+def _number(value: Any, where: str, minimum: float = 0.0) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool) or value < minimum:
+        raise DataConfigError(f"{where} must be a number >= {minimum}, got {value!r}")
+    return float(value)
+
+
+def _integer(value: Any, where: str, minimum: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise DataConfigError(f"{where} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _choice(value: Any, where: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise DataConfigError(f"{where} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def _flag(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise DataConfigError(f"{where} must be true or false, got {value!r}")
+    return value
+
+
+def _stream(name: str, cfg: Any) -> ImageStream | VectorStream:
+    where = f"data.streams.{name}"
+    if name == "vision":
+        c = _section(cfg, where, ImageStream)
+        if not isinstance(c["topic"], str) or not c["topic"]:
+            raise DataConfigError(f"{where}.topic must name the camera topic, got {c['topic']!r}")
+        return ImageStream(c["topic"], _integer(c["every_nth"], f"{where}.every_nth", 1))
+    c = _section(cfg, where, VectorStream)
+    try:
+        return VectorStream(tuple(sources_from_config(name, c)))
+    except FieldError as e:
+        raise DataConfigError(str(e)) from None
+
+
+def _held(cfg: Any, vector: set[str]) -> HeldConfig:
+    c = _section(cfg, "data.held", HeldConfig)
+    method = _choice(c["method"], "data.held.method", HELD_METHODS)
+    numbers = {
+        k: _number(c[k], f"data.held.{k}")
+        for k in ("baseline_s", "on_threshold", "off_threshold", "min_duration_s", "smooth_s")
+    }
+    if method == "force":
+        if c["modality"] not in vector:
+            raise DataConfigError(
+                f"data.held.method=force reads data.held.modality={c['modality']!r}, which is "
+                f"not a selected non-visual modality ({sorted(vector)}); select it, or use "
+                "data.held.method=manifest"
+            )
+        if numbers["off_threshold"] > numbers["on_threshold"]:
+            raise DataConfigError("data.held.off_threshold must not exceed on_threshold")
+    return HeldConfig(method=method, modality=c["modality"], **numbers)
+
+
+def _sync(cfg: Any, modalities: tuple[str, ...]) -> SyncConfig:
+    c = _section(cfg, "data.sync", SyncConfig)
+    lead = c["lead"] or None
+    if lead is not None and lead not in modalities:
+        raise DataConfigError(
+            f"data.sync.lead={lead!r} is not a selected modality "
+            f"{list(modalities)}; set it to one of them or null"
+        )
+    return SyncConfig(
+        lead,
+        _number(c["slop_ms"], "data.sync.slop_ms"),
+        _number(c["window_ms"], "data.sync.window_ms"),
+    )
+
+
+def _preprocess(cfg: Any) -> PreprocessConfig:
+    c = _section(cfg, "data.preprocess", PreprocessConfig)
+    box = c["fixed_box"]
+    if box is not None:
+        if not isinstance(box, list | tuple) or len(box) != 4:
+            raise DataConfigError(
+                f"data.preprocess.fixed_box must be null or [x, y, w, h] in pixels, got {box!r}"
+            )
+        box = tuple(_number(v, "data.preprocess.fixed_box[]") for v in box)
+    return PreprocessConfig(
+        image_size=_integer(c["image_size"], "data.preprocess.image_size", 8),
+        margin=_number(c["margin"], "data.preprocess.margin"),
+        invert=_flag(c["invert"], "data.preprocess.invert"),
+        box_tolerance_ms=_number(c["box_tolerance_ms"], "data.preprocess.box_tolerance_ms"),
+        fixed_box=box,
+    )
+
+
+def _split(cfg: Any) -> SplitConfig:
+    c = _section(cfg, "data.split", SplitConfig)
+    fraction = c["val_fraction"]
+    if not isinstance(fraction, int | float) or isinstance(fraction, bool) or not 0 < fraction < 1:
+        raise DataConfigError(f"data.split.val_fraction must be in (0, 1), got {fraction!r}")
+    return SplitConfig(_choice(c["method"], "data.split.method", SPLIT_METHODS), float(fraction))
+
+
+def parse_data_config(data: dict[str, Any]) -> DataConfig:
+    """``data`` is the composed ``data`` config as a plain dict (resolved); ``_target_`` is
+    Hydra's and ignored. Raises DataConfigError naming the key."""
+    c = _section({k: v for k, v in data.items() if k != HYDRA_TARGET}, "data", DataConfig)
+    mods = c["modalities"]
+    if (
+        not isinstance(mods, list | tuple)
+        or not mods
+        or any(m not in MODALITIES for m in mods)
+        or len(set(mods)) != len(mods)
+    ):
+        raise DataConfigError(
+            f"data.modalities must be a non-empty subset of {MODALITIES}, got {mods!r}"
+        )
+    mods = tuple(m for m in MODALITIES if m in mods)
+    classes = c["class_names"]
+    if (
+        not isinstance(classes, list | tuple)
+        or len(classes) < 2
+        or len(set(classes)) != len(classes)
+    ):
+        raise DataConfigError(
+            f"data.class_names must list at least 2 distinct classes, got {classes!r}"
+        )
+    raw_streams = c["streams"]
+    if not isinstance(raw_streams, dict):
+        raise DataConfigError(
+            f"data.streams must map each sense to its topics, got {raw_streams!r}"
+        )
+    if unknown := sorted(set(raw_streams) - set(MODALITIES)):
+        raise DataConfigError(f"data.streams: unknown sense(s) {unknown}; known: {MODALITIES}")
+    for m in mods:
+        if m not in raw_streams:
+            raise DataConfigError(
+                f"data.modalities has {m!r} but data.streams.{m} is not "
+                "configured: add its topic and fields"
+            )
+    streams = {name: _stream(name, s) for name, s in raw_streams.items()}
+    vector = {m for m in mods if isinstance(streams[m], VectorStream)}
+    for key in ("dataset_dir", "cache_dir"):
+        if not isinstance(c[key], str | Path) or not str(c[key]):
+            raise DataConfigError(f"data.{key} must be a folder, got {c[key]!r}")
+    return DataConfig(
+        dataset_dir=Path(c["dataset_dir"]).expanduser(),
+        cache_dir=Path(c["cache_dir"]).expanduser(),
+        modalities=mods,
+        class_names=tuple(classes),
+        streams=streams,
+        time_base=_choice(c["time_base"], "data.time_base", TIME_BASES),
+        held=_held(c["held"], vector),
+        sync=_sync(c["sync"], mods),
+        preprocess=_preprocess(c["preprocess"]),
+        split=_split(c["split"]),
+        seed=_integer(c["seed"], "data.seed", 0),
+        ingest_workers=_integer(c["ingest_workers"], "data.ingest_workers", 1),
+        on_bad_recording=_choice(c["on_bad_recording"], "data.on_bad_recording", ON_BAD_RECORDING),
+        batch_size=_integer(c["batch_size"], "data.batch_size", 1),
+        num_workers=_integer(c["num_workers"], "data.num_workers", 0),
+        pin_memory=_flag(c["pin_memory"], "data.pin_memory"),
+    )

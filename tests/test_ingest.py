@@ -23,7 +23,7 @@ from fillsense.ingest import (
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.held import force_windows
 from fillsense.ingest.images import reduction_for, square_crop
-from fillsense.ingest.recording import ingest_recording
+from fillsense.ingest.recording import Alignment, ingest_recording
 from fillsense.ingest.sync import match_nearest
 
 
@@ -55,6 +55,16 @@ def test_match_nearest_uses_each_partner_once_and_respects_slop():
     j = match_nearest(lead, other, slop_ns=20)
     # 100 and 110 both want 104: the closer (100) gets it, 110 has no other partner in slop
     assert j.tolist() == [0, -1, 2, -1]
+
+
+def test_alignment_filters_the_lead_and_its_partners_together():
+    a = Alignment(np.array([10, 20, 30, 40]), np.array([0, 2, 3]), {})
+    a = a.paired(("tactile", "/t"), np.array([5, 6, 7]))
+    b = a.keep(np.array([True, False, True])).paired(("proprio", "/j"), np.array([1, 2]))
+    assert b.lead.tolist() == [0, 3] and b.stamps.tolist() == [10, 40]
+    assert b.partners[("tactile", "/t")].tolist() == [5, 7]
+    assert b.partners[("proprio", "/j")].tolist() == [1, 2]
+    assert a.lead.tolist() == [0, 2, 3] and list(a.partners) == [("tactile", "/t")]
 
 
 def test_force_held_windows_match_the_ground_truth(tiny_cache_cfg: dict, tiny_dataset: Path):

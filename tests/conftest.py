@@ -112,7 +112,8 @@ def known_answer(tmp_path_factory) -> dict:
     dataset = knownanswer.write_dataset(root / "dataset")
     conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
     data = knownanswer.data_config(dataset, root / "cache")
-    cache = ingest(ingest_settings(parse_data_config(data)), progress=False)
+    # its seed is Hydra's interpolation (resolved in a composed config); the cache has none
+    cache = ingest(ingest_settings(parse_data_config({**data, "seed": 0})), progress=False)
     return {"root": root, "dataset": dataset, "conf": conf, "cache": cache, "data": data}
 
 

@@ -12,7 +12,7 @@ DATA ?= data
 OUTPUTS ?= outputs
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
-.PHONY: setup test demo tensorboard bench lint clean-data
+.PHONY: setup test demo tensorboard bench bench-paper lint clean-data
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -54,6 +54,12 @@ bench: setup
 	$(PY) benchmarks/bench_ingest.py --dataset $(BENCH)/simulated/demo
 	$(PY) benchmarks/bench_train.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_sweep.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
+
+# The paper's experiment at the paper's size (scale=paper: ~35 GiB of recordings, simulated once
+# into data/simulated/paper): stage times, the CNN's images/s against a bare loop, GPU use. Made
+# for a GPU; without one it runs at 1 seed, 64 px and says so. BENCH_PAPER_ARGS: its options.
+bench-paper: setup
+	$(PY) benchmarks/bench_paper.py --dataset $(DATA)/simulated/paper $(BENCH_PAPER_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check src tests

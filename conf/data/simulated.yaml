@@ -65,3 +65,8 @@ on_bad_recording: fail     # a recording that cannot be read (corrupt, cut befor
 batch_size: 32
 num_workers: 0
 pin_memory: false
+device_cache: "off"        # auto | on | off: keep the cached arrays (uint8 images, float vectors) on the
+                           #   training device and draw and normalise batches there (the same batches
+                           #   as the loader's); auto: on a GPU when they fit, else the host loader
+device_cache_fraction: 0.5 # auto: at most this share of the device's free memory
+device_cache_accelerator: ${oc.select:trainer.accelerator,cpu}   # the trainer's: where it goes

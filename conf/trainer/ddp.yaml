@@ -4,8 +4,9 @@ accelerator: gpu
 devices: -1
 num_nodes: 1
 strategy: ddp
+precision: bf16-mixed     # as trainer=gpu
 use_distributed_sampler: false   # the DataModule shards its batches per rank itself
-deterministic: true
+deterministic: warn       # as trainer=gpu
 num_sanity_val_steps: 0
 enable_progress_bar: false
 log_every_n_steps: 50

@@ -2,6 +2,7 @@
 _target_: lightning.Trainer
 accelerator: cpu
 devices: 2
+precision: 32-true
 strategy: ddp
 use_distributed_sampler: false   # the DataModule shards its batches per rank itself
 deterministic: true

@@ -88,7 +88,8 @@ def corrupt(
 
 def _datamodule(run: TrainedRun, extra: list[str]):
     load = sorted(set(run.modalities) | set(extra))
-    dm = build_datamodule(run.cfg.data, load=load)
+    # the trained module evaluates on the host: so do its batches, whatever the run trained with
+    dm = build_datamodule(run.cfg.data, load=load, device_cache="off")
     dm.setup("validate")
     if dm.meta["key"] != run.info["cache"]:
         raise RunError(

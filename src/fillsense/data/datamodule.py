@@ -20,6 +20,7 @@ from torch.utils.data import (
 )
 
 from fillsense.atomic import write_text
+from fillsense.data.device_cache import DeviceCache, cache_mode, choose_device
 from fillsense.data.splits import SPLIT_METHODS, recording_split, sample_split
 from fillsense.ingest import DataConfigError, ingest, ingest_settings
 from fillsense.ingest.cache import plan
@@ -137,6 +138,9 @@ class FillDataModule(L.LightningDataModule):
         num_workers: int = 0,
         pin_memory: bool = False,
         load: list[str] | None = None,
+        device_cache: str | bool = "off",
+        device_cache_fraction: float = 0.5,
+        device_cache_accelerator: str = "cpu",
     ) -> None:
         super().__init__()
         self.data_cfg = {
@@ -175,6 +179,16 @@ class FillDataModule(L.LightningDataModule):
         self.class_names = list(self.settings.class_names)
         self.cache: Path | None = None
         self._prepared: Path | None = None  # the cache prepare_data built or found
+        # data.device_cache (data/device_cache.py): where batches are drawn, decided on first use
+        self.device_cache_mode = cache_mode(device_cache)
+        self.device_cache_fraction = float(device_cache_fraction)
+        self.device_cache_accelerator = str(device_cache_accelerator)
+        if not 0 < self.device_cache_fraction <= 1:
+            raise DataConfigError(
+                f"data.device_cache_fraction must be in (0, 1], got {device_cache_fraction}"
+            )
+        self._device_cache: DeviceCache | None = None
+        self._device_cache_decided = False
 
     # -- Lightning hooks
     def prepare_data(self) -> None:
@@ -288,7 +302,11 @@ class FillDataModule(L.LightningDataModule):
     ):
         """Batches of the given cache rows (folds, subsets, prediction), with only the given
         modalities read (default: all loaded ones); under DDP, this rank's share of them
-        (``batch_sampler``: build it where Lightning asks for it, after the process group)."""
+        (``batch_sampler``: build it where Lightning asks for it, after the process group).
+        With the device cache, the same batches drawn on the training device."""
+        if (cache := self.device_cache()) is not None:
+            sampler = batch_sampler(rows, shuffle, batch_size or self.batch_size, self.seed)
+            return cache.batches(rows, sampler, modalities)
         ds = self.dataset(rows, modalities)
         return DataLoader(
             ds,
@@ -298,6 +316,22 @@ class FillDataModule(L.LightningDataModule):
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
         )
+
+    def device_cache(self) -> DeviceCache | None:
+        """The loaded arrays on the training device (``data.device_cache``), copied there on
+        first use; None: batches come from the host DataLoader."""
+        if not self._device_cache_decided:
+            nbytes = sum(a.nbytes for a in self.arrays.values())
+            device = choose_device(
+                self.device_cache_mode,
+                self.device_cache_accelerator,
+                nbytes,
+                self.device_cache_fraction,
+            )
+            if device is not None:
+                self._device_cache = DeviceCache(self.arrays, self.labels, self.norm, device)
+            self._device_cache_decided = True
+        return self._device_cache
 
     def train_dataloader(self):
         return self.loader(self.train_rows, shuffle=True)

@@ -5,8 +5,16 @@ categorical cross-entropy; we use logits with softmax cross-entropy, the form th
 assumes, so the class probabilities sum to one and soft voting adds comparable numbers.
 """
 
+from fillsense.nets.channels_last import use_channels_last
 from fillsense.nets.cnn import build_cnn, conv_blocks_for
 from fillsense.nets.fusion import SensorFusionNet, build_sensor_fusion
 from fillsense.nets.mlp import build_mlp
 
-__all__ = ["SensorFusionNet", "build_cnn", "build_mlp", "build_sensor_fusion", "conv_blocks_for"]
+__all__ = [
+    "SensorFusionNet",
+    "build_cnn",
+    "build_mlp",
+    "build_sensor_fusion",
+    "conv_blocks_for",
+    "use_channels_last",
+]

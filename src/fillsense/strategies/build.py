@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader
 from fillsense.data import FillDataModule
 from fillsense.data.datamodule import batch_sampler
 from fillsense.ingest import DataConfigError
+from fillsense.nets import use_channels_last
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.metrics import LearningCurve
 from fillsense.strategies.modules import (
@@ -152,9 +153,14 @@ def predict_logits(
 ) -> torch.Tensor:
     net.eval()
     out = []
-    with torch.no_grad():
-        for batch in dm.loader(rows, shuffle=False, batch_size=256, modalities=[modality]):
-            out.append(net(batch[modality]))
+    home = next(net.parameters()).device
+    try:
+        with torch.no_grad():
+            for batch in dm.loader(rows, shuffle=False, batch_size=256, modalities=[modality]):
+                x = batch[modality]  # on the training device under data.device_cache
+                out.append(net.to(x.device)(x).cpu())
+    finally:
+        net.to(home)  # the store keeps the weights where they were (host ones load anywhere)
     return torch.cat(out) if out else torch.zeros(0, dm.num_classes)
 
 
@@ -189,6 +195,9 @@ def unimodal_net(
             if k != "batches_per_read"
         },
     }
+    precision = str(cfg.trainer.get("precision", "32-true"))
+    if precision not in ("32", "32-true"):  # a bf16-trained net is another net; fp32 adds no key
+        material["precision"] = precision
     # the net's seed comes from what its weights depend on; the key adds the code's version
     seed = _seed_for(store_key(material))
     material = versioned(material)
@@ -243,6 +252,8 @@ def _train_unimodal(
             fit_rows, inner = dm.inner_split(rows, float(sel.inner_fraction), seed)
         except DataConfigError as e:
             raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
+    if cfg.get("channels_last"):
+        use_channels_last(base)
     module = UnimodalModule(
         net=base,
         modality=modality,
@@ -470,6 +481,8 @@ def build_strategy(
     if s.kind == "sensor_fusion":
         L.seed_everything(int(cfg.seed), workers=True, verbose=False)
         net = instantiate(s.net, dims={m: dm.dims[m] for m in mods}, num_classes=dm.num_classes)
+        if cfg.get("channels_last"):
+            use_channels_last(net)
         module = SensorFusionModule(
             net=net,
             modalities=mods,

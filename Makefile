@@ -59,7 +59,8 @@ bench: setup
 # into data/simulated/paper): stage times, the CNN's images/s against a bare loop, GPU use. Made
 # for a GPU; without one it runs at 1 seed, 64 px and says so. BENCH_PAPER_ARGS: its options.
 bench-paper: setup
-	$(PY) benchmarks/bench_paper.py --dataset $(DATA)/simulated/paper $(BENCH_PAPER_ARGS)
+	$(PY) benchmarks/bench_paper.py --dataset $(DATA)/simulated/paper --work $(OUTPUTS)/bench/paper \
+		$(BENCH_PAPER_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check src tests

@@ -56,8 +56,8 @@ def run_stage(name: str, args: list[str], log_dir: Path) -> float:
 
 
 def parse_smi(lines: list[str]) -> dict[str, float] | None:
-    """nvidia-smi's ``utilization.gpu, memory.used`` samples (csv, no units; the first GPU of
-    each sample) to the mean utilisation, the share of samples above 50 % and the peak
+    """nvidia-smi's ``utilization.gpu, memory.used`` samples (csv, no units; GPU 0, the one
+    the jobs share) to the mean utilisation, the share of samples above 50 % and the peak
     memory in use (MiB, every process on the card)."""
     util, mem = [], []
     for line in lines:
@@ -88,7 +88,7 @@ class GpuMonitor:
     def __enter__(self) -> GpuMonitor:
         if has_gpu() and shutil.which("nvidia-smi"):
             self._proc = subprocess.Popen(
-                ["nvidia-smi", *SMI_QUERY, f"-lms={self.period_ms}"],
+                ["nvidia-smi", "--id=0", *SMI_QUERY, f"-lms={self.period_ms}"],
                 stdout=subprocess.PIPE,
                 stderr=subprocess.DEVNULL,
                 text=True,

@@ -243,6 +243,9 @@ def data_config(dataset: Path, cache: Path) -> dict:
         "batch_size": 32,
         "num_workers": 0,
         "pin_memory": False,
+        "device_cache": "off",
+        "device_cache_fraction": 0.5,
+        "device_cache_accelerator": "${oc.select:trainer.accelerator,cpu}",
     }
 
 

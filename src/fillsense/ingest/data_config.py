@@ -103,6 +103,9 @@ class DataConfig:
     batch_size: int
     num_workers: int
     pin_memory: bool
+    device_cache: str  # auto | on | off (data/device_cache.py)
+    device_cache_fraction: float
+    device_cache_accelerator: str
 
     @property
     def vision(self) -> ImageStream | None:
@@ -154,6 +157,27 @@ def _choice(value: Any, where: str, choices: tuple[str, ...]) -> str:
     if value not in choices:
         raise DataConfigError(f"{where} must be one of {list(choices)}, got {value!r}")
     return value
+
+
+DEVICE_CACHE_MODES = ("auto", "on", "off")
+
+
+def device_cache_mode(value: Any) -> str:
+    """``auto``, ``on`` or ``off``; YAML reads a bare on/off as a boolean."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    mode = str(value).lower()
+    if mode not in DEVICE_CACHE_MODES:
+        raise DataConfigError(
+            f"data.device_cache must be one of {DEVICE_CACHE_MODES}, got {value!r}"
+        )
+    return mode
+
+
+def _fraction(value: Any, where: str) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not 0 < value <= 1:
+        raise DataConfigError(f"{where} must be in (0, 1], got {value!r}")
+    return float(value)
 
 
 def _flag(value: Any, where: str) -> bool:
@@ -295,4 +319,7 @@ def parse_data_config(data: dict[str, Any]) -> DataConfig:
         batch_size=_integer(c["batch_size"], "data.batch_size", 1),
         num_workers=_integer(c["num_workers"], "data.num_workers", 0),
         pin_memory=_flag(c["pin_memory"], "data.pin_memory"),
+        device_cache=device_cache_mode(c["device_cache"]),
+        device_cache_fraction=_fraction(c["device_cache_fraction"], "data.device_cache_fraction"),
+        device_cache_accelerator=str(c["device_cache_accelerator"]),
     )

@@ -18,6 +18,12 @@ reuse_only: false           # true: a strategy fails instead of training a missi
 # multirun: each job runs in a child process, so a killed job fails alone and the sweep goes
 # on. Not where Lightning starts the DDP ranks itself (it re-runs the launcher's command line).
 isolate_jobs: true
+# The strategies the experiments sweep (Hydra's comma lists), in the report's order: the
+# paper's seven (experiment=paper, leakfree, demo) and the fusions that experiment=ablation
+# crosses with subsets of senses. A new strategy (conf/strategy/<name>.yaml) joins a sweep here.
+strategies:
+  paper: tactile,proprio,vision,hard_vote,soft_vote,mid_fusion,sensor_fusion
+  fusions: hard_vote,soft_vote,product_vote,mid_fusion,sensor_fusion
 
 hydra:
   run:

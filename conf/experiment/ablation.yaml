@@ -10,6 +10,6 @@ hydra:
     dir: outputs/sweeps/${experiment_name}
   sweeper:
     params:
-      strategy: hard_vote,soft_vote,product_vote,mid_fusion,sensor_fusion
+      strategy: ${strategies.fusions}
       modalities: "[vision,tactile],[vision,proprio],[tactile,proprio],[vision,tactile,proprio]"
       seed: range(0,5)

@@ -23,5 +23,5 @@ hydra:
   sweeper:
     params:
       data.split.method: sample,recording
-      strategy: vision,tactile,proprio,hard_vote,soft_vote,mid_fusion,sensor_fusion
+      strategy: ${strategies.paper}
       seed: range(0,3)

@@ -18,5 +18,5 @@ hydra:
     dir: outputs/sweeps/${experiment_name}
   sweeper:
     params:
-      strategy: vision,tactile,proprio,hard_vote,soft_vote,mid_fusion,sensor_fusion
+      strategy: ${strategies.paper}
       seed: range(0,10)

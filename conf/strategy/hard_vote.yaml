@@ -1,5 +1,5 @@
 # One vote per sense; a tie for the most votes is undecided and counts as wrong.
+_target_: fillsense.strategies.kinds.Vote
 name: hard_vote
-kind: vote
 rule: hard
 modalities: [vision, tactile, proprio]

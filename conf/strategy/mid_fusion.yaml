@@ -1,8 +1,8 @@
 # A net on the concatenated unimodal outputs. in_sample trains it on the unimodal nets' own
 # training-set outputs (the paper); cross_fit on out-of-fold outputs, so it never learns from
 # over-confident in-sample predictions.
+_target_: fillsense.strategies.kinds.MidFusion
 name: mid_fusion
-kind: mid_fusion
 modalities: [vision, tactile, proprio]
 stacking: cross_fit
 folds: 5

@@ -1,4 +1,4 @@
 # The proprio net alone (hyperparameters: conf/unimodal/).
+_target_: fillsense.strategies.kinds.Unimodal
 name: proprio
-kind: unimodal
 modalities: [proprio]

@@ -1,7 +1,7 @@
 # One net over the raw senses: a conv arm (4 blocks, dense) for the image, a dense arm (4 x 100)
 # for the rest, joined in 100 units, three more dense layers, the output layer.
+_target_: fillsense.strategies.kinds.SensorFusion
 name: sensor_fusion
-kind: sensor_fusion
 modalities: [vision, tactile, proprio]
 net:
   _target_: fillsense.nets.build_sensor_fusion

@@ -1,5 +1,5 @@
 # The argmax of the summed class probabilities of the senses.
+_target_: fillsense.strategies.kinds.Vote
 name: soft_vote
-kind: vote
 rule: soft
 modalities: [vision, tactile, proprio]

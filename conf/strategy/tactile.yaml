@@ -1,4 +1,4 @@
 # The tactile net alone (hyperparameters: conf/unimodal/).
+_target_: fillsense.strategies.kinds.Unimodal
 name: tactile
-kind: unimodal
 modalities: [tactile]

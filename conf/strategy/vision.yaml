@@ -1,4 +1,4 @@
 # The vision net alone (hyperparameters: conf/unimodal/).
+_target_: fillsense.strategies.kinds.Unimodal
 name: vision
-kind: unimodal
 modalities: [vision]

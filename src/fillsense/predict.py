@@ -26,7 +26,7 @@ from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.images import decode
 from fillsense.ingest.recording import ingest_recording
 from fillsense.runs import RunError, TrainedRun, load_run
-from fillsense.strategies.voting import UNDECIDED
+from fillsense.strategies.voting import UNDECIDED, prediction_name
 
 log = logging.getLogger("fillsense.predict")
 
@@ -128,14 +128,14 @@ def predict(
                         "confidence": float(mean.max()),
                     },
                     "majority": {
-                        "class": names[majority] if majority >= 0 else "undecided",
+                        "class": prediction_name(majority, names),
                         "fraction": count / max(len(preds), 1),
                     },
                 },
                 "per_sample": [
                     {
                         "stamp_ns": int(t),
-                        "pred": names[int(p)] if p >= 0 else "undecided",
+                        "pred": prediction_name(int(p), names),
                         "probs": {c: round(float(v), 5) for c, v in zip(names, pr, strict=True)},
                     }
                     for t, p, pr in zip(arrays["lead_ns"], preds, probs, strict=True)

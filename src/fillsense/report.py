@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import hashlib
 import json
 import re
@@ -17,8 +18,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from fillsense.atomic import atomic_path, write_text
+from fillsense.paths import CONF_DIR
 from fillsense.plots import confusion_figure
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
@@ -41,7 +44,6 @@ PAPER_CLASSES = (
     "can_empty",
     "can_full",
 )
-ORDER = ["tactile", "proprio", "vision", "hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
 FAILURE_MARKER = "FAILED.txt"
 
 
@@ -56,6 +58,17 @@ PROTOCOLS = {
 SPLIT_KEY = "data.split.method"
 # Pooled over (seeds), or a column of their own (the senses): never a variant.
 NOT_VARIANTS = ("seed", "modalities")
+
+
+@functools.cache
+def strategy_order() -> tuple[str, ...]:
+    """The strategies in the report's order: the experiments' lists (conf/train.yaml:
+    ``strategies``) in turn, each once; a strategy in none of them follows, by name."""
+    lists = OmegaConf.load(CONF_DIR / "train.yaml").get("strategies") or {}
+    order: list[str] = []
+    for names in lists.values():
+        order += [s for s in str(names).split(",") if s not in order]
+    return tuple(order)
 
 
 def _rank(key: str, known) -> int:
@@ -162,11 +175,8 @@ def _paper(
     paper measured)."""
     if set(class_names) != set(PAPER_CLASSES) or len(class_names) != len(PAPER_CLASSES):
         return None
-    if strategy not in ("vision", "tactile", "proprio") and sorted(modalities) != [
-        "proprio",
-        "tactile",
-        "vision",
-    ]:
+    fusion = len(modalities) > 1
+    if fusion and sorted(modalities) != ["proprio", "tactile", "vision"]:
         return None
     if strategy == "mid_fusion" and flat.get("strategy.stacking") != "in_sample":
         return None
@@ -212,7 +222,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
 
     def order(key):
         s, mods, var, split = key
-        return (ORDER.index(s) if s in ORDER else len(ORDER), s, mods, var, split)
+        return (_rank(s, strategy_order()), s, mods, var, split)
 
     rows, duplicates = [], []
     for key in sorted(groups, key=order):
@@ -409,7 +419,7 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
         groups[key].append(m)
 
     def order(key):
-        return (ORDER.index(key[0]) if key[0] in ORDER else len(ORDER), *key)
+        return (_rank(key[0], strategy_order()), *key)
 
     out = []
     for key in sorted(groups, key=order):
@@ -653,7 +663,7 @@ def report(sweep: Path, plots: bool = True) -> str:
         )
     und = [r for r in rows if r["undecided"] is not None]
     if und:
-        md += ["", "## Hard vote: undecided (ties, counted as wrong)", ""]
+        md += ["", "## Undecided (a hard vote's ties, counted as wrong)", ""]
         md += [f"- {_tag(r, True)}: {r['undecided']:.1f} % of samples" for r in und]
     md += calibration_md(calibrated)
     if warnings:

@@ -23,7 +23,6 @@ from torch.nn import functional as F
 from fillsense.atomic import atomic_path
 from fillsense.data import build_datamodule
 from fillsense.runs import RunError, TrainedRun, load_run
-from fillsense.strategies.voting import UNDECIDED
 
 LEVELS = {
     "gaussian": [0.0, 0.25, 0.5, 1.0, 2.0],
@@ -110,7 +109,7 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
         with torch.no_grad():
             for b in batches:
                 pred = run.module.evaluate(corrupt(b, m, kind, level, dm.norm, gen))["pred"]
-                right += int(((pred == b["label"]) & (pred != UNDECIDED)).sum())
+                right += int((pred == b["label"]).sum())  # an abstention equals no label
                 total += len(pred)
         return right / total
 

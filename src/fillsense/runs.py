@@ -74,7 +74,8 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
 
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
-    from fillsense.strategies.build import module_skeleton
+    from fillsense.strategies.build import StrategyError
+    from fillsense.strategies.kinds import strategy_of
 
     path, picked = pick_run(Path(path), strategy)
     try:
@@ -91,7 +92,11 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
             f"{path}: trained with fillsense {info.get('fillsense_version')}, this "
             f"is {__version__}; retrain the run"
         )
-    module = module_skeleton(cfg, info["dims"], len(info["class_names"]), info["modalities"])
+    try:
+        kind = strategy_of(cfg.strategy)
+    except StrategyError as e:
+        raise RunError(f"{path}: {e}") from None
+    module = kind.skeleton(cfg, info["dims"], len(info["class_names"]), info["modalities"])
     try:
         module.load_state_dict(state)
     except RuntimeError as e:

@@ -29,7 +29,8 @@ log = logging.getLogger("fillsense.train")
 def config_content(cfg: DictConfig) -> dict[str, Any]:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
-    for where in ("store_dir", "reuse_only", "isolate_jobs"):  # how it runs changes no result
+    # how it runs, and which strategies the experiments sweep, change no result
+    for where in ("store_dir", "reuse_only", "isolate_jobs", "strategies"):
         content.pop(where, None)
     return content
 
@@ -64,7 +65,7 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
     info = {
         "fillsense_version": __version__,
         "strategy": cfg.strategy.name,
-        "kind": cfg.strategy.kind,
+        "kind": cfg.strategy._target_,
         "modalities": modalities,
         "class_names": dm.class_names,
         "dims": {m: list(d) for m, d in dm.dims.items()},
@@ -135,40 +136,46 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import lightning as L
 
     from fillsense.data import build_datamodule
-    from fillsense.strategies.build import (
-        build_strategy,
-        check_strategy,
-        save_final,
-        strategy_modalities,
-    )
+    from fillsense.strategies.build import StrategyError, save_final
+    from fillsense.strategies.kinds import strategy_of
     from fillsense.strategies.metrics import FillMetrics
     from fillsense.strategies.store import ModelStore
 
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
-    modalities = strategy_modalities(s, cfg.modalities, list(cfg.data.modalities))
-    check_strategy(s, modalities, list(cfg.data.modalities), cfg.unimodal)
+    kind = strategy_of(s)
+    modalities = kind.senses(cfg.modalities, list(cfg.data.modalities))
+    kind.check(modalities, list(cfg.data.modalities), cfg.unimodal)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")
     dm.save_split(run_dir / "split.json")
     save_run_info(run_dir, cfg, dm, modalities)
-    metrics_cb = FillMetrics(dm.class_names)
+    metrics_cb = FillMetrics(
+        dm.class_names,
+        can_abstain=kind.can_abstain,
+        scores_are_probabilities=kind.scores_are_probabilities,
+    )
     stamp = {"config_hash": config_hash(cfg), "cache": dm.meta["key"]}
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
     trainer = instantiate(
         cfg.trainer,
-        max_epochs=int(s.get("epochs", 1)),  # strategies that train nothing have no epochs
+        max_epochs=kind.epochs,
         logger=logger,
         callbacks=[metrics_cb, _stamp_callback(stamp), *callbacks],
         default_root_dir=str(run_dir),
     )
     # the nets the store trains for this run log their learning curves under it
     store = ModelStore(cfg.store_dir, log_dir=run_dir if logger else None)
-    module, train_loader = build_strategy(cfg, dm, store, modalities, world_size=trainer.world_size)
-    if train_loader is not None:
+    module, train_loader = kind.build(cfg, dm, store, modalities, world_size=trainer.world_size)
+    if (train_loader is not None) != kind.trains:
+        raise StrategyError(
+            f"strategy {s.name}: {s._target_} says trains={kind.trains} but its build gave "
+            f"{'a' if train_loader is not None else 'no'} training loader"
+        )
+    if kind.trains:
         # a run killed midway goes on from its last epoch (same run directory, same config)
         last = run_dir / "checkpoints" / "last.ckpt"
         resume = _resumable(last, stamp)
@@ -195,9 +202,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     }
     if trainer.global_rank != 0:
         return {}
-    metrics = metrics_cb.write(
-        run_dir, header, dm.index, has_undecided=s.kind == "vote" and s.get("rule") == "hard"
-    )
+    metrics = metrics_cb.write(run_dir, header, dm.index)
     save_final(module, run_dir)
     if logger:
         logger.log_hyperparams(

@@ -1,12 +1,12 @@
-"""Build and run one strategy for one seed: unimodal nets from the store, fusion nets
-trained here. Everything that varies is in the composed config."""
+"""What the strategy kinds (``kinds``) share: the unimodal nets of a seed, trained here or
+taken from the store, the stacking features of mid fusion and the checks of a config's
+batching and model selection. Everything that varies is in the composed config."""
 
 from __future__ import annotations
 
 import logging
 import shutil
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 
 import lightning as L
@@ -17,23 +17,14 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torch.utils.data import DataLoader
 
 from fillsense.data import FillDataModule
-from fillsense.data.datamodule import batch_sampler
 from fillsense.ingest import DataConfigError
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.metrics import LearningCurve
-from fillsense.strategies.modules import (
-    Classifier,
-    MidFusionModule,
-    SensorFusionModule,
-    UnimodalModule,
-    VoteModule,
-)
+from fillsense.strategies.modules import Classifier, UnimodalModule
 from fillsense.strategies.store import ModelStore, store_key, versioned
 
-KINDS = ("unimodal", "vote", "mid_fusion", "sensor_fusion")
 log = logging.getLogger(__name__)
 
 
@@ -41,69 +32,14 @@ class StrategyError(ValueError):
     """A strategy that cannot run with this config; says what to do."""
 
 
-def _check_batching(where: str, c: DictConfig) -> None:
+def check_batching(where: str, c: DictConfig) -> None:
     for key in ("batch_size", "batches_per_read"):
         v = c.get(key)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
             raise StrategyError(f"{where}.{key} must be a positive integer, got {v!r}")
 
 
-def strategy_modalities(
-    strategy: DictConfig, requested: list[str] | None, available: list[str]
-) -> list[str]:
-    """The senses a run uses: ``modalities=[...]`` where given, else the strategy's own; a
-    fusion whose default includes senses the data does not have fuses the data's (a dataset
-    of touch and joints: ``strategy=soft_vote`` fuses those two), and says so."""
-    if requested:
-        return sorted(requested)
-    own = list(strategy.modalities)
-    absent = [m for m in own if m not in available]
-    kept = [m for m in own if m in available]
-    if strategy.kind != "unimodal" and absent and len(kept) >= 2:
-        log.info(
-            "strategy %s: the data has no %s (data.modalities = %s): it fuses %s "
-            "(modalities=[...] picks others)",
-            strategy.name,
-            ", ".join(absent),
-            list(available),
-            ", ".join(sorted(kept)),
-        )
-        return sorted(kept)
-    return sorted(own)
-
-
-def check_strategy(
-    strategy: DictConfig,
-    modalities: list[str],
-    available: list[str],
-    unimodal: DictConfig | None = None,
-) -> None:
-    """Before any work: the strategy, its senses and the batching of every net it trains."""
-    name, kind = strategy.name, strategy.kind
-    if kind not in KINDS:
-        raise StrategyError(f"strategy {name}: unknown kind {kind!r}; one of {KINDS}")
-    if missing := [m for m in modalities if m not in available]:
-        raise StrategyError(
-            f"strategy {name}: modalities {missing} are not in the data "
-            f"(data.modalities = {available}); add them there or choose "
-            "modalities=[...] from those"
-        )
-    if kind == "unimodal" and len(modalities) != 1:
-        raise StrategyError(f"strategy {name} uses one modality, got {modalities}")
-    if kind != "unimodal" and len(modalities) < 2:
-        raise StrategyError(
-            f"strategy {name} fuses at least two modalities, got "
-            f"{modalities}; pass e.g. modalities=[vision,tactile], or use "
-            f"strategy={modalities[0] if modalities else 'tactile'}"
-        )
-    _check_batching("strategy", strategy)
-    if unimodal is not None and kind != "sensor_fusion":  # sensor fusion trains no unimodal net
-        for m in modalities:
-            _check_batching(f"unimodal.{m}", unimodal[m])
-            _check_selection(f"unimodal.{m}", unimodal[m])
-
-
-def _check_selection(where: str, c: DictConfig) -> None:
+def check_selection(where: str, c: DictConfig) -> None:
     """The model-selection keys of a unimodal recipe (conf/unimodal/selected.yaml)."""
     sel = c.get("selection")
     if sel is None:
@@ -131,6 +67,13 @@ def net_inputs(modality: str, dims: dict) -> dict[str, int]:
     """The input keyword of a unimodal net builder: image side for the CNN, width for MLPs."""
     d = dims[modality]
     return {"image_size": d[0]} if modality == "vision" else {"in_dim": d[0]}
+
+
+def sample_shape(modality: str, dims: dict) -> tuple[int, ...]:
+    """The shape of one sample of ``modality`` in a batch: the cache keeps an image as
+    side x side x 3, a batch holds it channels first."""
+    d = tuple(dims[modality])
+    return (3, d[0], d[1]) if modality == "vision" else d
 
 
 def class_prior(labels: np.ndarray, num_classes: int) -> torch.Tensor:
@@ -395,41 +338,22 @@ class FoldMean(nn.Module):
         return probs.clamp_min(1e-12).log()
 
 
-EVALUATE_WITH = ("full", "fold_mean")
-
-
-def _evaluate_with(s: DictConfig) -> str:
-    """mid fusion under cross_fit: evaluated through the unimodal nets trained on the whole
-    training split (``full``, the default) or the mean of the fold nets (``fold_mean``)."""
-    how = s.get("evaluate_with", "full")
-    if how not in EVALUATE_WITH:
-        raise StrategyError(f"strategy.evaluate_with must be one of {EVALUATE_WITH}, got {how!r}")
-    if how == "fold_mean" and s.get("stacking") != "cross_fit":
-        raise StrategyError(
-            "strategy.evaluate_with=fold_mean needs strategy.stacking=cross_fit (in_sample "
-            f"trains no fold nets), got stacking={s.get('stacking')!r}"
-        )
-    return how
-
-
 def stacking_features(
     cfg: DictConfig,
     dm: FillDataModule,
     store: ModelStore,
     modalities: list[str],
     nets: dict[str, nn.Module],
+    stacking: str,
+    folds: int,
 ) -> tuple[torch.Tensor, dict[str, list[nn.Module]]]:
     """Training inputs of the mid-fusion net: the unimodal outputs on the training rows,
     in-sample (the paper) or out-of-fold (cross_fit: each row predicted by nets that never
     saw it); and the fold nets of each sense (none in-sample)."""
     rows = dm.train_rows
-    if cfg.strategy.stacking == "in_sample":
+    if stacking == "in_sample":
         return torch.cat([predict_probs(nets[m], m, dm, rows) for m in modalities], 1), {}
-    if cfg.strategy.stacking != "cross_fit":
-        raise StrategyError(
-            f"strategy.stacking must be in_sample or cross_fit, got {cfg.strategy.stacking!r}"
-        )
-    k = int(cfg.strategy.folds)
+    k = folds
     feats = torch.zeros(len(rows), len(modalities) * dm.num_classes)
     position = {int(r): i for i, r in enumerate(rows)}
     fold_nets: dict[str, list[nn.Module]] = {m: [] for m in modalities}
@@ -445,91 +369,8 @@ def stacking_features(
     return feats, fold_nets
 
 
-def build_strategy(
-    cfg: DictConfig,
-    dm: FillDataModule,
-    store: ModelStore,
-    modalities: list[str],
-    world_size: int = 1,
-) -> tuple[Classifier, Callable[[], DataLoader] | None]:
-    """The module to evaluate, and what makes the loader ``trainer.fit`` trains it on (None:
-    nothing to train). A factory, called in Lightning's ``train_dataloader`` hook: under DDP
-    the process group exists only then, and each rank's loader must batch its own share."""
-    s = cfg.strategy
-    mods = sorted(modalities)
-
-    def train_batch() -> int:
-        # Under DDP one step per read, so each step goes through DDP's own forward as DDP
-        # expects (a multi-GPU step is seldom bound by Lightning's per-batch cost anyway).
-        return int(s.batch_size) * (int(s.batches_per_read) if world_size == 1 else 1)
-
-    if s.kind == "unimodal":
-        (m,) = mods
-        net = unimodal_net(cfg, dm, store, m, dm.train_rows)
-        return UnimodalModule(net=net, modality=m), None
-    if s.kind == "sensor_fusion":
-        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-        net = instantiate(s.net, dims={m: dm.dims[m] for m in mods}, num_classes=dm.num_classes)
-        module = SensorFusionModule(
-            net=net,
-            modalities=mods,
-            optimizer=instantiate(s.optimizer),
-            step_rows=int(s.batch_size),
-        )
-        return module, lambda: dm.loader(dm.train_rows, True, train_batch())
-    nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in mods}
-    if s.kind == "vote":
-        prior = (
-            class_prior(dm.labels[dm.train_rows], dm.num_classes) if s.rule == "product" else None
-        )
-        return VoteModule(nets=nets, rule=s.rule, prior=prior), None
-    evaluate_with = _evaluate_with(s)
-    feats, fold_nets = stacking_features(cfg, dm, store, mods, nets)
-    if evaluate_with == "fold_mean":  # validation inputs like the training inputs
-        nets = {m: FoldMean(fold_nets[m]) for m in mods}
-    labels = torch.from_numpy(dm.labels[dm.train_rows])
-    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    fusion = instantiate(s.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
-    module = MidFusionModule(
-        nets=nets, fusion=fusion, optimizer=instantiate(s.optimizer), step_rows=int(s.batch_size)
-    )
-    ds = FeatureSet(feats, labels)
-
-    def loader() -> DataLoader:
-        sampler = batch_sampler(ds, True, train_batch(), int(cfg.seed))
-        return DataLoader(ds, batch_sampler=sampler, collate_fn=_identity)
-
-    return module, loader
-
-
 def save_final(module: Classifier, run_dir: Path) -> Path:
     path = run_dir / "checkpoints" / "final.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(module.state_dict(), path)
     return path
-
-
-def module_skeleton(
-    cfg: DictConfig, dims: dict[str, list[int]], num_classes: int, modalities: list[str]
-) -> Classifier:
-    """The strategy's module with untrained weights, to load a run's checkpoint into."""
-    s = cfg.strategy
-    mods = sorted(modalities)
-
-    def uni(m: str) -> nn.Module:
-        return unimodal_skeleton(cfg.unimodal[m], m, dims, num_classes)
-
-    if s.kind == "unimodal":
-        return UnimodalModule(net=uni(mods[0]), modality=mods[0])
-    if s.kind == "sensor_fusion":
-        net = instantiate(s.net, dims={m: tuple(dims[m]) for m in mods}, num_classes=num_classes)
-        return SensorFusionModule(net=net, modalities=mods)
-    nets = {m: uni(m) for m in mods}
-    if s.kind == "vote":
-        # the prior is a buffer of the checkpoint: a placeholder until it is loaded
-        prior = torch.full((num_classes,), 1.0 / num_classes) if s.rule == "product" else None
-        return VoteModule(nets=nets, rule=s.rule, prior=prior)
-    if _evaluate_with(s) == "fold_mean":
-        nets = {m: FoldMean([uni(m) for _ in range(int(s.folds))]) for m in mods}
-    fusion = instantiate(s.net, in_dim=len(mods) * num_classes, num_classes=num_classes)
-    return MidFusionModule(nets=nets, fusion=fusion)

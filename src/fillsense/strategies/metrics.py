@@ -17,7 +17,7 @@ from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionM
 
 from fillsense.atomic import atomic_path
 from fillsense.strategies.calibration import calibration
-from fillsense.strategies.voting import UNDECIDED
+from fillsense.strategies.voting import UNDECIDED, prediction_name
 
 log = logging.getLogger(__name__)
 
@@ -25,11 +25,6 @@ log = logging.getLogger(__name__)
 def _atomic_write(path: Path, write) -> None:
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         write(f)
-
-
-def _scores_are_probabilities(pl_module) -> bool:
-    """A hard vote's scores are vote shares, not class probabilities: no ECE or NLL."""
-    return getattr(pl_module, "rule", None) != "hard"
 
 
 class LearningCurve(L.Callback):
@@ -62,10 +57,16 @@ class LearningCurve(L.Callback):
 
 
 class FillMetrics(L.Callback):
-    """Collects the validation records of any strategy module (see ``modules.Classifier``)."""
+    """Collects the validation records of any strategy module (see ``modules.Classifier``).
+    ``can_abstain``: the strategy's undecided rate is reported; ``scores_are_probabilities``:
+    its class scores are calibrated (ECE, NLL), not a hard vote's vote shares (the strategy
+    kind says both: ``kinds.Strategy``)."""
 
-    def __init__(self, class_names: list[str]) -> None:
+    def __init__(
+        self, class_names: list[str], *, can_abstain: bool, scores_are_probabilities: bool
+    ) -> None:
         self.class_names = list(class_names)
+        self.can_abstain, self.scores_are_probabilities = can_abstain, scores_are_probabilities
         c = len(class_names) + 1  # + an "undecided" column for hard voting
         self.accuracy = MulticlassAccuracy(num_classes=c, average="micro")
         self.per_class = MulticlassAccuracy(num_classes=c, average=None)
@@ -111,9 +112,7 @@ class FillMetrics(L.Callback):
             metric.reset()
         undecided = float((r["pred"] == UNDECIDED).float().mean())
         pl_module.log("val/accuracy", acc, sync_dist=False)
-        cal = (
-            calibration(r["probs"].float(), label) if _scores_are_probabilities(pl_module) else None
-        )
+        cal = calibration(r["probs"].float(), label) if self.scores_are_probabilities else None
         if cal is not None:
             pl_module.log("val/ece", cal["ece"], sync_dist=False)
             pl_module.log("val/nll", cal["nll"], sync_dist=False)
@@ -179,7 +178,7 @@ class FillMetrics(L.Callback):
         plt.close(fig)
 
     def write(
-        self, run_dir: Path, header: dict[str, Any], index_rows: list[dict], has_undecided: bool
+        self, run_dir: Path, header: dict[str, Any], index_rows: list[dict]
     ) -> dict[str, Any]:
         """metrics.json and predictions.csv of the last validation."""
         r = self.result
@@ -192,7 +191,7 @@ class FillMetrics(L.Callback):
             "accuracy": r["accuracy"],
             "per_class_accuracy": r["per_class_accuracy"],
             "confusion_matrix": r["confusion_matrix"],
-            "undecided_rate": r["undecided_fraction"] if has_undecided else None,
+            "undecided_rate": r["undecided_fraction"] if self.can_abstain else None,
             # calibration of the strategy's class probabilities (None for a hard vote, whose
             # scores are vote shares), and of each fused sense's
             "ece": None if r["calibration"] is None else r["calibration"]["ece"],
@@ -218,7 +217,7 @@ class FillMetrics(L.Callback):
                         row["recording"],
                         row["stamp_ns"],
                         row["label"],
-                        "undecided" if p == UNDECIDED else self.class_names[p],
+                        prediction_name(p, self.class_names),
                         *extra,
                     ]
                 )

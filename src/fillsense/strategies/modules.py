@@ -156,17 +156,20 @@ class VoteModule(Classifier):
 class MidFusionModule(Classifier):
     """A net trained on the concatenated class probabilities of frozen unimodal nets. It
     trains on feature batches ``{"features", "label"}`` (in-sample or out-of-fold outputs) and
-    is evaluated on raw batches through the unimodal nets."""
+    is evaluated on raw batches through the unimodal nets, each giving ``num_classes``
+    probabilities."""
 
     def __init__(
         self,
         *,
         nets: dict[str, nn.Module],
         fusion: nn.Module,
+        num_classes: int,
         optimizer: Callable | None = None,
         step_rows: int | None = None,
     ) -> None:
         super().__init__(optimizer, step_rows)
+        self.num_classes = num_classes
         self.nets = nn.ModuleDict(nets)
         for p in self.nets.parameters():
             p.requires_grad_(False)
@@ -175,11 +178,10 @@ class MidFusionModule(Classifier):
     def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         per = _modality_probs(self.nets, batch)
         n = len(batch["label"]) if "label" in batch else len(next(iter(per.values())))
-        c = self.fusion[-1].out_features
+        c = self.num_classes
         # A missing sense says nothing: a uniform distribution in its place.
-        device = self.fusion[-1].weight.device
         blocks = [
-            per[m] if m in per else torch.full((n, c), 1.0 / c, device=device)
+            per[m] if m in per else torch.full((n, c), 1.0 / c, device=self.device)
             for m in sorted(self.nets.keys())
         ]
         return torch.cat(blocks, dim=1), per
@@ -195,18 +197,21 @@ class MidFusionModule(Classifier):
 
 
 class SensorFusionModule(Classifier):
-    """One net over the raw senses, trained end to end."""
+    """One net over the raw senses, trained end to end. ``shapes``: one sample's shape of
+    each sense (an image's channels first), what a missing sense is fed in."""
 
     def __init__(
         self,
         *,
         net: nn.Module,
         modalities: list[str],
+        shapes: dict[str, tuple[int, ...]],
         optimizer: Callable | None = None,
         step_rows: int | None = None,
     ) -> None:
         super().__init__(optimizer, step_rows)
         self.net, self.modalities = net, sorted(modalities)
+        self.shapes = {m: tuple(shapes[m]) for m in self.modalities}
 
     def forward(self, batch: Batch) -> torch.Tensor:
         inputs = {}
@@ -215,9 +220,8 @@ class SensorFusionModule(Classifier):
                 inputs[m] = batch[m]
             else:
                 # A missing sense is fed as its training mean: zeros after normalisation.
-                d = self.net.dims[m]
-                shape = (3, d[0], d[1]) if m == "vision" else tuple(d)
-                inputs[m] = torch.zeros(len(batch["label"]), *shape, device=batch["label"].device)
+                n, device = len(batch["label"]), batch["label"].device
+                inputs[m] = torch.zeros(n, *self.shapes[m], device=device)
         return self.net(inputs)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:

@@ -8,6 +8,12 @@ UNDECIDED = -1
 VOTE_RULES = ("hard", "soft", "product")
 
 
+def prediction_name(pred: int, class_names: list[str]) -> str:
+    """A prediction's class name, ``"undecided"`` for an abstention (counted as wrong: it
+    equals no label)."""
+    return "undecided" if pred == UNDECIDED else class_names[pred]
+
+
 def hard_vote(preds: torch.Tensor, num_classes: int) -> torch.Tensor:
     """``preds`` (modalities, N) class indices -> (N,) winners; a tie for the most votes is
     UNDECIDED (the paper counts it as wrong)."""

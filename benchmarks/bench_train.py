@@ -65,7 +65,7 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 
 def main() -> None:
     from fillsense.data.datamodule import EpochShuffle
-    from fillsense.strategies.build import FeatureSet, _identity, net_inputs
+    from fillsense.strategies.build import FeatureSet, _identity, net_inputs, sample_shape
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -109,6 +109,7 @@ def main() -> None:
         return SensorFusionModule(
             net=net,
             modalities=list(dm.dims),
+            shapes={m: sample_shape(m, dm.dims) for m in dm.dims},
             optimizer=instantiate(cfg.strategy.optimizer),
             step_rows=int(cfg.strategy.batch_size),
         )
@@ -120,6 +121,7 @@ def main() -> None:
         return MidFusionModule(
             nets={},
             fusion=fusion,
+            num_classes=nc,
             optimizer=instantiate(mid_cfg.optimizer),
             step_rows=int(mid_cfg.batch_size),
         )

@@ -83,22 +83,27 @@ TINY_TRAINING = [
 
 
 def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | None = None):
-    """The train config composed through Hydra, pointed at the tiny cache and shrunk."""
+    """The train config composed through Hydra, pointed at the tiny cache and shrunk: the
+    epochs of a strategy that trains (its kind says), two folds where it stacks."""
+    from fillsense.strategies.kinds import strategy_of
+
+    extra = extra or []
     overrides = [
         f"strategy={strategy}",
         f"data.dataset_dir={tiny_cfg['dataset_dir']}",
         f"data.cache_dir={tiny_cfg['cache_dir']}",
         f"store_dir={store}",
         "logger=tensorboard",
-        *TINY_TRAINING,
+        *[o for o in TINY_TRAINING if not o.startswith("strategy.")],
     ]
-    if strategy == "mid_fusion":
-        overrides.append("strategy.folds=2")
-    if strategy not in ("mid_fusion", "sensor_fusion"):
-        overrides.remove("strategy.epochs=2")
-    if any(o.startswith("unimodal=") for o in extra or []):
+    if any(o.startswith("unimodal=") for o in extra):
         overrides.remove("unimodal=paper")  # the test picks its recipe
-    return fillsense_config.compose_config("train", overrides + (extra or []))
+    own = fillsense_config.compose_config("train", overrides + extra).strategy
+    if strategy_of(own).trains:
+        overrides += [o for o in TINY_TRAINING if o.startswith("strategy.")]
+    if "folds" in own:
+        overrides.append("strategy.folds=2")
+    return fillsense_config.compose_config("train", overrides + extra)
 
 
 @pytest.fixture(scope="session")

@@ -15,6 +15,7 @@ import torch
 from conftest import run_cli, train_config
 from fillsense.config import compose_config
 from fillsense.report import PAPER_CLASSES, collect
+from fillsense.strategies.kinds import Unimodal, strategy_of
 from fillsense.train import run
 
 
@@ -25,9 +26,8 @@ def test_the_paper_experiment_runs_the_papers_mid_fusion():
         assert cfg.strategy.stacking == "in_sample", experiment
     assert compose_config("train", ["strategy=mid_fusion"]).strategy.stacking == "cross_fit"
     # the other strategies of the paper sweep compose as before
-    assert compose_config("train", ["experiment=paper", "strategy=tactile"]).strategy.kind == (
-        "unimodal"
-    )
+    tactile = compose_config("train", ["experiment=paper", "strategy=tactile"]).strategy
+    assert isinstance(strategy_of(tactile), Unimodal)
 
 
 def test_cross_fit_folds_are_stratified_by_class():
@@ -151,7 +151,7 @@ def test_a_class_absent_from_validation_is_not_zero_percent(caplog):
     from fillsense.strategies.metrics import FillMetrics
 
     names = ["a", "b", "c"]
-    cb = FillMetrics(names)
+    cb = FillMetrics(names, can_abstain=False, scores_are_probabilities=True)
     label = torch.tensor([0, 0, 1, 1])  # no "c" in the validation split
     pred = torch.tensor([0, 1, 1, 1])
     probs = torch.nn.functional.one_hot(pred, 3).float()

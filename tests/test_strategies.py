@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
 from fillsense.strategies.build import StrategyError
+from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
 from fillsense.train import run
 
@@ -44,6 +46,8 @@ def test_soft_vote_sums_probabilities():
 
 
 def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
+    """A finished run's files agree with each other and with what its kind says it does."""
+    kind = strategy_of(OmegaConf.load(run_dir / "config.yaml").strategy)
     metrics = json.loads((run_dir / "metrics.json").read_text())
     with open(run_dir / "predictions.csv") as f:
         rows = list(csv.DictReader(f))
@@ -60,11 +64,11 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     for c in names:
         mine = [r["pred"] == c for r in rows if r["label"] == c]
         assert metrics["per_class_accuracy"][c] == pytest.approx(np.mean(mine), abs=1e-6)
-    if strategy in ("hard_vote", "soft_vote", "mid_fusion"):
+    if kind.fuses and kind.unimodal_nets(modalities):  # each fused net's probabilities
         for m in modalities:
             p = np.array([[float(r[f"p_{m}_{c}"]) for c in names] for r in rows])
             assert np.allclose(p.sum(1), 1, atol=1e-4)
-    if strategy == "hard_vote":
+    if kind.can_abstain:
         undecided = np.mean([r["pred"] == "undecided" for r in rows])
         assert metrics["undecided_rate"] == pytest.approx(undecided)
     else:
@@ -74,7 +78,7 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     assert list(run_dir.glob("events.out.tfevents.*"))
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state
-    if strategy in ("mid_fusion", "sensor_fusion"):
+    if kind.trains:
         ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True)
         assert ckpt["state_dict"].keys() == state.keys()
     return metrics
@@ -258,6 +262,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         module = MidFusionModule(
             nets={},
             fusion=build_mlp(in_dim=6, num_classes=3, hidden=[8]),
+            num_classes=3,
             optimizer=functools.partial(torch.optim.Adam, lr=0.01, fused=True),
             step_rows=5,
         )
@@ -288,7 +293,7 @@ def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path, ca
     and says so; an explicit modalities=[...] still names what is missing."""
     two = ["data.modalities=[tactile,proprio]", "data.sync.lead=null"]
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", "soft_vote", two)
-    with caplog.at_level("INFO", logger="fillsense.strategies.build"):
+    with caplog.at_level("INFO", logger="fillsense.strategies.kinds"):
         metrics = run(cfg, tmp_path / "run")
     assert metrics["modalities"] == ["proprio", "tactile"]
     assert any(

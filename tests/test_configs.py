@@ -1,0 +1,86 @@
+"""Every config composes: each option of each config group under the app that uses it, and
+each experiment with every strategy it sweeps (a renamed key, a stale interpolation or a
+strategy the list names but conf/strategy/ lacks fails here, not hours into a sweep)."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from fillsense.config import compose_config
+from fillsense.paths import CONF_DIR
+from fillsense.strategies.kinds import strategy_of
+
+APPS = ("train", "ingest", "simulate")  # the primary configs, conf/<app>.yaml
+
+
+def _groups(app: str) -> list[str]:
+    """The config groups of an app's defaults list (``- data: simulated``)."""
+    defaults = OmegaConf.to_container(OmegaConf.load(CONF_DIR / f"{app}.yaml")).get("defaults")
+    return [k for d in defaults or [] if isinstance(d, dict) for k in d if "/" not in k]
+
+
+def _options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+
+
+GROUP_OPTIONS = [
+    (app, group, option) for app in APPS for group in _groups(app) for option in _options(group)
+]
+EXPERIMENTS = _options("experiment")
+
+
+def test_every_config_group_belongs_to_an_app():
+    used = {group for app in APPS for group in _groups(app)}
+    folders = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    assert folders == used, f"config folders no app composes: {sorted(folders - used)}"
+    assert len(GROUP_OPTIONS) >= 20 and "experiment" in used
+
+
+@pytest.mark.parametrize(("app", "group", "option"), GROUP_OPTIONS)
+def test_every_group_option_composes(app, group, option):
+    cfg = compose_config(app, [f"{group}={option}"])
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert resolved
+    if app == "train":  # the strategy (this group's option or the default) names its kind
+        kind = strategy_of(cfg.strategy)
+        assert kind.name == cfg.strategy.name
+    if group == "strategy":
+        assert cfg.strategy.name == option  # conf/strategy/<name>.yaml names itself
+
+
+def _sweep(experiment: str) -> dict[str, str]:
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", [f"experiment={experiment}"], return_hydra_config=True)
+    return OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=True)
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes_with_every_strategy_it_sweeps(experiment):
+    params = _sweep(experiment)
+    strategies = params["strategy"].split(",")
+    assert set(strategies) <= set(_options("strategy")), params["strategy"]
+    for strategy in strategies:
+        cfg = compose_config("train", [f"experiment={experiment}", f"strategy={strategy}"])
+        OmegaConf.to_container(cfg, resolve=True)
+        assert strategy_of(cfg.strategy).name == strategy
+
+
+def test_the_strategy_list_lives_once():
+    """The experiments sweep the list of conf/train.yaml; the report's order follows it."""
+    from fillsense.report import strategy_order
+
+    lists = compose_config("train").strategies
+    own_sweeps = 0
+    for experiment in EXPERIMENTS:
+        assert _sweep(experiment)["strategy"] in lists.values(), experiment
+        own = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml"))
+        raw = own.get("hydra", {}).get("sweeper", {}).get("params", {}).get("strategy")
+        # its own sweep (leakfree inherits paper's): an interpolation of the list, not a copy
+        assert raw is None or raw.startswith("${strategies."), (experiment, raw)
+        own_sweeps += raw is not None
+    assert own_sweeps, "no experiment sweeps a strategy list of its own"
+    paper = tuple(lists.paper.split(","))
+    assert strategy_order()[: len(paper)] == paper
+    assert set(strategy_order()) == {s for names in lists.values() for s in names.split(",")}

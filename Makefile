@@ -12,7 +12,7 @@ DATA ?= data
 OUTPUTS ?= outputs
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
-.PHONY: setup test demo tensorboard bench lint clean-data
+.PHONY: setup test test-fast demo tensorboard bench lint clean-data
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -28,6 +28,10 @@ setup:
 
 test: setup
 	$(PY) -m pytest -q
+
+# The tests not marked slow (no training of the tiny dataset's nets): a check while editing.
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow"
 
 # The main job on the embedded default: simulate the recordings (if absent), ingest, the demo
 # experiment (7 strategies x 3 seeds, two jobs at a time), the report. Re-running resumes.

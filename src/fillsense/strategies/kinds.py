@@ -96,6 +96,7 @@ class Strategy(ABC):
 
     @property
     def epochs(self) -> int:
+        """The trainer's ``max_epochs`` (1 where it trains nothing)."""
         return 1
 
     def unimodal_nets(self, modalities: list[str]) -> list[str]:

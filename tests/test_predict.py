@@ -30,6 +30,7 @@ def trained(tiny_cache_cfg, tmp_path_factory) -> Path:
     return d / "run"
 
 
+@pytest.mark.slow
 def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, tmp_path):
     split = json.loads((trained / "split.json").read_text())
     rec = split["val_recordings"][0]
@@ -56,6 +57,7 @@ def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, 
     assert 0 < verdict["majority"]["fraction"] <= 1
 
 
+@pytest.mark.slow
 def test_an_easy_case_is_recognised(trained: Path, tiny_dataset: Path):
     """The spam box is the easy case: the only box, and the only container grasped from above.
     Its held-out lifts are recognised as spam (with one training lift per class, the fill is
@@ -75,6 +77,7 @@ def test_an_easy_case_is_recognised(trained: Path, tiny_dataset: Path):
         assert r["verdict"]["majority"]["class"].startswith("spam_")
 
 
+@pytest.mark.slow
 def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
     run_obj = load_run(trained)
     with pytest.raises(PredictError, match=r"missing topic.*needs \['proprio', 'tactile', "):

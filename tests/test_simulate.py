@@ -229,6 +229,7 @@ def _episode_signals(spec: EpisodeSpec, settings, tmp: Path) -> dict[str, np.nda
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12])
 def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed: int):
     # physics, not noise: the sensors' per-sample noise (a difficulty knob) is switched off

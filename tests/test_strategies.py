@@ -12,12 +12,25 @@ import torch
 from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
+from fillsense.paths import CONF_DIR
+from fillsense.report import strategy_order
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
 from fillsense.train import run
 
-FUSIONS = ["hard_vote", "soft_vote", "mid_fusion", "sensor_fusion"]
+
+def _listed(fuses: bool) -> list[str]:
+    """The strategies the experiments sweep (conf/train.yaml), the fusions or the others."""
+    conf = Path(CONF_DIR) / "strategy"
+    return [
+        s
+        for s in strategy_order()
+        if strategy_of(OmegaConf.load(conf / f"{s}.yaml")).fuses == fuses
+    ]
+
+
+FUSIONS, UNIMODAL = _listed(fuses=True), _listed(fuses=False)
 SUBSETS = [
     ["vision", "tactile"],
     ["vision", "proprio"],
@@ -85,7 +98,7 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("strategy", ["vision", "tactile", "proprio"])
+@pytest.mark.parametrize("strategy", UNIMODAL)
 def test_unimodal_strategies_end_to_end(tiny_cache_cfg, tmp_path, strategy):
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", strategy)
     run(cfg, tmp_path / "run")

@@ -251,6 +251,7 @@ def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed
         assert sig["empty"][joint] < sig["half"][joint] < sig["full"][joint], joint
 
 
+@pytest.mark.slow
 def test_top_and_side_grasps_load_different_axes(sim_cfg: dict, tmp_path: Path):
     settings, _ = settings_from_config(sim_cfg)
     top = _episode_signals(
@@ -275,6 +276,7 @@ def _held_fingers(settings, container: str, fill: str, seed: int) -> dict[str, n
     return {"angles": angles[carried].reshape(-1, 5, 3), "normal": normal[carried], "ep": ep}
 
 
+@pytest.mark.slow
 def test_the_container_shape_and_stiffness_reach_the_fingers(sim_cfg: dict):
     settings, _ = settings_from_config(sim_cfg)
     seeds = range(20, 40)
@@ -298,6 +300,7 @@ def test_the_container_shape_and_stiffness_reach_the_fingers(sim_cfg: dict):
     assert np.corrcoef(grip, thumb)[0, 1] > 0.8
 
 
+@pytest.mark.slow
 def test_the_short_can_loses_the_little_finger_more_often_than_the_tall_bottle(sim_cfg: dict):
     settings, _ = settings_from_config(sim_cfg)
     touching = {
@@ -329,6 +332,7 @@ def test_the_sensed_load_is_consistent_across_lifts(sim_cfg: dict):
 # --------------------------------------------------------------------------- seeds
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_episode(sim_cfg: dict, tmp_path: Path):
     settings, _ = settings_from_config(sim_cfg)
     spec = EpisodeSpec("r", "can_empty", "can", "empty", 7, 10**18)
@@ -409,6 +413,7 @@ def test_unwritable_out_dir_and_existing_dataset(sim_cfg: dict, tmp_path: Path, 
     assert proc.returncode == 0 and "14 recordings" in proc.stdout
 
 
+@pytest.mark.slow
 def test_a_failing_episode_leaves_no_dataset(sim_cfg: dict, tmp_path: Path, monkeypatch):
     import fillsense.simulate.dataset as dataset
 

@@ -66,7 +66,7 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 def main() -> None:
     from fillsense.data import identity_collate
     from fillsense.data.datamodule import EpochShuffle
-    from fillsense.strategies.build import FeatureSet, net_inputs
+    from fillsense.strategies.build import FeatureSet, net_inputs, sample_shape
     from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -110,6 +110,7 @@ def main() -> None:
         return SensorFusionModule(
             net=net,
             modalities=list(dm.dims),
+            shapes={m: sample_shape(m, dm.dims) for m in dm.dims},
             optimizer=instantiate(cfg.strategy.optimizer),
             step_rows=int(cfg.strategy.batch_size),
         )
@@ -121,6 +122,7 @@ def main() -> None:
         return MidFusionModule(
             nets={},
             fusion=fusion,
+            num_classes=nc,
             optimizer=instantiate(mid_cfg.optimizer),
             step_rows=int(mid_cfg.batch_size),
         )

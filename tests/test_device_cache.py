@@ -69,6 +69,8 @@ def test_device_cache_keys_in_the_data_config(tiny_cache_cfg: dict):
     assert tiny_cache_cfg["device_cache"] == "off"  # the default: the host loader
     with pytest.raises(DataConfigError, match="device_cache_fraction must be in"):
         _dm(tiny_cache_cfg, device_cache_fraction=0)
+    with pytest.raises(DataConfigError, match="device_cache_accelerator must name"):
+        _dm(tiny_cache_cfg, device_cache_accelerator=None)
     # the trainer's accelerator is where the cache goes
     gpu = compose_config("train", ["trainer=gpu"])
     assert gpu["data"]["device_cache_accelerator"] == "gpu"

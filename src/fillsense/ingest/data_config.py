@@ -174,6 +174,16 @@ def device_cache_mode(value: Any) -> str:
     return mode
 
 
+def _accelerator(value: Any) -> str:
+    # the trainer's accelerator (Lightning's names: cpu, gpu, cuda, mps, auto, ...)
+    if not isinstance(value, str) or not value:
+        raise DataConfigError(
+            "data.device_cache_accelerator must name the trainer's accelerator (cpu, gpu, "
+            f"auto; by default ${{oc.select:trainer.accelerator,cpu}}), got {value!r}"
+        )
+    return value
+
+
 def _fraction(value: Any, where: str) -> float:
     if not isinstance(value, int | float) or isinstance(value, bool) or not 0 < value <= 1:
         raise DataConfigError(f"{where} must be in (0, 1], got {value!r}")
@@ -321,5 +331,5 @@ def parse_data_config(data: dict[str, Any]) -> DataConfig:
         pin_memory=_flag(c["pin_memory"], "data.pin_memory"),
         device_cache=device_cache_mode(c["device_cache"]),
         device_cache_fraction=_fraction(c["device_cache_fraction"], "data.device_cache_fraction"),
-        device_cache_accelerator=str(c["device_cache_accelerator"]),
+        device_cache_accelerator=_accelerator(c["device_cache_accelerator"]),
     )

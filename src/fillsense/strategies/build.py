@@ -262,8 +262,9 @@ def _train_unimodal(
         # The selected net saw only the fit rows: with lifts held out, a fifth fewer lifts is
         # a fifth fewer of what generalises. The same initial weights are trained again on
         # all the training rows for the selected number of epochs, on the same learning-rate
-        # schedule; the temperature fitted on the inner rows is kept (the refit net has seen
-        # them, and its bigger training set makes it no less calibrated on new lifts).
+        # schedule. The temperature fitted on the inner rows is kept: the refit net has seen
+        # them, so nothing is left to refit it on (it may be a little more confident than the
+        # net the temperature was fitted to; README "Model selection and calibration").
         base.load_state_dict(initial)
         _unimodal_trainer(cfg, best_epoch + 1, _net_logger(store, f"{name}_refit"), []).fit(
             _unimodal_module(ucfg, base, modality),

@@ -15,8 +15,10 @@ seed: 0
 modalities: null            # null: the strategy's own; a subset of >= 2 for fusion ablations
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
 reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
-channels_last: false        # the CNNs' images and conv weights in NHWC layout: faster on a GPU
-                            #   (trainer=gpu, README "On a GPU"); the same nets up to rounding
+channels_last: true         # the CNNs' images and conv weights in NHWC layout: faster on a GPU
+                            #   (trainer=gpu, README "On a GPU") and on a CPU (a sensor-fusion job
+                            #   of the demo 1.5x faster: max-pooling is slow in NCHW); the same
+                            #   nets up to rounding
 # multirun: each job runs in a child process, so a killed job fails alone and the sweep goes
 # on. Not where Lightning starts the DDP ranks itself (it re-runs the launcher's command line).
 isolate_jobs: true

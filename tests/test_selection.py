@@ -17,8 +17,9 @@ from fillsense.config import compose_config
 from fillsense.data import build_datamodule
 from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
 from fillsense.nets import build_mlp
+from fillsense.reliability import RELIABILITY_KEYS, pooled_ece
 from fillsense.strategies.build import StrategyError
-from fillsense.strategies.calibration import TemperatureScaled, ece, fit_temperature
+from fillsense.strategies.calibration import TemperatureScaled, calibration, ece, fit_temperature
 from fillsense.strategies.modules import VoteModule
 from fillsense.strategies.voting import product_vote, soft_vote
 from fillsense.train import run
@@ -56,6 +57,32 @@ def test_temperature_scaling_recovers_a_known_temperature():
     net.temperature.fill_(t)
     torch.testing.assert_close(net(logits), logits / t)
     assert "temperature" in net.state_dict()
+
+
+def test_the_ece_floor_is_what_a_calibrated_predictor_measures():
+    """Labels drawn from the predicted probabilities (calibrated by construction): the mean
+    ECE over draws is the floor computed from the bins alone, which shrinks with the sample
+    count; an over-confident predictor on the same labels is far above its floor."""
+    g = torch.Generator().manual_seed(0)
+    floors = {}
+    for n in (300, 1200):
+        measured, floor, over = [], [], []
+        for _ in range(40):
+            probs = (1.5 * torch.randn(n, 7, generator=g)).softmax(-1)
+            labels = torch.multinomial(probs, 1, generator=g).squeeze(1)
+            c = calibration(probs, labels)
+            measured.append(c["ece"])
+            floor.append(c["ece_floor"])
+            bins = c["reliability"]
+            assert pooled_ece(*(bins[k] for k in RELIABILITY_KEYS)) == pytest.approx(
+                c["ece"], abs=1e-3
+            )
+            sharp = calibration((probs.log() * 3).softmax(-1), labels)
+            over.append(sharp["ece"] - sharp["ece_floor"])
+        assert np.mean(measured) == pytest.approx(np.mean(floor), abs=0.01), n
+        assert min(over) > 0.15
+        floors[n] = np.mean(floor)
+    assert 0.05 < floors[300] < 0.09 and floors[1200] < 0.6 * floors[300]
 
 
 def test_product_vote_is_the_posterior_of_independent_senses():
@@ -263,7 +290,52 @@ def test_report_calibration_section_and_reliability_diagram(tmp_path):
     ]
     assert summary[0]["ece"] == pytest.approx(0.15)
     assert summary[0]["bins"]["count"].tolist() == [0, 4, 6]
+    # the pooled bins: |2 - 1.6| + |6 - 4.8| over 10 samples
+    assert summary[0]["pooled_ece"] == pytest.approx(0.16)
+    assert (
+        summary[0]["n_samples"] == 10 and 0 < summary[0]["pooled_floor"] < summary[0]["ece_floor"]
+    )
     md = "\n".join(calibration_md(summary))
     assert "unimodal.name=selected" in md and "0.150" in md and "hard_vote" not in md
     written = reliability_plots(tmp_path, summary)
     assert len(written) == 2 and all((tmp_path / w).stat().st_size > 5000 for w in written)
+
+
+@pytest.mark.slow
+def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache_cfg, tmp_path):
+    """Under a selecting recipe the cross-fit fold nets are not selected again on their own
+    folds: they train for the epochs the net of the whole training split kept, with its
+    temperature."""
+    import json
+
+    store = tmp_path / "store"
+    cfg = train_config(
+        tiny_cache_cfg,
+        store,
+        "mid_fusion",
+        [
+            "unimodal=selected",
+            "data.split.method=sample",
+            "modalities=[tactile,proprio]",
+            "strategy.folds=2",
+            "strategy.epochs=2",
+            "unimodal.tactile.epochs=6",
+            "unimodal.proprio.epochs=6",
+        ],
+    )
+    run(cfg, tmp_path / "run")
+    infos = {p.stem: json.loads(p.read_text()) for p in store.glob("*.json")}
+    wholes = {k: i for k, i in infos.items() if i["fold"] is None}
+    folds = {k: i for k, i in infos.items() if i["fold"] is not None}
+    assert sorted(i["modality"] for i in wholes.values()) == ["proprio", "tactile"]
+    assert len(folds) == 4
+    curves = _scalars(tmp_path / "run")
+    for key, info in folds.items():
+        whole = info["as_selected_for"]["net"]
+        chosen = wholes[whole]["selected"]
+        assert info["as_selected_for"]["epochs"] == chosen["epochs"] == chosen["best_epoch"] + 1
+        t_whole = torch.load(store / f"{whole}.pt", weights_only=True)["temperature"]
+        assert torch.load(store / f"{key}.pt", weights_only=True)["temperature"] == t_whole
+        (name,) = [n for n in curves if n.endswith(key[:8])]
+        assert len(curves[name]["train/loss"]) == chosen["epochs"]
+        assert not any(t.startswith("inner/") for t in curves[name])

@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 from fillsense.atomic import atomic_path, write_text
 from fillsense.paths import CONF_DIR
 from fillsense.plots import confusion_figure
+from fillsense.reliability import RELIABILITY_KEYS, ece_floor, pooled_ece
 from fillsense.run_files import FAILURE_MARKER
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
@@ -407,8 +408,9 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
 def calibration_summary(runs: list[dict]) -> list[dict]:
     """Per strategy x senses x variant x split (the main table's groups; the unimodal
     recipe is a variant): mean ECE and NLL over the runs that report them (a hard vote's
-    vote shares are no probabilities), each fused sense's mean ECE, and the reliability
-    bins summed over runs."""
+    vote shares are no probabilities), each fused sense's mean ECE, the reliability
+    bins summed over runs, and the ECE of those pooled bins; each ECE with its floor, the
+    ECE a perfectly calibrated predictor shows on as many samples (``ece_floor``)."""
     variant = variants(runs)
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for m in sorted(runs, key=lambda m: m["run_dir"]):
@@ -438,12 +440,26 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
                     s: float(np.mean([m["modality_calibration"][s]["ece"] for m in ms]))
                     for s in senses
                 },
+                "ece_floor": float(
+                    np.mean(
+                        [
+                            ece_floor(m["reliability"]["count"], m["reliability"]["confidence_sum"])
+                            for m in ms
+                        ]
+                    )
+                ),
                 "bins": {
                     k: np.sum([np.array(m["reliability"][k], float) for m in ms], axis=0)
-                    for k in ("count", "confidence_sum", "correct")
+                    for k in RELIABILITY_KEYS
                 },
             }
         )
+        bins = out[-1]["bins"]
+        out[-1]["pooled_ece"] = pooled_ece(*(bins[k].tolist() for k in RELIABILITY_KEYS))
+        out[-1]["pooled_floor"] = ece_floor(
+            [int(v) for v in bins["count"]], bins["confidence_sum"].tolist()
+        )
+        out[-1]["n_samples"] = int(bins["count"].sum())
     return out
 
 
@@ -463,16 +479,21 @@ def calibration_md(summary: list[dict]) -> list[str]:
         "Expected calibration error (15 confidence bins, L1) and negative log-likelihood of the "
         "strategy's class probabilities; for fusions also each fused sense's ECE. With "
         "`unimodal=selected` each unimodal net is temperature-scaled on its inner validation "
-        "set. Hard votes output vote shares, not probabilities: not listed.",
+        "set. Hard votes output vote shares, not probabilities: not listed. An ECE is never 0 "
+        "on finite samples: *floor* is what a perfectly calibrated predictor with the same "
+        "confidences shows on as many samples (0.07 on 300, 0.04 on 1000); an ECE near its "
+        "floor is as calibrated as the samples can tell. *Pooled*: the runs' samples together.",
         "",
-        "| strategy | runs | ECE | NLL | senses' ECE |",
-        "|---|---|---|---|---|",
+        "| strategy | runs | ECE (mean) | floor | pooled ECE | pooled floor | samples | NLL "
+        "| senses' ECE |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in summary:
         senses = ", ".join(f"{s} {v:.3f}" for s, v in c["sense_ece"].items()) or "-"
         md.append(
-            f"| {_calibration_tag(c)} | {c['n_runs']} | {c['ece']:.3f} | {c['nll']:.3f} | "
-            f"{senses} |"
+            f"| {_calibration_tag(c)} | {c['n_runs']} | {c['ece']:.3f} | {c['ece_floor']:.3f} | "
+            f"{c['pooled_ece']:.3f} | {c['pooled_floor']:.3f} | {c['n_samples']} | "
+            f"{c['nll']:.3f} | {senses} |"
         )
     return md
 
@@ -481,12 +502,14 @@ def write_calibration_csv(path: Path, summary: list[dict]) -> None:
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
-            ["strategy", "modalities", "variant", "split", "n_runs", "ece", "nll", "senses_ece"]
+            ["strategy", "modalities", "variant", "split", "n_runs", "ece", "ece_floor"]
+            + ["pooled_ece", "pooled_floor", "n_samples", "nll", "senses_ece"]
         )
         for c in summary:
             w.writerow(
                 [c["strategy"], c["modalities"], c["variant"], c["split"], c["n_runs"]]
-                + [f"{c['ece']:.4f}", f"{c['nll']:.4f}"]
+                + [f"{c[k]:.4f}" for k in ("ece", "ece_floor", "pooled_ece", "pooled_floor")]
+                + [c["n_samples"], f"{c['nll']:.4f}"]
                 + [" ".join(f"{s}={v:.4f}" for s, v in c["sense_ece"].items())]
             )
 

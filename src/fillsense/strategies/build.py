@@ -117,17 +117,15 @@ def predict_probs(
     return predict_logits(net, modality, dm, rows).softmax(-1)
 
 
-def unimodal_net(
+def _net_material(
     cfg: DictConfig,
     dm: FillDataModule,
-    store: ModelStore,
     modality: str,
     rows: np.ndarray,
-    fold: tuple[int, int] | None = None,
-) -> nn.Module:
-    """The unimodal net of ``modality`` trained on ``rows`` (the training split, or a fold
-    of it), from the store when this seed has trained it already."""
-    ucfg = cfg.unimodal[modality]
+    fold: tuple[int, int] | None,
+) -> dict:
+    """What the weights of a unimodal net depend on (its store key's material, before the
+    code's version is added)."""
     material = {
         "cache": dm.meta["key"],
         "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
@@ -138,13 +136,45 @@ def unimodal_net(
         # how many batches a read holds changes no weight (the same steps): not in the key
         "net": {
             k: v
-            for k, v in OmegaConf.to_container(ucfg, resolve=True).items()
+            for k, v in OmegaConf.to_container(cfg.unimodal[modality], resolve=True).items()
             if k != "batches_per_read"
         },
     }
     precision = str(cfg.trainer.get("precision", "32-true"))
     if precision not in ("32", "32-true"):  # a bf16-trained net is another net; fp32 adds no key
         material["precision"] = precision
+    return material
+
+
+def unimodal_net(
+    cfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modality: str,
+    rows: np.ndarray,
+    fold: tuple[int, int] | None = None,
+) -> nn.Module:
+    """The unimodal net of ``modality`` trained on ``rows`` (the training split, or a fold
+    of it), from the store when this seed has trained it already. Under a recipe that selects
+    (``selection``), a fold net of the training split is not selected again on an inner set
+    of its own fold: it trains for the epochs, and keeps the temperature, that the net of the
+    whole training split selected (a nested selection on half the lifts would hold out one
+    lift per class or none; the stacking's fold nets are the same learner on fewer rows)."""
+    ucfg = cfg.unimodal[modality]
+    material = _net_material(cfg, dm, modality, rows, fold)
+    fixed = None
+    if fold is not None and ucfg.get("selection") is not None:
+        unimodal_net(cfg, dm, store, modality, dm.train_rows)  # selects, or is in the store
+        whole = store_key(versioned(_net_material(cfg, dm, modality, dm.train_rows, None)))
+        chosen = store.selected(whole)
+        if not chosen or "epochs" not in chosen:
+            raise StrategyError(
+                f"the stored {modality} net {whole} of seed {cfg.seed} says nothing of what its "
+                f"training selected ({store.path(whole).with_suffix('.json')}); remove it from "
+                f"{store.root} to train it again"
+            )
+        fixed = {"epochs": chosen["epochs"], "temperature": chosen.get("temperature")}
+        material["as_selected_for"] = {"net": whole, **fixed}
     # the net's seed comes from what its weights depend on; the key adds the code's version
     seed = _seed_for(store_key(material))
     material = versioned(material)
@@ -159,8 +189,10 @@ def unimodal_net(
     net = unimodal_skeleton(ucfg, modality, dm.dims, dm.num_classes)
     name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
-    def train(net: nn.Module) -> None:
-        _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
+    def train(net: nn.Module) -> dict | None:
+        if fixed is not None:
+            return _train_fixed(cfg, ucfg, dm, store, modality, rows, net, fixed, name)
+        return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
 
     return store.get_or_train(key, material, net, train)
 
@@ -182,8 +214,9 @@ def _train_unimodal(
     net: nn.Module,
     seed: int,
     name: str,
-) -> None:
-    """Train ``net`` on ``rows`` by the recipe ``ucfg``. With ``selection`` an inner validation
+) -> dict | None:
+    """Train ``net`` on ``rows`` by the recipe ``ucfg``; return what was selected (None
+    without ``selection``). With ``selection`` an inner validation
     set is carved from ``rows`` (``FillDataModule.inner_split``): the net is fitted on the
     rest, Lightning's EarlyStopping and ModelCheckpoint watch the inner metric, the best
     epoch's weights are kept, and with ``calibrate`` the temperature is fitted on the inner
@@ -248,7 +281,7 @@ def _train_unimodal(
         if ckpt_dir is not None:
             shutil.rmtree(ckpt_dir, ignore_errors=True)
     if inner is None:
-        return
+        return None
     logits = predict_logits(base, modality, dm, inner)
     labels = torch.from_numpy(dm.labels[inner])
     before = calibration(logits.softmax(-1), labels)
@@ -266,6 +299,7 @@ def _train_unimodal(
         # them, so nothing is left to refit it on (it may be a little more confident than the
         # net the temperature was fitted to; README "Model selection and calibration").
         base.load_state_dict(initial)
+        base.train()  # predict_logits left it in eval mode (dropout, batch norm)
         _unimodal_trainer(cfg, best_epoch + 1, _net_logger(store, f"{name}_refit"), []).fit(
             _unimodal_module(ucfg, base, modality),
             train_dataloaders=_train_loader(ucfg, dm, rows, modality),
@@ -276,6 +310,33 @@ def _train_unimodal(
         for k, v in summary.items():
             logger.experiment.add_scalar(f"selection/{k}", v, 0)
         logger.experiment.flush()
+    # the kept net's epochs: the best checkpoint's, or the refit's as many
+    return {**summary, "epochs": best_epoch + 1}
+
+
+def _train_fixed(
+    cfg: DictConfig,
+    ucfg: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modality: str,
+    rows: np.ndarray,
+    net: nn.Module,
+    fixed: dict,
+    name: str,
+) -> None:
+    """Train ``net`` on ``rows`` for ``fixed["epochs"]`` on the recipe's schedule (as the
+    refit does) and give it ``fixed["temperature"]``: a net trained as another was selected."""
+    base = net.net if isinstance(net, TemperatureScaled) else net
+    if cfg.get("channels_last"):
+        use_channels_last(base)
+    _unimodal_trainer(cfg, int(fixed["epochs"]), _net_logger(store, name), []).fit(
+        _unimodal_module(ucfg, base, modality),
+        train_dataloaders=_train_loader(ucfg, dm, rows, modality),
+    )
+    if isinstance(net, TemperatureScaled) and fixed.get("temperature") is not None:
+        net.temperature.fill_(float(fixed["temperature"]))
+    log.info("%s: trained %d epochs, temperature %s", name, fixed["epochs"], fixed["temperature"])
 
 
 def _net_logger(store: ModelStore, version: str) -> TensorBoardLogger | bool:

@@ -9,6 +9,8 @@ from torch import nn
 from torch.nn import functional as F
 from torchmetrics.functional.classification import multiclass_calibration_error
 
+from fillsense.reliability import ece_floor
+
 N_BINS = 15  # confidence bins of the ECE and of the reliability diagram
 EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
 
@@ -77,9 +79,12 @@ def reliability_bins(probs: torch.Tensor, labels: torch.Tensor) -> dict[str, lis
 
 
 def calibration(probs: torch.Tensor, labels: torch.Tensor) -> dict:
-    """ECE, NLL and the reliability bins of class probabilities ``probs`` (N x C)."""
+    """ECE, its floor (``ece_floor``), NLL and the reliability bins of class probabilities
+    ``probs`` (N x C)."""
+    bins = reliability_bins(probs, labels)
     return {
         "ece": ece(probs, labels),
+        "ece_floor": ece_floor(bins["count"], bins["confidence_sum"]),
         "nll": nll(probs, labels),
-        "reliability": reliability_bins(probs, labels),
+        "reliability": bins,
     }

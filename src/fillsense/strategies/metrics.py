@@ -195,6 +195,8 @@ class FillMetrics(L.Callback):
             # calibration of the strategy's class probabilities (None for a hard vote, whose
             # scores are vote shares), and of each fused sense's
             "ece": None if r["calibration"] is None else r["calibration"]["ece"],
+            # what a perfectly calibrated predictor's ECE is on these bins (calibration.ece_floor)
+            "ece_floor": None if r["calibration"] is None else r["calibration"]["ece_floor"],
             "nll": None if r["calibration"] is None else r["calibration"]["nll"],
             "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
             "modality_calibration": r["modality_calibration"],

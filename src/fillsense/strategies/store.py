@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 # What a stored file holds and how it was made; raise it when a change of the training code or
 # of the stored format keeps the weights' shapes (so an old net would load without an error).
-STORE_FORMAT = 1
+STORE_FORMAT = 2  # 2: the json beside a net holds what its training selected
 
 
 def store_key(material: dict[str, Any]) -> str:
@@ -49,11 +49,22 @@ class ModelStore:
     def path(self, key: str) -> Path:
         return self.root / f"{key}.pt"
 
+    def selected(self, key: str) -> dict[str, Any] | None:
+        """What the training of the stored net ``key`` selected (its epochs, temperature), or
+        None where it selected nothing (a fixed-epoch recipe)."""
+        info = self.root / f"{key}.json"
+        return json.loads(info.read_text()).get("selected") if info.exists() else None
+
     def get_or_train(
-        self, key: str, material: dict[str, Any], net: nn.Module, train: Callable[[nn.Module], None]
+        self,
+        key: str,
+        material: dict[str, Any],
+        net: nn.Module,
+        train: Callable[[nn.Module], dict[str, Any] | None],
     ) -> nn.Module:
-        """Load ``net``'s weights from the store, or train it (``train(net)``) and store them.
-        A second process asking for the same key waits on the lock and then reuses."""
+        """Load ``net``'s weights from the store, or train it (``train(net)``, which returns
+        what it selected, if anything) and store them. A second process asking for the same
+        key waits on the lock and then reuses."""
         path = self.path(key)
         with file_lock(self.root / f"{key}.lock"):
             if path.exists():
@@ -61,10 +72,11 @@ class ModelStore:
                 self.reused.append(key)
                 return net
             log.info("training unimodal net %s (%s)", key, material.get("modality"))
-            train(net)
+            selected = train(net)
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             torch.save(net.state_dict(), tmp)
-            (self.root / f"{key}.json").write_text(json.dumps(material, indent=1, default=str))
+            info = {**material, "selected": selected}
+            (self.root / f"{key}.json").write_text(json.dumps(info, indent=1, default=str))
             os.replace(tmp, path)
             self.trained.append(key)
             return net

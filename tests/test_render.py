@@ -13,7 +13,7 @@ from conftest import compose_config
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.render import ContainerLook, FrameState, RendererKnobs, SceneRenderer
 
-CAM = FisheyeCamera(width=640, height=360)
+CAM = FisheyeCamera(**{**compose_config("simulate")["camera"], "width": 640, "height": 360})
 LOOKS = {
     "bottle": ContainerLook("bottle", (0.033, 0.033, 0.21), 0.5, 0.003),
     "can": ContainerLook("can", (0.033, 0.033, 0.101), 0.0, 0.003),
@@ -85,7 +85,7 @@ def clean() -> SceneRenderer:
     "hfov, distortion", [(110.0, (-0.02, 0.003, 0.0, 0.0)), (90.0, (0.05, -0.01, 0.002, -0.0005))]
 )
 def test_projection_matches_opencv_fisheye(hfov, distortion):
-    cam = FisheyeCamera(width=640, height=360, hfov_deg=hfov, distortion=distortion)
+    cam = replace(CAM, hfov_deg=hfov, distortion=distortion)
     pts = np.random.default_rng(0).uniform((0.2, -0.8, -0.2), (1.5, 0.8, 0.6), (3000, 3))
     uv, front = cam.project(pts)
     seen = front & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 360)

@@ -50,6 +50,7 @@ def test_level_zero_is_the_runs_accuracy_and_unused_senses_change_nothing(fusion
         assert not torch.allclose(clean_p, noisy_p), strategy
 
 
+@pytest.mark.slow
 def test_missing_sense_per_strategy(fusion_runs):
     """Votes vote without it, mid fusion reads a uniform distribution, sensor fusion the
     training mean: each still answers for every sample."""

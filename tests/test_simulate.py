@@ -374,6 +374,13 @@ def test_a_fill_without_a_wall_stiffness_names_the_key(sim_cfg: dict):
         settings_from_config(cfg)
 
 
+def test_a_camera_setting_left_out_is_named(sim_cfg: dict):
+    cfg = json.loads(json.dumps(sim_cfg))
+    del cfg["camera"]["distortion"]
+    with pytest.raises(SimConfigError, match=r"camera: missing setting\(s\) \['distortion'\]"):
+        settings_from_config(cfg)
+
+
 @pytest.mark.parametrize(
     "override, message",
     [
@@ -381,6 +388,7 @@ def test_a_fill_without_a_wall_stiffness_names_the_key(sim_cfg: dict):
         ({"workers": 0}, "workers must be an integer >= 1"),
         ({"image_format": "bmp"}, "image_format must be one of"),
         ({"tactile": {"noise_sd": 1.0}}, r"tactile: unknown setting\(s\) \['noise_sd'\]"),
+        ({"camera": {"fov": 90}}, r"camera: unknown setting\(s\) \['fov'\]"),
     ],
 )
 def test_bad_settings_fail_naming_the_key(sim_cfg: dict, tmp_path: Path, override, message):

@@ -146,6 +146,7 @@ def test_same_config_twice_gives_identical_metrics(tiny_cache_cfg, tmp_path):
     assert a == b
 
 
+@pytest.mark.slow
 def test_cross_fit_never_feeds_a_samples_own_prediction(tiny_cache_cfg, tmp_path, monkeypatch):
     import fillsense.strategies.build as build
 
@@ -302,6 +303,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         torch.testing.assert_close(four[k], one[k], rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path, caplog):
     """Data with touch and joints only: soft_vote (default: all three senses) fuses those two
     and says so; an explicit modalities=[...] still names what is missing."""

@@ -24,12 +24,13 @@ class FisheyeCamera:
     Pixel ``(u, v)`` is the centre of column ``u``, row ``v``, as in OpenCV.
     """
 
+    # every setting from conf/simulate.yaml's camera: (no second set of defaults here)
     width: int
     height: int
-    hfov_deg: float = 110.0
-    position: Vec3 = (0.05, 0.0, 0.62)
-    look_at: Vec3 = (0.6, -0.1, 0.0)
-    distortion: tuple[float, float, float, float] = (-0.02, 0.003, 0.0, 0.0)
+    hfov_deg: float
+    position: Vec3
+    look_at: Vec3
+    distortion: tuple[float, float, float, float]
     rotation: np.ndarray = field(init=False, repr=False, compare=False)  # world -> camera
     focal: float = field(init=False, repr=False, compare=False)
 

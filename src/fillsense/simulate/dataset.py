@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from fillsense import __version__
 from fillsense.hashing import json_digest
+from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.containers import ClassSpec, build_containers
 from fillsense.simulate.motion import EpisodeKnobs, GripKnobs
 from fillsense.simulate.recording import (
@@ -72,6 +73,11 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     if not isinstance(cfg["workers"], int) or cfg["workers"] < 1:
         raise SimConfigError(f"workers must be an integer >= 1, got {cfg['workers']!r}")
     cam = dict(cfg["camera"])
+    known = {f.name for f in dc_fields(FisheyeCamera) if f.init}
+    if unknown := sorted(set(cam) - known):
+        raise SimConfigError(f"camera: unknown setting(s) {unknown}; known: {sorted(known)}")
+    if missing := sorted(known - set(cam)):
+        raise SimConfigError(f"camera: missing setting(s) {missing} (see conf/simulate.yaml)")
     for k in ("width", "height"):
         if not isinstance(cam[k], int) or cam[k] < 32:
             raise SimConfigError(f"camera.{k} must be an integer >= 32, got {cam[k]!r}")

@@ -107,6 +107,26 @@ def test_numpy_arrays_and_missing_fields_are_refused_naming_the_field(tmp_path: 
             w.write("/t", {"header": _header(0), "length": 1, "data": [sensor]}, 1)
     with pytest.raises(BagWriteError, match="was not added"), BagWriter(tmp_path / "c") as w:
         w.write("/nope", _joints(0), 1)
+    # a later message (past the first, which is checked field by field) names its field too,
+    # through the fast encoder and through mcap_ros2's
+    with BagWriter(tmp_path / "d") as w:
+        w.add_topic("/joints", "sensor_msgs/msg/JointState")
+        w.add_topic("/wrench", "geometry_msgs/msg/WrenchStamped")
+        w.write("/joints", _joints(0), 1)
+        late = {k: v for k, v in _joints(1).items() if k != "effort"}
+        with pytest.raises(BagWriteError, match=r"/joints message 1.*missing fields \['effort'\]"):
+            w.write("/joints", late, 2)
+        wrench = {
+            "header": _header(0),
+            "wrench": {
+                "force": {"x": 1.0, "y": 0.0, "z": 0.0},
+                "torque": {"x": 0.0, "y": 0.0, "z": 0.0},
+            },
+        }
+        w.write("/wrench", wrench, 1)
+        del wrench["wrench"]["torque"]
+        with pytest.raises(BagWriteError, match=r"/wrench message 1.*missing fields \['torque'\]"):
+            w.write("/wrench", wrench, 2)
 
 
 def test_a_failed_recording_leaves_no_metadata(tmp_path: Path):

@@ -101,6 +101,7 @@ class BagWriter:
         self._channels: dict[str, int] = {}
         self._encoders: dict[str, Any] = {}
         self._checked: set[str] = set()
+        self._fast: set[str] = set()  # message types with a fast encoder
         self._closed = False
 
     def add_topic(self, topic: str, msgtype: str) -> None:
@@ -113,9 +114,10 @@ class BagWriter:
         self._types[topic] = msgtype
         self._counts.setdefault(topic, 0)
         if msgtype not in self._encoders:
-            self._encoders[msgtype] = (
-                fast_encoder(msgtype) or serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
-            )
+            fast = fast_encoder(msgtype)
+            if fast is not None:
+                self._fast.add(msgtype)
+            self._encoders[msgtype] = fast or serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
 
     def _open_file(self) -> None:
         path = self.dir / f"{self.dir.name}_{len(self._files)}.mcap"
@@ -160,16 +162,25 @@ class BagWriter:
         if topic not in self._types:
             raise BagWriteError(f"topic {topic} was not added (add_topic) before writing")
         msgtype = self._types[topic]
-        if topic not in self._checked:
-            _check(message, msgtype.replace("/msg/", "/"), topic)
+        count = self._counts[topic]
+        if topic not in self._checked or msgtype not in self._fast:
+            # mcap_ros2's encoder writes a missing field as zeros: every message it encodes is
+            # checked; the fast encoders fail on one (below), so only a topic's first is
+            where = topic if topic not in self._checked else f"{topic} message {count}"
+            _check(message, msgtype.replace("/msg/", "/"), where)
             self._checked.add(topic)
         if self._writer is None:
             self._open_file()
-        count = self._counts[topic]
+        try:
+            data = self._encoders[msgtype](message)
+        except Exception as e:  # only the first message of a topic is checked before encoding
+            where = f"{topic} message {count}"
+            _check(message, msgtype.replace("/msg/", "/"), where)  # names the field, if it can
+            raise BagWriteError(f"{where} ({msgtype}): cannot be encoded: {e!r}") from e
         self._writer.add_message(
             self._channels[topic],
             log_time=log_time_ns,
-            data=self._encoders[msgtype](message),
+            data=data,
             publish_time=publish_time_ns or log_time_ns,
             sequence=count,
         )

@@ -33,6 +33,11 @@ class StrategyError(ValueError):
     """A strategy that cannot run with this config; says what to do."""
 
 
+# What the inner set's early stopping and checkpoint watch (metrics.LearningCurve); accuracy
+# is maximised, the losses minimised.
+MONITORS = ("loss", "calibrated_loss", "accuracy")
+
+
 def check_batching(where: str, c: DictConfig) -> None:
     for key in ("batch_size", "batches_per_read"):
         v = c.get(key)
@@ -58,9 +63,9 @@ def check_selection(where: str, c: DictConfig) -> None:
         raise StrategyError(
             f"{where}.selection.patience must be a positive integer, got {patience!r}"
         )
-    if sel.get("monitor") not in ("loss", "accuracy"):
+    if sel.get("monitor") not in MONITORS:
         raise StrategyError(
-            f"{where}.selection.monitor must be loss or accuracy, got {sel.get('monitor')!r}"
+            f"{where}.selection.monitor must be one of {MONITORS}, got {sel.get('monitor')!r}"
         )
     if not isinstance(sel.get("refit", False), bool):
         raise StrategyError(

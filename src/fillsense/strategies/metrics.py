@@ -16,7 +16,7 @@ import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
 from fillsense.atomic import atomic_path
-from fillsense.strategies.calibration import calibration
+from fillsense.strategies.calibration import EPS, calibrated_nll, calibration
 from fillsense.strategies.voting import UNDECIDED, prediction_name
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,15 @@ class LearningCurve(L.Callback):
         probs, labels = torch.cat(self._probs), torch.cat(self._labels)
         cal = calibration(probs, labels)
         accuracy = float((probs.argmax(-1) == labels).float().mean())
-        for name, value in (("loss", cal["nll"]), ("accuracy", accuracy), ("ece", cal["ece"])):
+        # the loss the net would have after temperature scaling: what its probabilities rank
+        # right, without the over-confidence that one temperature takes away afterwards
+        calibrated = calibrated_nll(probs.clamp_min(EPS).log(), labels)
+        for name, value in (
+            ("loss", cal["nll"]),
+            ("calibrated_loss", calibrated),
+            ("accuracy", accuracy),
+            ("ece", cal["ece"]),
+        ):
             pl_module.log(f"{self.prefix}/{name}", value, sync_dist=False)
 
 

@@ -4,14 +4,20 @@
 _target_: fillsense.data.FillDataModule.from_config
 dataset_dir: data/simulated/demo        # recordings/, manifest.csv, annotations.json
 cache_dir: data/cache
-modalities: [vision, tactile, proprio]  # what is ingested and served
+modalities: [vision, tactile, proprio]  # the senses of streams that are ingested and served
 class_names: [bottle_empty, bottle_half, bottle_full, spam_empty, spam_full, can_empty, can_full]
 
+# Each sense by name (a lowercase identifier; the paper's three here) and type: image (a camera
+# topic, cropped around the container and resized; a CNN) or vector (numbers from one or more
+# topics, concatenated; an MLP). Add a sense here, select it in modalities.
 streams:
   vision:
+    type: image
     topic: /head_camera/color/image_raw/compressed   # CompressedImage (jpeg/png) or Image
     every_nth: 10                                     # of the camera stream, as in the paper
+    annotations: annotations.json                     # the container's COCO boxes, in dataset_dir
   tactile:
+    type: vector
     sources:
       - topic: /right/AllSensors
         array: data          # sensor_pkg/msg/AllSensors: entries matched by id, not position
@@ -19,6 +25,7 @@ streams:
         keys: [0, 1, 2, 3, 4]
         fields: [fx, fy, fz]
   proprio:
+    type: vector
     sources:
       - topic: /right/open_manipulator_p/joint_states
         names: [r_joint1, r_joint2, r_joint3, r_joint4, r_joint5, r_joint6, r_joint7, r_joint8,
@@ -31,7 +38,7 @@ time_base: header          # header (header.stamp, acquisition) | log (the bag's
 
 held:                      # drop what happens while the container is not held
   method: force            # force | manifest (held_start_ns/held_end_ns) | none
-  modality: tactile        # force: the fingertip stream whose magnitude says "held"
+  modality: tactile        # force: the vector sense (its first source) whose magnitude says "held"
   baseline_s: 0.25         # force: the first and last seconds (hand open) give each channel's
                            #   zero, linear in between: slow sensor drift cancels
   on_threshold: 150.0      # force: magnitude above which contact starts (data units)
@@ -40,7 +47,8 @@ held:                      # drop what happens while the container is not held
   smooth_s: 0.1            # force: moving mean before the threshold (sensor noise)
 
 sync:
-  lead: vision             # null: the lowest-rate selected modality leads
+  lead: vision             # the sense the others are matched to; null: the (first) camera, else
+                           #   the lowest-rate vector sense
   slop_ms: 40.0            # a lead sample without a partner this close is dropped
   window_ms: 0.0           # > 0: average each partner over +-window_ms
 

@@ -3,7 +3,7 @@
 # over-confident in-sample predictions.
 _target_: fillsense.strategies.kinds.MidFusion
 name: mid_fusion
-modalities: [vision, tactile, proprio]
+modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset
 stacking: cross_fit
 folds: 5
 # cross_fit only: what the trained fusion net is evaluated (and predicts) through. full: the

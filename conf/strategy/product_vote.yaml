@@ -4,4 +4,4 @@
 _target_: fillsense.strategies.kinds.Vote
 name: product_vote
 rule: product
-modalities: [vision, tactile, proprio]
+modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset

@@ -2,7 +2,7 @@
 # for the rest, joined in 100 units, three more dense layers, the output layer.
 _target_: fillsense.strategies.kinds.SensorFusion
 name: sensor_fusion
-modalities: [vision, tactile, proprio]
+modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset
 net:
   _target_: fillsense.nets.build_sensor_fusion
   conv_blocks: 4

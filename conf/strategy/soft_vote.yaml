@@ -2,4 +2,4 @@
 _target_: fillsense.strategies.kinds.Vote
 name: soft_vote
 rule: soft
-modalities: [vision, tactile, proprio]
+modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset

@@ -5,21 +5,23 @@
 # No model selection, no calibration: fixed epochs, as in the paper (conf/unimodal/selected.yaml
 # is the default recipe).
 name: paper
-vision:
+# The recipe of each type of sense (image: a CNN, vector: an MLP), and one entry per sense
+# that has its own (here the paper's three; unimodal.<sense>.epochs=.. overrides one); a
+# sense without an entry is trained by its type's recipe.
+image: &image
   net: {_target_: fillsense.nets.build_cnn, blocks: 8, channels: 16, dense: 64}
   optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
   epochs: 10
   batch_size: 32
   batches_per_read: 1
-tactile:
+vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
   optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
   epochs: 10
   batch_size: 32
   batches_per_read: 16
+vision: *image
+tactile: *vector
 proprio:
-  net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
-  optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
+  <<: *vector
   epochs: 50       # the paper: proprioception needs far more epochs to converge
-  batch_size: 32
-  batches_per_read: 16

@@ -12,7 +12,10 @@
 # steadier inner loss for the early stopping to read; measured on the known-answer data of
 # tests/knownanswer.py, README "Model selection and calibration").
 name: selected
-vision:
+# The recipe of each type of sense (image: a CNN, vector: an MLP), and one entry per sense
+# that has its own (here the paper's three; unimodal.<sense>.epochs=.. overrides one); a
+# sense without an entry is trained by its type's recipe.
+image: &image
   net: {_target_: fillsense.nets.build_cnn, blocks: 8, channels: 16, dense: 64}
   optimizer: {_target_: torch.optim.AdamW, _partial_: true, lr: 0.001, weight_decay: 0.01, fused: true}
   lr_schedule: {_target_: torch.optim.lr_scheduler.CosineAnnealingLR, _partial_: true, T_max: "${..epochs}"}
@@ -21,7 +24,7 @@ vision:
   batches_per_read: 1
   selection: {inner_fraction: 0.2, monitor: loss, patience: 5, min_delta: 0.0, refit: true}
   calibrate: true
-tactile:
+vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
   optimizer: {_target_: torch.optim.AdamW, _partial_: true, lr: 0.0005, weight_decay: 0.01, fused: true}
   lr_schedule: {_target_: torch.optim.lr_scheduler.CosineAnnealingLR, _partial_: true, T_max: "${..epochs}"}
@@ -30,12 +33,6 @@ tactile:
   batches_per_read: 16
   selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
   calibrate: true
-proprio:
-  net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
-  optimizer: {_target_: torch.optim.AdamW, _partial_: true, lr: 0.0005, weight_decay: 0.01, fused: true}
-  lr_schedule: {_target_: torch.optim.lr_scheduler.CosineAnnealingLR, _partial_: true, T_max: "${..epochs}"}
-  epochs: 100            # at most
-  batch_size: 64
-  batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
-  calibrate: true
+vision: *image
+tactile: *vector
+proprio: *vector

@@ -233,7 +233,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--every-nth", type=int, default=None, help="default: the data config's every_nth"
     )
-    parser.add_argument("--topic", help="camera topic (default: the data config's vision topic)")
+    parser.add_argument("--topic", help="camera topic (default: the data config's camera's)")
+    parser.add_argument(
+        "--sense", help="the image sense whose camera to export (default: the data config's only one)"
+    )
     parser.add_argument(
         "--data",
         default="simulated",
@@ -250,11 +253,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         topic, every_nth = args.topic, args.every_nth
         if topic is None or every_nth is None:
-            camera = parse_data_config(load_data_config(args.data)).streams.get("vision")
-            if camera is None:
+            data = parse_data_config(load_data_config(args.data))
+            images = [m for m in data.streams if data.kind(m) == "image"]
+            if args.sense is not None and args.sense not in images:
                 raise ExportError(
-                    f"data config {args.data!r} has no streams.vision: pass --topic and --every-nth"
+                    f"--sense {args.sense}: not an image sense of data config {args.data!r} "
+                    f"({images})"
                 )
+            if args.sense is None and len(images) != 1:
+                raise ExportError(
+                    f"data config {args.data!r} has {len(images)} image senses {images}: pass "
+                    "--sense, or --topic and --every-nth"
+                )
+            camera = data.streams[args.sense or images[0]]
             topic = topic or camera.topic
             every_nth = every_nth if every_nth is not None else camera.every_nth
         export_frames(

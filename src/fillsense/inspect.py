@@ -260,7 +260,8 @@ def inspect_dataset(path: str | Path, data: DataConfig | None = None) -> dict[st
 
     annotated: Counter = Counter()
     n_images = None
-    ann = path / "annotations.json"
+    cameras = [data.streams[m] for m in data.images] if data else []
+    ann = path / (cameras[0].annotations if cameras else "annotations.json")
     if ann.exists():
         try:
             images = json.loads(ann.read_text())["images"]
@@ -268,8 +269,8 @@ def inspect_dataset(path: str | Path, data: DataConfig | None = None) -> dict[st
             annotated.update(str(im.get("recording", "?")) for im in images)
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             problems.append(f"{ann}: not a COCO file ({type(e).__name__}: {e})")
-    elif data and data.vision:
-        problems.append(f"{ann}: missing (the vision stream needs container boxes)")
+    elif cameras:
+        problems.append(f"{ann}: missing (the camera's image sense needs container boxes)")
 
     unlisted = [n for n in names if n not in set(listed)]
     absent = [n for n in listed if n not in set(names)]

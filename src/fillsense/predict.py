@@ -52,8 +52,9 @@ def _settings(run: TrainedRun):
     raw = OmegaConf.to_container(run.cfg.data, resolve=True)
     data = parse_data_config(raw)
     if data.held.method == "manifest":
-        # a new recording has no manifest row: find the held phase from the fingertips
-        method = "force" if "tactile" in data.modalities else "none"
+        # a new recording has no manifest row: find the held phase from the force sense
+        force = data.held.modality
+        method = "force" if force in data.modalities and data.kind(force) == "vector" else "none"
         log.warning(
             "the run used data.held.method=manifest; new recordings have no manifest, using %s",
             method,
@@ -62,38 +63,52 @@ def _settings(run: TrainedRun):
     return ingest_settings(data)
 
 
-def _boxes(run: TrainedRun, settings, recordings: list[Path], annotations: Path | None):
-    if not settings.vision_topic:
-        return None
-    if annotations is not None:
-        try:
-            return Boxes.load(annotations)
-        except AnnotationError as e:
-            raise PredictError(str(e)) from None
-    fixed = (run.cfg.data.get("preprocess") or {}).get("fixed_box")
-    if fixed:
-        for _, _, _, msg in Bag(recordings[0]).messages(
-            [settings.vision_topic], lazy=[settings.vision_topic]
-        ):
-            img, _ = decode(msg.decode())
-            return FixedBox(list(fixed), (img.shape[1], img.shape[0]))
-    uses_vision = "vision" in run.modalities
-    raise PredictError(
-        "vision needs the container's box: pass --annotations (a COCO file, e.g. from "
-        "fillsense.export_frames and CVAT) or set data.preprocess.fixed_box in the run's data "
-        "config"
-        + (
-            "; or use a run of a strategy without vision (tactile, proprio, or a "
-            "fusion with modalities=[tactile,proprio])"
-            if uses_vision
-            else ""
+def _boxes(
+    run: TrainedRun, settings, recordings: list[Path], annotations: Path | dict | None
+) -> dict[str, Any]:
+    """Each camera's container boxes: its file of ``annotations`` (one file for every
+    camera, or a file per image sense), else the run's ``data.preprocess.fixed_box``."""
+    if not isinstance(annotations, dict):
+        annotations = {m: annotations for m in settings.images} if annotations else {}
+    if unknown := sorted(set(annotations) - set(settings.images)):
+        raise PredictError(
+            f"--annotations names {unknown}, not an image sense of the run's data "
+            f"({list(settings.images)})"
         )
-    )
+    fixed = (run.cfg.data.get("preprocess") or {}).get("fixed_box")
+    out: dict[str, Any] = {}
+    for m, camera in settings.images.items():
+        if m in annotations:
+            try:
+                out[m] = Boxes.load(annotations[m])
+            except AnnotationError as e:
+                raise PredictError(str(e)) from None
+            continue
+        if fixed:
+            for _, _, _, msg in Bag(recordings[0]).messages([camera.topic], lazy=[camera.topic]):
+                img, _ = decode(msg.decode())
+                out[m] = FixedBox(list(fixed), (img.shape[1], img.shape[0]))
+                break
+            continue
+        uses_images = any(m in settings.images for m in run.modalities)
+        raise PredictError(
+            f"{m} needs the container's box: pass --annotations (a COCO file, e.g. from "
+            "fillsense.export_frames and CVAT; [SENSE=]FILE per camera) or set "
+            "data.preprocess.fixed_box in the run's data config"
+            + (
+                "; or use a run of a strategy without a camera (e.g. tactile, proprio, or a "
+                "fusion with modalities=[tactile,proprio])"
+                if uses_images
+                else ""
+            )
+        )
+    return out
 
 
 def predict(
-    run: TrainedRun, recordings: list[Path], annotations: Path | None = None
+    run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
 ) -> list[dict[str, Any]]:
+    """``annotations``: one COCO file for every camera, or {image sense: file}."""
     settings = _settings(run)
     boxes = _boxes(run, settings, recordings, annotations)
     names = run.class_names
@@ -108,7 +123,7 @@ def predict(
             ) from None
         except IngestError as e:
             raise PredictError(str(e)) from None
-        batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm)
+        batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm, settings.images)
         with torch.no_grad():
             rec = run.module.evaluate(batch)
         probs = rec["probs"].numpy()
@@ -159,18 +174,37 @@ def format_table(results: list[dict], run: TrainedRun) -> str:
     return "\n".join(lines)
 
 
+def _annotation_files(given: list[str] | None) -> Path | dict[str, Path] | None:
+    if not given:
+        return None
+    if len(given) == 1 and "=" not in given[0]:
+        return Path(given[0])
+    out = {}
+    for g in given:
+        sense, eq, file = g.partition("=")
+        if not eq:
+            raise PredictError(f"--annotations {g}: with several, give each as SENSE=FILE")
+        out[sense] = Path(file)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fillsense.predict", description=__doc__)
     ap.add_argument("run", type=Path, help="a trained run directory or a sweep directory")
     ap.add_argument("recordings", type=Path, nargs="+")
     ap.add_argument("--strategy", help="with a sweep directory: the best run of this strategy")
-    ap.add_argument("--annotations", type=Path, help="COCO boxes of the container")
+    ap.add_argument(
+        "--annotations",
+        action="append",
+        metavar="[SENSE=]FILE",
+        help="COCO boxes of the container: one file for every camera, or SENSE=FILE for each",
+    )
     ap.add_argument("--output", type=Path, help="write the predictions as JSON here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     try:
         run = load_run(args.run, args.strategy)
-        results = predict(run, args.recordings, args.annotations)
+        results = predict(run, args.recordings, _annotation_files(args.annotations))
     except (RunError, PredictError) as e:
         print(f"fillsense.predict: error: {e}", file=sys.stderr)
         return 2

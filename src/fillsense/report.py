@@ -35,6 +35,8 @@ PAPER = {
     "mid_fusion": (90.6, 3.7),
     "sensor_fusion": (82.8, 6.8),
 }
+# The paper's senses: its fusions fuse all three (conf/data/simulated.yaml keeps the names).
+PAPER_SENSES = ("vision", "tactile", "proprio")
 # The paper's seven classes (conf/data/simulated.yaml): Table 1 is beside runs of these only.
 PAPER_CLASSES = (
     "bottle_empty",
@@ -176,7 +178,7 @@ def _paper(
     if set(class_names) != set(PAPER_CLASSES) or len(class_names) != len(PAPER_CLASSES):
         return None
     fusion = len(modalities) > 1
-    if fusion and sorted(modalities) != ["proprio", "tactile", "vision"]:
+    if fusion and sorted(modalities) != sorted(PAPER_SENSES):
         return None
     if strategy == "mid_fusion" and flat.get("strategy.stacking") != "in_sample":
         return None

@@ -4,7 +4,7 @@ corrupted at increasing levels, or missing (MultiBench-style robustness curves).
 A RUN is a trained run directory or a sweep directory (every trained run below it; runs of
 one strategy are averaged over seeds). Corruptions act on the normalised inputs: Gaussian
 noise of ``level`` standard deviations, dropout of a ``level`` share of the values (set to
-the training mean), and for vision blur (sigma ``level`` px), occlusion (a square of
+the training mean), and for every image sense blur (sigma ``level`` px), occlusion (a square of
 ``level`` x the image side) and brightness (pixels x (1 + level))."""
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ LEVELS = {
     "occlusion": [0.0, 0.25, 0.5, 0.75],
     "brightness": [0.0, -0.5, 0.5, 1.0],
 }
-VISION_ONLY = ("blur", "occlusion", "brightness")
+IMAGE_ONLY = ("blur", "occlusion", "brightness")
 
 
 def _blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -116,7 +116,7 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
 
     for m in modalities:
         for kind, levels in LEVELS.items():
-            if kind in VISION_ONLY and m != "vision":
+            if kind in IMAGE_ONLY and dm.config.kind(m) != "image":
                 continue
             for level in levels:
                 rows.append(

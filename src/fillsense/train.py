@@ -145,7 +145,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     s = cfg.strategy
     kind = strategy_of(s)
     modalities = kind.senses(cfg.modalities, list(cfg.data.modalities))
-    kind.check(modalities, list(cfg.data.modalities), cfg.unimodal)
+    kind.check(modalities, list(cfg.data.modalities), cfg)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")

@@ -6,6 +6,7 @@ import csv
 import json
 import logging
 import os
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -40,14 +41,16 @@ def identity_collate(batch):
 
 
 def to_batch(
-    arrays: dict[str, np.ndarray], norm: dict[str, tuple[np.ndarray, np.ndarray]]
+    arrays: dict[str, np.ndarray],
+    norm: dict[str, tuple[np.ndarray, np.ndarray]],
+    images: Collection[str],
 ) -> dict[str, torch.Tensor]:
-    """Cache-format arrays (images uint8 N x S x S x 3) to normalised network inputs; the one
-    transform of training, validation and prediction."""
+    """Cache-format arrays (images uint8 N x S x S x 3, for the senses in ``images``) to
+    normalised network inputs; the one transform of training, validation and prediction."""
     batch: dict[str, torch.Tensor] = {}
     for m, x in arrays.items():
         mean, std = norm[m]
-        if m == "vision":
+        if m in images:
             x = (x.astype(np.float32) / 255.0 - mean) / std
             batch[m] = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
         else:
@@ -99,8 +102,10 @@ class CachedSamples(torch.utils.data.Dataset):
         labels: np.ndarray,
         rows: np.ndarray,
         norm: dict[str, tuple[np.ndarray, np.ndarray]],
+        images: Collection[str],
     ) -> None:
         self.arrays, self.labels, self.rows, self.norm = arrays, labels, rows, norm
+        self.images = images
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -111,7 +116,9 @@ class CachedSamples(torch.utils.data.Dataset):
         sorted_rows = rows[order]
         inverse = np.argsort(order)
         batch = to_batch(
-            {m: np.asarray(a[sorted_rows])[inverse] for m, a in self.arrays.items()}, self.norm
+            {m: np.asarray(a[sorted_rows])[inverse] for m, a in self.arrays.items()},
+            self.norm,
+            self.images,
         )
         batch["label"] = torch.from_numpy(self.labels[rows].astype(np.int64))
         batch["index"] = torch.from_numpy(rows.astype(np.int64))
@@ -193,7 +200,7 @@ class FillDataModule(L.LightningDataModule):
         rng = np.random.default_rng(self.seed)
         for m, a in self.arrays.items():
             rows = self.train_rows
-            if m == "vision":
+            if self.config.kind(m) == "image":
                 rows = np.sort(rng.choice(rows, min(len(rows), 2000), replace=False))
                 x = np.asarray(a[rows], np.float32) / 255.0
                 mean, std = x.mean(axis=(0, 1, 2)), x.std(axis=(0, 1, 2))
@@ -256,7 +263,7 @@ class FillDataModule(L.LightningDataModule):
 
     def dataset(self, rows: np.ndarray, modalities: list[str] | None = None) -> CachedSamples:
         arrays = {m: a for m, a in self.arrays.items() if modalities is None or m in modalities}
-        return CachedSamples(arrays, self.labels, rows, self.norm)
+        return CachedSamples(arrays, self.labels, rows, self.norm, self.config.images)
 
     def loader(
         self,
@@ -294,7 +301,9 @@ class FillDataModule(L.LightningDataModule):
                 self.device_cache_fraction,
             )
             if device is not None:
-                self._device_cache = DeviceCache(self.arrays, self.labels, self.norm, device)
+                self._device_cache = DeviceCache(
+                    self.arrays, self.labels, self.norm, device, self.config.images
+                )
             self._device_cache_decided = True
         return self._device_cache
 

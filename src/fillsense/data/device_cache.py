@@ -87,8 +87,9 @@ class DeviceCache:
         labels: np.ndarray,
         norm: dict[str, tuple[np.ndarray, np.ndarray]],
         device: torch.device,
+        images: tuple[str, ...],
     ) -> None:
-        self.device = device
+        self.device, self.images = device, images
         self.arrays = {m: _to_device(arrays[m], device) for m in sorted(arrays)}
         self.labels = torch.from_numpy(labels.astype(np.int64)).to(device)
         self.norm = {
@@ -108,7 +109,7 @@ class DeviceCache:
         for m in modalities:
             x = self.arrays[m][rows]
             mean, std = self.norm[m]
-            if m == "vision":  # uint8 N x S x S x 3 -> float N x 3 x S x S, as to_batch
+            if m in self.images:  # uint8 N x S x S x 3 -> float N x 3 x S x S, as to_batch
                 x = ((x.to(torch.float32) / 255.0 - mean) / std).permute(0, 3, 1, 2).contiguous()
             else:
                 x = (x - mean) / std

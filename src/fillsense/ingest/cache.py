@@ -123,9 +123,9 @@ def find_recordings(dataset: Path) -> dict[str, Path]:
     return found
 
 
-def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None]:
+def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
     """One job per recording (its shard named by the recording's content and the settings),
-    and the container boxes."""
+    and each camera's container boxes."""
     dataset = s.dataset_dir
     if not dataset.is_dir():
         raise IngestError(
@@ -143,10 +143,10 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None]:
         raise IngestError(
             f"{dataset / 'manifest.csv'} lists {absent}, which are not in {dataset / 'recordings'}"
         )
-    boxes = None
-    if s.vision_topic:
+    boxes: dict[str, Boxes] = {}
+    for m, camera in s.images.items():
         try:
-            boxes = Boxes.load(dataset / "annotations.json")
+            boxes[m] = Boxes.load(dataset / camera.annotations)
         except AnnotationError as e:
             raise IngestError(str(e)) from None
     settings_key = json_digest([CACHE_FORMAT, s.fingerprint()])
@@ -155,7 +155,7 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None]:
     for rec, path in recordings.items():
         row = manifest[rec]
         files = _file_key(path, digests)
-        key = json_digest([settings_key, rec, row, files, boxes.digest(rec) if boxes else None])
+        key = json_digest([settings_key, rec, row, files, _boxes_key(boxes, rec)])
         jobs.append(
             RecordingJob(
                 rec, path, row["label"], row, s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
@@ -163,6 +163,14 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], Boxes | None]:
         )
     digests.save()
     return jobs, boxes
+
+
+def _boxes_key(boxes: dict[str, Boxes], recording: str) -> Any:
+    """The recording's boxes in its shard's key: none, one camera's digest (as it was when
+    vision was the one camera), or every camera's."""
+    if len(boxes) <= 1:
+        return next(iter(boxes.values())).digest(recording) if boxes else None
+    return {m: b.digest(recording) for m, b in boxes.items()}
 
 
 def cache_key(s: IngestSettings) -> str:
@@ -179,7 +187,7 @@ def _assembled_key(s: IngestSettings, kept: list[RecordingJob], skipped: dict[st
     return json_digest([json_digest([CACHE_FORMAT, s.fingerprint()]), names])[:16]
 
 
-def _build_shard(job: RecordingJob, boxes: Boxes | None, s: IngestSettings) -> dict:
+def _build_shard(job: RecordingJob, boxes: dict[str, Boxes], s: IngestSettings) -> dict:
     import cv2
 
     cv2.setNumThreads(1)
@@ -219,7 +227,7 @@ def ingest(s: IngestSettings, progress: bool = True) -> Path:
 
 def _build(
     jobs: list[RecordingJob],
-    boxes: Boxes | None,
+    boxes: dict[str, Boxes],
     s: IngestSettings,
     final: Path,
     key: str,
@@ -262,7 +270,7 @@ def _build(
 
 
 def _run(
-    todo: list[RecordingJob], boxes: Boxes | None, s: IngestSettings, progress: bool
+    todo: list[RecordingJob], boxes: dict[str, Boxes], s: IngestSettings, progress: bool
 ) -> dict[str, str]:
     """Build the shards of ``todo``; returns the bad recordings with their errors (all of
     them: one bad recording does not stop the others)."""
@@ -325,7 +333,7 @@ def _assemble(
             m: np.lib.format.open_memmap(
                 tmp / f"{m}.npy",
                 mode="w+",
-                dtype=np.uint8 if m == "vision" else np.float32,
+                dtype=np.uint8 if s.kind(m) == "image" else np.float32,
                 shape=(n, *dims[m]),
             )
             for m in s.modalities

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from fillsense.ingest.data_config import DataConfig, HeldConfig, VectorStream
+from fillsense.ingest.data_config import DataConfig, HeldConfig, ImageStream, VectorStream
 from fillsense.ingest.fields import Source
 
 
@@ -17,12 +17,11 @@ class IngestSettings:
     cache_dir: Path
     modalities: tuple[str, ...]
     class_names: tuple[str, ...]
-    vision_topic: str | None
-    every_nth: int
-    sources: dict[str, tuple[Source, ...]]  # selected non-visual modality -> its sources
+    images: dict[str, ImageStream]  # selected image sense -> its camera
+    sources: dict[str, tuple[Source, ...]]  # selected vector sense -> its sources
     time_base: str
     held: HeldConfig
-    lead: str  # "": the lowest-rate selected sense, resolved per recording
+    lead: str  # a selected sense; "": the lowest-rate vector sense, resolved per recording
     slop_ms: float
     window_ms: float
     image_size: int
@@ -37,12 +36,26 @@ class IngestSettings:
         d = asdict(self)
         for k in ("dataset_dir", "cache_dir", "workers", "on_bad_recording"):
             d.pop(k)
+        # which COCO file holds the boxes changes nothing: their content keys each shard
+        images = {m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()}
+        del d["images"]
+        if set(images) <= {"vision"}:
+            # no camera, or one named vision: the form of the three fixed senses, whose keys
+            # (and so the caches, and the seeds of the nets trained on them) stay as they were
+            camera = images.get("vision")
+            d["vision_topic"] = camera["topic"] if camera else None
+            d["every_nth"] = camera["every_nth"] if camera else 1
+        else:
+            d["images"] = images
         return d
+
+    def kind(self, sense: str) -> str:
+        return "image" if sense in self.images else "vector"
 
 
 def ingest_settings(cfg: DataConfig) -> IngestSettings:
     """The ingestion settings of a parsed data config."""
-    vision, pre = cfg.vision, cfg.preprocess
+    pre = cfg.preprocess
     held = cfg.held
     if held.method != "force":  # thresholds that do not apply stay out of the cache key
         held = replace(
@@ -53,14 +66,14 @@ def ingest_settings(cfg: DataConfig) -> IngestSettings:
             min_duration_s=0.0,
             smooth_s=0.0,
         )
-    lead = cfg.sync.lead or ("vision" if vision else "")
+    images = {m: cfg.streams[m] for m in cfg.images}
+    lead = cfg.sync.lead or next(iter(images), "")  # the (first) camera leads by default
     return IngestSettings(
         dataset_dir=cfg.dataset_dir,
         cache_dir=cfg.cache_dir,
         modalities=cfg.modalities,
         class_names=cfg.class_names,
-        vision_topic=vision.topic if vision else None,
-        every_nth=vision.every_nth if vision else 1,
+        images=images,
         sources={
             m: s.sources for m in cfg.modalities if isinstance(s := cfg.streams[m], VectorStream)
         },

@@ -8,13 +8,13 @@ predict all read this object; ``parse_data_config`` is the one way to get it.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from fillsense.ingest.fields import FieldError, Source, sources_from_config
 
-MODALITIES = ("vision", "tactile", "proprio")
 HELD_METHODS = ("force", "manifest", "none")
 TIME_BASES = ("header", "log")
 ON_BAD_RECORDING = ("fail", "skip")
@@ -29,17 +29,31 @@ class DataConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ImageStream:
-    """A camera topic (CompressedImage or Image): every n-th frame by header stamp."""
+    """A camera topic (CompressedImage or Image): every n-th frame by header stamp, cropped
+    around the container's COCO boxes (``annotations``, a file in the dataset folder) and
+    resized."""
 
+    kind: ClassVar[str] = "image"
     topic: str
     every_nth: int
+    annotations: str
 
 
 @dataclass(frozen=True)
 class VectorStream:
     """Numbers from one or more topics, concatenated in the order of ``sources``."""
 
+    kind: ClassVar[str] = "vector"
     sources: tuple[Source, ...]
+
+
+# A sense's ``type`` in the data config: what it is read as, and which net it gets (a CNN for
+# an image, an MLP for a vector: conf/unimodal/).
+SENSE_TYPES = {"image": ImageStream, "vector": VectorStream}
+# A sense's name becomes a file name, a batch key and a config key (unimodal.<sense>): a
+# lowercase identifier, none of the batch's other keys nor of conf/unimodal/'s own.
+SENSE_NAME = re.compile(r"[a-z][a-z0-9_]*")
+RESERVED_NAMES = ("label", "index", "features", "lead_ns", "name", *SENSE_TYPES)
 
 
 @dataclass(frozen=True)
@@ -89,7 +103,7 @@ class SplitConfig:
 class DataConfig:
     dataset_dir: Path
     cache_dir: Path
-    modalities: tuple[str, ...]  # the selected senses, in MODALITIES order
+    modalities: tuple[str, ...]  # the selected senses, in the order of streams
     class_names: tuple[str, ...]
     streams: dict[str, ImageStream | VectorStream]  # every configured sense, config order
     time_base: str
@@ -107,10 +121,14 @@ class DataConfig:
     device_cache_fraction: float
     device_cache_accelerator: str
 
+    def kind(self, sense: str) -> str:
+        """The sense's type: ``image`` or ``vector`` (``SENSE_TYPES``)."""
+        return self.streams[sense].kind
+
     @property
-    def vision(self) -> ImageStream | None:
-        """The camera stream when vision is selected."""
-        return self.streams["vision"] if "vision" in self.modalities else None
+    def images(self) -> tuple[str, ...]:
+        """The selected image senses (cameras), in the order of ``modalities``."""
+        return tuple(m for m in self.modalities if self.kind(m) == "image")
 
     def topics(self) -> list[Topic]:
         """Every topic of every configured stream, in config order (what inspect checks)."""
@@ -198,12 +216,28 @@ def _flag(value: Any, where: str) -> bool:
 
 def _stream(name: str, cfg: Any) -> ImageStream | VectorStream:
     where = f"data.streams.{name}"
-    if name == "vision":
-        c = _section(cfg, where, ImageStream)
-        if not isinstance(c["topic"], str) or not c["topic"]:
-            raise DataConfigError(f"{where}.topic must name the camera topic, got {c['topic']!r}")
-        return ImageStream(c["topic"], _integer(c["every_nth"], f"{where}.every_nth", 1))
-    c = _section(cfg, where, VectorStream)
+    if not SENSE_NAME.fullmatch(str(name)) or name in RESERVED_NAMES:
+        raise DataConfigError(
+            f"{where}: a sense's name must be a lowercase identifier ([a-z][a-z0-9_]*) other "
+            f"than {list(RESERVED_NAMES)}, got {name!r}"
+        )
+    if not isinstance(cfg, dict):
+        raise DataConfigError(f"{where} must be a mapping, got {cfg!r}")
+    if "type" not in cfg:
+        raise DataConfigError(f"{where}: missing key 'type' ({' or '.join(SENSE_TYPES)})")
+    kind = _choice(cfg["type"], f"{where}.type", tuple(SENSE_TYPES))
+    c = _section({k: v for k, v in cfg.items() if k != "type"}, where, SENSE_TYPES[kind])
+    if kind == "image":
+        for key in ("topic", "annotations"):
+            if not isinstance(c[key], str) or not c[key]:
+                raise DataConfigError(
+                    f"{where}.{key} must name the camera "
+                    + ("topic" if key == "topic" else "boxes' COCO file in data.dataset_dir")
+                    + f", got {c[key]!r}"
+                )
+        return ImageStream(
+            c["topic"], _integer(c["every_nth"], f"{where}.every_nth", 1), c["annotations"]
+        )
     try:
         return VectorStream(tuple(sources_from_config(name, c)))
     except FieldError as e:
@@ -221,7 +255,7 @@ def _held(cfg: Any, vector: set[str]) -> HeldConfig:
         if c["modality"] not in vector:
             raise DataConfigError(
                 f"data.held.method=force reads data.held.modality={c['modality']!r}, which is "
-                f"not a selected non-visual modality ({sorted(vector)}); select it, or use "
+                f"not a selected vector sense ({sorted(vector)}); select it, or use "
                 "data.held.method=manifest"
             )
         if numbers["off_threshold"] > numbers["on_threshold"]:
@@ -274,17 +308,6 @@ def parse_data_config(data: dict[str, Any]) -> DataConfig:
     """``data`` is the composed ``data`` config as a plain dict (resolved); ``_target_`` is
     Hydra's and ignored. Raises DataConfigError naming the key."""
     c = _section({k: v for k, v in data.items() if k != HYDRA_TARGET}, "data", DataConfig)
-    mods = c["modalities"]
-    if (
-        not isinstance(mods, list | tuple)
-        or not mods
-        or any(m not in MODALITIES for m in mods)
-        or len(set(mods)) != len(mods)
-    ):
-        raise DataConfigError(
-            f"data.modalities must be a non-empty subset of {MODALITIES}, got {mods!r}"
-        )
-    mods = tuple(m for m in MODALITIES if m in mods)
     classes = c["class_names"]
     if (
         not isinstance(classes, list | tuple)
@@ -299,15 +322,20 @@ def parse_data_config(data: dict[str, Any]) -> DataConfig:
         raise DataConfigError(
             f"data.streams must map each sense to its topics, got {raw_streams!r}"
         )
-    if unknown := sorted(set(raw_streams) - set(MODALITIES)):
-        raise DataConfigError(f"data.streams: unknown sense(s) {unknown}; known: {MODALITIES}")
-    for m in mods:
-        if m not in raw_streams:
-            raise DataConfigError(
-                f"data.modalities has {m!r} but data.streams.{m} is not "
-                "configured: add its topic and fields"
-            )
     streams = {name: _stream(name, s) for name, s in raw_streams.items()}
+    mods = c["modalities"]
+    if not isinstance(mods, list | tuple) or not mods or len(set(mods)) != len(mods):
+        raise DataConfigError(
+            f"data.modalities must list distinct senses of data.streams {list(streams)}, "
+            f"got {mods!r}"
+        )
+    for m in mods:
+        if m not in streams:
+            raise DataConfigError(
+                f"data.modalities has {m!r} but data.streams.{m} is not configured: add it "
+                f"(type image or vector, its topic and fields); configured: {list(streams)}"
+            )
+    mods = tuple(m for m in streams if m in mods)
     vector = {m for m in mods if isinstance(streams[m], VectorStream)}
     for key in ("dataset_dir", "cache_dir"):
         if not isinstance(c[key], str | Path) or not str(c[key]):

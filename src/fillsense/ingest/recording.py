@@ -23,7 +23,7 @@ from fillsense.ingest.sync import match_nearest, window_mean
 
 log = logging.getLogger(__name__)
 
-SourceKey = tuple[str, str]  # (modality, topic)
+SourceKey = tuple[str, str]  # (sense, topic)
 
 
 class IngestError(ValueError):
@@ -46,13 +46,14 @@ class SourceSamples:
 
 @dataclass
 class Read:
-    """What the read stage gathered: every source's samples, the camera's stamps in bag
+    """What the read stage gathered: every source's samples, each camera's stamps in bag
     order and the frames of the every-n-th rule taken on the way (valid while the stamps
     never go back)."""
 
-    samples: dict[str, list[SourceSamples]]  # modality -> one per source
-    frame_stamps: list[int]
-    frames_on_the_way: dict[int, tuple[int, Any]]  # bag position -> (stamp, lazy message)
+    samples: dict[str, list[SourceSamples]]  # vector sense -> one per source
+    frame_stamps: dict[str, list[int]]  # image sense -> its camera's stamps
+    # image sense -> bag position -> (stamp, lazy message)
+    frames_on_the_way: dict[str, dict[int, tuple[int, Any]]]
 
 
 @dataclass(frozen=True)
@@ -80,29 +81,30 @@ def ingest_recording(
     bag_path: Path,
     recording: str,
     held_row: dict[str, Any] | None,
-    boxes: Boxes | None,
+    boxes: dict[str, Boxes] | None,
     s: IngestSettings,
 ) -> tuple[dict, dict]:
-    """Arrays {"lead_ns", "vision", <modality>, "stamp_<modality>"} and stats."""
+    """Arrays {"lead_ns", <sense>, "stamp_<sense>"} and stats; ``boxes``: each image
+    sense's container boxes."""
     bag = Bag(bag_path)
     dropped: Counter = Counter()
     warnings: list[str] = []
     read = _read(bag, s, dropped)
-    frames = _camera_frames(bag, read, s, recording, warnings) if s.vision_topic else []
+    frames = {m: _camera_frames(bag, read, s, m, recording, warnings) for m in s.images}
     arrays = _source_arrays(read, dropped, bag_path, recording, warnings)
     windows = _held_windows(s, arrays, held_row, bag_path, recording)
     aligned = _align(s, arrays, frames, windows, dropped)
     total = len(aligned.lead_t)
-    images = None
-    if s.vision_topic:
-        images, aligned = _crops(frames, aligned, boxes, s, recording, dropped)
+    images: dict[str, list[np.ndarray]] = {}
+    if s.images:
+        images, aligned = _crops(frames, aligned, boxes or {}, s, recording, dropped)
     if len(aligned.lead) == 0:
         raise IngestError(
             f"{recording}: no sample left after filtering ({total} lead samples; "
             f"dropped: {_fmt(dropped)}); check data.held thresholds, "
             "data.sync.slop_ms and the annotations"
         )
-    out = _samples(aligned, arrays, images, s)
+    out = _samples(aligned, arrays, images, frames, s)
     for line in bag.damage():
         log.warning("%s: %s", recording, line)
         warnings.append(line)
@@ -125,15 +127,20 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
     for ss in samples.values():
         for st in ss:
             by_topic.setdefault(st.source.topic, []).append(st)
-    camera = [s.vision_topic] if s.vision_topic else []
-    topics = list(by_topic) + camera
+    cameras: dict[str, list[str]] = {}  # camera topic -> the image senses it gives
+    for m, c in s.images.items():
+        cameras.setdefault(c.topic, []).append(m)
+    camera = list(cameras)
+    topics = list(by_topic) + [c for c in camera if c not in by_topic]
     bag.check_topics(topics)
-    read = Read(samples, [], {})
+    read = Read(samples, {m: [] for m in s.images}, {m: {} for m in s.images})
     for topic, t, _, msg in bag.messages(topics, time_base=s.time_base, lazy=camera):
-        if topic == s.vision_topic:
-            if len(read.frame_stamps) % s.every_nth == 0:
-                read.frames_on_the_way[len(read.frame_stamps)] = (t, msg)
-            read.frame_stamps.append(t)
+        if topic in cameras:
+            for m in cameras[topic]:
+                stamps = read.frame_stamps[m]
+                if len(stamps) % s.images[m].every_nth == 0:
+                    read.frames_on_the_way[m][len(stamps)] = (t, msg)
+                stamps.append(t)
             continue
         for st in by_topic[topic]:
             try:
@@ -159,13 +166,14 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
 
 
 def _camera_frames(
-    bag: Bag, read: Read, s: IngestSettings, recording: str, warnings: list[str]
+    bag: Bag, read: Read, s: IngestSettings, sense: str, recording: str, warnings: list[str]
 ) -> list[tuple[int, Any]]:
-    """The used camera frames (``fillsense.bags.frames``), as (stamp, lazy message) in
-    frame-index order; where stamps went back, the camera topic is read again for them."""
-    picked = every_nth_frame(read.frame_stamps, s.every_nth)
-    if list(picked) == list(read.frames_on_the_way):
-        return list(read.frames_on_the_way.values())
+    """The used frames of one camera (``fillsense.bags.frames``), as (stamp, lazy message)
+    in frame-index order; where stamps went back, the camera topic is read again for them."""
+    topic = s.images[sense].topic
+    picked = every_nth_frame(read.frame_stamps[sense], s.images[sense].every_nth)
+    if list(picked) == list(read.frames_on_the_way[sense]):
+        return list(read.frames_on_the_way[sense].values())
     msg = (
         f"{recording}: camera stamps are not monotonic; sorted by stamp and "
         "read the camera topic again"
@@ -173,7 +181,7 @@ def _camera_frames(
     log.warning(msg)
     warnings.append(msg)
     found = {}
-    camera = bag.messages([s.vision_topic], time_base=s.time_base, lazy=[s.vision_topic])
+    camera = bag.messages([topic], time_base=s.time_base, lazy=[topic])
     for pos, (_, t, _, m) in enumerate(camera):
         if pos in picked:
             found[pos] = (t, m)
@@ -238,16 +246,22 @@ def _held_windows(s: IngestSettings, arrays, held_row, bag_path, recording):
 def _align(
     s: IngestSettings,
     arrays: dict[SourceKey, tuple[np.ndarray, np.ndarray]],
-    frames: list[tuple[int, Any]],
+    frames: dict[str, list[tuple[int, Any]]],
     windows: list[tuple[int, int]],
     dropped: Counter,
 ) -> Alignment:
-    """The lead (the used camera frames, else the lowest-rate selected sense) inside the held
-    windows, each paired with the nearest sample of every source within the slop; a lead
-    sample without a partner is dropped."""
-    if s.vision_topic and s.lead == "vision":
-        lead_t = np.array([t for t, _ in frames], np.int64)
-        lead_key = None
+    """The lead (the used frames of the lead camera, else the lead or lowest-rate vector
+    sense) inside the held windows, each paired with the nearest sample of every source and
+    the nearest used frame of every other camera within the slop; a lead sample without a
+    partner is dropped."""
+    # the cameras' used frames (in frame-index order: sorted by stamp), as partners
+    stamps = {
+        (m, s.images[m].topic): (np.array([t for t, _ in frames[m]], np.int64), None)
+        for m in s.images
+    }
+    if s.lead in s.images:
+        lead_key = (s.lead, s.images[s.lead].topic)
+        lead_t = stamps[lead_key][0]
     else:
         lead_mod = s.lead or min(
             s.sources, key=lambda m: len(arrays[(m, s.sources[m][0].topic)][0])
@@ -257,7 +271,7 @@ def _align(
     keep = inside(lead_t, windows)
     dropped["not held"] += int((~keep).sum())
     aligned = Alignment(lead_t, np.flatnonzero(keep), {})
-    for key, (t, _) in arrays.items():
+    for key, (t, _) in {**arrays, **stamps}.items():
         if key == lead_key:
             aligned = aligned.paired(key, aligned.lead)
             continue
@@ -269,49 +283,58 @@ def _align(
 
 
 def _crops(
-    frames: list[tuple[int, Any]],
+    frames: dict[str, list[tuple[int, Any]]],
     aligned: Alignment,
-    boxes: Boxes | None,
+    boxes: dict[str, Boxes],
     s: IngestSettings,
     recording: str,
     dropped: Counter,
-) -> tuple[list[np.ndarray], Alignment]:
-    """The container crop of each aligned camera frame; a frame without a box or that does
-    not decode is dropped, with its partners."""
-    images, good = [], []
-    for pos, i in enumerate(aligned.lead):
-        t, lazy_msg = frames[i]
-        box = boxes.lookup(recording, t, s.box_tolerance_ms * 1e6) if boxes else None
-        if box is None:
-            dropped["no box"] += 1
-            continue
-        try:
-            msg = lazy_msg.decode()
-            size = image_size(msg) or boxes.frame_size(recording)
-            images.append(
-                preprocess(msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert)
-            )
-        except ImageError as e:
-            dropped["undecodable image"] += 1
-            log.warning("%s: frame %d dropped: %s", recording, t, e)
-            continue
-        good.append(pos)
+) -> tuple[dict[str, list[np.ndarray]], Alignment]:
+    """The container crop of each aligned frame of every camera; a sample one of whose
+    frames has no box or does not decode is dropped, with its partners."""
+    images: dict[str, list[np.ndarray]] = {m: [] for m in s.images}
+    good = []
+    for pos in range(len(aligned.lead)):
+        crops = {}
+        for m, camera in s.images.items():
+            t, lazy_msg = frames[m][aligned.partners[(m, camera.topic)][pos]]
+            b = boxes.get(m)
+            box = b.lookup(recording, t, s.box_tolerance_ms * 1e6) if b else None
+            if box is None:
+                dropped["no box"] += 1
+                break
+            try:
+                msg = lazy_msg.decode()
+                size = image_size(msg) or b.frame_size(recording)
+                crops[m] = preprocess(
+                    msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert
+                )
+            except ImageError as e:
+                dropped["undecodable image"] += 1
+                log.warning("%s: frame %d dropped: %s", recording, t, e)
+                break
+        else:
+            for m, crop in crops.items():
+                images[m].append(crop)
+            good.append(pos)
     return images, aligned.keep(np.asarray(good, np.int64))
 
 
 def _samples(
     aligned: Alignment,
     arrays: dict[SourceKey, tuple[np.ndarray, np.ndarray]],
-    images: list[np.ndarray] | None,
+    images: dict[str, list[np.ndarray]],
+    frames: dict[str, list[tuple[int, Any]]],
     s: IngestSettings,
 ) -> dict[str, np.ndarray]:
-    """The recording's samples: each sense's vectors (its sources concatenated, averaged over
-    the window where one is set) and stamps."""
+    """The recording's samples: each camera's crops, each vector sense's vectors (its
+    sources concatenated, averaged over the window where one is set), and their stamps."""
     lead_ns = aligned.stamps
     out: dict[str, np.ndarray] = {"lead_ns": lead_ns}
-    if images is not None:
-        out["vision"] = np.stack(images).astype(np.uint8)
-        out["stamp_vision"] = lead_ns
+    for m, crops in images.items():
+        out[m] = np.stack(crops).astype(np.uint8)
+        used = aligned.partners[(m, s.images[m].topic)]
+        out[f"stamp_{m}"] = np.array([frames[m][j][0] for j in used], np.int64)
     for m, sources in s.sources.items():
         parts = []
         for k, src in enumerate(sources):

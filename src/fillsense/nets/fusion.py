@@ -10,15 +10,16 @@ from fillsense.nets.mlp import dense_stack
 
 
 class SensorFusionNet(nn.Module):
-    """Early fusion: a convolutional arm for the image and a dense arm for the other senses
-    (concatenated in sorted modality order), joined and classified. Arms follow the inputs:
-    without vision there is no conv arm."""
+    """Early fusion: a convolutional arm for each image sense (``images``, in sorted order)
+    and one dense arm over the vector senses (concatenated in sorted order), joined and
+    classified. Arms follow the inputs: without an image sense there is no conv arm."""
 
     def __init__(
         self,
         *,
         dims: dict[str, tuple[int, ...]],
         num_classes: int,
+        images: Sequence[str] = (),
         conv_blocks: int = 4,
         channels: int = 16,
         conv_dense: int = 100,
@@ -28,15 +29,17 @@ class SensorFusionNet(nn.Module):
     ) -> None:
         super().__init__()
         self.dims = {m: tuple(d) for m, d in dims.items()}
-        self.dense_inputs = sorted(m for m in dims if m != "vision")
+        if unknown := sorted(set(images) - set(dims)):
+            raise ValueError(f"images {unknown} are not among the inputs {sorted(dims)}")
+        self.dense_inputs = sorted(m for m in dims if m not in images)
         width = 0
-        self.conv = None
-        if "vision" in dims:
-            size = dims["vision"][0]
+        self.conv = nn.ModuleDict()
+        for m in sorted(images):  # created first, in this order: the initial weights follow
+            size = dims[m][0]
             convs, flat = conv_stack(
                 image_size=size, blocks=conv_blocks_for(size, conv_blocks), channels=channels
             )
-            self.conv = nn.Sequential(convs, nn.Linear(flat, conv_dense), nn.ReLU())
+            self.conv[m] = nn.Sequential(convs, nn.Linear(flat, conv_dense), nn.ReLU())
             width += conv_dense
         self.dense = None
         if self.dense_inputs:
@@ -46,9 +49,7 @@ class SensorFusionNet(nn.Module):
         self.head = nn.Sequential(join_stack, nn.Linear(out, num_classes))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        parts = []
-        if self.conv is not None:
-            parts.append(self.conv(batch["vision"]))
+        parts = [arm(batch[m]) for m, arm in self.conv.items()]
         if self.dense is not None:
             parts.append(self.dense(torch.cat([batch[m] for m in self.dense_inputs], dim=1)))
         return self.head(torch.cat(parts, dim=1))

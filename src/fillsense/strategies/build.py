@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from fillsense.data import FillDataModule
-from fillsense.ingest import DataConfigError
+from fillsense.ingest import DataConfigError, parse_data_config
 from fillsense.nets import use_channels_last
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.metrics import LearningCurve
@@ -68,17 +68,34 @@ def check_selection(where: str, c: DictConfig) -> None:
         )
 
 
-def net_inputs(modality: str, dims: dict) -> dict[str, int]:
-    """The input keyword of a unimodal net builder: image side for the CNN, width for MLPs."""
-    d = dims[modality]
-    return {"image_size": d[0]} if modality == "vision" else {"in_dim": d[0]}
+def sense_kinds(cfg: DictConfig) -> dict[str, str]:
+    """Every sense of a composed (or a run's) config and its type, ``image`` or ``vector``:
+    what its data config says (``DataConfig.kind``)."""
+    data = parse_data_config(OmegaConf.to_container(cfg.data, resolve=True))
+    return {m: data.kind(m) for m in data.streams}
 
 
-def sample_shape(modality: str, dims: dict) -> tuple[int, ...]:
-    """The shape of one sample of ``modality`` in a batch: the cache keeps an image as
+def recipe_key(unimodal: DictConfig, sense: str, kind: str) -> str:
+    """The entry of conf/unimodal/ that trains ``sense``: its own (``unimodal.<sense>``) where
+    the recipe has one, else its type's (``unimodal.image``, ``unimodal.vector``)."""
+    return sense if sense in unimodal else kind
+
+
+def unimodal_recipe(unimodal: DictConfig, sense: str, kind: str) -> DictConfig:
+    return unimodal[recipe_key(unimodal, sense, kind)]
+
+
+def net_inputs(kind: str, dims) -> dict[str, int]:
+    """The input keyword of a unimodal net builder for a sense of type ``kind`` and cache
+    dims ``dims``: image side for the CNN, width for MLPs."""
+    return {"image_size": dims[0]} if kind == "image" else {"in_dim": dims[0]}
+
+
+def sample_shape(kind: str, dims) -> tuple[int, ...]:
+    """The shape of one sample of a sense in a batch: the cache keeps an image as
     side x side x 3, a batch holds it channels first."""
-    d = tuple(dims[modality])
-    return (3, d[0], d[1]) if modality == "vision" else d
+    d = tuple(dims)
+    return (3, d[0], d[1]) if kind == "image" else d
 
 
 def class_prior(labels: np.ndarray, num_classes: int) -> torch.Tensor:
@@ -127,7 +144,7 @@ def unimodal_net(
 ) -> nn.Module:
     """The unimodal net of ``modality`` trained on ``rows`` (the training split, or a fold
     of it), from the store when this seed has trained it already."""
-    ucfg = cfg.unimodal[modality]
+    ucfg = unimodal_recipe(cfg.unimodal, modality, dm.config.kind(modality))
     material = {
         "cache": dm.meta["key"],
         "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
@@ -156,7 +173,7 @@ def unimodal_net(
             f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
         )
     L.seed_everything(seed, workers=True, verbose=False)
-    net = unimodal_skeleton(ucfg, modality, dm.dims, dm.num_classes)
+    net = unimodal_skeleton(ucfg, dm.config.kind(modality), dm.dims[modality], dm.num_classes)
     name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
     def train(net: nn.Module) -> None:
@@ -165,10 +182,11 @@ def unimodal_net(
     return store.get_or_train(key, material, net, train)
 
 
-def unimodal_skeleton(ucfg: DictConfig, modality: str, dims: dict, num_classes: int) -> nn.Module:
-    """The recipe's untrained net of ``modality``; wrapped in a temperature when the recipe
-    calibrates (``calibrate: true``), so that the temperature is stored with the weights."""
-    net = instantiate(ucfg.net, **net_inputs(modality, dims), num_classes=num_classes)
+def unimodal_skeleton(ucfg: DictConfig, kind: str, dims, num_classes: int) -> nn.Module:
+    """The recipe's untrained net of a sense of type ``kind`` and cache dims ``dims``; wrapped
+    in a temperature when the recipe calibrates (``calibrate: true``), so that the
+    temperature is stored with the weights."""
+    net = instantiate(ucfg.net, **net_inputs(kind, dims), num_classes=num_classes)
     return TemperatureScaled(net) if ucfg.get("calibrate") else net
 
 

@@ -30,7 +30,9 @@ from fillsense.strategies.build import (
     check_batching,
     check_selection,
     class_prior,
+    recipe_key,
     sample_shape,
+    sense_kinds,
     stacking_features,
     unimodal_net,
     unimodal_skeleton,
@@ -124,10 +126,10 @@ class Strategy(ABC):
         return list(self.modalities)
 
     def check(
-        self, modalities: list[str], available: list[str], unimodal: DictConfig | None = None
+        self, modalities: list[str], available: list[str], cfg: DictConfig | None = None
     ) -> None:
-        """Before any work: its senses and the recipe of every unimodal net it uses (a kind
-        with settings of its own checks them too)."""
+        """Before any work: its senses and, given the composed config, the recipe of every
+        unimodal net it uses (a kind with settings of its own checks them too)."""
         name = self.name
         if missing := [m for m in modalities if m not in available]:
             raise StrategyError(
@@ -136,17 +138,22 @@ class Strategy(ABC):
                 "modalities=[...] from those"
             )
         if not self.fuses and len(modalities) != 1:
-            raise StrategyError(f"strategy {name} uses one modality, got {modalities}")
+            raise StrategyError(
+                f"strategy {name} uses one modality, got {modalities}; pick it with "
+                f"modalities=[<sense>] (one of {available})"
+            )
         if self.fuses and len(modalities) < 2:
             raise StrategyError(
                 f"strategy {name} fuses at least two modalities, got "
                 f"{modalities}; pass e.g. modalities=[vision,tactile], or use "
                 f"strategy={modalities[0] if modalities else 'tactile'}"
             )
-        if unimodal is not None:
+        if cfg is not None:
+            kinds = sense_kinds(cfg)
             for m in self.unimodal_nets(modalities):
-                check_batching(f"unimodal.{m}", unimodal[m])
-                check_selection(f"unimodal.{m}", unimodal[m])
+                key = recipe_key(cfg.unimodal, m, kinds[m])
+                check_batching(f"unimodal.{key}", cfg.unimodal[key])
+                check_selection(f"unimodal.{key}", cfg.unimodal[key])
 
     @abstractmethod
     def build(
@@ -166,6 +173,13 @@ class Strategy(ABC):
         """The module with untrained weights, to load a run's checkpoint into."""
 
 
+def unimodal_skeleton_of(cfg: DictConfig, sense: str, dims: dict, num_classes: int):
+    """The untrained unimodal net of ``sense`` by the config's recipe (conf/unimodal/)."""
+    kind = sense_kinds(cfg)[sense]
+    recipe = cfg.unimodal[recipe_key(cfg.unimodal, sense, kind)]
+    return unimodal_skeleton(recipe, kind, dims[sense], num_classes)
+
+
 class Unimodal(Strategy):
     """One sense, its unimodal net (conf/unimodal/)."""
 
@@ -178,9 +192,7 @@ class Unimodal(Strategy):
 
     def skeleton(self, cfg, dims, num_classes, modalities):
         (m,) = modalities
-        return UnimodalModule(
-            net=unimodal_skeleton(cfg.unimodal[m], m, dims, num_classes), modality=m
-        )
+        return UnimodalModule(net=unimodal_skeleton_of(cfg, m, dims, num_classes), modality=m)
 
 
 class Vote(Strategy):
@@ -211,7 +223,7 @@ class Vote(Strategy):
         return VoteModule(nets=nets, rule=self.rule, prior=prior), None
 
     def skeleton(self, cfg, dims, num_classes, modalities):
-        nets = {m: unimodal_skeleton(cfg.unimodal[m], m, dims, num_classes) for m in modalities}
+        nets = {m: unimodal_skeleton_of(cfg, m, dims, num_classes) for m in modalities}
         # the prior is a buffer of the checkpoint: a placeholder until it is loaded
         prior = torch.full((num_classes,), 1.0 / num_classes) if self.rule == "product" else None
         return VoteModule(nets=nets, rule=self.rule, prior=prior)
@@ -244,8 +256,8 @@ class TrainedFusion(Strategy):
     def epochs(self) -> int:
         return int(self._epochs)
 
-    def check(self, modalities, available, unimodal=None) -> None:
-        super().check(modalities, available, unimodal)
+    def check(self, modalities, available, cfg=None) -> None:
+        super().check(modalities, available, cfg)
         check_batching(
             "strategy", {"batch_size": self.batch_size, "batches_per_read": self.batches_per_read}
         )
@@ -317,7 +329,7 @@ class MidFusion(TrainedFusion):
 
     def skeleton(self, cfg, dims, num_classes, modalities):
         def uni(m: str):
-            return unimodal_skeleton(cfg.unimodal[m], m, dims, num_classes)
+            return unimodal_skeleton_of(cfg, m, dims, num_classes)
 
         if self.evaluate_with == "fold_mean":
             nets = {m: FoldMean([uni(m) for _ in range(self.folds)]) for m in modalities}
@@ -339,6 +351,7 @@ class SensorFusion(TrainedFusion):
         L.seed_everything(int(cfg.seed), workers=True, verbose=False)
         module = self._module(
             dm.dims,
+            {m: dm.config.kind(m) for m in modalities},
             dm.num_classes,
             modalities,
             optimizer=instantiate(self.optimizer),
@@ -349,13 +362,16 @@ class SensorFusion(TrainedFusion):
         return module, lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
 
     def skeleton(self, cfg, dims, num_classes, modalities):
-        return self._module(dims, num_classes, modalities)
+        return self._module(dims, sense_kinds(cfg), num_classes, modalities)
 
     def _module(
-        self, dims, num_classes: int, modalities: list[str], **training: Any
+        self, dims, kinds: dict[str, str], num_classes: int, modalities: list[str], **training: Any
     ) -> SensorFusionModule:
         net = instantiate(
-            self.net, dims={m: tuple(dims[m]) for m in modalities}, num_classes=num_classes
+            self.net,
+            dims={m: tuple(dims[m]) for m in modalities},
+            images=[m for m in modalities if kinds[m] == "image"],
+            num_classes=num_classes,
         )
-        shapes = {m: sample_shape(m, dims) for m in modalities}
+        shapes = {m: sample_shape(kinds[m], dims[m]) for m in modalities}
         return SensorFusionModule(net=net, modalities=modalities, shapes=shapes, **training)

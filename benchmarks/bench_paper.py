@@ -119,7 +119,9 @@ def _vision_net(ucfg, dm, channels_last: bool):
     from fillsense.strategies.build import net_inputs
 
     L.seed_everything(0, verbose=False)
-    net = instantiate(ucfg.net, **net_inputs("vision", dm.dims), num_classes=dm.num_classes)
+    net = instantiate(
+        ucfg.net, **net_inputs("image", dm.dims["vision"]), num_classes=dm.num_classes
+    )
     return use_channels_last(net) if channels_last else net
 
 

@@ -95,7 +95,7 @@ def main() -> None:
     def unimodal(m):
         net = instantiate(
             cfg.unimodal[m].net,
-            **net_inputs(m, dm.dims),
+            **net_inputs(dm.config.kind(m), dm.dims[m]),
             num_classes=nc,
         )
         return UnimodalModule(
@@ -106,11 +106,16 @@ def main() -> None:
         )
 
     def sensor():
-        net = instantiate(cfg.strategy.net, dims=dm.dims, num_classes=nc)
+        net = instantiate(
+            cfg.strategy.net,
+            dims=dm.dims,
+            images=[m for m in dm.dims if dm.config.kind(m) == "image"],
+            num_classes=nc,
+        )
         return SensorFusionModule(
             net=net,
             modalities=list(dm.dims),
-            shapes={m: sample_shape(m, dm.dims) for m in dm.dims},
+            shapes={m: sample_shape(dm.config.kind(m), dm.dims[m]) for m in dm.dims},
             optimizer=instantiate(cfg.strategy.optimizer),
             step_rows=int(cfg.strategy.batch_size),
         )

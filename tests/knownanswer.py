@@ -207,15 +207,17 @@ def data_config(dataset: Path, cache: Path) -> dict:
         "class_names": CLASSES,
         "streams": {
             "tactile": {
+                "type": "vector",
                 "sources": [
                     {"topic": t, "fields": ["wrench.force.x", "wrench.force.y", "wrench.force.z"]}
                     for t in TACTILE_TOPICS
-                ]
+                ],
             },
             "proprio": {
+                "type": "vector",
                 "sources": [
                     {"topic": PROPRIO_TOPIC, "names": SELECTED, "fields": ["position", "effort"]}
-                ]
+                ],
             },
         },
         "time_base": "header",

@@ -34,7 +34,7 @@ def _keys(cfg: dict) -> list[tuple[str, ...]]:
     camera stream's."""
     paths = [(k,) for k in cfg if k != "_target_"]
     paths += [(s, k) for s in SECTIONS for k in cfg[s]]
-    paths += [("streams", "vision", k) for k in cfg["streams"]["vision"]]
+    paths += [("streams", "vision", k) for k in cfg["streams"]["vision"] if k != "type"]
     return paths
 
 
@@ -50,8 +50,9 @@ def _without(cfg: dict, path: tuple[str, ...]) -> dict:
 def test_the_shipped_config_parses_into_typed_sections(shipped):
     cfg = parse_data_config(shipped)
     assert cfg.modalities == ("vision", "tactile", "proprio")
-    assert isinstance(cfg.streams["vision"], ImageStream) and cfg.vision.every_nth == 10
-    assert isinstance(cfg.streams["tactile"], VectorStream)
+    assert isinstance(cfg.streams["vision"], ImageStream)
+    assert cfg.streams["vision"].every_nth == 10 and cfg.images == ("vision",)
+    assert isinstance(cfg.streams["tactile"], VectorStream) and cfg.kind("tactile") == "vector"
     assert cfg.held.method == "force" and cfg.held.smooth_s == 0.1
     assert cfg.ingest_workers == 2 and cfg.split.method == "recording"
     assert [t.name for t in cfg.topics()] == ["vision", "tactile", "proprio"]
@@ -93,7 +94,23 @@ def test_bad_values_name_the_key(shipped):
         (bad("preprocess", "invert", "yes"), r"data.preprocess.invert must be true or false"),
         (bad("preprocess", "fixed_box", [1, 2]), r"data.preprocess.fixed_box must be null or"),
         (shipped | {"ingest_workers": 0}, r"data.ingest_workers must be an integer >= 1"),
-        (shipped | {"streams": shipped["streams"] | {"smell": {}}}, r"unknown sense\(s\)"),
+        (
+            shipped | {"streams": shipped["streams"] | {"smell": {}}},
+            r"data.streams.smell: missing key 'type' \(image or vector\)",
+        ),
+        (
+            shipped | {"streams": shipped["streams"] | {"smell": {"type": "odour"}}},
+            r"data.streams.smell.type must be one of \['image', 'vector'\], got 'odour'",
+        ),
+        (
+            shipped | {"streams": shipped["streams"] | {"Wrist-FT": {"type": "vector"}}},
+            r"data.streams.Wrist-FT: a sense's name must be a lowercase identifier",
+        ),
+        (
+            shipped | {"streams": shipped["streams"] | {"label": {"type": "vector"}}},
+            r"data.streams.label: a sense's name must be .* other than",
+        ),
+        (shipped | {"modalities": ["vision", "smell"]}, r"data.streams.smell is not configured"),
     ]
     for cfg, message in cases:
         with pytest.raises(DataConfigError, match=message):
@@ -125,7 +142,7 @@ def test_inspect_and_export_frames_report_the_parsers_error(tmp_path: Path, caps
     robot = tmp_path / "arm.yaml"
     robot.write_text(yaml.safe_dump(cfg))
     assert load_data_config(str(robot))["streams"]["vision"] == {
-        "topic": cfg["streams"]["vision"]["topic"]
+        k: cfg["streams"]["vision"][k] for k in ("type", "topic", "annotations")
     }
     message = "data.streams.vision: missing key(s) ['every_nth']"
     assert inspect_main([str(tmp_path), "--data", str(robot)]) == 2

@@ -74,13 +74,15 @@ def test_ingestion_and_export_use_the_same_frames(tmp_path: Path):
     cfg = data_config(tmp_path, tmp_path)
     cfg |= {
         "modalities": ["vision"],
-        "streams": {"vision": {"topic": "/cam", "every_nth": 2}},
+        "streams": {
+            "vision": {"type": "image", "topic": "/cam", "every_nth": 2, "annotations": "-"}
+        },
         "held": cfg["held"] | {"method": "none"},
         "preprocess": cfg["preprocess"] | {"image_size": 8, "margin": 0.0, "invert": False},
     }
     s = ingest_settings(parse_data_config(cfg))
     box = FixedBox([0, 0, 40, 30], (40, 30))
-    arrays, stats = ingest_recording(tmp_path / "bag", "bag", None, box, s)
+    arrays, stats = ingest_recording(tmp_path / "bag", "bag", None, {"vision": box}, s)
     assert any("camera stamps are not monotonic" in w for w in stats["warnings"])
     expected = [10**18 + STAMPS[p] * 10**6 for p in PICKED]
     assert arrays["lead_ns"].tolist() == expected

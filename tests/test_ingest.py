@@ -213,14 +213,17 @@ def test_manifest_problems_are_errors(tiny_dataset: Path, tmp_path: Path):
 
 def test_bad_data_configs_name_the_key(tiny_dataset: Path, tmp_path: Path):
     cfg = data_config(tiny_dataset, tmp_path)
-    with pytest.raises(DataConfigError, match=r"data.modalities must be a non-empty subset"):
+    with pytest.raises(DataConfigError, match=r"data.modalities has 'smell' but data.streams"):
         ingest_settings(parse_data_config(cfg | {"modalities": ["smell"]}))
     with pytest.raises(DataConfigError, match=r"data.held.method must be one of"):
         ingest_settings(parse_data_config(cfg | {"held": cfg["held"] | {"method": "magic"}}))
     with pytest.raises(DataConfigError, match=r"data.sync.lead='vision' is not a selected"):
         ingest_settings(parse_data_config(cfg | {"modalities": ["tactile", "proprio"]}))
     bad_src = cfg["streams"] | {
-        "tactile": {"sources": [{"topic": "/t", "fields": ["fx"], "array": "data"}]}
+        "tactile": {
+            "type": "vector",
+            "sources": [{"topic": "/t", "fields": ["fx"], "array": "data"}],
+        }
     }
     with pytest.raises(DataConfigError, match=r"sources\[0\]: array, key and keys go together"):
         ingest_settings(parse_data_config(cfg | {"streams": bad_src}))
@@ -235,7 +238,7 @@ def _one(tiny_dataset: Path, tmp_path: Path, cfg_changes: dict, rec_index: int =
     for k, v in cfg_changes.items():
         cfg[k] = v
     s = ingest_settings(parse_data_config(cfg))
-    boxes = Boxes.load(tiny_dataset / "annotations.json") if s.vision_topic else None
+    boxes = {m: Boxes.load(tiny_dataset / c.annotations) for m, c in s.images.items()}
     return ingest_recording(
         tiny_dataset / "recordings" / row["recording"], row["recording"], row, boxes, s
     )
@@ -310,13 +313,16 @@ def test_non_cdr_bag_is_refused(tmp_path: Path):
                 "held": cfg["held"] | {"method": "none"},
                 "sync": cfg["sync"] | {"lead": None},
                 "streams": {
-                    "tactile": {"sources": [{"topic": "/test_topic", "fields": ["int32_value"]}]}
+                    "tactile": {
+                        "type": "vector",
+                        "sources": [{"topic": "/test_topic", "fields": ["int32_value"]}],
+                    }
                 },
             }
         )
     )
     with pytest.raises(BagReadError, match="/test_topic is serialized as 'wrong_format'"):
-        ingest_recording(FIXTURES / "rosbag2" / "wrong_rmw_test", "w", {}, None, s)
+        ingest_recording(FIXTURES / "rosbag2" / "wrong_rmw_test", "w", {}, {}, s)
 
 
 # ------------------------------------------------------------ synthetic bags for edge cases
@@ -374,13 +380,15 @@ def _wrench_settings(tmp_path: Path):
                 "sync": cfg["sync"] | {"lead": None, "slop_ms": 3.0},
                 "streams": {
                     "tactile": {
+                        "type": "vector",
                         "sources": [
                             {"topic": f"{f}/wrench", "fields": ["wrench.force.x", "wrench.force.y"]}
                             for f in ("/thumb", "/index")
-                        ]
+                        ],
                     },
                     "proprio": {
-                        "sources": [{"topic": "/joints", "names": ["a"], "fields": ["position"]}]
+                        "type": "vector",
+                        "sources": [{"topic": "/joints", "names": ["a"], "fields": ["position"]}],
                     },
                 },
             }

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra.utils import get_class
 from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
@@ -26,7 +27,7 @@ def _listed(fuses: bool) -> list[str]:
     return [
         s
         for s in strategy_order()
-        if strategy_of(OmegaConf.load(conf / f"{s}.yaml")).fuses == fuses
+        if get_class(OmegaConf.load(conf / f"{s}.yaml")._target_).fuses == fuses
     ]
 
 

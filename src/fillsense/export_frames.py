@@ -235,7 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--topic", help="camera topic (default: the data config's camera's)")
     parser.add_argument(
-        "--sense", help="the image sense whose camera to export (default: the data config's only one)"
+        "--sense",
+        help="the image sense whose camera to export (default: the data config's only one)",
     )
     parser.add_argument(
         "--data",

@@ -12,7 +12,7 @@ defaults:
 
 experiment_name: default
 seed: 0
-modalities: null            # null: the strategy's own; a subset of >= 2 for fusion ablations
+modalities: null            # null: the strategy's own (a fusion: every sense of the data); a subset
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
 reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
 channels_last: false        # the CNNs' images and conv weights in NHWC layout: faster on a GPU

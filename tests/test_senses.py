@@ -221,6 +221,68 @@ def test_a_misnamed_sense_is_refused(arm):
         parse_data_config({**arm["data"], "streams": streams})
 
 
+def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
+    import torch
+
+    from fillsense.ingest.annotations import Boxes
+    from fillsense.ingest.recording import ingest_recording
+    from fillsense.nets import build_sensor_fusion
+
+    # the camera read a second time as another sense, at half the rate: its used frames are
+    # matched to the lead camera's like any other stream's samples
+    overview = {"type": "image", "topic": CAMERA, "every_nth": 2, "annotations": "scene_boxes.json"}
+    data = {**arm["data"], "seed": 0, "streams": arm["data"]["streams"] | {"overview": overview}}
+    cfg = parse_data_config(data | {"modalities": [*SENSES, "overview"]})
+    assert cfg.images == ("scene", "overview")
+    s = ingest_settings(cfg)
+    assert s.lead == "scene" and set(s.fingerprint()["images"]) == {"scene", "overview"}
+    boxes = Boxes.load(arm["dataset"] / "scene_boxes.json")
+    arrays, stats = ingest_recording(
+        arm["dataset"] / "recordings" / "arm_empty_2",
+        "arm_empty_2",
+        None,
+        {"scene": boxes, "overview": boxes},
+        s,
+    )
+    assert len(arrays["lead_ns"]) == SAMPLES // 2 == stats["kept"]  # every other frame
+    assert (arrays["stamp_overview"] == arrays["stamp_scene"]).all()
+    assert np.array_equal(arrays["overview"], arrays["scene"])
+
+    dims = {"scene": (16, 16, 3), "overview": (16, 16, 3), "wrist": (6,), "joints": (6,)}
+    net = build_sensor_fusion(
+        dims=dims, images=["scene", "overview"], num_classes=3, conv_blocks=2, channels=4
+    )
+    assert list(net.conv) == ["overview", "scene"] and net.dense_inputs == ["joints", "wrist"]
+    batch = {m: torch.zeros(5, 3, 16, 16) for m in ("scene", "overview")}
+    batch |= {m: torch.zeros(5, 6) for m in ("wrist", "joints")}
+    assert net(batch).shape == (5, 3)
+
+
+def test_the_ablation_sweeps_every_subset_of_the_datas_senses(arm):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from fillsense.config import sense_subsets
+    from fillsense.paths import CONF_DIR
+
+    assert sense_subsets(["vision", "tactile", "proprio"]) == (
+        "[vision,tactile],[vision,proprio],[tactile,proprio],[vision,tactile,proprio]"
+    )
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose(
+            "train",
+            [
+                f"hydra.searchpath=[file://{arm['root'] / 'conf'}]",
+                "data=arm",
+                "experiment=ablation",
+            ],
+            return_hydra_config=True,
+        )
+    subsets = OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=True)["modalities"]
+    assert subsets.startswith("[scene,wrist],[scene,fingers],")
+    assert subsets.count("[") == 11 and subsets.endswith(",[scene,wrist,fingers,joints]")
+
+
 @pytest.mark.slow
 def test_four_senses_through_every_strategy_predict_robustness_and_the_report(arm, tmp_path):
     import torch

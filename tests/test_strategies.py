@@ -195,7 +195,10 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
             train_config(tiny_cache_cfg, tmp_path, "mid_fusion", ["modalities=[tactile,smell]"]),
             tmp_path / "r",
         )
-    with pytest.raises(StrategyError, match=r"no trained proprio net for seed 0.*strategy=proprio"):
+    with pytest.raises(
+        StrategyError,
+        match=r"no trained proprio net for seed 0.*strategy=unimodal modalities=\\[proprio\\]",
+    ):
         run(
             train_config(tiny_cache_cfg, tmp_path / "empty", "hard_vote", ["reuse_only=true"]),
             tmp_path / "r",

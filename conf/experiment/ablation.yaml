@@ -1,5 +1,6 @@
 # @package _global_
-# Each fusion strategy over each subset of senses, seeds 0-4, recording split.
+# Each fusion strategy over each subset of at least two of the data's senses, seeds 0-4,
+# recording split.
 #   python -m fillsense.train -m experiment=ablation
 experiment_name: ablation
 data:
@@ -11,5 +12,5 @@ hydra:
   sweeper:
     params:
       strategy: ${strategies.fusions}
-      modalities: "[vision,tactile],[vision,proprio],[tactile,proprio],[vision,tactile,proprio]"
+      modalities: ${fillsense.subsets:${data.modalities}}   # [vision,tactile],...,[vision,tactile,proprio]
       seed: range(0,5)

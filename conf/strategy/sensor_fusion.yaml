@@ -1,5 +1,5 @@
-# One net over the raw senses: a conv arm (4 blocks, dense) for the image, a dense arm (4 x 100)
-# for the rest, joined in 100 units, three more dense layers, the output layer.
+# One net over the raw senses: a conv arm (4 blocks, dense) for each image sense, a dense arm
+# (4 x 100) over the vector senses, joined in 100 units, three more dense layers, the output layer.
 _target_: fillsense.strategies.kinds.SensorFusion
 name: sensor_fusion
 modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset

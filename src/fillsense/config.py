@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from itertools import combinations
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +13,19 @@ from omegaconf import DictConfig, OmegaConf
 
 from fillsense.ingest.data_config import DataConfigError
 from fillsense.paths import CONF_DIR
+
+
+def sense_subsets(senses: Sequence[str]) -> str:
+    """Every subset of at least two ``senses`` as a Hydra sweep list, smallest first, each in
+    the senses' order: ``[vision,tactile],[vision,proprio],[tactile,proprio],[vision,...]``
+    (``${fillsense.subsets:${data.modalities}}``, experiment=ablation)."""
+    senses = list(senses)
+    return ",".join(
+        "[" + ",".join(c) + "]" for n in range(2, len(senses) + 1) for c in combinations(senses, n)
+    )
+
+
+OmegaConf.register_new_resolver("fillsense.subsets", sense_subsets, replace=True)
 
 
 def compose_config(name: str, overrides: list[str] | None = None) -> DictConfig:

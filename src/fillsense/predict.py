@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 from fillsense.atomic import write_text
 from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
-from fillsense.ingest import IngestError, ingest_settings, parse_data_config
+from fillsense.ingest import DataConfigError, IngestError, ingest_settings, parse_data_config
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.images import decode
 from fillsense.ingest.recording import ingest_recording
@@ -50,7 +50,10 @@ class FixedBox:
 
 def _settings(run: TrainedRun):
     raw = OmegaConf.to_container(run.cfg.data, resolve=True)
-    data = parse_data_config(raw)
+    try:
+        data = parse_data_config(raw)
+    except DataConfigError as e:
+        raise PredictError(f"{run.path}: the run's data config does not parse: {e}") from None
     if data.held.method == "manifest":
         # a new recording has no manifest row: find the held phase from the force sense
         force = data.held.modality

@@ -96,7 +96,15 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
         kind = strategy_of(cfg.strategy)
     except StrategyError as e:
         raise RunError(f"{path}: {e}") from None
-    module = kind.skeleton(cfg, info["dims"], len(info["class_names"]), info["modalities"])
+    from fillsense.ingest import DataConfigError
+
+    try:
+        module = kind.skeleton(cfg, info["dims"], len(info["class_names"]), info["modalities"])
+    except DataConfigError as e:
+        raise RunError(
+            f"{path}: its data config does not parse ({e}); a run of an older fillsense "
+            "(streams without a type): retrain it"
+        ) from None
     try:
         module.load_state_dict(state)
     except RuntimeError as e:

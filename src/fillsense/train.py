@@ -20,6 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.config import sense_subsets  # noqa: F401  (registers ${fillsense.subsets:..})
 from fillsense.hashing import json_digest
 from fillsense.paths import CONF_DIR
 from fillsense.run_files import FAILURE_MARKER

@@ -170,7 +170,7 @@ def unimodal_net(
         raise StrategyError(
             f"strategy {cfg.strategy.name}: no trained {modality} net for seed {cfg.seed} on "
             f"this data and split in {store.root} (reuse_only=true); train it first with "
-            f"strategy={modality} seed={cfg.seed}, or drop reuse_only"
+            f"strategy=unimodal modalities=[{modality}] seed={cfg.seed}, or drop reuse_only"
         )
     L.seed_everything(seed, workers=True, verbose=False)
     net = unimodal_skeleton(ucfg, dm.config.kind(modality), dm.dims[modality], dm.num_classes)

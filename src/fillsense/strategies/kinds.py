@@ -35,6 +35,7 @@ from fillsense.strategies.build import (
     sense_kinds,
     stacking_features,
     unimodal_net,
+    unimodal_recipe,
     unimodal_skeleton,
 )
 from fillsense.strategies.modules import (
@@ -176,8 +177,9 @@ class Strategy(ABC):
 def unimodal_skeleton_of(cfg: DictConfig, sense: str, dims: dict, num_classes: int):
     """The untrained unimodal net of ``sense`` by the config's recipe (conf/unimodal/)."""
     kind = sense_kinds(cfg)[sense]
-    recipe = cfg.unimodal[recipe_key(cfg.unimodal, sense, kind)]
-    return unimodal_skeleton(recipe, kind, dims[sense], num_classes)
+    return unimodal_skeleton(
+        unimodal_recipe(cfg.unimodal, sense, kind), kind, dims[sense], num_classes
+    )
 
 
 class Unimodal(Strategy):

@@ -197,7 +197,7 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
         )
     with pytest.raises(
         StrategyError,
-        match=r"no trained proprio net for seed 0.*strategy=unimodal modalities=\\[proprio\\]",
+        match=r"no trained proprio net for seed 0.*strategy=unimodal modalities=\[proprio\]",
     ):
         run(
             train_config(tiny_cache_cfg, tmp_path / "empty", "hard_vote", ["reuse_only=true"]),

@@ -306,18 +306,14 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         torch.testing.assert_close(four[k], one[k], rtol=0, atol=0)
 
 
-def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path, caplog):
-    """Data with touch and joints only: soft_vote (default: all three senses) fuses those two
-    and says so; an explicit modalities=[...] still names what is missing."""
+def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path):
+    """Data with touch and joints only: soft_vote (default: every sense of the data) fuses
+    those two; an explicit modalities=[...] still names what is missing."""
     two = ["data.modalities=[tactile,proprio]", "data.sync.lead=null"]
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", "soft_vote", two)
-    with caplog.at_level("INFO", logger="fillsense.strategies.kinds"):
-        metrics = run(cfg, tmp_path / "run")
+    assert list(cfg.strategy.modalities) == ["tactile", "proprio"]
+    metrics = run(cfg, tmp_path / "run")
     assert metrics["modalities"] == ["proprio", "tactile"]
-    assert any(
-        "the data has no vision" in r.getMessage() and "fuses proprio, tactile" in r.getMessage()
-        for r in caplog.records
-    )
     _check_files(tmp_path / "run", "soft_vote", ["proprio", "tactile"])
     with pytest.raises(StrategyError, match=r"\['vision'\] are not in the data"):
         run(

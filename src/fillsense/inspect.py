@@ -260,17 +260,20 @@ def inspect_dataset(path: str | Path, data: DataConfig | None = None) -> dict[st
 
     annotated: Counter = Counter()
     n_images = None
+    # each camera's boxes (the image senses' annotations files; as shipped, annotations.json)
     cameras = [data.streams[m] for m in data.images] if data else []
-    ann = path / (cameras[0].annotations if cameras else "annotations.json")
-    if ann.exists():
-        try:
-            images = json.loads(ann.read_text())["images"]
-            n_images = len(images)
-            annotated.update(str(im.get("recording", "?")) for im in images)
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
-            problems.append(f"{ann}: not a COCO file ({type(e).__name__}: {e})")
-    elif cameras:
-        problems.append(f"{ann}: missing (the camera's image sense needs container boxes)")
+    files = dict.fromkeys(c.annotations for c in cameras) or {"annotations.json": None}
+    for name in files:
+        ann = path / name
+        if ann.exists():
+            try:
+                images = json.loads(ann.read_text())["images"]
+                n_images = (n_images or 0) + len(images)
+                annotated.update(str(im.get("recording", "?")) for im in images)
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                problems.append(f"{ann}: not a COCO file ({type(e).__name__}: {e})")
+        elif cameras:
+            problems.append(f"{ann}: missing (a camera's image sense needs container boxes)")
 
     unlisted = [n for n in names if n not in set(listed)]
     absent = [n for n in listed if n not in set(names)]

@@ -107,9 +107,9 @@ class Strategy(ABC):
         return sorted(modalities)
 
     def senses(self, requested: list[str] | None, available: list[str]) -> list[str]:
-        """The senses a run uses: ``modalities=[...]`` where given, else the strategy's own;
-        a fusion whose default includes senses the data does not have fuses the data's (a
-        dataset of touch and joints: ``strategy=soft_vote`` fuses those two), and says so."""
+        """The senses a run uses: ``modalities=[...]`` where given, else the strategy's own
+        (the shipped fusions': every sense of the data, ``${data.modalities}``); a fusion
+        whose yaml lists senses the data does not have fuses the data's, and says so."""
         if requested:
             return sorted(requested)
         absent = [m for m in self.modalities if m not in available]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra.utils import get_class
 from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
@@ -26,7 +27,7 @@ def _listed(fuses: bool) -> list[str]:
     return [
         s
         for s in strategy_order()
-        if strategy_of(OmegaConf.load(conf / f"{s}.yaml")).fuses == fuses
+        if get_class(OmegaConf.load(conf / f"{s}.yaml")._target_).fuses == fuses
     ]
 
 
@@ -195,7 +196,10 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
             train_config(tiny_cache_cfg, tmp_path, "mid_fusion", ["modalities=[tactile,smell]"]),
             tmp_path / "r",
         )
-    with pytest.raises(StrategyError, match=r"no trained proprio net for seed 0.*strategy=proprio"):
+    with pytest.raises(
+        StrategyError,
+        match=r"no trained proprio net for seed 0.*strategy=unimodal modalities=\[proprio\]",
+    ):
         run(
             train_config(tiny_cache_cfg, tmp_path / "empty", "hard_vote", ["reuse_only=true"]),
             tmp_path / "r",
@@ -304,18 +308,14 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
 
 
 @pytest.mark.slow
-def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path, caplog):
-    """Data with touch and joints only: soft_vote (default: all three senses) fuses those two
-    and says so; an explicit modalities=[...] still names what is missing."""
+def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path):
+    """Data with touch and joints only: soft_vote (default: every sense of the data) fuses
+    those two; an explicit modalities=[...] still names what is missing."""
     two = ["data.modalities=[tactile,proprio]", "data.sync.lead=null"]
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", "soft_vote", two)
-    with caplog.at_level("INFO", logger="fillsense.strategies.kinds"):
-        metrics = run(cfg, tmp_path / "run")
+    assert list(cfg.strategy.modalities) == ["tactile", "proprio"]
+    metrics = run(cfg, tmp_path / "run")
     assert metrics["modalities"] == ["proprio", "tactile"]
-    assert any(
-        "the data has no vision" in r.getMessage() and "fuses proprio, tactile" in r.getMessage()
-        for r in caplog.records
-    )
     _check_files(tmp_path / "run", "soft_vote", ["proprio", "tactile"])
     with pytest.raises(StrategyError, match=r"\['vision'\] are not in the data"):
         run(

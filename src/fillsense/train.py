@@ -20,6 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.config import sense_subsets  # noqa: F401  (registers ${fillsense.subsets:..})
 from fillsense.hashing import json_digest
 from fillsense.paths import CONF_DIR
 from fillsense.run_files import FAILURE_MARKER
@@ -145,7 +146,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     s = cfg.strategy
     kind = strategy_of(s)
     modalities = kind.senses(cfg.modalities, list(cfg.data.modalities))
-    kind.check(modalities, list(cfg.data.modalities), cfg.unimodal)
+    kind.check(modalities, list(cfg.data.modalities), cfg)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")

@@ -90,6 +90,14 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     split = json.loads((run_dir / "split.json").read_text())
     assert sorted(int(r["index"]) for r in rows) == sorted(split["val"])
     assert list(run_dir.glob("events.out.tfevents.*"))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir), size_guidance={"images": 0})
+    events.Reload()
+    # every epoch's accuracy, then the final validation's, the one with a confusion figure
+    # (drawn once: a figure costs as much as an epoch)
+    assert len(events.Scalars("val/accuracy")) == (kind.epochs + 1 if kind.trains else 1)
+    assert len(events.Images("val/confusion_matrix")) == 1
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state
     if kind.trains:

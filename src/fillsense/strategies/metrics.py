@@ -177,6 +177,11 @@ class FillMetrics(L.Callback):
         logger = trainer.logger
         if logger is None or not hasattr(logger.experiment, "add_figure"):
             return
+        if trainer.state.fn == "fit":
+            # drawn once, by the final validation that every run ends with (train.run): a
+            # figure costs about 0.2 s, as much as a fusion net's epoch; the per-class
+            # accuracies are logged every epoch
+            return
         from matplotlib import pyplot as plt
 
         from fillsense.plots import confusion_figure

@@ -187,8 +187,9 @@ def unimodal_net(
     material = _net_material(cfg, dm, modality, rows, fold)
     fixed = None
     if fold is not None and ucfg.get("selection") is not None:
-        unimodal_net(cfg, dm, store, modality, dm.train_rows)  # selects, or is in the store
         whole = store_key(versioned(_net_material(cfg, dm, modality, dm.train_rows, None)))
+        if not store.path(whole).exists():
+            unimodal_net(cfg, dm, store, modality, dm.train_rows)  # selects, and stores it
         chosen = store.selected(whole)
         if not chosen or "epochs" not in chosen:
             raise StrategyError(
@@ -213,9 +214,16 @@ def unimodal_net(
     name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
     def train(net: nn.Module) -> dict | None:
-        if fixed is not None:
-            return _train_fixed(cfg, ucfg, dm, store, modality, rows, net, fixed, name)
-        return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
+        if fixed is None:
+            return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
+        # a net trained as another was selected: its epochs, its temperature
+        base = net.net if isinstance(net, TemperatureScaled) else net
+        if cfg.get("channels_last"):
+            use_channels_last(base)
+        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, fixed["epochs"], name)
+        if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
+            net.temperature.fill_(float(fixed["temperature"]))
+        return None
 
     return store.get_or_train(key, material, net, train)
 
@@ -324,10 +332,7 @@ def _train_unimodal(
         # net the temperature was fitted to; README "Model selection and calibration").
         base.load_state_dict(initial)
         base.train()  # predict_logits left it in eval mode (dropout, batch norm)
-        _unimodal_trainer(cfg, best_epoch + 1, _net_logger(store, f"{name}_refit"), []).fit(
-            _unimodal_module(ucfg, base, modality),
-            train_dataloaders=_train_loader(ucfg, dm, rows, modality),
-        )
+        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, best_epoch + 1, f"{name}_refit")
         summary["refit_epochs"] = best_epoch + 1
     log.info("%s: %s", name, summary)
     if logger:
@@ -338,29 +343,24 @@ def _train_unimodal(
     return {**summary, "epochs": best_epoch + 1}
 
 
-def _train_fixed(
+def _fit_epochs(
     cfg: DictConfig,
     ucfg: DictConfig,
     dm: FillDataModule,
     store: ModelStore,
     modality: str,
     rows: np.ndarray,
-    net: nn.Module,
-    fixed: dict,
+    base: nn.Module,
+    epochs: int,
     name: str,
 ) -> None:
-    """Train ``net`` on ``rows`` for ``fixed["epochs"]`` on the recipe's schedule (as the
-    refit does) and give it ``fixed["temperature"]``: a net trained as another was selected."""
-    base = net.net if isinstance(net, TemperatureScaled) else net
-    if cfg.get("channels_last"):
-        use_channels_last(base)
-    _unimodal_trainer(cfg, int(fixed["epochs"]), _net_logger(store, name), []).fit(
+    """``epochs`` of the recipe's training of ``base`` on ``rows``, on its learning-rate
+    schedule, with nothing held out: the refit, and a fold net trained as the whole split's
+    net was selected. Its learning curve goes under ``name``."""
+    _unimodal_trainer(cfg, int(epochs), _net_logger(store, name), []).fit(
         _unimodal_module(ucfg, base, modality),
         train_dataloaders=_train_loader(ucfg, dm, rows, modality),
     )
-    if isinstance(net, TemperatureScaled) and fixed.get("temperature") is not None:
-        net.temperature.fill_(float(fixed["temperature"]))
-    log.info("%s: trained %d epochs, temperature %s", name, fixed["epochs"], fixed["temperature"])
 
 
 def _net_logger(store: ModelStore, version: str) -> TensorBoardLogger | bool:

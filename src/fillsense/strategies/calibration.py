@@ -53,30 +53,9 @@ def fit_temperature(logits: torch.Tensor, labels: torch.Tensor) -> float:
 def calibrated_nll(logits: torch.Tensor, labels: torch.Tensor) -> float:
     """The mean negative log-likelihood of ``labels`` at the best temperature: what a net's
     probabilities are worth once temperature scaling has taken its over- or under-confidence
-    away. A coarse grid over log T in [-3, 3], then golden-section steps around its best
-    point (the loss is smooth in log T); cheap enough for every epoch."""
-    z, y = logits.detach().double(), labels.view(-1, 1)
-
-    def loss(log_t: torch.Tensor) -> torch.Tensor:  # K log-temperatures -> K losses
-        scaled = z.unsqueeze(0) / log_t.exp().view(-1, 1, 1)
-        picked = scaled.gather(2, y.expand(len(log_t), -1, 1).unsqueeze(0).squeeze(0))
-        return (torch.logsumexp(scaled, 2) - picked.squeeze(2)).mean(1)
-
-    grid = torch.linspace(-3.0, 3.0, 13, dtype=torch.float64)
-    coarse = loss(grid)
-    i = int(coarse.argmin())
-    lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
-    best = float(coarse[i])
-    ratio = (5**0.5 - 1) / 2
-    for _ in range(25):
-        a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
-        fa, fb = loss(torch.tensor([a, b], dtype=torch.float64)).tolist()
-        best = min(best, fa, fb)
-        if fa < fb:
-            hi = b
-        else:
-            lo = a
-    return best
+    away (the ``calibrated_loss`` of model selection; a few ms)."""
+    t = fit_temperature(logits, labels)
+    return float(F.cross_entropy(logits.detach().double() / t, labels))
 
 
 def nll(probs: torch.Tensor, labels: torch.Tensor) -> float:

@@ -122,15 +122,23 @@ def known_answer(tmp_path_factory) -> dict:
     return {"root": root, "dataset": dataset, "conf": conf, "cache": cache, "data": data}
 
 
-def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None):
-    """The train config on the known-answer data (its data config found through Hydra)."""
+def searched_data_config(
+    conf: Path, data: str, store: Path, strategy: str, extra: list[str] | None = None
+):
+    """The train config on a data config ``conf/data/<data>.yaml`` of a test's own,
+    found through Hydra's search path."""
     return fillsense_config.compose_config(
         "train",
         [
-            f"hydra.searchpath=[file://{ka['conf']}]",
-            "data=knownanswer",
+            f"hydra.searchpath=[file://{conf}]",
+            f"data={data}",
             f"strategy={strategy}",
-            f"store_dir={ka['root'] / 'store'}",
+            f"store_dir={store}",
             *(extra or []),
         ],
     )
+
+
+def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None):
+    """The train config on the known-answer data."""
+    return searched_data_config(ka["conf"], "knownanswer", ka["root"] / "store", strategy, extra)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import searched_data_config
 from fillsense import config as fillsense_config
 from fillsense.bags import BagWriter
 from fillsense.ingest import DataConfigError, ingest, ingest_settings, parse_data_config
@@ -154,13 +155,12 @@ def arm(tmp_path_factory) -> dict:
 
 
 def train_config(arm: dict, strategy: str, extra: list[str] | None = None):
-    return fillsense_config.compose_config(
-        "train",
+    return searched_data_config(
+        arm["root"] / "conf",
+        "arm",
+        arm["root"] / "store",
+        strategy,
         [
-            f"hydra.searchpath=[file://{arm['root'] / 'conf'}]",
-            "data=arm",
-            f"strategy={strategy}",
-            f"store_dir={arm['root'] / 'store'}",
             "unimodal=paper",  # fixed epochs, no inner split of the few lifts
             "unimodal.image.epochs=1",
             "unimodal.vector.epochs=2",

@@ -3,6 +3,7 @@ learning curves of the store's nets, and keys from content (issue #12)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -85,6 +86,73 @@ def test_the_ece_floor_is_what_a_calibrated_predictor_measures():
     assert 0.05 < floors[300] < 0.09 and floors[1200] < 0.6 * floors[300]
 
 
+def test_the_learning_curve_keeps_each_epochs_inner_logits():
+    """What the temperature is fitted on: the inner rows' logits of every epoch, the last of
+    them those of the trained net."""
+    import lightning as L
+
+    from fillsense.strategies.metrics import LearningCurve
+    from fillsense.strategies.modules import UnimodalModule
+
+    torch.manual_seed(0)
+    x, y = torch.randn(64, 4), torch.randint(0, 3, (64,))
+    batches = torch.utils.data.DataLoader(  # the batches as they are
+        [
+            {"tactile": x[i : i + 16], "label": y[i : i + 16], "index": torch.arange(i, i + 16)}
+            for i in range(0, 64, 16)
+        ],
+        batch_size=None,
+    )
+    net = build_mlp(in_dim=4, num_classes=3, hidden=[8])
+    module = UnimodalModule(
+        net=net, modality="tactile", optimizer=functools.partial(torch.optim.SGD, lr=0.1)
+    )
+    curve = LearningCurve("inner")
+    L.Trainer(
+        max_epochs=3,
+        callbacks=[curve],
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=2,
+    ).fit(module, train_dataloaders=batches, val_dataloaders=batches)
+    assert len(curve.logits) == 3  # one per epoch, none from the sanity check
+    net.eval()
+    torch.testing.assert_close(curve.logits[-1], net(x))
+    assert torch.equal(curve.labels, y)
+    assert not torch.allclose(curve.logits[0], curve.logits[-1])
+
+
+def test_the_lift_wise_floor_is_what_a_calibrated_net_with_lift_errors_measures():
+    """Frames of a lift right or wrong together, calibrated frame by frame: their ECE is the
+    lift-wise floor, far above the independent-sample floor; independent draws measure the
+    latter. The lift bootstrap interval holds the measured ECE."""
+    from fillsense.reliability import ece_floor, ece_of, lift_bootstrap, lift_wise_floor
+
+    rng = np.random.default_rng(1)
+    lifts = np.repeat(np.arange(40), 25)  # 40 lifts of 25 frames
+    conf = np.clip(rng.uniform(0.3, 0.9, 40)[lifts] + rng.normal(0, 0.03, len(lifts)), 0, 1)
+    together, alone = [], []
+    for _ in range(60):
+        together.append(ece_of(conf, rng.random(40)[lifts] < conf))
+        alone.append(ece_of(conf, rng.random(len(conf)) < conf))
+    floor = lift_wise_floor(conf, lifts)
+    idx = np.clip(np.ceil(conf * 15).astype(int) - 1, 0, 14)
+    independent = ece_floor(np.bincount(idx, minlength=15), np.bincount(idx, conf, 15))
+    assert np.mean(together) == pytest.approx(floor, rel=0.15)
+    assert np.mean(alone) == pytest.approx(independent, rel=0.15)
+    assert floor > 2 * independent
+    correct = rng.random(40)[lifts] < conf
+    lo, hi = lift_bootstrap(conf, correct, lifts)
+    assert lo <= ece_of(conf, correct) <= hi and hi - lo > 0.02
+    # the torch ECE of the runs and this one bin alike (the first class the most probable)
+    top = np.clip(conf, 0.41, 0.99)  # off the bin edges (torchmetrics closes bins left)
+    probs = torch.from_numpy(np.stack([top, (1 - top) / 2, (1 - top) / 2], 1)).float()
+    labels = torch.from_numpy((~correct).astype(np.int64))
+    assert ece(probs, labels) == pytest.approx(ece_of(probs[:, 0].numpy(), correct), abs=1e-5)
+
+
 def test_product_vote_is_the_posterior_of_independent_senses():
     """Two senses, class-conditionally independent: p(c | a, b) ~ p(c | a) p(c | b) / p(c)."""
     prior = torch.tensor([0.5, 0.3, 0.2])
@@ -134,6 +202,7 @@ def test_bad_selection_keys_are_named(tiny_cache_cfg, tmp_path):
     for bad, key in (
         ("unimodal.tactile.selection.inner_fraction=1.5", "unimodal.tactile.selection.inner"),
         ("unimodal.tactile.selection.patience=0", "unimodal.tactile.selection.patience"),
+        ("unimodal.tactile.selection.folds=0", "unimodal.tactile.selection.folds"),
         ("unimodal.tactile.selection.monitor=f1", "unimodal.tactile.selection.monitor"),
         ("~unimodal.tactile.selection", "unimodal.tactile.calibrate needs"),
     ):
@@ -168,6 +237,9 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
             "modalities=[tactile,proprio]",
             "unimodal.tactile.epochs=6",
             "unimodal.proprio.epochs=6",
+            # one inner set (k folds: test_k_fold_selection_refits_for_the_folds_mean_epochs)
+            "unimodal.tactile.selection.folds=1",
+            "unimodal.proprio.selection.folds=1",
         ],
     )
     metrics = run(cfg, tmp_path / "run")
@@ -208,6 +280,75 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     tags = _scalars(tmp_path / "paper")[name]
     assert len(tags["train/loss"]) == paper.unimodal.tactile.epochs
     assert "inner/loss" not in tags
+
+
+def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(known_answer):
+    from fillsense.strategies.build import _selection_folds
+
+    data = {
+        **known_answer["data"],
+        "seed": 0,
+        "split": {"method": "recording", "val_fraction": 0.2},
+    }
+    dm = build_datamodule(data, load=["tactile"])
+    dm.setup("fit")
+    splits = _selection_folds(dm, dm.train_rows, 3, seed=7)
+    inner = np.concatenate([held for _, held in splits])
+    assert sorted(inner.tolist()) == sorted(dm.train_rows.tolist())  # each row once
+    for fit, held in splits:
+        assert not set(dm.recordings[fit]) & set(dm.recordings[held])  # whole lifts
+        assert set(dm.labels[held]) <= set(dm.labels[fit])  # a fold net saw every class
+    # a class with one training lift cannot be held out and trained on at once
+    rows = dm.train_rows
+    lifts = np.unique(dm.recordings[rows][dm.labels[rows] == dm.labels[rows][0]])
+    keep = rows[~np.isin(dm.recordings[rows], lifts[1:])]
+    with pytest.raises(Exception, match=r">= 2 training recordings .*unimodal=paper"):
+        _selection_folds(dm, keep, 3, seed=7)
+
+
+@pytest.mark.slow
+def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_path):
+    store = tmp_path / "store"
+    cfg = train_config(
+        tiny_cache_cfg,
+        store,
+        "tactile",
+        [
+            "unimodal=selected",
+            "data.split.method=sample",
+            "unimodal.tactile.epochs=5",
+            "unimodal.tactile.selection.patience=2",
+            "unimodal.tactile.selection.folds=3",
+        ],
+    )
+    metrics = run(cfg, tmp_path / "run")
+    curves = _scalars(tmp_path / "run")
+    (name,) = [n for n in curves if "_" not in n.removeprefix("tactile_")]
+    folds = [curves[f"{name}_cv{i}of3"] for i in range(3)]
+    best = curves[name]["selection/best_epoch"]
+    assert len(best) == 3  # one step per fold
+    for fold, b in zip(folds, best, strict=True):
+        assert len(fold["inner/loss"]) == len(fold["train/loss"]) >= b + 1
+    epochs = int(np.rint(np.mean(best) + 1))
+    assert len(curves[f"{name}_refit"]["train/loss"]) == epochs
+    (info,) = store.glob("*.json")
+    selected = json.loads(info.read_text())["selected"]
+    assert selected["epochs"] == epochs and selected["folds"] == 3
+    assert selected["temperature"] > 0 and metrics["recipe"] == "selected"
+    with pytest.raises(StrategyError, match=r"selection.refit=true"):
+        run(
+            train_config(
+                tiny_cache_cfg,
+                store,
+                "tactile",
+                [
+                    "unimodal=selected",
+                    "unimodal.tactile.selection.folds=3",
+                    "unimodal.tactile.selection.refit=false",
+                ],
+            ),
+            tmp_path / "r",
+        )
 
 
 def _copy_with_new_times(src: Path, dst: Path) -> Path:
@@ -267,7 +408,7 @@ def test_report_calibration_section_and_reliability_diagram(tmp_path):
 
     def metrics(recipe, seed, strategy="tactile", ece_=0.1):
         return {
-            "run_dir": f"{recipe}/{strategy}/{seed}",
+            "run_dir": str(tmp_path / recipe / strategy / str(seed)),
             "strategy": strategy,
             "modalities": [strategy] if strategy == "tactile" else ["proprio", "tactile"],
             "seed": seed,
@@ -283,7 +424,17 @@ def test_report_calibration_section_and_reliability_diagram(tmp_path):
 
     runs = [metrics(r, s, ece_=0.1 * (s + 1)) for r in ("paper", "selected") for s in (0, 1)]
     runs += [metrics("selected", 0, "hard_vote")]
+    for m in runs[2:4]:  # the selected recipe's runs wrote each sample's confidence
+        d = Path(m["run_dir"])
+        d.mkdir(parents=True)
+        rows = [f"{i},lift{i // 5},{i},a,{'a' if i % 3 else 'b'},0.7" for i in range(10)]
+        (d / "predictions.csv").write_text(
+            "index,recording,stamp_ns,label,pred,confidence\n" + "\n".join(rows) + "\n"
+        )
     summary = calibration_summary(runs)
+    assert summary[0]["lift_floor"] is None and summary[0]["lift_interval"] is None
+    lo, hi = summary[1]["lift_interval"]
+    assert summary[1]["lift_floor"] > 0 and 0 <= lo <= hi
     assert [(c["strategy"], c["variant"]) for c in summary] == [
         ("tactile", "unimodal.name=paper"),
         ("tactile", "unimodal.name=selected"),
@@ -333,7 +484,7 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
     for key, info in folds.items():
         whole = info["as_selected_for"]["net"]
         chosen = wholes[whole]["selected"]
-        assert info["as_selected_for"]["epochs"] == chosen["epochs"] == chosen["best_epoch"] + 1
+        assert info["as_selected_for"]["epochs"] == chosen["epochs"] == chosen["refit_epochs"]
         t_whole = torch.load(store / f"{whole}.pt", weights_only=True)["temperature"]
         assert torch.load(store / f"{key}.pt", weights_only=True)["temperature"] == t_whole
         (name,) = [n for n in curves if n.endswith(key[:8])]

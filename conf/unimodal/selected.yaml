@@ -1,14 +1,17 @@
-# The default recipe: the paper's nets with model selection. An inner validation set is carved
+# The default recipe: the paper's nets with model selection. Inner validation rows are carved
 # from the training split by the outer split's rule (whole recordings, stratified by class,
 # under split=recording; the outer validation split is never seen before the final
-# evaluation); each net trains for at most `epochs`, EarlyStopping stops it when the inner
-# `monitor` has not improved for `patience` epochs and ModelCheckpoint keeps its best epoch;
-# then one temperature per net is fitted on the inner set (calibrated probabilities for the
-# votes and the stacking) and stored with the net. refit: the same initial weights are then
-# trained on the whole training split for the selected number of epochs (keeping the
-# temperature), so the kept net has seen every training lift. AdamW: decoupled weight decay; the
-# learning rate follows a cosine over the epochs. batch_size / batches_per_read as in
-# conf/unimodal/paper.yaml. The MLPs: half the paper's learning rate on twice its batch (a
+# evaluation): `folds` of them, each held out once (k-fold cross-validation; folds: 1 is one
+# inner set of `inner_fraction` instead). On each, the net trains for at most `epochs`,
+# EarlyStopping stops it when the inner `monitor` has not improved for `patience` epochs and
+# ModelCheckpoint keeps its best epoch; one temperature per net is fitted on the kept nets'
+# logits of all inner rows (calibrated probabilities for the votes and the stacking). refit:
+# the same initial weights are then trained on the whole training split for the folds' mean
+# best epoch count (keeping the temperature), so the kept net has seen every training lift
+# (folds > 1 needs it). 3 folds against one inner set of a fifth: every training lift helps
+# select and calibrate (README "Model selection and calibration"). AdamW: decoupled weight
+# decay; the learning rate follows a cosine over the epochs. batch_size / batches_per_read as
+# in conf/unimodal/paper.yaml. The MLPs: half the paper's learning rate on twice its batch (a
 # steadier inner loss for the early stopping to read; measured on the known-answer data of
 # tests/knownanswer.py, README "Model selection and calibration").
 name: selected
@@ -22,7 +25,12 @@ image: &image
   epochs: 30             # at most
   batch_size: 32
   batches_per_read: 1
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 5, min_delta: 0.0, refit: true}
+  # The CNN keeps the epoch of best inner accuracy over its whole budget (patience = epochs):
+  # with lifts held out its inner loss is lowest after 3-5 epochs, while its accuracy on new
+  # lifts still rises (frames of a wrong lift grow confident); selected on the loss it was
+  # 3.6 points under the paper's fixed 10 epochs, on accuracy level with them and better
+  # calibrated (README "Model selection and calibration").
+  selection: {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true}
   calibrate: true
 vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -31,7 +39,7 @@ vector: &vector
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
+  selection: {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
   calibrate: true
 vision: *image
 tactile: *vector

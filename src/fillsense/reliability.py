@@ -1,5 +1,7 @@
 """Reliability bins (per confidence bin: count, summed confidence, correct count) read without
-torch: the ECE of bins summed over runs, and the floor a measured ECE is read against."""
+torch: the ECE of bins summed over runs, and the floors a measured ECE is read against (for
+independent samples, and for samples whose errors come a whole lift at a time), with a lift
+bootstrap of it."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import math
 import numpy as np
 
 RELIABILITY_KEYS = ("count", "confidence_sum", "correct")
+N_BINS = 15  # confidence bins of the ECE and of the reliability diagram
 
 
 def ece_floor(count: list[int], confidence_sum: list[float]) -> float:
@@ -38,3 +41,56 @@ def pooled_ece(count: list[float], confidence_sum: list[float], correct: list[fl
     """The ECE of reliability bins (summed over runs: their samples pooled)."""
     gaps = np.abs(np.asarray(correct, float) - np.asarray(confidence_sum, float))
     return float(gaps.sum() / max(float(np.sum(count)), 1.0))
+
+
+def ece_of(confidence: np.ndarray, correct: np.ndarray) -> float:
+    """The ECE of per-sample confidences and correctness, binned as torchmetrics bins them
+    (bin i holds confidences in (i/N, (i+1)/N])."""
+    confidence, correct = np.asarray(confidence, float), np.asarray(correct, float)
+    if len(confidence) == 0:
+        return float("nan")
+    idx = np.clip(np.ceil(confidence * N_BINS).astype(int) - 1, 0, N_BINS - 1)
+    count = np.bincount(idx, minlength=N_BINS)
+    gaps = np.bincount(idx, correct, N_BINS) - np.bincount(idx, confidence, N_BINS)
+    return float(np.abs(gaps).sum() / count.sum())
+
+
+def lift_wise_floor(
+    confidence: np.ndarray, lifts: np.ndarray, draws: int = 200, seed: int = 0
+) -> float:
+    """The ECE that a perfectly calibrated predictor shows on average when the frames of one
+    lift are right or wrong together: each lift draws one uniform u, a frame of confidence p
+    is right when u < p (so right with probability p, frame by frame). ``ece_floor`` assumes
+    independent samples, the least a floor can be; this is the most, where a net's errors
+    come a whole lift at a time (as with lifts held out)."""
+    confidence = np.asarray(confidence, float)
+    _, lift = np.unique(np.asarray(lifts), return_inverse=True)
+    rng = np.random.default_rng(seed)
+    n_lifts = int(lift.max()) + 1 if len(lift) else 0
+    return float(
+        np.mean([ece_of(confidence, rng.random(n_lifts)[lift] < confidence) for _ in range(draws)])
+    )
+
+
+def lift_bootstrap(
+    confidence: np.ndarray,
+    correct: np.ndarray,
+    lifts: np.ndarray,
+    draws: int = 500,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """A ``level`` interval of the ECE over lifts drawn with replacement (all frames of a
+    drawn lift together): what the measured ECE could have been on other lifts."""
+    confidence, correct = np.asarray(confidence, float), np.asarray(correct, float)
+    _, lift = np.unique(np.asarray(lifts), return_inverse=True)
+    order = np.argsort(lift, kind="stable")
+    starts = np.searchsorted(lift[order], np.arange(int(lift.max()) + 1))
+    groups = np.split(order, starts[1:])
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(draws):
+        pick = np.concatenate([groups[i] for i in rng.integers(0, len(groups), len(groups))])
+        values.append(ece_of(confidence[pick], correct[pick]))
+    lo, hi = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)

@@ -23,7 +23,13 @@ from omegaconf import OmegaConf
 from fillsense.atomic import atomic_path, write_text
 from fillsense.paths import CONF_DIR
 from fillsense.plots import confusion_figure
-from fillsense.reliability import RELIABILITY_KEYS, ece_floor, pooled_ece
+from fillsense.reliability import (
+    RELIABILITY_KEYS,
+    ece_floor,
+    lift_bootstrap,
+    lift_wise_floor,
+    pooled_ece,
+)
 from fillsense.run_files import FAILURE_MARKER
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
@@ -407,12 +413,33 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     return written
 
 
+def lift_confidences(run_dir: Path) -> dict[str, np.ndarray] | None:
+    """Each validation sample's confidence (the strategy's probability of its prediction),
+    correctness and lift, from predictions.csv; None where the run wrote no confidences (a
+    hard vote, or a run older than the column)."""
+    path = Path(run_dir) / "predictions.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or not rows[0].get("confidence"):
+        return None
+    return {
+        "confidence": np.array([float(r["confidence"]) for r in rows]),
+        "correct": np.array([r["pred"] == r["label"] for r in rows], float),
+        "lift": np.array([r["recording"] for r in rows]),
+    }
+
+
 def calibration_summary(runs: list[dict]) -> list[dict]:
     """Per strategy x senses x variant x split (the main table's groups; the unimodal
     recipe is a variant): mean ECE and NLL over the runs that report them (a hard vote's
     vote shares are no probabilities), each fused sense's mean ECE, the reliability
     bins summed over runs, and the ECE of those pooled bins; each ECE with its floor, the
-    ECE a perfectly calibrated predictor shows on as many samples (``ece_floor``)."""
+    ECE a perfectly calibrated predictor shows on as many samples (``ece_floor``). Where the
+    runs' predictions.csv hold confidences, the pooled ECE also gets the lift-wise floor
+    (``lift_floor``: errors a whole lift at a time) and a lift bootstrap interval
+    (``lift_interval``); None where they do not."""
     variant = variants(runs)
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for m in sorted(runs, key=lambda m: m["run_dir"]):
@@ -462,6 +489,15 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
             [int(v) for v in bins["count"]], bins["confidence_sum"].tolist()
         )
         out[-1]["n_samples"] = int(bins["count"].sum())
+        out[-1]["lift_floor"] = out[-1]["lift_interval"] = None
+        per_run = [(m["run_dir"], lift_confidences(m.get("path", m["run_dir"]))) for m in ms]
+        if per_run and all(p is not None for _, p in per_run):
+            # a lift of one run is not the same sample as that lift in another run's split
+            lifts = np.concatenate([[f"{d}/{x}" for x in p["lift"]] for d, p in per_run])
+            conf = np.concatenate([p["confidence"] for _, p in per_run])
+            correct = np.concatenate([p["correct"] for _, p in per_run])
+            out[-1]["lift_floor"] = lift_wise_floor(conf, lifts)
+            out[-1]["lift_interval"] = lift_bootstrap(conf, correct, lifts)
     return out
 
 
@@ -484,18 +520,26 @@ def calibration_md(summary: list[dict]) -> list[str]:
         "set. Hard votes output vote shares, not probabilities: not listed. An ECE is never 0 "
         "on finite samples: *floor* is what a perfectly calibrated predictor with the same "
         "confidences shows on as many samples (0.07 on 300, 0.04 on 1000); an ECE near its "
-        "floor is as calibrated as the samples can tell. *Pooled*: the runs' samples together.",
+        "floor is as calibrated as the samples can tell. *Pooled*: the runs' samples together. "
+        "The floor assumes independent samples; a net's errors often come a whole lift at a "
+        "time (with lifts held out above all): *lift-wise floor* is what a calibrated predictor "
+        "whose frames of one lift are right or wrong together shows (the most a floor can be), "
+        "and *lift bootstrap* the 95 % interval of the pooled ECE over lifts drawn again.",
         "",
-        "| strategy | runs | ECE (mean) | floor | pooled ECE | pooled floor | samples | NLL "
-        "| senses' ECE |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| strategy | runs | ECE (mean) | floor | pooled ECE | pooled floor | lift-wise floor "
+        "| lift bootstrap | samples | NLL | senses' ECE |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in summary:
         senses = ", ".join(f"{s} {v:.3f}" for s, v in c["sense_ece"].items()) or "-"
+        lift = "-" if c["lift_floor"] is None else f"{c['lift_floor']:.3f}"
+        interval = (
+            "-" if c["lift_interval"] is None else "{:.3f}-{:.3f}".format(*c["lift_interval"])
+        )
         md.append(
             f"| {_calibration_tag(c)} | {c['n_runs']} | {c['ece']:.3f} | {c['ece_floor']:.3f} | "
-            f"{c['pooled_ece']:.3f} | {c['pooled_floor']:.3f} | {c['n_samples']} | "
-            f"{c['nll']:.3f} | {senses} |"
+            f"{c['pooled_ece']:.3f} | {c['pooled_floor']:.3f} | {lift} | {interval} | "
+            f"{c['n_samples']} | {c['nll']:.3f} | {senses} |"
         )
     return md
 
@@ -505,12 +549,15 @@ def write_calibration_csv(path: Path, summary: list[dict]) -> None:
         w = csv.writer(f)
         w.writerow(
             ["strategy", "modalities", "variant", "split", "n_runs", "ece", "ece_floor"]
-            + ["pooled_ece", "pooled_floor", "n_samples", "nll", "senses_ece"]
+            + ["pooled_ece", "pooled_floor", "lift_floor", "lift_low", "lift_high"]
+            + ["n_samples", "nll", "senses_ece"]
         )
         for c in summary:
+            lift = [c["lift_floor"], *(c["lift_interval"] or (None, None))]
             w.writerow(
                 [c["strategy"], c["modalities"], c["variant"], c["split"], c["n_runs"]]
                 + [f"{c[k]:.4f}" for k in ("ece", "ece_floor", "pooled_ece", "pooled_floor")]
+                + ["" if v is None else f"{v:.4f}" for v in lift]
                 + [c["n_samples"], f"{c['nll']:.4f}"]
                 + [" ".join(f"{s}={v:.4f}" for s, v in c["sense_ece"].items())]
             )

@@ -55,9 +55,19 @@ def check_selection(where: str, c: DictConfig) -> None:
                 "inner validation set that selection carves from the training split"
             )
         return
+    folds = sel.get("folds", 1)
+    if not isinstance(folds, int) or isinstance(folds, bool) or folds < 1:
+        raise StrategyError(f"{where}.selection.folds must be a positive integer, got {folds!r}")
     fraction = sel.get("inner_fraction")
-    if not isinstance(fraction, float) or not 0 < fraction < 1:
+    if (folds == 1 or fraction is not None) and (
+        not isinstance(fraction, float) or not 0 < fraction < 1
+    ):
         raise StrategyError(f"{where}.selection.inner_fraction must be in (0, 1), got {fraction!r}")
+    if folds > 1 and sel.get("refit") is not True:
+        raise StrategyError(
+            f"{where}.selection.folds={folds} keeps the net that the refit trains on the whole "
+            f"training split: set {where}.selection.refit=true (or folds=1)"
+        )
     patience = sel.get("patience")
     if not isinstance(patience, int) or isinstance(patience, bool) or patience < 1:
         raise StrategyError(
@@ -248,99 +258,164 @@ def _train_unimodal(
     name: str,
 ) -> dict | None:
     """Train ``net`` on ``rows`` by the recipe ``ucfg``; return what was selected (None
-    without ``selection``). With ``selection`` an inner validation
-    set is carved from ``rows`` (``FillDataModule.inner_split``): the net is fitted on the
-    rest, Lightning's EarlyStopping and ModelCheckpoint watch the inner metric, the best
-    epoch's weights are kept, and with ``calibrate`` the temperature is fitted on the inner
-    rows. Learning curves go to TensorBoard under the run that trains the net
-    (``<run>/nets/<name>/``)."""
+    without ``selection``). With ``selection``, inner validation rows are carved from
+    ``rows`` by the outer split's rule: one inner set (``folds: 1``,
+    ``FillDataModule.inner_split``) or k folds of them (``folds: k``, each fold held out once,
+    as cross-fit stacking deals them). On each, the net is fitted on the rest while
+    Lightning's EarlyStopping and ModelCheckpoint watch the inner metric, and its best epoch
+    is kept; with ``calibrate`` the temperature is fitted on the kept nets' logits of all
+    inner rows. Learning curves go to TensorBoard under the run that trains the net
+    (``<run>/nets/<name>[_cv<i>of<k>]/``)."""
     sel = ucfg.get("selection")
     calibrated = isinstance(net, TemperatureScaled)
     base = net.net if calibrated else net
-    fit_rows, inner = rows, None
-    if sel is not None:
-        try:
-            fit_rows, inner = dm.inner_split(rows, float(sel.inner_fraction), seed)
-        except DataConfigError as e:
-            raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
+    if sel is None:
+        if cfg.get("channels_last"):
+            use_channels_last(base)
+        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, int(ucfg.epochs), name)
+        return None
+    k = int(sel.get("folds", 1))
+    try:
+        splits = (
+            [dm.inner_split(rows, float(sel.inner_fraction), seed)]
+            if k == 1
+            else _selection_folds(dm, rows, k, seed)
+        )
+    except DataConfigError as e:
+        raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
     if cfg.get("channels_last"):
         use_channels_last(base)
-    refit = inner is not None and bool(sel.get("refit", False))
-    initial = {k: v.clone() for k, v in base.state_dict().items()} if refit else None
-    module = _unimodal_module(ucfg, base, modality)
-    callbacks: list = []
-    best = ckpt_dir = None
-    best_epoch = None
-    if inner is not None:
-        monitor, mode = f"inner/{sel.monitor}", "max" if sel.monitor == "accuracy" else "min"
-        ckpt_dir = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=store.root))
-        best = ModelCheckpoint(
-            dirpath=ckpt_dir,
-            filename="best",
-            monitor=monitor,
-            mode=mode,
-            save_top_k=1,
-            save_last=False,
-            save_weights_only=True,
+    refit = bool(sel.get("refit", False))  # k folds: always (check_selection)
+    initial = {key: v.clone() for key, v in base.state_dict().items()} if refit else None
+    best_epochs, epochs_run, curves, labels = [], [], [], []
+    logger = _net_logger(store, name)  # one inner set: its curve; k folds: their summary
+    for i, (fit_rows, inner) in enumerate(splits):
+        if i:  # every fold starts from the same initial weights
+            base.load_state_dict(initial)
+            base.train()
+        curve = logger if k == 1 else _net_logger(store, f"{name}_cv{i}of{k}")
+        best, run, inner_curve = _select_epoch(
+            cfg, ucfg, sel, dm, store, modality, base, fit_rows, inner, curve
         )
-        callbacks = [
-            LearningCurve("inner"),
-            EarlyStopping(
-                monitor=monitor,
-                mode=mode,
-                patience=int(sel.patience),
-                min_delta=float(sel.get("min_delta", 0.0)),
-            ),
-            best,
-        ]
-    logger = _net_logger(store, name)
-    trainer = _unimodal_trainer(cfg, int(ucfg.epochs), logger, callbacks)
-    try:
-        trainer.fit(
-            module,
-            train_dataloaders=_train_loader(ucfg, dm, fit_rows, modality),
-            val_dataloaders=(
-                dm.loader(inner, shuffle=False, batch_size=1024, modalities=[modality])
-                if inner is not None
-                else None
-            ),
-        )
-        if best is not None:
-            kept = torch.load(best.best_model_path, weights_only=True, map_location="cpu")
-            module.load_state_dict(kept["state_dict"])
-            best_epoch = int(kept["epoch"])
-    finally:
-        if ckpt_dir is not None:
-            shutil.rmtree(ckpt_dir, ignore_errors=True)
-    if inner is None:
-        return None
-    logits = predict_logits(base, modality, dm, inner)
-    labels = torch.from_numpy(dm.labels[inner])
+        best_epochs.append(best)
+        epochs_run.append(run)
+        curves.append(inner_curve.logits)
+        labels.append(inner_curve.labels)
+    labels = torch.cat(labels)
+    # k folds: the mean of their best epoch counts (each fold net saw (k-1)/k of the rows)
+    epochs = best_epochs[0] + 1 if k == 1 else int(np.rint(np.mean(best_epochs) + 1))
+    # The temperature is fitted on the inner logits of nets trained as the kept net is: each
+    # fold's at that many epochs (or its last, where it stopped sooner), not at its own best
+    # epoch; a net trained longer is more confident, and the refit trains for the mean.
+    logits = torch.cat([c[min(epochs, len(c)) - 1] for c in curves])
     before = calibration(logits.softmax(-1), labels)
-    summary = {"best_epoch": best_epoch, "epochs_run": trainer.current_epoch}
+    # k folds: one best epoch and epoch count per fold (TensorBoard: one step per fold)
+    summary: dict = (
+        {"best_epoch": best_epochs[0], "epochs_run": epochs_run[0]}
+        if k == 1
+        else {"folds": k, "best_epoch": best_epochs, "epochs_run": epochs_run}
+    )
     if calibrated:
         t = fit_temperature(logits, labels)
         net.temperature.fill_(t)
         after = calibration((logits / t).softmax(-1), labels)
         summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
     if refit:
-        # The selected net saw only the fit rows: with lifts held out, a fifth fewer lifts is
-        # a fifth fewer of what generalises. The same initial weights are trained again on
-        # all the training rows for the selected number of epochs, on the same learning-rate
-        # schedule. The temperature fitted on the inner rows is kept: the refit net has seen
-        # them, so nothing is left to refit it on (it may be a little more confident than the
-        # net the temperature was fitted to; README "Model selection and calibration").
+        # A selected net saw only its fit rows: with lifts held out, fewer lifts is less of
+        # what generalises. The same initial weights are trained again on all the training
+        # rows for the selected number of epochs, on the same learning-rate schedule. The
+        # temperature fitted on the inner rows is kept: the refit net has seen them, so
+        # nothing is left to refit it on (it may be a little more confident than the nets
+        # the temperature was fitted to; README "Model selection and calibration").
         base.load_state_dict(initial)
-        base.train()  # predict_logits left it in eval mode (dropout, batch norm)
-        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, best_epoch + 1, f"{name}_refit")
-        summary["refit_epochs"] = best_epoch + 1
+        base.train()  # validation left it in eval mode (dropout, batch norm)
+        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, epochs, f"{name}_refit")
+        summary["refit_epochs"] = epochs
     log.info("%s: %s", name, summary)
     if logger:
-        for k, v in summary.items():
-            logger.experiment.add_scalar(f"selection/{k}", v, 0)
+        for key, v in summary.items():
+            for step, value in enumerate(v if isinstance(v, list) else [v]):
+                logger.experiment.add_scalar(f"selection/{key}", value, step)
         logger.experiment.flush()
     # the kept net's epochs: the best checkpoint's, or the refit's as many
-    return {**summary, "epochs": best_epoch + 1}
+    return {**summary, "epochs": epochs}
+
+
+def _selection_folds(
+    dm: FillDataModule, rows: np.ndarray, k: int, seed: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(fit rows, inner rows) of each of k folds of ``rows`` for model selection, dealt as
+    cross-fit stacking deals them (``_folds``). Under the recording split every class needs
+    2 recordings, as for one inner set: a fold net must have seen the class of the lift it
+    is validated on."""
+    if dm.split_method == "recording":
+        recs, first = np.unique(dm.recordings[rows], return_index=True)
+        counts = np.bincount(dm.labels[rows][first], minlength=dm.num_classes)
+        short = [dm.class_names[c] for c in np.unique(dm.labels[rows]) if counts[c] < 2]
+        if short:
+            raise DataConfigError(
+                f"{k}-fold selection needs >= 2 training recordings of every class; "
+                f"{', '.join(short)} has fewer: use more recordings, unimodal=paper (fixed "
+                "epochs, no selection) or data.split.method=sample"
+            )
+    try:
+        held = _folds(dm, rows, k, seed)
+    except StrategyError as e:
+        raise DataConfigError(str(e).replace("stacking: cross_fit", "selection")) from None
+    return [(np.setdiff1d(rows, h), h) for h in held]
+
+
+def _select_epoch(
+    cfg: DictConfig,
+    ucfg: DictConfig,
+    sel: DictConfig,
+    dm: FillDataModule,
+    store: ModelStore,
+    modality: str,
+    base: nn.Module,
+    fit_rows: np.ndarray,
+    inner: np.ndarray,
+    logger: TensorBoardLogger | bool,
+) -> tuple[int, int, LearningCurve]:
+    """Fit ``base`` on ``fit_rows`` for at most the recipe's epochs, stopped early on the
+    inner rows' ``selection.monitor``, and leave it at its best epoch's weights; return
+    (best epoch, epochs run, the LearningCurve: the inner rows' logits of each epoch). Its
+    learning curve goes to ``logger``."""
+    module = _unimodal_module(ucfg, base, modality)
+    monitor, mode = f"inner/{sel.monitor}", "max" if sel.monitor == "accuracy" else "min"
+    ckpt_dir = Path(tempfile.mkdtemp(prefix=".select.", dir=store.root))
+    best = ModelCheckpoint(
+        dirpath=ckpt_dir,
+        filename="best",
+        monitor=monitor,
+        mode=mode,
+        save_top_k=1,
+        save_last=False,
+        save_weights_only=True,
+    )
+    curve = LearningCurve("inner")
+    callbacks = [
+        curve,
+        EarlyStopping(
+            monitor=monitor,
+            mode=mode,
+            patience=int(sel.patience),
+            min_delta=float(sel.get("min_delta", 0.0)),
+        ),
+        best,
+    ]
+    trainer = _unimodal_trainer(cfg, int(ucfg.epochs), logger, callbacks)
+    try:
+        trainer.fit(
+            module,
+            train_dataloaders=_train_loader(ucfg, dm, fit_rows, modality),
+            val_dataloaders=dm.loader(inner, shuffle=False, batch_size=1024, modalities=[modality]),
+        )
+        kept = torch.load(best.best_model_path, weights_only=True, map_location="cpu")
+        module.load_state_dict(kept["state_dict"])
+    finally:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+    return int(kept["epoch"]), trainer.current_epoch, curve
 
 
 def _fit_epochs(

@@ -9,9 +9,8 @@ from torch import nn
 from torch.nn import functional as F
 from torchmetrics.functional.classification import multiclass_calibration_error
 
-from fillsense.reliability import ece_floor
+from fillsense.reliability import N_BINS, ece_floor
 
-N_BINS = 15  # confidence bins of the ECE and of the reliability diagram
 EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
 
 

@@ -30,26 +30,36 @@ def _atomic_write(path: Path, write) -> None:
 class LearningCurve(L.Callback):
     """``<prefix>/loss`` (NLL), ``<prefix>/accuracy`` and ``<prefix>/ece`` of each validation
     epoch, logged where EarlyStopping and ModelCheckpoint read them (the inner validation
-    set of a unimodal net's model selection)."""
+    set of a unimodal net's model selection). ``logits``: each epoch's logits of the inner
+    rows (a unimodal module's), and ``labels`` theirs, in loader order: the temperature is
+    fitted on those of the epoch that the kept net trains for."""
 
     def __init__(self, prefix: str) -> None:
         self.prefix = prefix
         self._probs: list[torch.Tensor] = []
         self._labels: list[torch.Tensor] = []
+        self._logits: list[torch.Tensor] = []
+        self.logits: list[torch.Tensor] = []
+        self.labels: torch.Tensor | None = None
 
     def on_validation_epoch_start(self, trainer, pl_module) -> None:
-        self._probs, self._labels = [], []
+        self._probs, self._labels, self._logits = [], [], []
 
     def on_validation_batch_end(
         self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
     ) -> None:
         self._probs.append(outputs["probs"].detach().float().cpu())
         self._labels.append(outputs["label"].detach().cpu())
+        if "logits" in outputs:
+            self._logits.append(outputs["logits"].detach().float().cpu())
 
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
         if not self._probs:
             return
         probs, labels = torch.cat(self._probs), torch.cat(self._labels)
+        if self._logits and not trainer.sanity_checking:
+            self.logits.append(torch.cat(self._logits))
+            self.labels = labels
         cal = calibration(probs, labels)
         accuracy = float((probs.argmax(-1) == labels).float().mean())
         # the loss the net would have after temperature scaling: what its probabilities rank
@@ -219,9 +229,15 @@ class FillMetrics(L.Callback):
         mods = list(rec["modality_probs"])
         prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
 
+        # the strategy's probability of its prediction (none for a hard vote's vote shares):
+        # what a calibration read per lift needs (reliability.lift_wise_floor)
+        confidence = rec["probs"].max(-1).values if self.scores_are_probabilities else None
+
         def rows(f):
             w = csv.writer(f)
-            w.writerow(["index", "recording", "stamp_ns", "label", "pred", *prob_cols])
+            w.writerow(
+                ["index", "recording", "stamp_ns", "label", "pred", "confidence", *prob_cols]
+            )
             for i in range(len(rec["index"])):
                 row = index_rows[int(rec["index"][i])]
                 p = int(rec["pred"][i])
@@ -233,6 +249,7 @@ class FillMetrics(L.Callback):
                         row["stamp_ns"],
                         row["label"],
                         prediction_name(p, self.class_names),
+                        "" if confidence is None else f"{float(confidence[i]):.6f}",
                         *extra,
                     ]
                 )

@@ -112,7 +112,8 @@ class UnimodalModule(Classifier):
         return self(batch)
 
     def evaluate(self, batch: Batch) -> dict:
-        return _probs_record(self(batch))
+        logits = self(batch)
+        return {**_probs_record(logits), "logits": logits}
 
 
 def _modality_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor]:

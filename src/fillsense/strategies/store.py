@@ -20,7 +20,9 @@ log = logging.getLogger(__name__)
 
 # What a stored file holds and how it was made; raise it when a change of the training code or
 # of the stored format keeps the weights' shapes (so an old net would load without an error).
-STORE_FORMAT = 2  # 2: the json beside a net holds what its training selected
+# 2: the json beside a net holds what its training selected; 3: a selected net's temperature is
+# fitted on the inner logits at the kept net's epoch count (k-fold selection)
+STORE_FORMAT = 3
 
 
 def store_key(material: dict[str, Any]) -> str:

@@ -516,8 +516,9 @@ def calibration_md(summary: list[dict]) -> list[str]:
         "",
         "Expected calibration error (15 confidence bins, L1) and negative log-likelihood of the "
         "strategy's class probabilities; for fusions also each fused sense's ECE. With "
-        "`unimodal=selected` each unimodal net is temperature-scaled on its inner validation "
-        "set. Hard votes output vote shares, not probabilities: not listed. An ECE is never 0 "
+        "`unimodal=selected` each unimodal net is temperature-scaled on inner validation "
+        "rows carved from the training split (its selection's folds). Hard votes output vote "
+        "shares, not probabilities: not listed. An ECE is never 0 "
         "on finite samples: *floor* is what a perfectly calibrated predictor with the same "
         "confidences shows on as many samples (0.07 on 300, 0.04 on 1000); an ECE near its "
         "floor is as calibrated as the samples can tell. *Pooled*: the runs' samples together. "

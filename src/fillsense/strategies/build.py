@@ -281,7 +281,7 @@ def _train_unimodal(
             if k == 1
             else _selection_folds(dm, rows, k, seed)
         )
-    except DataConfigError as e:
+    except (DataConfigError, StrategyError) as e:
         raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
     if cfg.get("channels_last"):
         use_channels_last(base)
@@ -349,7 +349,7 @@ def _selection_folds(
     2 recordings, as for one inner set: a fold net must have seen the class of the lift it
     is validated on."""
     if dm.split_method == "recording":
-        recs, first = np.unique(dm.recordings[rows], return_index=True)
+        _, first = np.unique(dm.recordings[rows], return_index=True)
         counts = np.bincount(dm.labels[rows][first], minlength=dm.num_classes)
         short = [dm.class_names[c] for c in np.unique(dm.labels[rows]) if counts[c] < 2]
         if short:
@@ -358,11 +358,7 @@ def _selection_folds(
                 f"{', '.join(short)} has fewer: use more recordings, unimodal=paper (fixed "
                 "epochs, no selection) or data.split.method=sample"
             )
-    try:
-        held = _folds(dm, rows, k, seed)
-    except StrategyError as e:
-        raise DataConfigError(str(e).replace("stacking: cross_fit", "selection")) from None
-    return [(np.setdiff1d(rows, h), h) for h in held]
+    return [(np.setdiff1d(rows, h), h) for h in _folds(dm, rows, k, seed, "selection.folds")]
 
 
 def _select_epoch(
@@ -483,19 +479,22 @@ def _train_loader(ucfg: DictConfig, dm: FillDataModule, rows: np.ndarray, modali
     )
 
 
-def _folds(dm: FillDataModule, rows: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
+def _folds(
+    dm: FillDataModule, rows: np.ndarray, k: int, seed: int, knob: str = "strategy.folds"
+) -> list[np.ndarray]:
     """k folds of the training rows, stratified by class as the outer split is (each class's
     recordings, or samples, dealt round the folds in turn, so a fold net misses a class only
     when that class has fewer than k of them); whole recordings per fold when the split is by
-    recording, so no fold net has seen a neighbouring frame of the rows it predicts."""
+    recording, so no fold net has seen a neighbouring frame of the rows it predicts. ``knob``:
+    the key that sets k (cross-fit stacking's, or model selection's)."""
     rng = np.random.default_rng(seed)
     labels = dm.labels[rows]
     if dm.split_method == "recording":
         units = np.unique(dm.recordings[rows])
         if len(units) < k:
             raise StrategyError(
-                f"stacking: cross_fit needs at least folds={k} training "
-                f"recordings, there are {len(units)}; lower strategy.folds"
+                f"{knob}={k} needs at least {k} training recordings, there are "
+                f"{len(units)}; lower {knob}"
             )
         first = {r: i for i, r in reversed(list(enumerate(dm.recordings[rows])))}
         unit_labels = labels[[first[u] for u in units]]

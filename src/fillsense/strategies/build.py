@@ -426,8 +426,9 @@ def _fit_epochs(
     name: str,
 ) -> None:
     """``epochs`` of the recipe's training of ``base`` on ``rows``, on its learning-rate
-    schedule, with nothing held out: the refit, and a fold net trained as the whole split's
-    net was selected. Its learning curve goes under ``name``."""
+    schedule, with nothing held out: a recipe without selection (the paper's fixed epochs),
+    the refit, and a stacking fold net trained as the whole split's net was selected. Its
+    learning curve goes under ``name``."""
     _unimodal_trainer(cfg, int(epochs), _net_logger(store, name), []).fit(
         _unimodal_module(ucfg, base, modality),
         train_dataloaders=_train_loader(ucfg, dm, rows, modality),

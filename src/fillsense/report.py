@@ -192,18 +192,29 @@ def _paper(
     return PAPER.get(strategy)
 
 
-def lift_accuracy(run_dir: Path, class_names: list[str]) -> float | None:
+def predictions(run: dict) -> list[dict[str, str]] | None:
+    """A run's predictions.csv rows (None without the file), read once per run: the lift
+    accuracy and the lift-wise calibration both read them."""
+    if "predictions" not in run:
+        path = Path(run.get("path", run["run_dir"])) / "predictions.csv"
+        if path.exists():
+            with open(path, newline="") as f:
+                run["predictions"] = list(csv.DictReader(f))
+        else:
+            run["predictions"] = None
+    return run["predictions"]
+
+
+def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
     """The share of held-out lifts whose samples' majority prediction is the lift's class
-    (a tie, or a majority of undecided votes, is wrong), from predictions.csv."""
-    path = run_dir / "predictions.csv"
-    if not path.exists():
+    (a tie, or a majority of undecided votes, is wrong), from predictions.csv's rows."""
+    if rows is None:
         return None
     votes: dict[str, Counter] = defaultdict(Counter)
     truth: dict[str, str] = {}
-    with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            votes[row["recording"]][row["pred"]] += 1
-            truth[row["recording"]] = row["label"]
+    for row in rows:
+        votes[row["recording"]][row["pred"]] += 1
+        truth[row["recording"]] = row["label"]
     right = 0
     for rec, counts in votes.items():
         (top, n), *rest = counts.most_common()
@@ -250,7 +261,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
             per[c] = float(np.mean(present)) * 100 if present else None
             if len(present) < len(vals):
                 absent[c] = len(vals) - len(present)
-        lifts = [lift_accuracy(m["path"], names) for m in kept] if key[3] == "recording" else []
+        lifts = [lift_accuracy(predictions(m)) for m in kept] if key[3] == "recording" else []
         lifts = [x for x in lifts if x is not None]
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
         mean, std = _mean_std([m["accuracy"] for m in kept])
@@ -413,15 +424,10 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     return written
 
 
-def lift_confidences(run_dir: Path) -> dict[str, np.ndarray] | None:
+def lift_confidences(rows: list[dict[str, str]] | None) -> dict[str, np.ndarray] | None:
     """Each validation sample's confidence (the strategy's probability of its prediction),
-    correctness and lift, from predictions.csv; None where the run wrote no confidences (a
-    hard vote, or a run older than the column)."""
-    path = Path(run_dir) / "predictions.csv"
-    if not path.exists():
-        return None
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    correctness and lift, from predictions.csv's rows; None where the run wrote no
+    confidences (a hard vote, or a run older than the column)."""
     if not rows or not rows[0].get("confidence"):
         return None
     return {
@@ -490,7 +496,7 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
         )
         out[-1]["n_samples"] = int(bins["count"].sum())
         out[-1]["lift_floor"] = out[-1]["lift_interval"] = None
-        per_run = [(m["run_dir"], lift_confidences(m.get("path", m["run_dir"]))) for m in ms]
+        per_run = [(m["run_dir"], lift_confidences(predictions(m))) for m in ms]
         if per_run and all(p is not None for _, p in per_run):
             # a lift of one run is not the same sample as that lift in another run's split
             lifts = np.concatenate([[f"{d}/{x}" for x in p["lift"]] for d, p in per_run])

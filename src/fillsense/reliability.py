@@ -43,16 +43,26 @@ def pooled_ece(count: list[float], confidence_sum: list[float], correct: list[fl
     return float(gaps.sum() / max(float(np.sum(count)), 1.0))
 
 
+def bins_of(confidence: np.ndarray, correct: np.ndarray) -> dict[str, np.ndarray]:
+    """Reliability bins of per-sample confidences and correctness (``RELIABILITY_KEYS``).
+    Bin i holds confidences in (i/N, (i+1)/N], computed in the confidences' own dtype
+    (torchmetrics closes its bins on the left instead: only a confidence exactly on a bin edge
+    falls elsewhere)."""
+    confidence = np.asarray(confidence)
+    idx = np.clip(np.ceil(confidence * N_BINS).astype(int) - 1, 0, N_BINS - 1)
+    return {
+        "count": np.bincount(idx, minlength=N_BINS),
+        "confidence_sum": np.bincount(idx, confidence.astype(np.float64), N_BINS),
+        "correct": np.bincount(idx, np.asarray(correct, np.float64), N_BINS),
+    }
+
+
 def ece_of(confidence: np.ndarray, correct: np.ndarray) -> float:
-    """The ECE of per-sample confidences and correctness, binned as torchmetrics bins them
-    (bin i holds confidences in (i/N, (i+1)/N])."""
-    confidence, correct = np.asarray(confidence, float), np.asarray(correct, float)
+    """The ECE of per-sample confidences and correctness, in the bins of ``bins_of``."""
     if len(confidence) == 0:
         return float("nan")
-    idx = np.clip(np.ceil(confidence * N_BINS).astype(int) - 1, 0, N_BINS - 1)
-    count = np.bincount(idx, minlength=N_BINS)
-    gaps = np.bincount(idx, correct, N_BINS) - np.bincount(idx, confidence, N_BINS)
-    return float(np.abs(gaps).sum() / count.sum())
+    bins = bins_of(confidence, correct)
+    return pooled_ece(*(bins[k] for k in RELIABILITY_KEYS))
 
 
 def lift_wise_floor(

@@ -9,7 +9,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchmetrics.functional.classification import multiclass_calibration_error
 
-from fillsense.reliability import N_BINS, ece_floor
+from fillsense.reliability import N_BINS, bins_of, ece_floor
 
 EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
 
@@ -72,16 +72,12 @@ def ece(probs: torch.Tensor, labels: torch.Tensor) -> float:
 def reliability_bins(probs: torch.Tensor, labels: torch.Tensor) -> dict[str, list]:
     """Per confidence bin (the ECE's bins): sample count, summed confidence, correct count;
     sums, so that runs add up (the report's reliability diagram)."""
-    conf, pred = probs.max(-1)
-    # bin i holds confidences in (i/N, (i+1)/N], as torchmetrics bins them
-    idx = (torch.ceil(conf * N_BINS).long() - 1).clamp(0, N_BINS - 1)
-    count = torch.bincount(idx, minlength=N_BINS)
-    conf_sum = torch.zeros(N_BINS, dtype=torch.float64).index_add_(0, idx, conf.double())
-    correct = torch.bincount(idx, weights=(pred == labels).double(), minlength=N_BINS)
+    conf, pred = probs.detach().cpu().max(-1)
+    bins = bins_of(conf.numpy(), (pred == labels.cpu()).numpy())
     return {
-        "count": count.tolist(),
-        "confidence_sum": [round(float(v), 6) for v in conf_sum],
-        "correct": [int(v) for v in correct],
+        "count": [int(v) for v in bins["count"]],
+        "confidence_sum": [round(float(v), 6) for v in bins["confidence_sum"]],
+        "correct": [int(v) for v in bins["correct"]],
     }
 
 

@@ -292,7 +292,7 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
     }
     dm = build_datamodule(data, load=["tactile"])
     dm.setup("fit")
-    splits = _selection_folds(dm, dm.train_rows, 3, seed=7)
+    splits = _selection_folds(dm, dm.train_rows, 3, 7, "selection.folds")
     inner = np.concatenate([held for _, held in splits])
     assert sorted(inner.tolist()) == sorted(dm.train_rows.tolist())  # each row once
     for fit, held in splits:
@@ -303,7 +303,7 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
     lifts = np.unique(dm.recordings[rows][dm.labels[rows] == dm.labels[rows][0]])
     keep = rows[~np.isin(dm.recordings[rows], lifts[1:])]
     with pytest.raises(Exception, match=r">= 2 training recordings .*unimodal=paper"):
-        _selection_folds(dm, keep, 3, seed=7)
+        _selection_folds(dm, keep, 3, 7, "selection.folds")
 
 
 @pytest.mark.slow

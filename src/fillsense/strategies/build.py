@@ -224,12 +224,12 @@ def unimodal_net(
     name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
     def train(net: nn.Module) -> dict | None:
-        if fixed is None:
-            return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
-        # a net trained as another was selected: its epochs, its temperature
         base = net.net if isinstance(net, TemperatureScaled) else net
         if cfg.get("channels_last"):
             use_channels_last(base)
+        if fixed is None:
+            return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
+        # a net trained as another was selected: its epochs, its temperature
         _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, fixed["epochs"], name)
         if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
             net.temperature.fill_(float(fixed["temperature"]))
@@ -270,21 +270,19 @@ def _train_unimodal(
     calibrated = isinstance(net, TemperatureScaled)
     base = net.net if calibrated else net
     if sel is None:
-        if cfg.get("channels_last"):
-            use_channels_last(base)
         _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, int(ucfg.epochs), name)
         return None
     k = int(sel.get("folds", 1))
+    # the key a user sets: the sense's own recipe, or its type's
+    where = f"unimodal.{recipe_key(cfg.unimodal, modality, dm.config.kind(modality))}.selection"
     try:
         splits = (
             [dm.inner_split(rows, float(sel.inner_fraction), seed)]
             if k == 1
-            else _selection_folds(dm, rows, k, seed)
+            else _selection_folds(dm, rows, k, seed, f"{where}.folds")
         )
     except (DataConfigError, StrategyError) as e:
-        raise StrategyError(f"unimodal.{modality}.selection: {e}") from None
-    if cfg.get("channels_last"):
-        use_channels_last(base)
+        raise StrategyError(f"{where}: {e}") from None
     refit = bool(sel.get("refit", False))  # k folds: always (check_selection)
     initial = {key: v.clone() for key, v in base.state_dict().items()} if refit else None
     best_epochs, epochs_run, curves, labels = [], [], [], []
@@ -293,9 +291,9 @@ def _train_unimodal(
         if i:  # every fold starts from the same initial weights
             base.load_state_dict(initial)
             base.train()
-        curve = logger if k == 1 else _net_logger(store, f"{name}_cv{i}of{k}")
+        fold_logger = logger if k == 1 else _net_logger(store, f"{name}_cv{i}of{k}")
         best, run, inner_curve = _select_epoch(
-            cfg, ucfg, sel, dm, store, modality, base, fit_rows, inner, curve
+            cfg, ucfg, sel, dm, store, modality, base, fit_rows, inner, fold_logger
         )
         best_epochs.append(best)
         epochs_run.append(run)
@@ -342,12 +340,12 @@ def _train_unimodal(
 
 
 def _selection_folds(
-    dm: FillDataModule, rows: np.ndarray, k: int, seed: int
+    dm: FillDataModule, rows: np.ndarray, k: int, seed: int, knob: str
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """(fit rows, inner rows) of each of k folds of ``rows`` for model selection, dealt as
-    cross-fit stacking deals them (``_folds``). Under the recording split every class needs
-    2 recordings, as for one inner set: a fold net must have seen the class of the lift it
-    is validated on."""
+    cross-fit stacking deals them (``_folds``; ``knob``: the key that sets k). Under the
+    recording split every class needs 2 recordings, as for one inner set: a fold net must
+    have seen the class of the lift it is validated on."""
     if dm.split_method == "recording":
         _, first = np.unique(dm.recordings[rows], return_index=True)
         counts = np.bincount(dm.labels[rows][first], minlength=dm.num_classes)
@@ -358,7 +356,7 @@ def _selection_folds(
                 f"{', '.join(short)} has fewer: use more recordings, unimodal=paper (fixed "
                 "epochs, no selection) or data.split.method=sample"
             )
-    return [(np.setdiff1d(rows, h), h) for h in _folds(dm, rows, k, seed, "selection.folds")]
+    return [(np.setdiff1d(rows, h), h) for h in _folds(dm, rows, k, seed, knob)]
 
 
 def _select_epoch(

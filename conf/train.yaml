@@ -19,6 +19,10 @@ channels_last: true         # the CNNs' images and conv weights in NHWC layout: 
                             #   (trainer=gpu, README "On a GPU") and on a CPU (a sensor-fusion job
                             #   of the demo 1.5x faster: max-pooling is slow in NCHW); the same
                             #   nets up to rounding
+# torch's CPU threads per job. auto: this machine's cores (its CPU affinity) shared among the
+# jobs the launcher runs at once (hydra.launcher.n_jobs): more threads than free cores make a
+# small net's every op wait on a descheduled thread (two 2-thread jobs on 2 cores: 10x slower)
+threads: auto
 # multirun: each job runs in a child process, so a killed job fails alone and the sweep goes
 # on. Not where Lightning starts the DDP ranks itself (it re-runs the launcher's command line).
 isolate_jobs: true
@@ -39,4 +43,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir, isolate_jobs]
+        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir, isolate_jobs, threads]

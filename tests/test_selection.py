@@ -194,16 +194,12 @@ def test_recipes_paper_stays_the_paper_and_selected_is_the_default():
 
 
 def test_bad_selection_keys_are_named(tiny_cache_cfg, tmp_path):
-    with pytest.raises(StrategyError, match=r"unimodal.tactile.selection: .*unimodal=paper"):
-        # the tiny data has one training lift per class: no inner split by recording
-        run(
-            train_config(tiny_cache_cfg, tmp_path, "tactile", ["unimodal=selected"]), tmp_path / "r"
-        )
     for bad, key in (
         ("unimodal.tactile.selection.inner_fraction=1.5", "unimodal.tactile.selection.inner"),
         ("unimodal.tactile.selection.patience=0", "unimodal.tactile.selection.patience"),
         ("unimodal.tactile.selection.folds=0", "unimodal.tactile.selection.folds"),
         ("unimodal.tactile.selection.monitor=f1", "unimodal.tactile.selection.monitor"),
+        ("unimodal.tactile.selection.capacity=[3]", "unimodal.tactile.selection.capacity"),
         ("~unimodal.tactile.selection", "unimodal.tactile.calibrate needs"),
     ):
         with pytest.raises(StrategyError, match=key):
@@ -240,6 +236,9 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
             # one inner set (k folds: test_k_fold_selection_refits_for_the_folds_mean_epochs)
             "unimodal.tactile.selection.folds=1",
             "unimodal.proprio.selection.folds=1",
+            # one capacity (choosing among several: test_selection_chooses_the_capacity...)
+            "unimodal.tactile.selection.capacity=null",
+            "unimodal.proprio.selection.capacity=null",
         ],
     )
     metrics = run(cfg, tmp_path / "run")
@@ -319,6 +318,7 @@ def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_p
             "unimodal.tactile.epochs=5",
             "unimodal.tactile.selection.patience=2",
             "unimodal.tactile.selection.folds=3",
+            "unimodal.tactile.selection.capacity=null",
         ],
     )
     metrics = run(cfg, tmp_path / "run")
@@ -472,6 +472,8 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
             "strategy.epochs=2",
             "unimodal.tactile.epochs=6",
             "unimodal.proprio.epochs=6",
+            "unimodal.tactile.selection.capacity=[{hidden:[]},{hidden:[12]}]",
+            "unimodal.proprio.selection.capacity=[{hidden:[]},{hidden:[12]}]",
         ],
     )
     run(cfg, tmp_path / "run")
@@ -485,8 +487,102 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
         whole = info["as_selected_for"]["net"]
         chosen = wholes[whole]["selected"]
         assert info["as_selected_for"]["epochs"] == chosen["epochs"] == chosen["refit_epochs"]
+        # the capacity the whole split's selection chose
+        assert info["as_selected_for"]["architecture"] == chosen["net"]
+        fold_state = torch.load(store / f"{key}.pt", weights_only=True)
+        whole_state = torch.load(store / f"{whole}.pt", weights_only=True)
+        assert {k: v.shape for k, v in fold_state.items()} == {
+            k: v.shape for k, v in whole_state.items()
+        }
         t_whole = torch.load(store / f"{whole}.pt", weights_only=True)["temperature"]
         assert torch.load(store / f"{key}.pt", weights_only=True)["temperature"] == t_whole
         (name,) = [n for n in curves if n.endswith(key[:8])]
         assert len(curves[name]["train/loss"]) == chosen["epochs"]
         assert not any(t.startswith("inner/") for t in curves[name])
+
+
+@pytest.mark.slow
+def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, tmp_path):
+    """Among the recipe's capacities (neither of them the recipe's own ``net``), the one of
+    best mean inner loss over the folds is kept, stored with the net and with the run; the run
+    loads back as that net (predict, robustness)."""
+    from fillsense.robustness import evaluate_run
+    from fillsense.runs import load_run
+
+    store = tmp_path / "store"
+    capacity = [{"hidden": []}, {"hidden": [7]}]
+    cfg = train_config(
+        tiny_cache_cfg,
+        store,
+        "proprio",
+        [
+            "unimodal=selected",
+            "data.split.method=sample",
+            "unimodal.proprio.epochs=4",
+            "unimodal.proprio.selection.folds=2",
+            "unimodal.proprio.selection.capacity=[{hidden:[]},{hidden:[7]}]",
+        ],
+    )
+    metrics = run(cfg, tmp_path / "run")
+    (info,) = [json.loads(p.read_text()) for p in store.glob("*.json")]
+    selected = info["selected"]
+    scores = selected["capacity_scores"]
+    assert len(scores) == 2 and selected["capacity"] == int(np.argmin(scores))
+    chosen = {**dict(cfg.unimodal.proprio.net), **capacity[selected["capacity"]]}
+    assert selected["net"] == chosen
+    curves = _scalars(tmp_path / "run")
+    for c in range(2):  # each capacity on each fold, under its own name
+        for f in range(2):
+            assert any(n.endswith(f"_c{c}_cv{f}of2") for n in curves), sorted(curves)
+    model = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert model["unimodal_nets"] == {"proprio": chosen}
+    trained = load_run(tmp_path / "run")
+    linears = [m for m in trained.module.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(linears) == len(chosen["hidden"]) + 1
+    zero = [r for r in evaluate_run(trained, ["proprio"]) if r["level"] == 0.0]
+    assert zero[0]["accuracy"] == pytest.approx(metrics["accuracy"], abs=1e-6)
+
+
+@pytest.mark.slow
+def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp_path, caplog):
+    """The tiny data holds out one of each class's 2 lifts: one training lift per class
+    leaves nothing to select on. The default recipe trains the paper recipe's fixed epochs,
+    temperature 1, and says so."""
+    import logging
+
+    store = tmp_path / "store"
+    cfg = train_config(tiny_cache_cfg, store, "tactile", ["unimodal=selected"])
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.build"):
+        metrics = run(cfg, tmp_path / "run")
+    warned = [r.getMessage() for r in caplog.records if "none to hold out" in r.getMessage()]
+    assert warned and "unimodal.tactile.selection" in warned[0], caplog.text
+    assert "1 training recording" in warned[0] and "unimodal.fallback" in warned[0]
+    (info,) = [json.loads(p.read_text()) for p in store.glob("*.json")]
+    paper = compose_config("train", ["unimodal=paper"]).unimodal.tactile
+    assert info["selected"]["fallback"] == "paper"
+    assert info["selected"]["epochs"] == paper.epochs
+    assert info["selected"]["net"] == dict(paper.net) | {"hidden": list(paper.net.hidden)}
+    assert torch.load(next(store.glob("*.pt")), weights_only=True)["temperature"] == 1.0
+    (name,) = [d.name for d in (tmp_path / "run" / "nets").iterdir()]
+    assert len(_scalars(tmp_path / "run")[name]["train/loss"]) == paper.epochs
+    assert metrics["recipe"] == "selected"
+
+
+def test_selection_uses_as_many_folds_as_every_class_can_fill(known_answer, caplog):
+    import logging
+
+    from fillsense.strategies.build import selection_plan
+
+    dm = build_datamodule({**known_answer["data"], "seed": 0}, load=["tactile"])
+    dm.setup("fit")
+    ucfg = compose_config("train", []).unimodal.tactile
+    rows = dm.train_rows
+    assert selection_plan(dm, ucfg, rows, "unimodal.tactile.selection") == {"folds": 3}
+    first = dm.labels[rows][0]
+    lifts = np.unique(dm.recordings[rows][dm.labels[rows] == first])
+    two = rows[~np.isin(dm.recordings[rows], lifts[2:])]  # 2 training lifts of that class
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.build"):
+        assert selection_plan(dm, ucfg, two, "unimodal.tactile.selection") == {"folds": 2}
+    assert f"{dm.class_names[first]} has 2 training recordings, fewer than folds=3" in caplog.text
+    one = rows[~np.isin(dm.recordings[rows], lifts[1:])]
+    assert selection_plan(dm, ucfg, one, "x") == {"fallback": "paper"}

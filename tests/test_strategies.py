@@ -311,8 +311,14 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         return {k: v.clone() for k, v in module.fusion.state_dict().items()}
 
     one, four = trained(1), trained(4)
+    # Not bit for bit: a batch stepped as a view into a larger read may take other SIMD paths
+    # in the matmul and the loss's reductions than the same rows as a batch of their own (on
+    # an AMD EPYC 16 of 48 weights differed by up to 7.5e-8). Each gradient then differs by a
+    # few float32 roundings (relative ~1e-6), and Adam moves a weight by at most about lr a
+    # step, so 82 steps drift by at most 82 x lr x 1e-6 ~ 1e-6. A step skipped, repeated or
+    # taken on other rows moves weights by ~lr (1e-2): 1e-5 tells the two apart.
     for k in one:
-        torch.testing.assert_close(four[k], one[k], rtol=0, atol=0)
+        torch.testing.assert_close(four[k], one[k], rtol=0, atol=1e-5)
 
 
 @pytest.mark.slow

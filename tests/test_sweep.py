@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -229,3 +230,70 @@ def test_report_lists_the_recordings_a_cache_left_out(tmp_path: Path):
     assert "LEFT OUT rec_0007 (2 runs): rec_0007_0.mcap: corrupt" in text
     md = (tmp_path / "report.md").read_text()
     assert "## Recordings left out" in md and "`rec_0007` (2 runs)" in md
+
+
+@pytest.mark.slow
+def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
+    tiny_cache_cfg: dict, tmp_path: Path
+):
+    """The cluster path on one machine: Hydra's submitit_local launcher (the stand-in for
+    SLURM: each job a process of its own, submitted and waited on by submitit) with a shared
+    store and cache. Two jobs that need the same unimodal nets (both votes of seed 0) train
+    each net once between them; a job killed mid-training (SIGKILL, as a preempted or
+    out-of-memory job) and submitted again resumes from its own last checkpoint."""
+    sweep, store = tmp_path / "sweep", tmp_path / "store"
+    armed = tmp_path / "kill.armed"
+    armed.touch()
+    env = {
+        "PYTHONPATH": os.pathsep.join(
+            [str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]
+        )
+    }
+
+    def submit():
+        return run_cli(
+            "fillsense.train",
+            "-m",
+            "strategy=soft_vote,product_vote,sensor_fusion",
+            "seed=0",
+            "modalities=[tactile,proprio]",
+            "hydra/launcher=submitit_local",
+            "hydra.launcher.cpus_per_task=1",
+            "hydra.launcher.timeout_min=10",
+            f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=${strategy.name}",
+            f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+            f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+            f"store_dir={store}",
+            *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
+            f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
+            "run:'${strategy.name}',target:sensor_fusion}",
+            env=env,
+        )
+
+    proc = submit()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(list((sweep / ".submitit").glob("*/*_submitted.pkl"))) == 3  # submitit's jobs
+    runs, failed = collect(sweep)
+    assert sorted(m["strategy"] for m in runs) == ["product_vote", "soft_vote"]
+    assert [f["run_dir"] for f in failed] == ["sensor_fusion"]
+    assert "process was killed" in failed[0]["error"]
+    assert (sweep / "sensor_fusion" / "checkpoints" / "last.ckpt").exists()
+    # the votes of one seed share its tactile and proprio nets: trained once between them
+    assert len(list(store.glob("*.pt"))) == 2
+    counts = [
+        re.search(r"store: (\d+) trained, (\d+) reused", (sweep / s / "train.log").read_text())
+        for s in ("soft_vote", "product_vote")
+    ]
+    assert sorted(int(c[1]) for c in counts) in ([0, 2], [1, 1]), counts
+    assert sum(int(c[1]) + int(c[2]) for c in counts) == 4
+
+    armed.unlink()
+    proc = submit()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs, failed = collect(sweep)
+    assert len(runs) == 3 and not failed
+    log = (sweep / "sensor_fusion" / "train.log").read_text()
+    assert "resuming from" in log and "last.ckpt" in log
+    assert "already done" in (sweep / "soft_vote" / "train.log").read_text()
+    assert len(list(store.glob("*.pt"))) == 2  # nothing trained again

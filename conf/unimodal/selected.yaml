@@ -1,3 +1,6 @@
+defaults:
+  - paper@fallback
+  - _self_
 # The default recipe: the paper's nets with model selection. Inner validation rows are carved
 # from the training split by the outer split's rule (whole recordings, stratified by class,
 # under split=recording; the outer validation split is never seen before the final
@@ -30,7 +33,9 @@ image: &image
   # lifts still rises (frames of a wrong lift grow confident); selected on the loss it was
   # 3.6 points under the paper's fixed 10 epochs, on accuracy level with them and better
   # calibrated (README "Model selection and calibration").
-  selection: {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true}
+  selection:
+    {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true,
+     capacity: [{channels: 8}, {channels: 16}]}
   calibrate: true
 vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -39,7 +44,10 @@ vector: &vector
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
-  selection: {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true}
+  selection:
+    {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true,
+     capacity: [{hidden: []}, {hidden: [100]}, {hidden: [100, 100]}, {hidden: [100, 100, 100]},
+                {hidden: [100, 100, 100, 100]}]}
   calibrate: true
 vision: *image
 tactile: *vector

@@ -97,9 +97,12 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
     except StrategyError as e:
         raise RunError(f"{path}: {e}") from None
     from fillsense.ingest import DataConfigError
+    from fillsense.strategies.build import with_selected_nets
 
     try:
-        module = kind.skeleton(cfg, info["dims"], len(info["class_names"]), info["modalities"])
+        # the nets as the run's selection chose them (their capacity), not the recipe's default
+        built = with_selected_nets(cfg, info.get("unimodal_nets"))
+        module = kind.skeleton(built, info["dims"], len(info["class_names"]), info["modalities"])
     except DataConfigError as e:
         raise RunError(
             f"{path}: its data config does not parse ({e}); a run of an older fillsense "

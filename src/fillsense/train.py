@@ -31,8 +31,9 @@ log = logging.getLogger("fillsense.train")
 def config_content(cfg: DictConfig) -> dict[str, Any]:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
-    # how it runs, and which strategies the experiments sweep, change no result
-    for where in ("store_dir", "reuse_only", "isolate_jobs", "strategies"):
+    # how it runs, and which strategies the experiments sweep, change no result (the CPU
+    # threads at most a float rounding of a reduction split across them)
+    for where in ("store_dir", "reuse_only", "isolate_jobs", "strategies", "threads"):
         content.pop(where, None)
     return content
 
@@ -40,6 +41,31 @@ def config_content(cfg: DictConfig) -> dict[str, Any]:
 def config_hash(cfg: DictConfig) -> str:
     content = config_content(cfg)
     return json_digest(content)[:16]
+
+
+def job_threads(setting: Any, launcher: Any = None) -> int:
+    """torch's CPU threads for one job: ``threads`` itself, or (``auto``) this process's
+    cores (its CPU affinity: what SLURM or taskset gave it) shared among the jobs that the
+    launcher runs at once (``hydra.launcher.n_jobs``; one for a launcher that runs them in
+    turn), or the ``hydra.launcher.cpus_per_task`` that submitit gives each job. An op of a small net split over more threads than there are free cores waits on
+    the descheduled one: two jobs of 2 threads on 2 cores train an MLP 10x slower than two of
+    1 (README "Sweeps, experiments and the report"). ``OMP_NUM_THREADS``, where set, wins."""
+    if setting != "auto":
+        if not isinstance(setting, int) or isinstance(setting, bool) or setting < 1:
+            raise ValueError(f"threads must be a positive integer or auto, got {setting!r}")
+        return setting
+    import os
+
+    if os.environ.get("OMP_NUM_THREADS", "").isdigit():  # an explicit choice (or Lightning's
+        return max(1, int(os.environ["OMP_NUM_THREADS"]))  # for the DDP ranks it starts)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    launcher = launcher or {}
+    if launcher.get("cpus_per_task"):  # submitit: what each job was given
+        return max(1, min(cores or 1, int(launcher.get("cpus_per_task"))))
+    jobs = launcher.get("n_jobs") or 1
+    if jobs < 0:  # joblib: -1 is one job per core, -2 all but one, ...
+        jobs = max(1, cores + 1 + jobs)
+    return max(1, (cores or 1) // jobs)
 
 
 def flat_config(content: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -54,9 +80,13 @@ def flat_config(content: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> None:
+def save_run_info(
+    run_dir: Path, cfg: DictConfig, dm, modalities: list[str], nets: dict[str, dict]
+) -> None:
     """What predict and robustness need to rebuild the model and its inputs without the
-    training data: the resolved config, the model's inputs, the normalisation."""
+    training data: the resolved config, the model's inputs, the normalisation, and each
+    unimodal net as selected (``nets``: its builder config, the capacity its selection
+    chose)."""
     import numpy as np
 
     from fillsense import __version__
@@ -71,6 +101,7 @@ def save_run_info(run_dir: Path, cfg: DictConfig, dm, modalities: list[str]) -> 
         "dims": {m: list(d) for m, d in dm.dims.items()},
         "cache": dm.meta["key"],
         "data_modalities": list(dm.settings.modalities),
+        "unimodal_nets": nets,
     }
     (run_dir / "model.json").write_text(json.dumps(info, indent=1))
     np.savez(
@@ -134,6 +165,7 @@ def _resumable(last: Path, stamp: dict[str, str]) -> bool:
 
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import lightning as L
+    import torch
 
     from fillsense.data import build_datamodule
     from fillsense.strategies.build import StrategyError, save_final
@@ -142,6 +174,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     from fillsense.strategies.store import ModelStore
 
     run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(job_threads(cfg.get("threads", "auto")))
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
     kind = strategy_of(s)
@@ -151,7 +184,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm.prepare_data()
     dm.setup("fit")
     dm.save_split(run_dir / "split.json")
-    save_run_info(run_dir, cfg, dm, modalities)
     metrics_cb = FillMetrics(
         dm.class_names,
         can_abstain=kind.can_abstain,
@@ -170,6 +202,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     # the nets the store trains for this run log their learning curves under it
     store = ModelStore(cfg.store_dir, log_dir=run_dir if logger else None)
     module, train_loader = kind.build(cfg, dm, store, modalities, world_size=trainer.world_size)
+    save_run_info(run_dir, cfg, dm, modalities, store.nets)
     if (train_loader is not None) != kind.trains:
         raise StrategyError(
             f"strategy {s.name}: {s._target_} says trains={kind.trains} but its build gave "
@@ -362,6 +395,11 @@ def main(cfg: DictConfig) -> float | None:
         )
         clear_results(run_dir)
     (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
+    try:
+        cfg.threads = job_threads(cfg.get("threads", "auto"), hc.launcher)
+    except ValueError as e:
+        print(f"fillsense.train: error: {e}", file=sys.stderr)
+        sys.exit(2)
     isolate = sweeping and cfg.isolate_jobs
     if isolate and starts_own_processes(cfg.trainer):
         log.info("the trainer starts its own DDP processes: the job runs in the launcher's process")

@@ -53,7 +53,7 @@ SENSE_TYPES = {"image": ImageStream, "vector": VectorStream}
 # A sense's name becomes a file name, a batch key and a config key (unimodal.<sense>): a
 # lowercase identifier, none of the batch's other keys nor of conf/unimodal/'s own.
 SENSE_NAME = re.compile(r"[a-z][a-z0-9_]*")
-RESERVED_NAMES = ("label", "index", "features", "lead_ns", "name", *SENSE_TYPES)
+RESERVED_NAMES = ("label", "index", "features", "lead_ns", "name", "fallback", *SENSE_TYPES)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 
 from fillsense.data import FillDataModule
@@ -76,6 +76,14 @@ def check_selection(where: str, c: DictConfig) -> None:
     if sel.get("monitor") not in MONITORS:
         raise StrategyError(
             f"{where}.selection.monitor must be one of {MONITORS}, got {sel.get('monitor')!r}"
+        )
+    listed = sel.get("capacity")
+    if listed is not None and (
+        not OmegaConf.is_list(listed) or not all(OmegaConf.is_dict(c) for c in listed)
+    ):
+        raise StrategyError(
+            f"{where}.selection.capacity must be a list of the net builder's keywords (e.g. "
+            f"[{{hidden: []}}, {{hidden: [100]}}]), got {listed!r}"
         )
     if not isinstance(sel.get("refit", False), bool):
         raise StrategyError(
@@ -190,24 +198,36 @@ def unimodal_net(
     """The unimodal net of ``modality`` trained on ``rows`` (the training split, or a fold
     of it), from the store when this seed has trained it already. Under a recipe that selects
     (``selection``), a fold net of the training split is not selected again on an inner set
-    of its own fold: it trains for the epochs, and keeps the temperature, that the net of the
-    whole training split selected (a nested selection on half the lifts would hold out one
-    lift per class or none; the stacking's fold nets are the same learner on fewer rows)."""
-    ucfg = unimodal_recipe(cfg.unimodal, modality, dm.config.kind(modality))
-    material = _net_material(cfg, dm, modality, rows, fold)
+    of its own fold: it is the net (capacity), trained for the epochs and with the
+    temperature, that the whole training split's selection chose (a nested selection on half
+    the lifts would hold out one lift per class or none; the stacking's fold nets are the same
+    learner on fewer rows)."""
+    kind = dm.config.kind(modality)
+    ucfg = unimodal_recipe(cfg.unimodal, modality, kind)
+    where = f"unimodal.{recipe_key(cfg.unimodal, modality, kind)}"
     fixed = None
-    if fold is not None and ucfg.get("selection") is not None:
-        whole = store_key(versioned(_net_material(cfg, dm, modality, dm.train_rows, None)))
+    if fold is None or ucfg.get("selection") is None:
+        material = _planned_material(cfg, dm, modality, rows, fold, warn=True)
+    else:
+        material = _net_material(cfg, dm, modality, rows, fold)
+        whole = store_key(
+            versioned(_planned_material(cfg, dm, modality, dm.train_rows, None, warn=False))
+        )
         if not store.path(whole).exists():
             unimodal_net(cfg, dm, store, modality, dm.train_rows)  # selects, and stores it
         chosen = store.selected(whole)
-        if not chosen or "epochs" not in chosen:
+        if not chosen or "epochs" not in chosen or "net" not in chosen:
             raise StrategyError(
                 f"the stored {modality} net {whole} of seed {cfg.seed} says nothing of what its "
                 f"training selected ({store.path(whole).with_suffix('.json')}); remove it from "
                 f"{store.root} to train it again"
             )
-        fixed = {"epochs": chosen["epochs"], "temperature": chosen.get("temperature")}
+        fixed = {
+            "epochs": chosen["epochs"],
+            "temperature": chosen.get("temperature"),
+            "architecture": chosen["net"],  # the capacity the selection chose
+            "fallback": chosen.get("fallback"),
+        }
         material["as_selected_for"] = {"net": whole, **fixed}
     # the net's seed comes from what its weights depend on; the key adds the code's version
     seed = _seed_for(store_key(material))
@@ -219,124 +239,320 @@ def unimodal_net(
             f"this data and split in {store.root} (reuse_only=true); train it first with "
             f"strategy=unimodal modalities=[{modality}] seed={cfg.seed}, or drop reuse_only"
         )
-    L.seed_everything(seed, workers=True, verbose=False)
-    net = unimodal_skeleton(ucfg, dm.config.kind(modality), dm.dims[modality], dm.num_classes)
     name = modality + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
 
-    def train(net: nn.Module) -> dict | None:
-        base = net.net if isinstance(net, TemperatureScaled) else net
+    def build(selected: dict | None) -> nn.Module:
+        # a stored net's own selection, else (a stacking fold net) the whole split's
+        net_cfg = (selected or {}).get("net") or (fixed or {}).get("architecture")
+        return unimodal_skeleton(ucfg, kind, dm.dims[modality], dm.num_classes, net_cfg)
+
+    def new_net(net_cfg: dict | None) -> nn.Module:
+        L.seed_everything(seed, workers=True, verbose=False)
+        net = build({"net": net_cfg})
         if cfg.get("channels_last"):
-            use_channels_last(base)
+            use_channels_last(net.net if isinstance(net, TemperatureScaled) else net)
+        return net
+
+    def train() -> tuple[nn.Module, dict | None]:
         if fixed is None:
-            return _train_unimodal(cfg, ucfg, dm, store, modality, rows, net, seed, name)
-        # a net trained as another was selected: its epochs, its temperature
-        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, fixed["epochs"], name)
+            training = UnimodalTraining(cfg, ucfg, dm, store, modality, where, name, seed)
+            return training.train(rows, new_net, material.get("selection_plan"))
+        # a net trained as another was selected: its net, epochs and temperature
+        net = new_net(fixed["architecture"])
+        recipe = _fallback_recipe(cfg, modality, kind) if fixed.get("fallback") else ucfg
+        base = net.net if isinstance(net, TemperatureScaled) else net
+        _fit_epochs(cfg, recipe, dm, store, modality, rows, base, fixed["epochs"], name)
         if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
             net.temperature.fill_(float(fixed["temperature"]))
-        return None
+        return net, None
 
-    return store.get_or_train(key, material, net, train)
-
-
-def unimodal_skeleton(ucfg: DictConfig, kind: str, dims, num_classes: int) -> nn.Module:
-    """The recipe's untrained net of a sense of type ``kind`` and cache dims ``dims``; wrapped
-    in a temperature when the recipe calibrates (``calibrate: true``), so that the
-    temperature is stored with the weights."""
-    net = instantiate(ucfg.net, **net_inputs(kind, dims), num_classes=num_classes)
-    return TemperatureScaled(net) if ucfg.get("calibrate") else net
+    net = store.get_or_train(key, material, build, train)
+    if fold is None:
+        store.nets[modality] = _net_config(ucfg, (store.selected(key) or {}).get("net"))
+    return net
 
 
-def _train_unimodal(
+def _planned_material(
     cfg: DictConfig,
-    ucfg: DictConfig,
     dm: FillDataModule,
-    store: ModelStore,
     modality: str,
     rows: np.ndarray,
-    net: nn.Module,
-    seed: int,
-    name: str,
-) -> dict | None:
-    """Train ``net`` on ``rows`` by the recipe ``ucfg``; return what was selected (None
-    without ``selection``). With ``selection``, inner validation rows are carved from
-    ``rows`` by the outer split's rule: one inner set (``folds: 1``,
-    ``FillDataModule.inner_split``) or k folds of them (``folds: k``, each fold held out once,
-    as cross-fit stacking deals them). On each, the net is fitted on the rest while
-    Lightning's EarlyStopping and ModelCheckpoint watch the inner metric, and its best epoch
-    is kept; with ``calibrate`` the temperature is fitted on the kept nets' logits of all
-    inner rows. Learning curves go to TensorBoard under the run that trains the net
-    (``<run>/nets/<name>[_cv<i>of<k>]/``)."""
+    fold: tuple[int, int] | None,
+    warn: bool,
+) -> dict:
+    """The store key material of a net that its recipe trains itself (not as another was
+    selected), with the selection's plan where the data decided otherwise than the recipe
+    (fewer folds, or the fallback: ``selection_plan``)."""
+    material = _net_material(cfg, dm, modality, rows, fold)
+    kind = dm.config.kind(modality)
+    ucfg = unimodal_recipe(cfg.unimodal, modality, kind)
+    if ucfg.get("selection") is None:
+        return material
+    where = f"unimodal.{recipe_key(cfg.unimodal, modality, kind)}.selection"
+    plan = selection_plan(dm, ucfg, rows, where, warn=warn)
+    if plan != {"folds": int(ucfg.selection.get("folds", 1))}:
+        material["selection_plan"] = plan
+    return material
+
+
+def _net_config(ucfg: DictConfig, chosen: dict | None) -> dict:
+    """The net a recipe builds (``ucfg.net``), or the one its selection chose."""
+    return dict(chosen) if chosen else OmegaConf.to_container(ucfg.net, resolve=True)
+
+
+def capacities(ucfg: DictConfig) -> list[dict]:
+    """The nets a recipe's selection chooses among: ``ucfg.net`` with each entry of
+    ``selection.capacity`` (a dict of the builder's keywords) laid over it; ``ucfg.net`` alone
+    where there is none."""
+    base = OmegaConf.to_container(ucfg.net, resolve=True)
     sel = ucfg.get("selection")
-    calibrated = isinstance(net, TemperatureScaled)
-    base = net.net if calibrated else net
-    if sel is None:
-        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, int(ucfg.epochs), name)
-        return None
-    k = int(sel.get("folds", 1))
-    # the key a user sets: the sense's own recipe, or its type's
-    where = f"unimodal.{recipe_key(cfg.unimodal, modality, dm.config.kind(modality))}.selection"
-    try:
-        splits = (
-            [dm.inner_split(rows, float(sel.inner_fraction), seed)]
-            if k == 1
-            else _selection_folds(dm, rows, k, seed, f"{where}.folds")
+    listed = sel.get("capacity") if sel is not None else None
+    if not listed:
+        return [base]
+    return [{**base, **OmegaConf.to_container(c, resolve=True)} for c in listed]
+
+
+def selection_plan(
+    dm: FillDataModule, ucfg: DictConfig, rows: np.ndarray, where: str, warn: bool = True
+) -> dict:
+    """How a recipe's selection can run on ``rows``: ``{"folds": k}``, k the recipe's folds
+    or, where a class has fewer training units (recordings under the recording split, else
+    samples) than that, as many as every class can give one of to each fold; or
+    ``{"fallback": "paper"}`` where a class has a single one (nothing to hold out): the paper
+    recipe's fixed epochs, temperature 1. Each fallback is a warning naming what it does."""
+    k = int(ucfg.selection.get("folds", 1))
+    units = dm.recordings[rows] if dm.split_method == "recording" else np.asarray(rows)
+    _, first = np.unique(units, return_index=True)
+    labels = dm.labels[rows][first]
+    counts = np.bincount(labels, minlength=dm.num_classes)
+    present = np.unique(labels)
+    fewest = int(counts[present].min()) if len(present) else 0
+    short = ", ".join(dm.class_names[c] for c in present if counts[c] == fewest)
+    unit = "training recording" if dm.split_method == "recording" else "training sample"
+    if fewest >= max(k, 2):
+        return {"folds": k}
+    if fewest >= 2 and k > 1:
+        if warn:
+            log.warning(
+                "%s: %s has %d %ss, fewer than folds=%d: selecting on %d folds",
+                where,
+                short,
+                fewest,
+                unit,
+                k,
+                fewest,
+            )
+        return {"folds": fewest}
+    if warn:
+        log.warning(
+            "%s: %s has %d %s, none to hold out for selection: training by the paper recipe's "
+            "fixed epochs (unimodal.fallback), temperature 1; record more lifts per class to "
+            "select",
+            where,
+            short,
+            fewest,
+            unit,
         )
-    except (DataConfigError, StrategyError) as e:
-        raise StrategyError(f"{where}: {e}") from None
-    refit = bool(sel.get("refit", False))  # k folds: always (check_selection)
-    initial = {key: v.clone() for key, v in base.state_dict().items()} if refit else None
-    best_epochs, epochs_run, curves, labels = [], [], [], []
-    logger = _net_logger(store, name)  # one inner set: its curve; k folds: their summary
-    for i, (fit_rows, inner) in enumerate(splits):
-        if i:  # every fold starts from the same initial weights
-            base.load_state_dict(initial)
-            base.train()
-        fold_logger = logger if k == 1 else _net_logger(store, f"{name}_cv{i}of{k}")
-        best, run, inner_curve = _select_epoch(
-            cfg, ucfg, sel, dm, store, modality, base, fit_rows, inner, fold_logger
+    return {"fallback": "paper"}
+
+
+def _fallback_recipe(cfg: DictConfig, modality: str, kind: str) -> DictConfig:
+    """The paper recipe's entry for ``modality`` (``unimodal.fallback``, composed from
+    conf/unimodal/paper.yaml): what a sense trains by where selection has nothing to hold
+    out."""
+    fallback = cfg.unimodal.get("fallback")
+    if fallback is None:
+        raise StrategyError(
+            f"unimodal.{recipe_key(cfg.unimodal, modality, kind)}.selection has too few "
+            "training recordings to select on, and the recipe has no unimodal.fallback (the "
+            "paper recipe, conf/unimodal/selected.yaml's defaults): add it, or use "
+            "unimodal=paper"
         )
-        best_epochs.append(best)
-        epochs_run.append(run)
-        curves.append(inner_curve.logits)
-        labels.append(inner_curve.labels)
-    labels = torch.cat(labels)
-    # k folds: the mean of their best epoch counts (each fold net saw (k-1)/k of the rows)
-    epochs = best_epochs[0] + 1 if k == 1 else int(np.rint(np.mean(best_epochs) + 1))
-    # The temperature is fitted on the inner logits of nets trained as the kept net is: each
-    # fold's at that many epochs (or its last, where it stopped sooner), not at its own best
-    # epoch; a net trained longer is more confident, and the refit trains for the mean.
-    logits = torch.cat([c[min(epochs, len(c)) - 1] for c in curves])
-    before = calibration(logits.softmax(-1), labels)
-    # k folds: one best epoch and epoch count per fold (TensorBoard: one step per fold)
-    summary: dict = (
-        {"best_epoch": best_epochs[0], "epochs_run": epochs_run[0]}
-        if k == 1
-        else {"folds": k, "best_epoch": best_epochs, "epochs_run": epochs_run}
+    return unimodal_recipe(fallback, modality, kind)
+
+
+def with_selected_nets(cfg: DictConfig, nets: dict[str, dict] | None) -> DictConfig:
+    """``cfg`` with each sense of ``nets`` (a run's ``unimodal_nets``: the builder config of
+    the net its selection chose) given a recipe entry of its own whose ``net`` is that one:
+    the skeleton of a run then is the net the run trained."""
+    if not nets:
+        return cfg
+    cfg = cfg.copy()
+    kinds = sense_kinds(cfg)
+    with open_dict(cfg):
+        for sense, net in nets.items():
+            entry = unimodal_recipe(cfg.unimodal, sense, kinds[sense]).copy()
+            entry.net = OmegaConf.create(net)
+            cfg.unimodal[sense] = entry
+    return cfg
+
+
+def unimodal_skeleton(
+    ucfg: DictConfig, kind: str, dims, num_classes: int, net: dict | None = None
+) -> nn.Module:
+    """The recipe's untrained net of a sense of type ``kind`` and cache dims ``dims`` (``net``:
+    the builder config its selection chose, else the recipe's ``net``); wrapped in a
+    temperature when the recipe calibrates (``calibrate: true``), so that the temperature is
+    stored with the weights."""
+    built = instantiate(
+        net if net is not None else ucfg.net, **net_inputs(kind, dims), num_classes=num_classes
     )
-    if calibrated:
-        t = fit_temperature(logits, labels)
-        net.temperature.fill_(t)
-        after = calibration((logits / t).softmax(-1), labels)
-        summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
-    if refit:
-        # A selected net saw only its fit rows: with lifts held out, fewer lifts is less of
-        # what generalises. The same initial weights are trained again on all the training
-        # rows for the selected number of epochs, on the same learning-rate schedule. The
-        # temperature fitted on the inner rows is kept: the refit net has seen them, so
-        # nothing is left to refit it on (it may be a little more confident than the nets
-        # the temperature was fitted to; README "Model selection and calibration").
-        base.load_state_dict(initial)
-        base.train()  # validation left it in eval mode (dropout, batch norm)
-        _fit_epochs(cfg, ucfg, dm, store, modality, rows, base, epochs, f"{name}_refit")
-        summary["refit_epochs"] = epochs
-    log.info("%s: %s", name, summary)
-    if logger:
-        for key, v in summary.items():
-            for step, value in enumerate(v if isinstance(v, list) else [v]):
-                logger.experiment.add_scalar(f"selection/{key}", value, step)
-        logger.experiment.flush()
-    # the kept net's epochs: the best checkpoint's, or the refit's as many
-    return {**summary, "epochs": epochs}
+    return TemperatureScaled(built) if ucfg.get("calibrate") else built
+
+
+class UnimodalTraining:
+    """The training of one sense's net by its recipe ``ucfg`` (``where``: its config key,
+    ``name``: its learning curves' name). Without ``selection``, the recipe's fixed epochs.
+    With it, inner validation rows are carved from the rows by the outer split's rule: one
+    inner set (``folds: 1``, ``FillDataModule.inner_split``) or k folds of them (each fold held
+    out once, as cross-fit stacking deals them). Each capacity (``selection.capacity``) is
+    fitted on each fold's rest while Lightning's EarlyStopping and ModelCheckpoint watch the
+    inner metric; the capacity with the best mean inner metric is kept, with its folds' mean
+    best epoch count; with ``calibrate`` the temperature is fitted on its inner logits at that
+    epoch count. Learning curves go to TensorBoard under the run that trains the net
+    (``<run>/nets/<name>[_<capacity>][_cv<i>of<k>]/``)."""
+
+    def __init__(
+        self,
+        cfg: DictConfig,
+        ucfg: DictConfig,
+        dm: FillDataModule,
+        store: ModelStore,
+        modality: str,
+        where: str,
+        name: str,
+        seed: int,
+    ) -> None:
+        self.cfg, self.ucfg, self.dm, self.store = cfg, ucfg, dm, store
+        self.modality, self.where, self.name, self.seed = modality, where, name, seed
+
+    def fit_epochs(self, recipe: DictConfig, rows, base: nn.Module, epochs: int, name: str):
+        _fit_epochs(self.cfg, recipe, self.dm, self.store, self.modality, rows, base, epochs, name)
+
+    def train(self, rows: np.ndarray, new_net, plan: dict | None) -> tuple[nn.Module, dict | None]:
+        """The trained net (``new_net(net_config)`` builds a seeded untrained one) and what
+        its training selected (None without ``selection``)."""
+        ucfg, sel = self.ucfg, self.ucfg.get("selection")
+        if sel is None:
+            net = new_net(None)
+            self.fit_epochs(ucfg, rows, _base(net), int(ucfg.epochs), self.name)
+            return net, None
+        plan = plan or {"folds": int(sel.get("folds", 1))}
+        if "fallback" in plan:
+            recipe = _fallback_recipe(self.cfg, self.modality, self.dm.config.kind(self.modality))
+            chosen = OmegaConf.to_container(recipe.net, resolve=True)
+            net = new_net(chosen)  # the temperature stays 1
+            self.fit_epochs(recipe, rows, _base(net), int(recipe.epochs), self.name)
+            summary = {"fallback": "paper", "epochs": int(recipe.epochs), "temperature": 1.0}
+            return net, {**summary, "net": chosen}
+        k = int(plan["folds"])
+        try:
+            splits = (
+                [self.dm.inner_split(rows, float(sel.inner_fraction), self.seed)]
+                if k == 1
+                else _selection_folds(self.dm, rows, k, self.seed, f"{self.where}.folds")
+            )
+        except (DataConfigError, StrategyError) as e:
+            raise StrategyError(f"{self.where}: {e}") from None
+        candidates = capacities(ucfg)
+        results = [
+            self._cross_validate(new_net, c, i, splits, len(candidates))
+            for i, c in enumerate(candidates)
+        ]
+        best = _best_capacity([r["score"] for r in results], str(sel.monitor))
+        return self._keep(rows, new_net, candidates, results, best, k)
+
+    def _cross_validate(self, new_net, net_cfg: dict, index: int, splits, n: int) -> dict:
+        """Capacity ``net_cfg`` fitted on every fold: its folds' best epochs, epochs run, inner
+        logits per epoch and the mean of the folds' best inner metric (``score``)."""
+        sel, k = self.ucfg.selection, len(splits)
+        net = new_net(net_cfg)
+        base = _base(net)
+        initial = {key: v.clone() for key, v in base.state_dict().items()}
+        tag = self.name if n == 1 else f"{self.name}_c{index}"
+        logger = _net_logger(self.store, tag) if k == 1 else False
+        out: dict = {"best": [], "run": [], "curves": [], "labels": [], "values": []}
+        for i, (fit_rows, inner) in enumerate(splits):
+            if i:  # every fold starts from the same initial weights
+                base.load_state_dict(initial)
+                base.train()
+            fold_logger = logger if k == 1 else _net_logger(self.store, f"{tag}_cv{i}of{k}")
+            best, run, curve, value = _select_epoch(
+                self.cfg,
+                self.ucfg,
+                sel,
+                self.dm,
+                self.store,
+                self.modality,
+                base,
+                fit_rows,
+                inner,
+                fold_logger,
+            )
+            out["best"].append(best)
+            out["run"].append(run)
+            out["curves"].append(curve.logits)
+            out["labels"].append(curve.labels)
+            out["values"].append(value)
+        out["score"] = float(np.mean(out["values"]))
+        out["initial"], out["net"] = initial, net
+        return out
+
+    def _keep(self, rows, new_net, candidates, results, best: int, k: int):
+        """The chosen capacity's net: its temperature from its folds' inner logits, and
+        (``refit``) trained again from its initial weights on all ``rows``."""
+        sel, r = self.ucfg.selection, results[best]
+        net, base = r["net"], _base(r["net"])
+        labels = torch.cat(r["labels"])
+        # k folds: the mean of their best epoch counts (each fold net saw (k-1)/k of the rows)
+        epochs = r["best"][0] + 1 if k == 1 else int(np.rint(np.mean(r["best"]) + 1))
+        # The temperature is fitted on the inner logits of nets trained as the kept net is:
+        # each fold's at that many epochs (or its last, where it stopped sooner), not at its own
+        # best epoch; a net trained longer is more confident, and the refit trains for the mean.
+        logits = torch.cat([c[min(epochs, len(c)) - 1] for c in r["curves"]])
+        before = calibration(logits.softmax(-1), labels)
+        summary: dict = (
+            {"best_epoch": r["best"][0], "epochs_run": r["run"][0]}
+            if k == 1
+            else {"folds": k, "best_epoch": r["best"], "epochs_run": r["run"]}
+        )
+        if len(candidates) > 1:
+            summary.update(capacity=best, capacity_scores=[c["score"] for c in results])
+        if isinstance(net, TemperatureScaled):
+            t = fit_temperature(logits, labels)
+            net.temperature.fill_(t)
+            after = calibration((logits / t).softmax(-1), labels)
+            summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
+        if bool(sel.get("refit", False)):  # k folds: always (check_selection)
+            # A selected net saw only its fit rows: with lifts held out, fewer lifts is less of
+            # what generalises. The same initial weights are trained again on all the training
+            # rows for the selected number of epochs, on the same learning-rate schedule. The
+            # temperature fitted on the inner rows is kept: the refit net has seen them, so
+            # nothing is left to refit it on (it may be a little more confident than the nets
+            # the temperature was fitted to; README "Model selection and calibration").
+            base.load_state_dict(r["initial"])
+            base.train()  # validation left it in eval mode (dropout, batch norm)
+            self.fit_epochs(self.ucfg, rows, base, epochs, f"{self.name}_refit")
+            summary["refit_epochs"] = epochs
+        log.info("%s: %s (net %s)", self.name, summary, candidates[best])
+        logger = _net_logger(self.store, self.name)
+        if logger:
+            for key, v in summary.items():
+                for step, value in enumerate(v if isinstance(v, list) else [v]):
+                    logger.experiment.add_scalar(f"selection/{key}", value, step)
+            logger.experiment.flush()
+        # the kept net's epochs: the best checkpoint's, or the refit's as many
+        return net, {**summary, "epochs": epochs, "net": candidates[best]}
+
+
+def _base(net: nn.Module) -> nn.Module:
+    return net.net if isinstance(net, TemperatureScaled) else net
+
+
+def _best_capacity(scores: list[float], monitor: str) -> int:
+    """The capacity with the best mean inner metric (the first, the smallest listed, of
+    equals)."""
+    return int(np.argmax(scores) if monitor == "accuracy" else np.argmin(scores))
 
 
 def _selection_folds(
@@ -370,11 +586,11 @@ def _select_epoch(
     fit_rows: np.ndarray,
     inner: np.ndarray,
     logger: TensorBoardLogger | bool,
-) -> tuple[int, int, LearningCurve]:
+) -> tuple[int, int, LearningCurve, float]:
     """Fit ``base`` on ``fit_rows`` for at most the recipe's epochs, stopped early on the
     inner rows' ``selection.monitor``, and leave it at its best epoch's weights; return
-    (best epoch, epochs run, the LearningCurve: the inner rows' logits of each epoch). Its
-    learning curve goes to ``logger``."""
+    (best epoch, epochs run, the LearningCurve: the inner rows' logits of each epoch, the
+    best epoch's inner metric). Its learning curve goes to ``logger``."""
     module = _unimodal_module(ucfg, base, modality)
     monitor, mode = f"inner/{sel.monitor}", "max" if sel.monitor == "accuracy" else "min"
     ckpt_dir = Path(tempfile.mkdtemp(prefix=".select.", dir=store.root))
@@ -409,7 +625,7 @@ def _select_epoch(
         module.load_state_dict(kept["state_dict"])
     finally:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
-    return int(kept["epoch"]), trainer.current_epoch, curve
+    return int(kept["epoch"]), trainer.current_epoch, curve, float(best.best_model_score)
 
 
 def _fit_epochs(

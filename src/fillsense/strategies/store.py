@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from fillsense.atomic import file_lock
+from fillsense.atomic import write_text as atomic_write_text
 from fillsense.hashing import json_digest
 
 log = logging.getLogger(__name__)
@@ -21,8 +22,9 @@ log = logging.getLogger(__name__)
 # What a stored file holds and how it was made; raise it when a change of the training code or
 # of the stored format keeps the weights' shapes (so an old net would load without an error).
 # 2: the json beside a net holds what its training selected; 3: a selected net's temperature is
-# fitted on the inner logits at the kept net's epoch count (k-fold selection)
-STORE_FORMAT = 3
+# fitted on the inner logits at the kept net's epoch count (k-fold selection); 4: selection
+# chooses the net's capacity too (``selected["net"]``), and falls back on data too small for it
+STORE_FORMAT = 4
 
 
 def store_key(material: dict[str, Any]) -> str:
@@ -47,6 +49,9 @@ class ModelStore:
         self.root.mkdir(parents=True, exist_ok=True)
         self.trained: list[str] = []
         self.reused: list[str] = []
+        # each sense's net (builder config) as trained on the whole training split, the
+        # capacity its selection chose: the run keeps it to rebuild that net (model.json)
+        self.nets: dict[str, dict[str, Any]] = {}
 
     def path(self, key: str) -> Path:
         return self.root / f"{key}.pt"
@@ -61,24 +66,26 @@ class ModelStore:
         self,
         key: str,
         material: dict[str, Any],
-        net: nn.Module,
-        train: Callable[[nn.Module], dict[str, Any] | None],
+        build: Callable[[dict[str, Any] | None], nn.Module],
+        train: Callable[[], tuple[nn.Module, dict[str, Any] | None]],
     ) -> nn.Module:
-        """Load ``net``'s weights from the store, or train it (``train(net)``, which returns
-        what it selected, if anything) and store them. A second process asking for the same
-        key waits on the lock and then reuses."""
+        """The stored net ``key``, built by ``build(selected)`` (what its training selected,
+        the net's capacity among it, decides its shape) and loaded; or ``train()``'s net and
+        what it selected, stored. A second process asking for the same key waits on the lock
+        and then reuses."""
         path = self.path(key)
         with file_lock(self.root / f"{key}.lock"):
             if path.exists():
+                net = build(self.selected(key))
                 net.load_state_dict(torch.load(path, weights_only=True))
                 self.reused.append(key)
                 return net
             log.info("training unimodal net %s (%s)", key, material.get("modality"))
-            selected = train(net)
+            net, selected = train()
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             torch.save(net.state_dict(), tmp)
             info = {**material, "selected": selected}
-            (self.root / f"{key}.json").write_text(json.dumps(info, indent=1, default=str))
+            atomic_write_text(self.root / f"{key}.json", json.dumps(info, indent=1, default=str))
             os.replace(tmp, path)
             self.trained.append(key)
             return net

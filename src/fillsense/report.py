@@ -227,18 +227,29 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
 
 
+def senses_vary(runs: list[dict]) -> bool:
+    """Whether some strategy ran on several sets of senses (``strategy=unimodal`` on each
+    sense, a fusion over subsets): then every table keeps the senses apart."""
+    by_strategy = defaultdict(set)
+    for m in runs:
+        by_strategy[m["strategy"]].add(tuple(m["modalities"]))
+    return any(len(v) > 1 for v in by_strategy.values())
+
+
+def group_key(m: dict, variant: dict[str, str], vary: bool) -> tuple[str, str, str, str]:
+    """A run's group in every table: strategy, senses (where they vary), variant, split."""
+    mods = "+".join(m["modalities"]) if vary else ""
+    return (m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
+
+
 def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
     """One row per strategy x senses x variant x split; seeds pooled, each seed once."""
     variant = variants(runs)
     keys = variant_keys(runs)
-    by_strategy = defaultdict(set)
-    for m in runs:
-        by_strategy[m["strategy"]].add(tuple(m["modalities"]))
-    vary = any(len(v) > 1 for v in by_strategy.values())
+    vary = senses_vary(runs)
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for m in sorted(runs, key=lambda m: m["run_dir"]):
-        mods = "+".join(m["modalities"]) if vary else ""
-        groups[(m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])].append(m)
+        groups[group_key(m, variant, vary)].append(m)
 
     def order(key):
         s, mods, var, split = key
@@ -447,13 +458,12 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
     (``lift_floor``: errors a whole lift at a time) and a lift bootstrap interval
     (``lift_interval``); None where they do not."""
     variant = variants(runs)
+    vary = senses_vary(runs)  # of all runs, hard votes too: the accuracy table's groups
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for m in sorted(runs, key=lambda m: m["run_dir"]):
         if m.get("ece") is None or not m.get("reliability"):
             continue
-        mods = "+".join(m["modalities"]) if len(m["modalities"]) > 1 else ""  # a fusion's
-        key = (m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
-        groups[key].append(m)
+        groups[group_key(m, variant, vary)].append(m)
 
     def order(key):
         return (_rank(key[0], strategy_order()), *key)

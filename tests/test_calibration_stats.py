@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fillsense.reliability import ece_of
+from fillsense.reliability import bins_of, ece_of, lift_bootstrap
 
 MC_DRAWS = 4000
 
@@ -108,6 +108,45 @@ def _gapped(gap: float) -> dict:
 
 def _lift_frames(right_lifts: int, lifts: int = 14, frames: int = 21, conf: float = 0.7):
     return [(f"lift{i}", i < right_lifts, conf) for i in range(lifts) for _ in range(frames)]
+
+
+def test_the_lift_bootstrap_draws_physical_recordings_with_all_their_runs_frames(tmp_path):
+    """Five seeds validated on the same 12 recordings, each recording right or wrong in every
+    run alike (the recording effect dominates): the interval is the cluster bootstrap over the
+    12 recordings, computed here directly, and far wider than resampling the 60 (run,
+    recording) pairs as if they were independent."""
+    from fillsense.report import calibration_summary
+
+    rng = np.random.default_rng(5)
+    # as predictions.csv writes them (6 decimals)
+    conf = {f"rec{i}": round(float(c), 6) for i, c in enumerate(rng.uniform(0.55, 0.9, 12))}
+    right = {rec: i % 3 == 0 for i, rec in enumerate(conf)}  # 4 of 12 recordings right
+    runs, every = [], []
+    for seed in range(5):
+        frames = [(rec, right[rec], conf[rec]) for rec in conf for _ in range(10)]
+        every += [(f"s{seed}", *f) for f in frames]
+        c, k = np.array([f[2] for f in frames]), np.array([f[1] for f in frames])
+        bins = {key: list(v) for key, v in bins_of(c, k).items()}
+        runs.append(_run(tmp_path, f"s{seed}", bins, seed=seed, frames=frames))
+    (summary,) = calibration_summary(runs)
+    lo, hi = summary["lift_interval"]
+    confidence = np.array([f[3] for f in every])
+    correct = np.array([f[2] for f in every], float)
+    recordings = np.array([f[1] for f in every])
+    # the cluster bootstrap, written out: each draw takes 12 recordings with replacement, each
+    # with its frames of all five runs
+    names = np.unique(recordings)
+    draw = np.random.default_rng(0)
+    values = []
+    for _ in range(500):
+        pick = np.concatenate(
+            [np.flatnonzero(recordings == names[i]) for i in draw.integers(0, 12, 12)]
+        )
+        values.append(ece_of(confidence[pick], correct[pick]))
+    assert (lo, hi) == pytest.approx(tuple(np.quantile(values, [0.025, 0.975])), abs=1e-12)
+    pairs = np.array([f"{f[0]}/{f[1]}" for f in every])
+    p_lo, p_hi = lift_bootstrap(confidence, correct, pairs)
+    assert hi - lo > 1.6 * (p_hi - p_lo)
 
 
 def test_the_calibration_table_keeps_senses_apart_as_the_accuracy_table_does(tmp_path):

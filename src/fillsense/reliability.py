@@ -90,8 +90,10 @@ def lift_bootstrap(
     level: float = 0.95,
     seed: int = 0,
 ) -> tuple[float, float]:
-    """A ``level`` interval of the ECE over lifts drawn with replacement (all frames of a
-    drawn lift together): what the measured ECE could have been on other lifts."""
+    """A ``level`` interval of the ECE over lifts drawn with replacement, a cluster bootstrap:
+    all frames of a drawn lift together, and a lift is what ``lifts`` names one (the report
+    names physical recordings, so a recording that several seeds validate on is drawn with
+    all their frames at once): what the measured ECE could have been on other lifts."""
     confidence, correct = np.asarray(confidence, float), np.asarray(correct, float)
     _, lift = np.unique(np.asarray(lifts), return_inverse=True)
     order = np.argsort(lift, kind="stable")

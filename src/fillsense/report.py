@@ -508,12 +508,16 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
         out[-1]["lift_floor"] = out[-1]["lift_interval"] = None
         per_run = [(m["run_dir"], lift_confidences(predictions(m))) for m in ms]
         if per_run and all(p is not None for _, p in per_run):
-            # a lift of one run is not the same sample as that lift in another run's split
+            # a calibrated predictor of one run errs on its lifts independently of another's
             lifts = np.concatenate([[f"{d}/{x}" for x in p["lift"]] for d, p in per_run])
+            # but the seeds validate on the same physical recordings: one unit of the
+            # bootstrap, drawn with its frames of every run (a pair per run would count a
+            # recording seen by k seeds as k independent ones)
+            recordings = np.concatenate([p["lift"] for _, p in per_run])
             conf = np.concatenate([p["confidence"] for _, p in per_run])
             correct = np.concatenate([p["correct"] for _, p in per_run])
             out[-1]["lift_floor"] = lift_wise_floor(conf, lifts)
-            out[-1]["lift_interval"] = lift_bootstrap(conf, correct, lifts)
+            out[-1]["lift_interval"] = lift_bootstrap(conf, correct, recordings)
     return out
 
 

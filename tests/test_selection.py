@@ -60,30 +60,35 @@ def test_temperature_scaling_recovers_a_known_temperature():
     assert "temperature" in net.state_dict()
 
 
-def test_the_ece_floor_is_what_a_calibrated_predictor_measures():
+def test_the_expected_ece_is_what_a_calibrated_predictor_measures_on_average():
     """Labels drawn from the predicted probabilities (calibrated by construction): the mean
-    ECE over draws is the floor computed from the bins alone, which shrinks with the sample
-    count; an over-confident predictor on the same labels is far above its floor."""
+    ECE over draws is the expected ECE computed from the bins alone, which shrinks with the
+    sample count, and about 95 % of the draws are inside the run's band; an over-confident
+    predictor on the same labels is far over its band."""
     g = torch.Generator().manual_seed(0)
-    floors = {}
+    expected = {}
     for n in (300, 1200):
-        measured, floor, over = [], [], []
+        measured, mean, inside, over = [], [], [], []
         for _ in range(40):
             probs = (1.5 * torch.randn(n, 7, generator=g)).softmax(-1)
             labels = torch.multinomial(probs, 1, generator=g).squeeze(1)
-            c = calibration(probs, labels)
+            c = calibration(probs, labels, against_calibrated=True)
             measured.append(c["ece"])
-            floor.append(c["ece_floor"])
+            mean.append(c["ece_expected"])
+            low, high = c["ece_band"]
+            assert low < c["ece_expected"] < high
+            inside.append(c["ece"] <= high)
             bins = c["reliability"]
             assert pooled_ece(*(bins[k] for k in RELIABILITY_KEYS)) == pytest.approx(
                 c["ece"], abs=1e-3
             )
-            sharp = calibration((probs.log() * 3).softmax(-1), labels)
-            over.append(sharp["ece"] - sharp["ece_floor"])
-        assert np.mean(measured) == pytest.approx(np.mean(floor), abs=0.01), n
-        assert min(over) > 0.15
-        floors[n] = np.mean(floor)
-    assert 0.05 < floors[300] < 0.09 and floors[1200] < 0.6 * floors[300]
+            sharp = calibration((probs.log() * 3).softmax(-1), labels, against_calibrated=True)
+            over.append(sharp["ece"] - sharp["ece_band"][1])
+        assert np.mean(measured) == pytest.approx(np.mean(mean), abs=0.01), n
+        assert np.mean(inside) >= 0.85  # 95 % of 40 draws: 38, with room for chance
+        assert min(over) > 0.1
+        expected[n] = np.mean(mean)
+    assert 0.05 < expected[300] < 0.09 and expected[1200] < 0.6 * expected[300]
 
 
 def test_the_learning_curve_keeps_each_epochs_inner_logits():
@@ -124,11 +129,11 @@ def test_the_learning_curve_keeps_each_epochs_inner_logits():
     assert not torch.allclose(curve.logits[0], curve.logits[-1])
 
 
-def test_the_lift_wise_floor_is_what_a_calibrated_net_with_lift_errors_measures():
-    """Frames of a lift right or wrong together, calibrated frame by frame: their ECE is the
-    lift-wise floor, far above the independent-sample floor; independent draws measure the
-    latter. The lift bootstrap interval holds the measured ECE."""
-    from fillsense.reliability import ece_floor, ece_of, lift_bootstrap, lift_wise_floor
+def test_the_lift_wise_expected_ece_is_what_a_calibrated_net_with_lift_errors_measures():
+    """Frames of a lift right or wrong together, calibrated frame by frame: their mean ECE is
+    the lift-wise expected ECE, far above the independent samples' expected ECE; independent
+    draws measure the latter. The lift bootstrap interval holds the measured ECE."""
+    from fillsense.reliability import ece_of, expected_ece, lift_bootstrap, lift_wise_calibrated_ece
 
     rng = np.random.default_rng(1)
     lifts = np.repeat(np.arange(40), 25)  # 40 lifts of 25 frames
@@ -137,12 +142,12 @@ def test_the_lift_wise_floor_is_what_a_calibrated_net_with_lift_errors_measures(
     for _ in range(60):
         together.append(ece_of(conf, rng.random(40)[lifts] < conf))
         alone.append(ece_of(conf, rng.random(len(conf)) < conf))
-    floor = lift_wise_floor(conf, lifts)
+    lift_wise = lift_wise_calibrated_ece(conf, lifts).expected
     idx = np.clip(np.ceil(conf * 15).astype(int) - 1, 0, 14)
-    independent = ece_floor(np.bincount(idx, minlength=15), np.bincount(idx, conf, 15))
-    assert np.mean(together) == pytest.approx(floor, rel=0.15)
+    independent = expected_ece(np.bincount(idx, minlength=15), np.bincount(idx, conf, 15))
+    assert np.mean(together) == pytest.approx(lift_wise, rel=0.15)
     assert np.mean(alone) == pytest.approx(independent, rel=0.15)
-    assert floor > 2 * independent
+    assert lift_wise > 2 * independent
     correct = rng.random(40)[lifts] < conf
     lo, hi = lift_bootstrap(conf, correct, lifts)
     assert lo <= ece_of(conf, correct) <= hi and hi - lo > 0.02
@@ -432,22 +437,22 @@ def test_report_calibration_section_and_reliability_diagram(tmp_path):
             "index,recording,stamp_ns,label,pred,confidence\n" + "\n".join(rows) + "\n"
         )
     summary = calibration_summary(runs)
-    assert summary[0]["lift_floor"] is None and summary[0]["lift_interval"] is None
+    assert summary[0]["lift_wise"] is None and summary[0]["lift_interval"] is None
     lo, hi = summary[1]["lift_interval"]
-    assert summary[1]["lift_floor"] > 0 and 0 <= lo <= hi
+    assert summary[1]["lift_wise"].expected > 0 and 0 <= lo <= hi
     assert [(c["strategy"], c["variant"]) for c in summary] == [
         ("tactile", "unimodal.name=paper"),
         ("tactile", "unimodal.name=selected"),
     ]
-    assert summary[0]["ece"] == pytest.approx(0.15)
+    # each run's ECE is its bins' (|1 - 0.8| + |3 - 2.4| over 5 samples), not metrics.json's
+    assert summary[0]["ece"] == pytest.approx(0.16)
     assert summary[0]["bins"]["count"].tolist() == [0, 4, 6]
     # the pooled bins: |2 - 1.6| + |6 - 4.8| over 10 samples
     assert summary[0]["pooled_ece"] == pytest.approx(0.16)
-    assert (
-        summary[0]["n_samples"] == 10 and 0 < summary[0]["pooled_floor"] < summary[0]["ece_floor"]
-    )
+    assert summary[0]["n_samples"] == 10
+    assert 0 < summary[0]["calibrated"].expected < summary[0]["calibrated"].high
     md = "\n".join(calibration_md(summary))
-    assert "unimodal.name=selected" in md and "0.150" in md and "hard_vote" not in md
+    assert "unimodal.name=selected" in md and "0.160" in md and "hard_vote" not in md
     written = reliability_plots(tmp_path, summary)
     assert len(written) == 2 and all((tmp_path / w).stat().st_size > 5000 for w in written)
 

@@ -1,8 +1,9 @@
 """``python -m fillsense.report SWEEP_DIR``: the paper's tables and figures from a sweep.
 
-Reads run directories only (metrics.json, failure markers), never torch, so it works on a
-sweep copied off a cluster. Writes report.md, table.csv, per_class.csv, per_class.png and
-one confusion_<strategy>.png per strategy into SWEEP_DIR and prints the main table."""
+Reads run directories only (metrics.json, predictions.csv, failure markers), never torch,
+so it works on a sweep copied off a cluster. Writes report.md, table.csv, per_class.csv,
+per_class.png, one confusion_<group>.png per group, calibration.csv, calibration_runs.csv and
+one reliability_<group>.png per calibrated group into SWEEP_DIR and prints the main table."""
 
 from __future__ import annotations
 
@@ -25,9 +26,12 @@ from fillsense.paths import CONF_DIR
 from fillsense.plots import confusion_figure
 from fillsense.reliability import (
     RELIABILITY_KEYS,
-    ece_floor,
+    CalibratedEce,
+    calibrated_ece_draws,
+    expected_ece,
     lift_bootstrap,
-    lift_wise_floor,
+    lift_wise_ece_draws,
+    mean_of_runs,
     pooled_ece,
 )
 from fillsense.run_files import FAILURE_MARKER
@@ -435,6 +439,9 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     return written
 
 
+SAMPLE_KEYS = ("confidence", "correct", "lift")  # of lift_confidences, in lift_bootstrap's order
+
+
 def lift_confidences(rows: list[dict[str, str]] | None) -> dict[str, np.ndarray] | None:
     """Each validation sample's confidence (the strategy's probability of its prediction),
     correctness and lift, from predictions.csv's rows; None where the run wrote no
@@ -448,20 +455,112 @@ def lift_confidences(rows: list[dict[str, str]] | None) -> dict[str, np.ndarray]
     }
 
 
+def _draw_seed(run_dir: str) -> int:
+    """A run's own seed for its calibrated predictor's draws: the same however the runs are
+    grouped (a run's verdict does not change with its group), another for every run (their
+    draws independent, as the band of a mean over runs needs)."""
+    return int.from_bytes(hashlib.sha256(run_dir.encode()).digest()[:8], "little")
+
+
+def run_calibration(m: dict) -> dict[str, Any]:
+    """One run's ECE and what a perfectly calibrated predictor's ECE is on the same bins and
+    samples (``calibrated``: independent samples; ``lift_wise``: a lift's frames right or
+    wrong together, where predictions.csv holds each sample's confidence, else None), with
+    the draws each band is made of. The ECE is that of the run's reliability bins, the bins
+    its band is drawn for (metrics.json's ``ece``, torchmetrics', differs from it only where a
+    confidence lies exactly on a bin edge)."""
+    bins = {k: np.asarray(m["reliability"][k], float) for k in RELIABILITY_KEYS}
+    seed = _draw_seed(m["run_dir"])
+    draws = calibrated_ece_draws(bins["count"], bins["confidence_sum"], seed=seed)
+    out: dict[str, Any] = {
+        "run_dir": m["run_dir"],
+        "seed": m["seed"],
+        "n_samples": int(bins["count"].sum()),
+        "bins": bins,
+        "ece": pooled_ece(*(bins[k] for k in RELIABILITY_KEYS)),
+        "calibrated": CalibratedEce.of_draws(
+            draws, expected_ece(bins["count"], bins["confidence_sum"])
+        ),
+        "draws": draws,
+        "samples": lift_confidences(predictions(m)),
+        "lift_wise": None,
+        "lift_draws": None,
+    }
+    if out["samples"] is not None:
+        s = out["samples"]
+        out["lift_draws"] = lift_wise_ece_draws(s["confidence"], s["lift"], seed=seed)
+        out["lift_wise"] = CalibratedEce.of_draws(out["lift_draws"])
+    return out
+
+
+def _verdict(ece: float, calibrated: CalibratedEce, lift_wise: CalibratedEce | None) -> str:
+    """``calibrated``: inside the band of independent samples (and so of any); ``lift-wise
+    only``: over it but inside the lift-wise band, calibrated only if the errors come a whole
+    lift at a time; ``miscalibrated``: over every band there is."""
+    if calibrated.holds(ece):
+        return "calibrated"
+    return "lift-wise only" if lift_wise is not None and lift_wise.holds(ece) else "miscalibrated"
+
+
+def _group_calibration(ms: list[dict]) -> dict[str, Any]:
+    """A group's runs judged one by one and on their mean per-run ECE (weighted by samples:
+    the plain mean where the runs have as many), the mean's band that of the same mean over
+    independent calibrated runs; the ECE of their pooled bins beside it, never above the mean
+    per-run ECE (errors of opposite sign in different runs cancel in pooled bins), with a
+    lift bootstrap of it over the physical recordings."""
+    per_run = [run_calibration(m) for m in ms]
+    samples = [r["n_samples"] for r in per_run]
+    weights = np.asarray(samples, float) / sum(samples)
+    ece = float(np.dot(weights, [r["ece"] for r in per_run]))
+    calibrated = CalibratedEce.of_draws(
+        mean_of_runs([r["draws"] for r in per_run], samples),
+        float(np.dot(weights, [r["calibrated"].expected for r in per_run])),
+    )
+    with_lifts = all(r["lift_wise"] is not None for r in per_run)
+    lift_wise = (
+        CalibratedEce.of_draws(mean_of_runs([r["lift_draws"] for r in per_run], samples))
+        if with_lifts
+        else None
+    )
+    bins = {k: np.sum([r["bins"][k] for r in per_run], axis=0) for k in RELIABILITY_KEYS}
+    interval = None
+    if with_lifts:
+        # the seeds validate on the same physical recordings: one unit of the bootstrap,
+        # drawn with its frames of every run (a pair per run would count a recording seen
+        # by k seeds as k independent ones)
+        interval = lift_bootstrap(
+            *(np.concatenate([r["samples"][k] for r in per_run]) for k in SAMPLE_KEYS)
+        )
+    return {
+        "n_runs": len(per_run),
+        "n_samples": int(sum(samples)),
+        "ece": ece,
+        "calibrated": calibrated,
+        "lift_wise": lift_wise,
+        "runs_calibrated": sum(r["calibrated"].holds(r["ece"]) for r in per_run),
+        "runs_calibrated_lift_wise": (
+            sum(r["lift_wise"].holds(r["ece"]) for r in per_run) if with_lifts else None
+        ),
+        "verdict": _verdict(ece, calibrated, lift_wise),
+        "runs": per_run,
+        "bins": bins,
+        "pooled_ece": pooled_ece(*(bins[k] for k in RELIABILITY_KEYS)),
+        "lift_interval": interval,
+    }
+
+
 def calibration_summary(runs: list[dict]) -> list[dict]:
-    """Per strategy x senses x variant x split (the main table's groups; the unimodal
-    recipe is a variant): mean ECE and NLL over the runs that report them (a hard vote's
-    vote shares are no probabilities), each fused sense's mean ECE, the reliability
-    bins summed over runs, and the ECE of those pooled bins; each ECE with its floor, the
-    ECE a perfectly calibrated predictor shows on as many samples (``ece_floor``). Where the
-    runs' predictions.csv hold confidences, the pooled ECE also gets the lift-wise floor
-    (``lift_floor``: errors a whole lift at a time) and a lift bootstrap interval
-    (``lift_interval``); None where they do not."""
+    """Per strategy x senses x variant x split (the accuracy table's groups; the unimodal
+    recipe is a variant), over the runs that report calibration (a hard vote's vote shares
+    are no probabilities): each run's ECE judged against a calibrated predictor's on its bins
+    and samples, the mean per-run ECE against the band of such a mean, and the pooled ECE
+    beside (``_group_calibration``); mean NLL, each fused sense's mean ECE, and the bins
+    summed over runs (the reliability diagram)."""
     variant = variants(runs)
     vary = senses_vary(runs)  # of all runs, hard votes too: the accuracy table's groups
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for m in sorted(runs, key=lambda m: m["run_dir"]):
-        if m.get("ece") is None or not m.get("reliability"):
+        if m.get("ece") is None or not m.get("reliability") or not sum(m["reliability"]["count"]):
             continue
         groups[group_key(m, variant, vary)].append(m)
 
@@ -478,46 +577,14 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
                 "modalities": key[1],
                 "variant": key[2],
                 "split": key[3],
-                "n_runs": len(ms),
-                "ece": float(np.mean([m["ece"] for m in ms])),
+                **_group_calibration(ms),
                 "nll": float(np.mean([m["nll"] for m in ms])),
                 "sense_ece": {
                     s: float(np.mean([m["modality_calibration"][s]["ece"] for m in ms]))
                     for s in senses
                 },
-                "ece_floor": float(
-                    np.mean(
-                        [
-                            ece_floor(m["reliability"]["count"], m["reliability"]["confidence_sum"])
-                            for m in ms
-                        ]
-                    )
-                ),
-                "bins": {
-                    k: np.sum([np.array(m["reliability"][k], float) for m in ms], axis=0)
-                    for k in RELIABILITY_KEYS
-                },
             }
         )
-        bins = out[-1]["bins"]
-        out[-1]["pooled_ece"] = pooled_ece(*(bins[k].tolist() for k in RELIABILITY_KEYS))
-        out[-1]["pooled_floor"] = ece_floor(
-            [int(v) for v in bins["count"]], bins["confidence_sum"].tolist()
-        )
-        out[-1]["n_samples"] = int(bins["count"].sum())
-        out[-1]["lift_floor"] = out[-1]["lift_interval"] = None
-        per_run = [(m["run_dir"], lift_confidences(predictions(m))) for m in ms]
-        if per_run and all(p is not None for _, p in per_run):
-            # a calibrated predictor of one run errs on its lifts independently of another's
-            lifts = np.concatenate([[f"{d}/{x}" for x in p["lift"]] for d, p in per_run])
-            # but the seeds validate on the same physical recordings: one unit of the
-            # bootstrap, drawn with its frames of every run (a pair per run would count a
-            # recording seen by k seeds as k independent ones)
-            recordings = np.concatenate([p["lift"] for _, p in per_run])
-            conf = np.concatenate([p["confidence"] for _, p in per_run])
-            correct = np.concatenate([p["correct"] for _, p in per_run])
-            out[-1]["lift_floor"] = lift_wise_floor(conf, lifts)
-            out[-1]["lift_interval"] = lift_bootstrap(conf, correct, recordings)
     return out
 
 
@@ -526,62 +593,111 @@ def _calibration_tag(c: dict) -> str:
     return c["strategy"] + "".join(f" ({p})" for p in parts if p)
 
 
+def _band(b: CalibratedEce | None) -> str:
+    return "-" if b is None else f"{b.expected:.3f} ({b.low:.3f}-{b.high:.3f})"
+
+
 def calibration_md(summary: list[dict]) -> list[str]:
-    """The report's calibration section: ECE and NLL per group, the fused senses' ECE."""
+    """The report's calibration section: each group's mean per-run ECE judged against the
+    band of a calibrated predictor, the runs judged one by one, the pooled ECE beside; NLL
+    and the fused senses' ECE."""
     if not summary:
         return []
     md = [
         "",
-        "## Calibration (validation; mean over runs)",
+        "## Calibration (validation)",
         "",
         "Expected calibration error (15 confidence bins, L1) and negative log-likelihood of the "
         "strategy's class probabilities; for fusions also each fused sense's ECE. With "
         "`unimodal=selected` each unimodal net is temperature-scaled on inner validation "
         "rows carved from the training split (its selection's folds). Hard votes output vote "
-        "shares, not probabilities: not listed. An ECE is never 0 "
-        "on finite samples: *floor* is what a perfectly calibrated predictor with the same "
-        "confidences shows on as many samples (0.07 on 300, 0.04 on 1000); an ECE near its "
-        "floor is as calibrated as the samples can tell. *Pooled*: the runs' samples together. "
-        "The floor assumes independent samples; a net's errors often come a whole lift at a "
-        "time (with lifts held out above all): *lift-wise floor* is what a calibrated predictor "
-        "whose frames of one lift are right or wrong together shows (the most a floor can be), "
-        "and *lift bootstrap* the 95 % interval of the pooled ECE over lifts drawn again.",
+        "shares, not probabilities: not listed. An ECE is never 0 on finite samples, and a "
+        "perfectly calibrated predictor's ECE spreads around its *expectation* (about half of "
+        "its draws below it): beside each ECE, its expectation and its 5-95 % *band* for a "
+        "calibrated predictor with the same bins and samples (about 0.07 (0.04-0.09) on 300 "
+        "samples, 0.04 (0.02-0.05) on 1000). A run is *calibrated* when its ECE is inside the "
+        "band (at or below its 95th percentile). *Independent*: each sample right or wrong on "
+        "its own; *lift-wise*: a lift's frames right or wrong together (a net's errors often "
+        "come a whole lift at a time, with lifts held out above all), the widest band a "
+        "calibrated predictor has. Each group is judged on its *mean per-run ECE* (weighted "
+        "by samples) against the band of such a mean over as many independent calibrated "
+        "runs, and run by run (*runs calibrated*). *Verdict*: calibrated (inside the "
+        "independent band), lift-wise only (inside the lift-wise band only: calibrated only "
+        "if the errors come a lift at a time), miscalibrated (over both). The *pooled ECE* "
+        "(the runs' bins summed) is beside, not judged: it is never above the mean per-run "
+        "ECE, as errors of opposite sign in different runs cancel in pooled bins; its *lift "
+        "bootstrap* is the 95 % interval over physical recordings drawn again, each with its "
+        "frames of every run. Each run's figures: `calibration_runs.csv`.",
         "",
-        "| strategy | runs | ECE (mean) | floor | pooled ECE | pooled floor | lift-wise floor "
-        "| lift bootstrap | samples | NLL | senses' ECE |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| strategy | runs | samples | ECE, mean per run | calibrated: expected (5-95 %) "
+        "| lift-wise: expected (5-95 %) | runs calibrated | verdict "
+        "| pooled ECE | lift bootstrap 95 % | NLL | senses' ECE |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in summary:
         senses = ", ".join(f"{s} {v:.3f}" for s, v in c["sense_ece"].items()) or "-"
-        lift = "-" if c["lift_floor"] is None else f"{c['lift_floor']:.3f}"
         interval = (
             "-" if c["lift_interval"] is None else "{:.3f}-{:.3f}".format(*c["lift_interval"])
         )
+        inside = f"{c['runs_calibrated']}/{c['n_runs']}"
+        if c["runs_calibrated_lift_wise"] is not None:
+            inside += f" (lift-wise {c['runs_calibrated_lift_wise']}/{c['n_runs']})"
         md.append(
-            f"| {_calibration_tag(c)} | {c['n_runs']} | {c['ece']:.3f} | {c['ece_floor']:.3f} | "
-            f"{c['pooled_ece']:.3f} | {c['pooled_floor']:.3f} | {lift} | {interval} | "
-            f"{c['n_samples']} | {c['nll']:.3f} | {senses} |"
+            f"| {_calibration_tag(c)} | {c['n_runs']} | {c['n_samples']} | {c['ece']:.3f} | "
+            f"{_band(c['calibrated'])} | {_band(c['lift_wise'])} | {inside} | {c['verdict']} | "
+            f"{c['pooled_ece']:.3f} | {interval} | {c['nll']:.3f} | {senses} |"
         )
     return md
 
 
+def _band_cells(b: CalibratedEce | None) -> list[str]:
+    return ["", "", ""] if b is None else [f"{v:.4f}" for v in (b.expected, b.low, b.high)]
+
+
 def write_calibration_csv(path: Path, summary: list[dict]) -> None:
+    """calibration.csv: a row per group (``calibration_summary``)."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
-            ["strategy", "modalities", "variant", "split", "n_runs", "ece", "ece_floor"]
-            + ["pooled_ece", "pooled_floor", "lift_floor", "lift_low", "lift_high"]
-            + ["n_samples", "nll", "senses_ece"]
+            ["strategy", "modalities", "variant", "split", "n_runs", "n_samples"]
+            + ["ece_mean_per_run", "ece_expected", "ece_p05", "ece_p95", "runs_calibrated"]
+            + ["lift_wise_expected", "lift_wise_p05", "lift_wise_p95"]
+            + ["runs_calibrated_lift_wise", "verdict", "pooled_ece"]
+            + ["pooled_ece_low", "pooled_ece_high", "nll", "senses_ece"]
         )
         for c in summary:
-            lift = [c["lift_floor"], *(c["lift_interval"] or (None, None))]
+            lifts = c["runs_calibrated_lift_wise"]
             w.writerow(
                 [c["strategy"], c["modalities"], c["variant"], c["split"], c["n_runs"]]
-                + [f"{c[k]:.4f}" for k in ("ece", "ece_floor", "pooled_ece", "pooled_floor")]
-                + ["" if v is None else f"{v:.4f}" for v in lift]
-                + [c["n_samples"], f"{c['nll']:.4f}"]
+                + [c["n_samples"], f"{c['ece']:.4f}", *_band_cells(c["calibrated"])]
+                + [c["runs_calibrated"], *_band_cells(c["lift_wise"])]
+                + ["" if lifts is None else lifts, c["verdict"], f"{c['pooled_ece']:.4f}"]
+                + [f"{v:.4f}" for v in c["lift_interval"] or ()]
+                + ([] if c["lift_interval"] else ["", ""])
+                + [f"{c['nll']:.4f}"]
                 + [" ".join(f"{s}={v:.4f}" for s, v in c["sense_ece"].items())]
             )
+
+
+def write_calibration_runs_csv(path: Path, summary: list[dict]) -> None:
+    """calibration_runs.csv: a row per run, judged against a calibrated predictor on its
+    own bins and samples (``run_calibration``)."""
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["run_dir", "strategy", "modalities", "variant", "split", "seed", "n_samples"]
+            + ["ece", "ece_expected", "ece_p05", "ece_p95", "calibrated"]
+            + ["lift_wise_expected", "lift_wise_p05", "lift_wise_p95", "calibrated_lift_wise"]
+        )
+        for c in summary:
+            for r in c["runs"]:
+                lifts = r["lift_wise"]
+                w.writerow(
+                    [r["run_dir"], c["strategy"], c["modalities"], c["variant"], c["split"]]
+                    + [r["seed"], r["n_samples"], f"{r['ece']:.4f}"]
+                    + [*_band_cells(r["calibrated"]), r["calibrated"].holds(r["ece"])]
+                    + [*_band_cells(lifts), "" if lifts is None else lifts.holds(r["ece"])]
+                )
 
 
 def reliability_figure(c: dict):
@@ -596,7 +712,7 @@ def reliability_figure(c: dict):
     acc = np.divide(correct, count, out=np.zeros(n), where=used)
     mean_conf = np.divide(conf, count, out=np.zeros(n), where=used)
     fig, (ax, share) = plt.subplots(
-        2, 1, figsize=(4.6, 5.2), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+        2, 1, figsize=(4.6, 5.4), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
     ax.bar(edges[:-1], acc, width=1 / n, align="edge", edgecolor="k", alpha=0.75, label="accuracy")
     ax.plot(mean_conf[used], acc[used], "o", color="C1", ms=3, label="mean confidence")
@@ -605,7 +721,12 @@ def reliability_figure(c: dict):
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title(f"{_calibration_tag(c)}\nECE {c['ece']:.3f}, NLL {c['nll']:.3f}", fontsize=8)
+    ax.set_title(
+        f"{_calibration_tag(c)}, {c['n_runs']} runs: {c['verdict']}\n"
+        f"ECE {c['ece']:.3f} mean per run (calibrated <= {c['calibrated'].high:.3f})\n"
+        f"these bins pooled: ECE {c['pooled_ece']:.3f}; NLL {c['nll']:.3f}",
+        fontsize=7,
+    )
     share.bar(edges[:-1], count / max(count.sum(), 1), width=1 / n, align="edge", color="C2")
     share.set_xlabel("confidence")
     share.set_ylabel("share")
@@ -703,6 +824,7 @@ def report(sweep: Path, plots: bool = True) -> str:
     images = _plots(sweep, rows, several) if plots else []
     calibrated = calibration_summary(runs)
     write_calibration_csv(sweep / "calibration.csv", calibrated)
+    write_calibration_runs_csv(sweep / "calibration_runs.csv", calibrated)
     images += reliability_plots(sweep, calibrated) if plots else []
     keys = [k for k in grouping["keys"] if k != SPLIT_KEY]
     grouped = (
@@ -789,7 +911,10 @@ def main(argv: list[str] | None = None) -> int:
     except ReportError as e:
         print(f"fillsense.report: error: {e}", file=sys.stderr)
         return 2
-    print(f"\nwritten: {args.sweep_dir / 'report.md'}, table.csv, per_class.csv, PNGs")
+    print(
+        f"\nwritten: {args.sweep_dir / 'report.md'}, table.csv, per_class.csv, calibration.csv, "
+        "calibration_runs.csv, PNGs"
+    )
     return 0
 
 

@@ -9,7 +9,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchmetrics.functional.classification import multiclass_calibration_error
 
-from fillsense.reliability import N_BINS, bins_of, ece_floor
+from fillsense.reliability import N_BINS, bins_of, calibrated_ece
 
 EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
 
@@ -81,13 +81,17 @@ def reliability_bins(probs: torch.Tensor, labels: torch.Tensor) -> dict[str, lis
     }
 
 
-def calibration(probs: torch.Tensor, labels: torch.Tensor) -> dict:
-    """ECE, its floor (``ece_floor``), NLL and the reliability bins of class probabilities
-    ``probs`` (N x C)."""
+def calibration(
+    probs: torch.Tensor, labels: torch.Tensor, against_calibrated: bool = False
+) -> dict:
+    """ECE, NLL and the reliability bins of class probabilities ``probs`` (N x C).
+    ``against_calibrated``: also what a perfectly calibrated predictor's ECE is on the same
+    bins (``reliability.calibrated_ece``, independent samples): its expectation
+    (``ece_expected``) and its 5th-95th percentile band (``ece_band``), an ECE inside which
+    is as calibrated as the samples can tell (a run's metrics; some ms, not every epoch's)."""
     bins = reliability_bins(probs, labels)
-    return {
-        "ece": ece(probs, labels),
-        "ece_floor": ece_floor(bins["count"], bins["confidence_sum"]),
-        "nll": nll(probs, labels),
-        "reliability": bins,
-    }
+    out = {"ece": ece(probs, labels), "nll": nll(probs, labels), "reliability": bins}
+    if against_calibrated:
+        calibrated = calibrated_ece(bins["count"], bins["confidence_sum"])
+        out |= {"ece_expected": calibrated.expected, "ece_band": [calibrated.low, calibrated.high]}
+    return out

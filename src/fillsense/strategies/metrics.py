@@ -130,12 +130,20 @@ class FillMetrics(L.Callback):
             metric.reset()
         undecided = float((r["pred"] == UNDECIDED).float().mean())
         pl_module.log("val/accuracy", acc, sync_dist=False)
-        cal = calibration(r["probs"].float(), label) if self.scores_are_probabilities else None
+        cal = (
+            calibration(r["probs"].float(), label, against_calibrated=True)
+            if self.scores_are_probabilities
+            else None
+        )
         if cal is not None:
             pl_module.log("val/ece", cal["ece"], sync_dist=False)
             pl_module.log("val/nll", cal["nll"], sync_dist=False)
         per_sense = {
-            m: {k: v for k, v in calibration(p.float(), label).items() if k != "reliability"}
+            m: {
+                k: v
+                for k, v in calibration(p.float(), label, against_calibrated=True).items()
+                if k != "reliability"
+            }
             for m, p in r["modality_probs"].items()
         }
         for name, value in zip(self.class_names, per, strict=True):
@@ -218,8 +226,12 @@ class FillMetrics(L.Callback):
             # calibration of the strategy's class probabilities (None for a hard vote, whose
             # scores are vote shares), and of each fused sense's
             "ece": None if r["calibration"] is None else r["calibration"]["ece"],
-            # what a perfectly calibrated predictor's ECE is on these bins (calibration.ece_floor)
-            "ece_floor": None if r["calibration"] is None else r["calibration"]["ece_floor"],
+            # what a perfectly calibrated predictor's ECE is on these bins: its expectation and
+            # 5th-95th percentile band (reliability.calibrated_ece)
+            **{
+                k: None if r["calibration"] is None else r["calibration"][k]
+                for k in ("ece_expected", "ece_band")
+            },
             "nll": None if r["calibration"] is None else r["calibration"]["nll"],
             "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
             "modality_calibration": r["modality_calibration"],
@@ -230,7 +242,7 @@ class FillMetrics(L.Callback):
         prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
 
         # the strategy's probability of its prediction (none for a hard vote's vote shares):
-        # what a calibration read per lift needs (reliability.lift_wise_floor)
+        # what a calibration read per lift needs (reliability.lift_wise_calibrated_ece)
         confidence = rec["probs"].max(-1).values if self.scores_are_probabilities else None
 
         def rows(f):

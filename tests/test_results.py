@@ -327,6 +327,117 @@ def test_report_of_one_protocol_says_which(tmp_path):
     assert (tmp_path / "confusion_tactile.png").stat().st_size > 1000
 
 
+def _drawn_confusion(fig) -> tuple[list[str], np.ndarray]:
+    """What a confusion figure shows: its columns' names and the shares it colours."""
+    ax = fig.axes[0]
+    return [t.get_text() for t in ax.get_xticklabels()], np.asarray(ax.images[0].get_array())
+
+
+def test_a_confusion_figure_has_an_undecided_column_and_rows_over_all_samples():
+    """A class with 50 right, 10 wrong and 40 undecided: 0.50 on the diagonal, its accuracy
+    (not 50 / 60 = 0.83 over the decided samples), 0.40 undecided, the row summing to 1."""
+    from matplotlib import pyplot as plt
+
+    from fillsense.plots import confusion_figure
+
+    fig = confusion_figure(
+        np.array([[50, 10], [5, 95]]), ["a", "b"], show="fraction", undecided=np.array([40, 0])
+    )
+    columns, shares = _drawn_confusion(fig)
+    assert columns == ["a", "b", "undecided"] and shares.shape == (2, 3)
+    assert shares[0].tolist() == pytest.approx([0.5, 0.1, 0.4])
+    assert shares[1].tolist() == pytest.approx([0.05, 0.95, 0.0])
+    assert "0.50" in [t.get_text() for t in fig.axes[0].texts]
+    plt.close(fig)
+    # a strategy that cannot abstain: no undecided column, rows over all its samples as before
+    fig = confusion_figure(np.array([[50, 10], [5, 95]]), ["a", "b"], show="fraction")
+    columns, shares = _drawn_confusion(fig)
+    assert columns == ["a", "b"] and shares[0].tolist() == pytest.approx([50 / 60, 10 / 60])
+    plt.close(fig)
+
+
+def test_a_hard_votes_tensorboard_confusion_and_metrics_count_the_undecided(tmp_path):
+    """The hard vote's validation: the confusion figure logged to TensorBoard has the
+    undecided column, its diagonal the per-class accuracy; metrics.json counts the undecided
+    samples of each true class."""
+    from matplotlib import pyplot as plt
+
+    from fillsense.strategies.metrics import FillMetrics
+    from fillsense.strategies.voting import UNDECIDED
+
+    label = torch.tensor([0] * 100 + [1] * 10)
+    pred = torch.tensor([0] * 50 + [1] * 10 + [UNDECIDED] * 40 + [1] * 10)
+    cb = FillMetrics(["a", "b"], can_abstain=True, scores_are_probabilities=False)
+    cb.records = [
+        {
+            "pred": pred,
+            "probs": torch.full((110, 2), 0.5),
+            "label": label,
+            "index": torch.arange(110),
+            "modality_probs": {},
+        }
+    ]
+    logged = []
+    trainer = SimpleNamespace(
+        logger=SimpleNamespace(
+            experiment=SimpleNamespace(add_figure=lambda tag, fig, **k: logged.append(fig))
+        ),
+        state=SimpleNamespace(fn="validate"),
+        global_step=0,
+    )
+    module = SimpleNamespace(log=lambda *a, **k: None, trainer=SimpleNamespace(world_size=1))
+    cb.on_validation_epoch_end(trainer, module)
+    (fig,) = logged
+    columns, shares = _drawn_confusion(fig)
+    assert columns == ["a", "b", "undecided"]
+    assert shares[0].tolist() == pytest.approx([0.5, 0.1, 0.4])
+    assert np.diag(shares).tolist() == pytest.approx(list(cb.result["per_class_accuracy"].values()))
+    plt.close(fig)
+    rows = [{"recording": "r", "stamp_ns": i, "label": "a"} for i in range(110)]
+    metrics = cb.write(tmp_path, {"strategy": "hard_vote"}, rows)
+    assert metrics["confusion_matrix"] == [[50, 10], [0, 10]]
+    assert metrics["undecided_by_class"] == [40, 0]
+
+
+def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monkeypatch):
+    """The report sums the runs' confusion matrices and undecided counts: 50 right, 10 wrong,
+    40 undecided over two runs shows 0.50 on the diagonal. Runs older than the per-class
+    undecided counts get the decided samples only, and the title says so."""
+    import fillsense.report as report_module
+    from fillsense.plots import confusion_figure
+
+    drawn = {}
+
+    def keep(cm, class_names, title="", **kw):
+        drawn[title.split(",")[0]] = fig = confusion_figure(cm, class_names, title, **kw)
+        return fig
+
+    monkeypatch.setattr(report_module, "confusion_figure", keep)
+    monkeypatch.setattr("matplotlib.pyplot.close", lambda fig: None)
+    names = NAMES
+    for seed, (right, wrong, und) in enumerate([(30, 5, 25), (20, 5, 15)]):
+        for sweep, per_class in (("new", True), ("old", False)):
+            d = _fake_run(tmp_path / sweep, f"hv{seed}", "hard_vote", seed, 0.5)
+            m = json.loads((d / "metrics.json").read_text())
+            cm = np.zeros((len(names), len(names)), int)
+            cm[0, 0], cm[0, 1] = right, wrong
+            m |= {"confusion_matrix": cm.tolist(), "undecided_rate": und / (right + wrong + und)}
+            if per_class:
+                m["undecided_by_class"] = [und] + [0] * (len(names) - 1)
+            (d / "metrics.json").write_text(json.dumps(m))
+    report_module.report(tmp_path / "new", plots=True)
+    columns, shares = _drawn_confusion(drawn["hard_vote"])
+    assert columns == [*names, "undecided"]
+    assert shares[0, [0, 1, len(names)]].tolist() == pytest.approx([0.5, 0.1, 0.4])
+    assert (tmp_path / "new" / "confusion_hard_vote.png").stat().st_size > 1000
+    drawn.clear()
+    report_module.report(tmp_path / "old", plots=True)
+    fig = drawn["hard_vote"]
+    columns, shares = _drawn_confusion(fig)
+    assert columns == names and shares[0, 0] == pytest.approx(50 / 60)
+    assert "undecided not counted per class" in fig.axes[0].get_title()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["sensor_fusion", "mid_fusion"])
 def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strategy):

@@ -226,6 +226,13 @@ def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
     return right / len(votes) if votes else None
 
 
+def _undecided_by_class(runs: list[dict]) -> np.ndarray | None:
+    """Each true class's undecided samples summed over runs (metrics.json's
+    ``undecided_by_class``); None where a run predates the key."""
+    per_run = [m.get("undecided_by_class") for m in runs]
+    return None if any(u is None for u in per_run) else np.sum(per_run, axis=0)
+
+
 def _mean_std(values: list[float]) -> tuple[float, float]:
     a = np.array(values) * 100
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
@@ -297,6 +304,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "absent": absent,
                 "class_names": names,
                 "confusion": np.sum([np.array(m["confusion_matrix"]) for m in kept], axis=0),
+                "undecided_by_class": _undecided_by_class(kept),
                 "undecided": float(np.mean(und)) * 100 if und else None,
             }
         )
@@ -425,11 +433,19 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     plt.close(fig)
     written.append("per_class.png")
     for r in rows:
+        abstains = r["undecided"] is not None  # a strategy that can leave samples undecided
+        rows_over = (
+            "rows over decided samples\n(undecided not counted per class: runs older than "
+            "undecided_by_class)"
+            if abstains and r["undecided_by_class"] is None
+            else "rows over all samples"
+        )
         fig = confusion_figure(
             r["confusion"],
             names,
             show="fraction",
-            title=f"{_tag(r, True)}: summed over {r['n_runs']} runs, row-normalised",
+            title=f"{_tag(r, True)}: summed over {r['n_runs']} runs, {rows_over}",
+            undecided=r["undecided_by_class"] if abstains else None,
         )
         name = f"confusion_{_file_tag(r, several)}.png"
         with atomic_path(sweep / name) as tmp:

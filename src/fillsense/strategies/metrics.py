@@ -154,13 +154,14 @@ class FillMetrics(L.Callback):
             "accuracy": acc,
             "per_class_accuracy": dict(zip(self.class_names, per, strict=True)),
             "confusion_matrix": cm[:, :c].tolist(),
-            "undecided_count": int(cm[:, c].sum()) if cm.shape[1] > c else 0,
+            "undecided_by_class": cm[:, c].tolist(),
+            "undecided_count": int(cm[:, c].sum()),
             "undecided_fraction": undecided,
             "calibration": cal,
             "modality_calibration": per_sense,
             "records": r,
         }
-        self._log_confusion(trainer, cm[:, :c].numpy())
+        self._log_confusion(trainer, cm.numpy())
 
     def _gather(self, pl_module) -> dict[str, Any]:
         cat = {
@@ -192,6 +193,8 @@ class FillMetrics(L.Callback):
         return out
 
     def _log_confusion(self, trainer, cm: np.ndarray) -> None:
+        """The confusion figure of ``cm`` (classes x classes and an undecided column), the
+        undecided samples drawn where the strategy can leave some."""
         logger = trainer.logger
         if logger is None or not hasattr(logger.experiment, "add_figure"):
             return
@@ -204,7 +207,9 @@ class FillMetrics(L.Callback):
 
         from fillsense.plots import confusion_figure
 
-        fig = confusion_figure(cm, self.class_names)
+        c = len(self.class_names)
+        undecided = cm[:, c] if self.can_abstain else None
+        fig = confusion_figure(cm[:, :c], self.class_names, undecided=undecided)
         logger.experiment.add_figure("val/confusion_matrix", fig, global_step=trainer.global_step)
         plt.close(fig)
 
@@ -222,6 +227,8 @@ class FillMetrics(L.Callback):
             "accuracy": r["accuracy"],
             "per_class_accuracy": r["per_class_accuracy"],
             "confusion_matrix": r["confusion_matrix"],
+            # each true class's undecided samples: the column the confusion matrix leaves out
+            "undecided_by_class": r["undecided_by_class"],
             "undecided_rate": r["undecided_fraction"] if self.can_abstain else None,
             # calibration of the strategy's class probabilities (None for a hard vote, whose
             # scores are vote shares), and of each fused sense's

@@ -438,6 +438,49 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
     assert "undecided not counted per class" in fig.axes[0].get_title()
 
 
+def test_per_class_png_is_a_heatmap_of_strategy_by_class_per_protocol(tmp_path):
+    """Seven strategies under two protocols (14 groups, more than a palette tells apart): one
+    heatmap per protocol, a row per strategy and a column per class, each cell coloured by
+    and written with its mean accuracy, "n/a" where a class has no validation sample."""
+    from matplotlib import pyplot as plt
+
+    from fillsense.report import PAPER, per_class_figure, report, summarise
+
+    strategies = list(PAPER)
+    for i, strategy in enumerate(strategies):
+        for k, split in enumerate(("sample", "recording")):
+            per = {c: (10 * i + j + 50 * k) / 100 for j, c in enumerate(NAMES)}
+            per[NAMES[-1]] = None if (i, k) == (2, 1) else per[NAMES[-1]]
+            for seed in (0, 1):
+                _fake_run(
+                    tmp_path, f"{strategy}_{split}_{seed}", strategy, seed, 0.5, split, {}, per
+                )
+    report(tmp_path, plots=True)
+    assert (tmp_path / "per_class.png").stat().st_size > 10000
+    rows, _ = summarise(collect(tmp_path)[0])
+    fig = per_class_figure(rows)
+    heatmaps = [ax for ax in fig.axes if ax.images]
+    assert len(heatmaps) == 2
+    for k, (ax, split) in enumerate(zip(heatmaps, ("sample", "recording"), strict=True)):
+        assert f"split={split}" in ax.get_title()
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        assert labels == [r["strategy"] for r in rows if r["split"] == split]
+        assert sorted(labels) == sorted(strategies)
+        assert [t.get_text() for t in ax.get_xticklabels()] == NAMES
+        shown = np.asarray(ax.images[0].get_array().filled(np.nan))
+        want = np.array(
+            [[10 * strategies.index(s) + j + 50 * k for j in range(len(NAMES))] for s in labels],
+            float,
+        )
+        if k == 1:
+            want[labels.index(strategies[2]), -1] = np.nan
+        np.testing.assert_allclose(shown, want)
+        texts = [t.get_text() for t in ax.texts]
+        assert texts == ["n/a" if np.isnan(v) else f"{v:.0f}" for v in want.ravel()]
+        assert ("n/a" in texts) == (k == 1)
+    plt.close(fig)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["sensor_fusion", "mid_fusion"])
 def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strategy):

@@ -405,6 +405,65 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.1f}"
 
 
+def per_class_grids(rows: list[dict]) -> dict[str, tuple[list[str], np.ndarray]]:
+    """Per split (in the report's order): the groups' labels (strategy, senses, variant)
+    and their mean accuracy per class in %, groups x classes (NaN where a class has no
+    validation sample): what per_class.png draws."""
+    names = rows[0]["class_names"]
+    splits = sorted({r["split"] for r in rows}, key=lambda s: (_rank(s, PROTOCOLS), s))
+    grids = {}
+    for split in splits:
+        mine = [r for r in rows if r["split"] == split]
+        values = [
+            [np.nan if r["per_class"][c] is None else r["per_class"][c] for c in names]
+            for r in mine
+        ]
+        grids[split] = ([_tag(r, False) for r in mine], np.array(values, float))
+    return grids
+
+
+def per_class_figure(rows: list[dict]):
+    """A heatmap of accuracy per class per protocol: a row per group, a column per class,
+    each cell written with its value (14 groups in bars would need 14 colours)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    names = rows[0]["class_names"]
+    grids = per_class_grids(rows)
+    heights = [len(labels) for labels, _ in grids.values()]
+    width = max(len(label) for labels, _ in grids.values() for label in labels)
+    fig, axes = plt.subplots(
+        len(grids),
+        1,
+        figsize=(2.5 + 0.07 * width + 0.95 * len(names), 1.6 * len(grids) + 0.42 * sum(heights)),
+        gridspec_kw={"height_ratios": heights},
+        squeeze=False,
+    )
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")
+    for ax, (split, (labels, values)) in zip(axes[:, 0], grids.items(), strict=True):
+        image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, vmin=0, vmax=100, aspect="auto")
+        for (i, j), v in np.ndenumerate(values):
+            text = "n/a" if np.isnan(v) else f"{v:.0f}"
+            light = np.isnan(v) or v > 60  # viridis is light at the top of its range
+            ax.text(
+                j,
+                i,
+                text,
+                ha="center",
+                va="center",
+                fontsize=8,
+                color="black" if light else "white",
+            )
+        ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
+        ax.set_yticks(range(len(labels)), labels)
+        ax.set_title(f"{_protocol(split)}: accuracy per class %, mean over runs", fontsize=9)
+        fig.colorbar(image, ax=ax, fraction=0.03, pad=0.02)
+    fig.tight_layout()
+    return fig
+
+
 def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
     import matplotlib
 
@@ -413,21 +472,7 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
 
     written = []
     names = rows[0]["class_names"]
-    fig, ax = plt.subplots(figsize=(max(9, 1.6 * len(names)), 4.5))
-    width = 0.8 / len(rows)
-    for i, r in enumerate(rows):
-        ax.bar(
-            np.arange(len(names)) + i * width,
-            [np.nan if r["per_class"][c] is None else r["per_class"][c] for c in names],
-            width,
-            label=_tag(r, True),
-        )
-    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=20)
-    ax.set_ylabel("validation accuracy %")
-    ax.set_ylim(0, 100)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("accuracy per class, mean over runs (each row's split in the legend)")
-    fig.tight_layout()
+    fig = per_class_figure(rows)
     with atomic_path(sweep / "per_class.png") as tmp:
         fig.savefig(tmp, dpi=120)
     plt.close(fig)

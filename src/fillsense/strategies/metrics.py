@@ -130,12 +130,20 @@ class FillMetrics(L.Callback):
             metric.reset()
         undecided = float((r["pred"] == UNDECIDED).float().mean())
         pl_module.log("val/accuracy", acc, sync_dist=False)
-        cal = calibration(r["probs"].float(), label) if self.scores_are_probabilities else None
+        cal = (
+            calibration(r["probs"].float(), label, against_calibrated=True)
+            if self.scores_are_probabilities
+            else None
+        )
         if cal is not None:
             pl_module.log("val/ece", cal["ece"], sync_dist=False)
             pl_module.log("val/nll", cal["nll"], sync_dist=False)
         per_sense = {
-            m: {k: v for k, v in calibration(p.float(), label).items() if k != "reliability"}
+            m: {
+                k: v
+                for k, v in calibration(p.float(), label, against_calibrated=True).items()
+                if k != "reliability"
+            }
             for m, p in r["modality_probs"].items()
         }
         for name, value in zip(self.class_names, per, strict=True):
@@ -146,13 +154,14 @@ class FillMetrics(L.Callback):
             "accuracy": acc,
             "per_class_accuracy": dict(zip(self.class_names, per, strict=True)),
             "confusion_matrix": cm[:, :c].tolist(),
-            "undecided_count": int(cm[:, c].sum()) if cm.shape[1] > c else 0,
+            "undecided_by_class": cm[:, c].tolist(),
+            "undecided_count": int(cm[:, c].sum()),
             "undecided_fraction": undecided,
             "calibration": cal,
             "modality_calibration": per_sense,
             "records": r,
         }
-        self._log_confusion(trainer, cm[:, :c].numpy())
+        self._log_confusion(trainer, cm.numpy())
 
     def _gather(self, pl_module) -> dict[str, Any]:
         cat = {
@@ -184,6 +193,8 @@ class FillMetrics(L.Callback):
         return out
 
     def _log_confusion(self, trainer, cm: np.ndarray) -> None:
+        """The confusion figure of ``cm`` (classes x classes and an undecided column), the
+        undecided samples drawn where the strategy can leave some."""
         logger = trainer.logger
         if logger is None or not hasattr(logger.experiment, "add_figure"):
             return
@@ -196,7 +207,9 @@ class FillMetrics(L.Callback):
 
         from fillsense.plots import confusion_figure
 
-        fig = confusion_figure(cm, self.class_names)
+        c = len(self.class_names)
+        undecided = cm[:, c] if self.can_abstain else None
+        fig = confusion_figure(cm[:, :c], self.class_names, undecided=undecided)
         logger.experiment.add_figure("val/confusion_matrix", fig, global_step=trainer.global_step)
         plt.close(fig)
 
@@ -214,12 +227,18 @@ class FillMetrics(L.Callback):
             "accuracy": r["accuracy"],
             "per_class_accuracy": r["per_class_accuracy"],
             "confusion_matrix": r["confusion_matrix"],
+            # each true class's undecided samples: the column the confusion matrix leaves out
+            "undecided_by_class": r["undecided_by_class"],
             "undecided_rate": r["undecided_fraction"] if self.can_abstain else None,
             # calibration of the strategy's class probabilities (None for a hard vote, whose
             # scores are vote shares), and of each fused sense's
             "ece": None if r["calibration"] is None else r["calibration"]["ece"],
-            # what a perfectly calibrated predictor's ECE is on these bins (calibration.ece_floor)
-            "ece_floor": None if r["calibration"] is None else r["calibration"]["ece_floor"],
+            # what a perfectly calibrated predictor's ECE is on these bins: its expectation and
+            # 5th-95th percentile band (reliability.calibrated_ece)
+            **{
+                k: None if r["calibration"] is None else r["calibration"][k]
+                for k in ("ece_expected", "ece_band")
+            },
             "nll": None if r["calibration"] is None else r["calibration"]["nll"],
             "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
             "modality_calibration": r["modality_calibration"],
@@ -230,7 +249,7 @@ class FillMetrics(L.Callback):
         prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
 
         # the strategy's probability of its prediction (none for a hard vote's vote shares):
-        # what a calibration read per lift needs (reliability.lift_wise_floor)
+        # what a calibration read per lift needs (reliability.lift_wise_calibrated_ece)
         confidence = rec["probs"].max(-1).values if self.scores_are_probabilities else None
 
         def rows(f):

@@ -22,7 +22,7 @@ from fillsense.reliability import RELIABILITY_KEYS, pooled_ece
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.calibration import TemperatureScaled, calibration, ece, fit_temperature
 from fillsense.strategies.modules import VoteModule
-from fillsense.strategies.voting import product_vote, soft_vote
+from fillsense.strategies.voting import class_prior, product_vote, soft_vote
 from fillsense.train import run
 
 
@@ -179,6 +179,28 @@ def test_product_vote_without_a_sense_uses_the_remaining_ones():
     assert torch.allclose(full["probs"].sum(-1), torch.ones(6))
     with pytest.raises(ValueError, match="prior"):
         VoteModule(nets=nets, rule="product")
+
+
+def test_a_class_absent_from_training_does_not_outvote_confident_senses(caplog):
+    """A class in class_names with no training row gets an add-one prior, small but not zero:
+    dividing by it n-1 times no longer hands it the vote against three confident senses."""
+    names = ["empty", "half", "full"]
+    labels = np.array([0] * 40 + [1] * 40)  # no "full" lift in the training split
+    with caplog.at_level("WARNING", logger="fillsense.strategies.voting"):
+        prior = class_prior(labels, names)
+    torch.testing.assert_close(prior, torch.tensor([41, 41, 1], dtype=torch.float64) / 83)
+    (warning,) = [r.getMessage() for r in caplog.records]
+    assert "'full'" in warning and "'half'" not in warning and "'empty'" not in warning
+    nets = {m: torch.nn.Identity() for m in ("proprio", "tactile", "vision")}  # logits in
+    module = VoteModule(nets=nets, rule="product", prior=prior)
+    confident = torch.tensor([[0.9, 0.09, 0.01]]).log()
+    assert module.evaluate({m: confident for m in nets})["pred"].tolist() == [0]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="fillsense.strategies.voting"):
+        class_prior(np.array([0, 1, 2, 2]), names)
+    assert not caplog.records  # every class seen: nothing to say
+    with pytest.raises(ValueError, match="prior"):  # a zero prior would win every vote
+        VoteModule(nets=nets, rule="product", prior=torch.tensor([0.5, 0.5, 0.0]))
 
 
 def test_recipes_paper_stays_the_paper_and_selected_is_the_default():

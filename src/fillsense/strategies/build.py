@@ -113,12 +113,6 @@ def sample_shape(kind: str, dims) -> tuple[int, ...]:
     return (3, d[0], d[1]) if kind == "image" else d
 
 
-def class_prior(labels: np.ndarray, num_classes: int) -> torch.Tensor:
-    """Class frequencies of ``labels`` (the training split's): the product vote's prior."""
-    counts = np.bincount(labels, minlength=num_classes).astype(np.float64)
-    return torch.from_numpy(counts / counts.sum())
-
-
 def _seed_for(key: str) -> int:
     return int(key[:8], 16) % (2**31)
 

@@ -29,7 +29,6 @@ from fillsense.strategies.build import (
     StrategyError,
     check_batching,
     check_selection,
-    class_prior,
     recipe_key,
     sample_shape,
     sense_kinds,
@@ -46,7 +45,7 @@ from fillsense.strategies.modules import (
     VoteModule,
 )
 from fillsense.strategies.store import ModelStore
-from fillsense.strategies.voting import VOTE_RULES
+from fillsense.strategies.voting import VOTE_RULES, class_prior
 
 log = logging.getLogger(__name__)
 # What ``trainer.fit`` trains on, made in Lightning's ``train_dataloader`` hook: under DDP the
@@ -218,7 +217,7 @@ class Vote(Strategy):
     def build(self, cfg, dm, store, modalities, world_size=1):
         nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in modalities}
         prior = (
-            class_prior(dm.labels[dm.train_rows], dm.num_classes)
+            class_prior(dm.labels[dm.train_rows], dm.class_names)
             if self.rule == "product"
             else None
         )

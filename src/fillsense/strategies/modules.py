@@ -137,7 +137,12 @@ class VoteModule(Classifier):
         if rule == "product":
             if prior is None:
                 raise ValueError("the product rule needs the class prior (training split)")
-            self.register_buffer("log_prior", prior.double().clamp_min(1e-12).log().float())
+            if not bool((prior > 0).all()):
+                # divided by n-1 times, a zero prior wins every vote: smooth it first
+                raise ValueError(
+                    f"the product rule's prior must be positive (class_prior), got {prior}"
+                )
+            self.register_buffer("log_prior", prior.double().log().float())
 
     def evaluate(self, batch: Batch) -> dict:
         per = _modality_probs(self.nets, batch)

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import logging
+
+import numpy as np
 import torch
 
+log = logging.getLogger(__name__)
 UNDECIDED = -1
 VOTE_RULES = ("hard", "soft", "product")
 
@@ -27,6 +31,21 @@ def hard_vote(preds: torch.Tensor, num_classes: int) -> torch.Tensor:
 def soft_vote(probs: torch.Tensor) -> torch.Tensor:
     """``probs`` (modalities, N, C) -> (N,) argmax of the summed probabilities."""
     return probs.sum(0).argmax(1)
+
+
+def class_prior(labels: np.ndarray, class_names: list[str]) -> torch.Tensor:
+    """The product vote's prior: class frequencies of ``labels`` (the training split's) with
+    one pseudo-count per class. The vote divides by the prior n-1 times, so a class with no
+    training row must not get a prior near zero: it would win against confident senses."""
+    counts = np.bincount(np.asarray(labels), minlength=len(class_names)).astype(np.float64)
+    absent = [class_names[c] for c in np.flatnonzero(counts == 0)]
+    if absent:
+        log.warning(
+            "class(es) %s have no training sample: the product vote's prior gives them one "
+            "pseudo-count (add-one smoothing)",
+            ", ".join(repr(n) for n in absent),
+        )
+    return torch.from_numpy((counts + 1) / (counts.sum() + len(class_names)))
 
 
 def product_vote(probs: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:

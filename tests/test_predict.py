@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from conftest import FIXTURES, run_cli, train_config
-from fillsense.predict import PredictError, predict
-from fillsense.runs import RunError, load_run
+from fillsense.predict import PredictError, format_table, predict
+from fillsense.runs import RunError, TrainedRun, load_run, pick_run
 from fillsense.train import run
 
 
@@ -104,8 +104,6 @@ def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
 
 
 def test_a_sweep_over_both_splits_gives_a_lifts_held_out_run(tmp_path: Path):
-    from fillsense.runs import pick_run
-
     for name, split, acc in (
         ("s0", "sample", 0.9),
         ("r0", "recording", 0.5),
@@ -124,3 +122,42 @@ def test_a_sweep_over_both_splits_gives_a_lifts_held_out_run(tmp_path: Path):
     (tmp_path / "r1" / "metrics.json").unlink()
     path, why = pick_run(tmp_path, "tactile")  # one split only: its best
     assert path == tmp_path / "s0" and "sample-split" not in why
+
+
+def _finished_run(d: Path, strategy: str, modalities: list[str], seed: int, acc: float) -> None:
+    """A run's metrics.json as train writes it (the keys the report reads), and its model."""
+    d.mkdir(parents=True)
+    (d / "model.json").write_text("{}")
+    metrics = {
+        "strategy": strategy,
+        "modalities": modalities,
+        "seed": seed,
+        "split": "recording",
+        "accuracy": acc,
+        "class_names": ["empty", "full"],
+        "per_class_accuracy": {"empty": acc, "full": acc},
+        "confusion_matrix": [[1, 0], [0, 1]],
+        "config": {"data.split.method": "recording", "data.seed": seed},
+    }
+    (d / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_a_run_picked_from_a_sweep_is_quoted_beside_its_groups_mean(tmp_path: Path):
+    """The best of many runs is a maximum: predict sets its accuracy beside the mean +- std
+    over seeds of its group (strategy and senses, as the report groups), and says so."""
+    for seed, acc in enumerate([0.70, 0.95]):
+        _finished_run(tmp_path / f"tp{seed}", "soft_vote", ["tactile", "proprio"], seed, acc)
+    for seed, acc in enumerate([0.60, 0.65]):  # other senses: another group
+        _finished_run(tmp_path / f"vt{seed}", "soft_vote", ["vision", "tactile"], seed, acc)
+    for seed, acc in enumerate([0.80, 0.50, 0.60]):  # another strategy
+        _finished_run(tmp_path / f"t{seed}", "tactile", ["tactile"], seed, acc)
+    path, why = pick_run(tmp_path)
+    assert path == tmp_path / "tp1"
+    assert "95.0 %" in why and "82.5 ± 17.7 %" in why and "2 seeds" in why, why
+    assert "optimistic" in why and "tactile+proprio" in why
+    info = {"strategy": "soft_vote", "modalities": ["tactile", "proprio"]}
+    table = format_table([], TrainedRun(path, None, info, None, {}, picked=why))
+    assert "82.5 ± 17.7 %" in table and "optimistic" in table
+    path, why = pick_run(tmp_path, "tactile")  # a maximum over seeds is one too
+    assert path == tmp_path / "t0"
+    assert "80.0 %" in why and "63.3 ± 15.3 %" in why and "optimistic" in why, why

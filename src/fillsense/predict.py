@@ -166,7 +166,11 @@ def predict(
 def format_table(results: list[dict], run: TrainedRun) -> str:
     lines = [
         f"model: {run.info['strategy']} {run.modalities} from {run.path}",
-        *([f"picked: {run.picked}"] if run.picked != "the run given" else []),
+        *(
+            ["picked: " + run.picked.replace("\n", "\n        ")]
+            if run.picked != "the run given"
+            else []
+        ),
         f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}",
     ]
     for r in results:

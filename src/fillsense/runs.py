@@ -64,13 +64,48 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
     pool = held_out or runs
     best, info = max(pool, key=lambda r: r[1]["accuracy"])  # the first of equals
     why = f"the best of {len(pool)} runs" + (f" of {strategy}" if strategy else "")
-    why += f" (validation accuracy {info['accuracy']:.4f}, split={info.get('split')})"
+    why += f" (validation accuracy {info['accuracy'] * 100:.1f} %, split={info.get('split')})"
     if held_out and len(splits) > 1:
         why += (
             f"; of the lifts-held-out runs (split=recording), not the {len(runs) - len(pool)} "
             "sample-split runs, whose accuracy is inflated by frames of their validation lifts"
         )
+    if len(pool) > 1:
+        why += "\n" + group_note(path, best)
     return best, why
+
+
+def group_note(sweep: Path, best: Path) -> str:
+    """The picked run's group (the report's: strategy, senses, variant and split, over
+    seeds) as mean +- std: the best of several runs is a maximum, which overstates what the
+    picked model will do on new lifts; its group's mean does not."""
+    from fillsense.report import ReportError, collect, summarise, variants
+
+    optimistic = "the maximum over runs is optimistic"
+    try:
+        runs, _ = collect(sweep)
+        rows, _ = summarise(runs)
+    except (ReportError, KeyError) as e:
+        return f"its group's mean over seeds is unknown ({e}); {optimistic}"
+    picked = next(m for m in runs if m["path"] == best)
+    variant = variants(runs)[picked["run_dir"]]
+    senses = "+".join(picked["modalities"])
+    # the split as the report reads it: metrics.json's, else the config's
+    split = picked.get("split", (picked.get("config") or {}).get("data.split.method"))
+    (row,) = [
+        r
+        for r in rows
+        if (r["strategy"], r["variant"], r["split"]) == (picked["strategy"], variant, split)
+        and r["modalities"] in ("", senses)  # the report names senses only where they vary
+        and picked["seed"] in r["seeds"]
+    ]
+    group = f"{picked['strategy']} ({senses})" + (f" [{variant}]" if variant else "")
+    n = row["n_runs"]
+    return (
+        f"its group, {group} over {n} seed{'s' * (n != 1)}: "
+        f"{row['mean']:.1f} ± {row['std']:.1f} %; {optimistic}, "
+        "expect about the group's mean on new lifts"
+    )
 
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:

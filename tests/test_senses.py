@@ -221,6 +221,14 @@ def test_a_misnamed_sense_is_refused(arm):
         parse_data_config({**arm["data"], "streams": streams})
 
 
+def two_cameras(arm: dict) -> dict:
+    """The arm's data config with its camera read a second time, at half the rate, as another
+    image sense (``overview``)."""
+    overview = {"type": "image", "topic": CAMERA, "every_nth": 2, "annotations": "scene_boxes.json"}
+    data = {**arm["data"], "seed": 0, "streams": arm["data"]["streams"] | {"overview": overview}}
+    return data | {"modalities": [*SENSES, "overview"]}
+
+
 def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
     import torch
 
@@ -230,9 +238,7 @@ def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
 
     # the camera read a second time as another sense, at half the rate: its used frames are
     # matched to the lead camera's like any other stream's samples
-    overview = {"type": "image", "topic": CAMERA, "every_nth": 2, "annotations": "scene_boxes.json"}
-    data = {**arm["data"], "seed": 0, "streams": arm["data"]["streams"] | {"overview": overview}}
-    cfg = parse_data_config(data | {"modalities": [*SENSES, "overview"]})
+    cfg = parse_data_config(two_cameras(arm))
     assert cfg.images == ("scene", "overview")
     s = ingest_settings(cfg)
     assert s.lead == "scene" and set(s.fingerprint()["images"]) == {"scene", "overview"}
@@ -341,3 +347,33 @@ def test_four_senses_through_every_strategy_predict_robustness_and_the_report(ar
         ("soft_vote", "fingers+wrist"),
     }
     assert all(not r["paper_mean"] for r in table)
+
+
+def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monkeypatch):
+    """A camera's statistics come from a draw of its own (a seed from its name and the
+    cache), not from a generator shared in the order the cameras load; and they are part of
+    its net's store key, so a net never meets inputs normalised otherwise than in training."""
+    from fillsense.data import datamodule
+    from fillsense.data.datamodule import FillDataModule
+    from fillsense.strategies.build import _net_material
+    from fillsense.strategies.store import store_key
+
+    monkeypatch.setattr(datamodule, "NORM_IMAGES", 40)  # a draw of some training images
+    data = parse_data_config(two_cameras(arm))
+
+    def setup(load: list[str]) -> FillDataModule:
+        dm = FillDataModule(data, load=load)
+        dm.setup("fit")
+        return dm
+
+    alone, both = setup(["overview"]), setup(["scene", "overview"])
+    assert len(both.train_rows) > 40  # a draw, not every training image
+    for a, b in zip(alone.norm["overview"], both.norm["overview"], strict=True):
+        assert np.array_equal(a, b)  # the same draw whatever else loads
+    assert not np.array_equal(both.norm["scene"][0], both.norm["overview"][0])  # each its own
+    cfg = train_config(arm, "unimodal")
+    key = lambda dm: store_key(_net_material(cfg, dm, "overview", dm.train_rows, None))  # noqa: E731
+    assert key(alone) == key(both)
+    mean, std = both.norm["overview"]
+    both.norm["overview"] = (mean + np.float32(0.01), std)
+    assert key(both) != key(alone)

@@ -23,6 +23,7 @@ from torch.utils.data import (
 from fillsense.atomic import write_text
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.splits import recording_split, sample_split
+from fillsense.hashing import json_digest
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -33,6 +34,9 @@ from fillsense.ingest import (
 )
 
 log = logging.getLogger(__name__)
+# A camera's per-channel statistics come from this many training images drawn at random:
+# three means and deviations need no more, and reading every frame of a large cache would.
+NORM_IMAGES = 2000
 
 
 def identity_collate(batch):
@@ -195,13 +199,13 @@ class FillDataModule(L.LightningDataModule):
         self.norm = self._normalisation()
 
     def _normalisation(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Statistics of the training split only."""
+        """Statistics of the training split only; a camera's from a draw of its own."""
         norm = {}
-        rng = np.random.default_rng(self.seed)
         for m, a in self.arrays.items():
             rows = self.train_rows
             if self.config.kind(m) == "image":
-                rows = np.sort(rng.choice(rows, min(len(rows), 2000), replace=False))
+                draw = min(len(rows), NORM_IMAGES)
+                rows = np.sort(self._normalisation_rng(m).choice(rows, draw, replace=False))
                 x = np.asarray(a[rows], np.float32) / 255.0
                 mean, std = x.mean(axis=(0, 1, 2)), x.std(axis=(0, 1, 2))
             else:
@@ -210,6 +214,19 @@ class FillDataModule(L.LightningDataModule):
             std = np.where(std < 1e-6, 1.0, std)
             norm[m] = (mean.astype(np.float32), std.astype(np.float32))
         return norm
+
+    def _normalisation_rng(self, sense: str) -> np.random.Generator:
+        """The generator of a camera's draw, seeded by its name, the cache and the seed: one
+        generator shared in load order would give a camera other statistics when another
+        camera loads too. A digest, not ``hash()``, which Python salts per process."""
+        digest = json_digest({"normalisation": sense, "cache": self.meta["key"], "seed": self.seed})
+        return np.random.default_rng(int(digest[:16], 16))
+
+    def normalisation_digest(self, sense: str) -> str:
+        """A digest of the statistics that normalise ``sense`` (their bytes): its nets' store
+        key holds it, so a net is never reused on inputs normalised otherwise."""
+        mean, std = self.norm[sense]
+        return json_digest({"mean": mean.tobytes().hex(), "std": std.tobytes().hex()})
 
     # -- what the strategies and apps read
     @property

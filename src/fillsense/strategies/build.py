@@ -158,6 +158,7 @@ def _net_material(
         "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
         "seed": int(cfg.seed),
         "modality": modality,
+        "normalisation": dm.normalisation_digest(modality),
         "fold": fold,
         "rows": store_key({"rows": rows.tolist()}),
         # how many batches a read holds changes no weight (the same steps): not in the key

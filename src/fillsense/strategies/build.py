@@ -121,12 +121,6 @@ def sample_shape(kind: str, dims) -> tuple[int, ...]:
     return (3, d[0], d[1]) if kind == "image" else d
 
 
-def class_prior(labels: np.ndarray, num_classes: int) -> torch.Tensor:
-    """Class frequencies of ``labels`` (the training split's): the product vote's prior."""
-    counts = np.bincount(labels, minlength=num_classes).astype(np.float64)
-    return torch.from_numpy(counts / counts.sum())
-
-
 def _seed_for(key: str) -> int:
     return int(key[:8], 16) % (2**31)
 
@@ -172,6 +166,7 @@ def _net_material(
         "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
         "seed": int(cfg.seed),
         "modality": modality,
+        "normalisation": dm.normalisation_digest(modality),
         "fold": fold,
         "rows": store_key({"rows": rows.tolist()}),
         # how many batches a read holds changes no weight (the same steps): not in the key

@@ -355,7 +355,7 @@ def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monke
     its net's store key, so a net never meets inputs normalised otherwise than in training."""
     from fillsense.data import datamodule
     from fillsense.data.datamodule import FillDataModule
-    from fillsense.strategies.build import _net_material
+    from fillsense.strategies.build import _keyed, _net_material
     from fillsense.strategies.store import store_key
 
     monkeypatch.setattr(datamodule, "NORM_IMAGES", 40)  # a draw of some training images
@@ -372,7 +372,10 @@ def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monke
         assert np.array_equal(a, b)  # the same draw whatever else loads
     assert not np.array_equal(both.norm["scene"][0], both.norm["overview"][0])  # each its own
     cfg = train_config(arm, "unimodal")
-    key = lambda dm: store_key(_net_material(cfg, dm, "overview", dm.train_rows, None))  # noqa: E731
+
+    def key(dm: FillDataModule) -> str:
+        return store_key(_keyed(_net_material(cfg, dm, "overview", dm.train_rows, None), dm))
+
     assert key(alone) == key(both)
     mean, std = both.norm["overview"]
     both.norm["overview"] = (mean + np.float32(0.01), std)

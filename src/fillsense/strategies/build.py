@@ -166,7 +166,6 @@ def _net_material(
         "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
         "seed": int(cfg.seed),
         "modality": modality,
-        "normalisation": dm.normalisation_digest(modality),
         "fold": fold,
         "rows": store_key({"rows": rows.tolist()}),
         # how many batches a read holds changes no weight (the same steps): not in the key
@@ -206,7 +205,7 @@ def unimodal_net(
     else:
         material = _net_material(cfg, dm, modality, rows, fold)
         whole = store_key(
-            versioned(_planned_material(cfg, dm, modality, dm.train_rows, None, warn=False))
+            _keyed(_planned_material(cfg, dm, modality, dm.train_rows, None, warn=False), dm)
         )
         if not store.path(whole).exists():
             unimodal_net(cfg, dm, store, modality, dm.train_rows)  # selects, and stores it
@@ -226,7 +225,7 @@ def unimodal_net(
         material["as_selected_for"] = {"net": whole, **fixed}
     # the net's seed comes from what its weights depend on; the key adds the code's version
     seed = _seed_for(store_key(material))
-    material = versioned(material)
+    material = _keyed(material, dm)
     key = store_key(material)
     if cfg.get("reuse_only") and not store.path(key).exists():
         raise StrategyError(
@@ -265,6 +264,14 @@ def unimodal_net(
     if fold is None:
         store.nets[modality] = _net_config(ucfg, (store.selected(key) or {}).get("net"))
     return net
+
+
+def _keyed(material: dict, dm: FillDataModule) -> dict:
+    """A net's store key material with what decides whether a stored net can be reused but
+    not its seed: the code's version, and the digest of its sense's normalisation (a net is
+    never reused on inputs normalised otherwise)."""
+    sense = material["modality"]
+    return versioned({**material, "normalisation": dm.normalisation_digest(sense)})
 
 
 def _planned_material(

@@ -91,42 +91,72 @@ def test_the_expected_ece_is_what_a_calibrated_predictor_measures_on_average():
     assert 0.05 < expected[300] < 0.09 and expected[1200] < 0.6 * expected[300]
 
 
-def test_the_learning_curve_keeps_each_epochs_inner_logits():
-    """What the temperature is fitted on: the inner rows' logits of every epoch, the last of
-    them those of the trained net."""
+def _candidates_fit(nets, epochs: int, patience: int, min_delta: float = 0.0):
     import lightning as L
 
-    from fillsense.strategies.metrics import LearningCurve
-    from fillsense.strategies.modules import UnimodalModule
+    from fillsense.strategies.search import CandidatesModule, InnerSelection
 
-    torch.manual_seed(0)
-    x, y = torch.randn(64, 4), torch.randint(0, 3, (64,))
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(64, 4, generator=g), torch.randint(0, 3, (64,), generator=g)
     batches = torch.utils.data.DataLoader(  # the batches as they are
         [
-            {"tactile": x[i : i + 16], "label": y[i : i + 16], "index": torch.arange(i, i + 16)}
-            for i in range(0, 64, 16)
+            {"tactile": x[i : i + 32], "label": y[i : i + 32], "index": torch.arange(i, i + 32)}
+            for i in range(0, 64, 32)
         ],
         batch_size=None,
     )
-    net = build_mlp(in_dim=4, num_classes=3, hidden=[8])
-    module = UnimodalModule(
-        net=net, modality="tactile", optimizer=functools.partial(torch.optim.SGD, lr=0.1)
+    module = CandidatesModule(
+        nets=nets,
+        modality="tactile",
+        optimizer=functools.partial(torch.optim.AdamW, lr=0.01, weight_decay=0.01),
+        step_rows=16,
     )
-    curve = LearningCurve("inner")
-    L.Trainer(
-        max_epochs=3,
-        callbacks=[curve],
+    selection = InnerSelection(len(nets), "loss", patience, min_delta, [False] * len(nets))
+    trainer = L.Trainer(
+        max_epochs=epochs,
+        callbacks=[selection],
         logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
         num_sanity_val_steps=2,
-    ).fit(module, train_dataloaders=batches, val_dataloaders=batches)
-    assert len(curve.logits) == 3  # one per epoch, none from the sanity check
-    net.eval()
-    torch.testing.assert_close(curve.logits[-1], net(x))
-    assert torch.equal(curve.labels, y)
-    assert not torch.allclose(curve.logits[0], curve.logits[-1])
+    )
+    trainer.fit(module, train_dataloaders=batches, val_dataloaders=batches)
+    return selection.fits, x, y, trainer
+
+
+def test_candidates_train_side_by_side_as_each_would_alone():
+    """Capacities fitted in one Lightning fit: each candidate ends where it would alone
+    (its own gradient from the summed loss, its own AdamW state), its inner logits kept for
+    every epoch (none from the sanity check) and its weights left at its best epoch."""
+    import copy
+
+    torch.manual_seed(0)
+    nets = [build_mlp(in_dim=4, num_classes=3, hidden=h) for h in ([8], [], [6, 5])]
+    alone = [copy.deepcopy(n) for n in nets]
+    fits, x, y, _ = _candidates_fit(nets, epochs=4, patience=10)
+    for net, single, fit in zip(nets, alone, fits, strict=True):
+        (own,), _, _, _ = _candidates_fit([single], epochs=4, patience=10)
+        # the same rows, steps and updates: equal up to float rounding (other kernels may
+        # sum a stacked batch's rows in another order), ~1e-7 on weights of ~0.5
+        for a, b in zip(net.state_dict().values(), single.state_dict().values(), strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+        assert len(fit.logits) == fit.epochs_run == 4
+        torch.testing.assert_close(fit.logits[-1], own.logits[-1], rtol=0, atol=1e-5)
+        assert torch.equal(fit.labels, y)
+        net.eval()
+        with torch.no_grad():
+            torch.testing.assert_close(net(x), fit.logits[fit.best_epoch])  # its best epoch
+            assert fit.best_value == pytest.approx(calibration(net(x).softmax(-1), y)["nll"])
+
+
+def test_each_candidate_stops_early_and_the_fit_when_all_have():
+    torch.manual_seed(0)
+    nets = [build_mlp(in_dim=4, num_classes=3, hidden=h) for h in ([8], [])]
+    # no improvement can beat a min_delta of 10 nats: each stops after patience 2 epochs
+    fits, _, _, trainer = _candidates_fit(nets, epochs=20, patience=2, min_delta=10.0)
+    assert [f.best_epoch for f in fits] == [0, 0] and [f.epochs_run for f in fits] == [3, 3]
+    assert trainer.current_epoch == 3  # stopped long before max_epochs
 
 
 def test_the_lift_wise_expected_ece_is_what_a_calibrated_net_with_lift_errors_measures():

@@ -5,15 +5,13 @@ batching and model selection. Everything that varies is in the composed config."
 from __future__ import annotations
 
 import logging
-import shutil
-import tempfile
 from pathlib import Path
 
 import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
@@ -22,8 +20,8 @@ from fillsense.data import FillDataModule
 from fillsense.ingest import DataConfigError, parse_data_config
 from fillsense.nets import use_channels_last
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
-from fillsense.strategies.metrics import LearningCurve
 from fillsense.strategies.modules import Classifier, UnimodalModule
+from fillsense.strategies.search import MONITORS, CandidatesModule, InnerSelection
 from fillsense.strategies.store import ModelStore, store_key, versioned
 
 log = logging.getLogger(__name__)
@@ -31,11 +29,6 @@ log = logging.getLogger(__name__)
 
 class StrategyError(ValueError):
     """A strategy that cannot run with this config; says what to do."""
-
-
-# What the inner set's early stopping and checkpoint watch (metrics.LearningCurve); accuracy
-# is maximised, the losses minimised.
-MONITORS = ("loss", "calibrated_loss", "accuracy")
 
 
 def check_batching(where: str, c: DictConfig) -> None:
@@ -457,69 +450,78 @@ class UnimodalTraining:
         except (DataConfigError, StrategyError) as e:
             raise StrategyError(f"{self.where}: {e}") from None
         candidates = capacities(ucfg)
-        results = [
-            self._cross_validate(new_net, c, i, splits, len(candidates))
-            for i, c in enumerate(candidates)
+        folds = [
+            self._fit_fold(new_net, candidates, f, fit_rows, inner, k)
+            for f, (fit_rows, inner) in enumerate(splits)
         ]
-        best = _best_capacity([r["score"] for r in results], str(sel.monitor))
-        return self._keep(rows, new_net, candidates, results, best, k)
+        # each capacity's mean best inner metric over the folds
+        scores = [
+            float(np.mean([fold[0][c].best_value for fold in folds]))
+            for c in range(len(candidates))
+        ]
+        best = _best_capacity(scores, str(sel.monitor))
+        kept = [fold[0][best] for fold in folds]
+        return self._keep(rows, new_net, candidates, kept, folds[-1][1][best], scores, best)
 
-    def _cross_validate(self, new_net, net_cfg: dict, index: int, splits, n: int) -> dict:
-        """Capacity ``net_cfg`` fitted on every fold: its folds' best epochs, epochs run, inner
-        logits per epoch and the mean of the folds' best inner metric (``score``)."""
-        sel, k = self.ucfg.selection, len(splits)
-        net = new_net(net_cfg)
-        base = _base(net)
-        initial = {key: v.clone() for key, v in base.state_dict().items()}
-        tag = self.name if n == 1 else f"{self.name}_c{index}"
-        logger = _net_logger(self.store, tag) if k == 1 else False
-        out: dict = {"best": [], "run": [], "curves": [], "labels": [], "values": []}
-        for i, (fit_rows, inner) in enumerate(splits):
-            if i:  # every fold starts from the same initial weights
-                base.load_state_dict(initial)
-                base.train()
-            fold_logger = logger if k == 1 else _net_logger(self.store, f"{tag}_cv{i}of{k}")
-            best, run, curve, value = _select_epoch(
-                self.cfg,
-                self.ucfg,
-                sel,
-                self.dm,
-                self.store,
-                self.modality,
-                base,
-                fit_rows,
-                inner,
-                fold_logger,
-            )
-            out["best"].append(best)
-            out["run"].append(run)
-            out["curves"].append(curve.logits)
-            out["labels"].append(curve.labels)
-            out["values"].append(value)
-        out["score"] = float(np.mean(out["values"]))
-        out["initial"], out["net"] = initial, net
-        return out
+    def _fit_fold(self, new_net, candidates: list[dict], f: int, fit_rows, inner, k: int):
+        """Every capacity fitted on fold ``f``'s fit rows side by side, each stopped early on
+        the inner rows and left at its best epoch (``search``): their CandidateFits and
+        nets."""
+        sel, n = self.ucfg.selection, len(candidates)
+        nets = [_base(new_net(c)) for c in candidates]  # the same initial weights every fold
 
-    def _keep(self, rows, new_net, candidates, results, best: int, k: int):
+        def logger(c: int):
+            tag = self.name if n == 1 else f"{self.name}_c{c}"
+            return _net_logger(self.store, tag if k == 1 else f"{tag}_cv{f}of{k}")
+
+        selection = InnerSelection(
+            n,
+            str(sel.monitor),
+            int(sel.patience),
+            float(sel.get("min_delta", 0.0)),
+            [logger(c) for c in range(n)],
+        )
+        module = CandidatesModule(
+            nets=nets,
+            modality=self.modality,
+            optimizer=instantiate(self.ucfg.optimizer),
+            step_rows=int(self.ucfg.batch_size),
+            lr_schedule=_lr_schedule(self.ucfg),
+        )
+        trainer = _unimodal_trainer(self.cfg, int(self.ucfg.epochs), False, [selection])
+        trainer.fit(
+            module,
+            train_dataloaders=_train_loader(self.ucfg, self.dm, fit_rows, self.modality),
+            val_dataloaders=self.dm.loader(
+                inner, shuffle=False, batch_size=1024, modalities=[self.modality]
+            ),
+        )
+        return selection.fits, nets
+
+    def _keep(self, rows, new_net, candidates, kept, fold_net, scores, best: int):
         """The chosen capacity's net: its temperature from its folds' inner logits, and
-        (``refit``) trained again from its initial weights on all ``rows``."""
-        sel, r = self.ucfg.selection, results[best]
-        net, base = r["net"], _base(r["net"])
-        labels = torch.cat(r["labels"])
+        (``refit``) trained again from its initial weights on all ``rows``; without refit
+        (one inner set) the fold's net at its best epoch."""
+        sel, k = self.ucfg.selection, len(kept)
+        best_epochs = [fit.best_epoch for fit in kept]
+        epochs_run = [fit.epochs_run for fit in kept]
+        labels = torch.cat([fit.labels for fit in kept])
         # k folds: the mean of their best epoch counts (each fold net saw (k-1)/k of the rows)
-        epochs = r["best"][0] + 1 if k == 1 else int(np.rint(np.mean(r["best"]) + 1))
+        epochs = best_epochs[0] + 1 if k == 1 else int(np.rint(np.mean(best_epochs) + 1))
         # The temperature is fitted on the inner logits of nets trained as the kept net is:
         # each fold's at that many epochs (or its last, where it stopped sooner), not at its own
         # best epoch; a net trained longer is more confident, and the refit trains for the mean.
-        logits = torch.cat([c[min(epochs, len(c)) - 1] for c in r["curves"]])
+        logits = torch.cat([fit.logits[min(epochs, len(fit.logits)) - 1] for fit in kept])
         before = calibration(logits.softmax(-1), labels)
         summary: dict = (
-            {"best_epoch": r["best"][0], "epochs_run": r["run"][0]}
+            {"best_epoch": best_epochs[0], "epochs_run": epochs_run[0]}
             if k == 1
-            else {"folds": k, "best_epoch": r["best"], "epochs_run": r["run"]}
+            else {"folds": k, "best_epoch": best_epochs, "epochs_run": epochs_run}
         )
         if len(candidates) > 1:
-            summary.update(capacity=best, capacity_scores=[c["score"] for c in results])
+            summary.update(capacity=best, capacity_scores=scores)
+        net = new_net(candidates[best])
+        base = _base(net)
         if isinstance(net, TemperatureScaled):
             t = fit_temperature(logits, labels)
             net.temperature.fill_(t)
@@ -532,10 +534,10 @@ class UnimodalTraining:
             # temperature fitted on the inner rows is kept: the refit net has seen them, so
             # nothing is left to refit it on (it may be a little more confident than the nets
             # the temperature was fitted to; README "Model selection and calibration").
-            base.load_state_dict(r["initial"])
-            base.train()  # validation left it in eval mode (dropout, batch norm)
             self.fit_epochs(self.ucfg, rows, base, epochs, f"{self.name}_refit")
             summary["refit_epochs"] = epochs
+        else:
+            base.load_state_dict(fold_net.state_dict())
         log.info("%s: %s (net %s)", self.name, summary, candidates[best])
         logger = _net_logger(self.store, self.name)
         if logger:
@@ -577,59 +579,6 @@ def _selection_folds(
     return [(np.setdiff1d(rows, h), h) for h in _folds(dm, rows, k, seed, knob)]
 
 
-def _select_epoch(
-    cfg: DictConfig,
-    ucfg: DictConfig,
-    sel: DictConfig,
-    dm: FillDataModule,
-    store: ModelStore,
-    modality: str,
-    base: nn.Module,
-    fit_rows: np.ndarray,
-    inner: np.ndarray,
-    logger: TensorBoardLogger | bool,
-) -> tuple[int, int, LearningCurve, float]:
-    """Fit ``base`` on ``fit_rows`` for at most the recipe's epochs, stopped early on the
-    inner rows' ``selection.monitor``, and leave it at its best epoch's weights; return
-    (best epoch, epochs run, the LearningCurve: the inner rows' logits of each epoch, the
-    best epoch's inner metric). Its learning curve goes to ``logger``."""
-    module = _unimodal_module(ucfg, base, modality)
-    monitor, mode = f"inner/{sel.monitor}", "max" if sel.monitor == "accuracy" else "min"
-    ckpt_dir = Path(tempfile.mkdtemp(prefix=".select.", dir=store.root))
-    best = ModelCheckpoint(
-        dirpath=ckpt_dir,
-        filename="best",
-        monitor=monitor,
-        mode=mode,
-        save_top_k=1,
-        save_last=False,
-        save_weights_only=True,
-    )
-    curve = LearningCurve("inner")
-    callbacks = [
-        curve,
-        EarlyStopping(
-            monitor=monitor,
-            mode=mode,
-            patience=int(sel.patience),
-            min_delta=float(sel.get("min_delta", 0.0)),
-        ),
-        best,
-    ]
-    trainer = _unimodal_trainer(cfg, int(ucfg.epochs), logger, callbacks)
-    try:
-        trainer.fit(
-            module,
-            train_dataloaders=_train_loader(ucfg, dm, fit_rows, modality),
-            val_dataloaders=dm.loader(inner, shuffle=False, batch_size=1024, modalities=[modality]),
-        )
-        kept = torch.load(best.best_model_path, weights_only=True, map_location="cpu")
-        module.load_state_dict(kept["state_dict"])
-    finally:
-        shutil.rmtree(ckpt_dir, ignore_errors=True)
-    return int(kept["epoch"]), trainer.current_epoch, curve, float(best.best_model_score)
-
-
 def _fit_epochs(
     cfg: DictConfig,
     ucfg: DictConfig,
@@ -666,8 +615,12 @@ def _unimodal_module(ucfg: DictConfig, base: nn.Module, modality: str) -> Unimod
         modality=modality,
         optimizer=instantiate(ucfg.optimizer),
         step_rows=int(ucfg.batch_size),
-        lr_schedule=instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None,
+        lr_schedule=_lr_schedule(ucfg),
     )
+
+
+def _lr_schedule(ucfg: DictConfig):
+    return instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None
 
 
 def _unimodal_trainer(cfg: DictConfig, epochs: int, logger, callbacks: list) -> L.Trainer:

@@ -16,7 +16,7 @@ import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
 from fillsense.atomic import atomic_path
-from fillsense.strategies.calibration import EPS, calibrated_nll, calibration
+from fillsense.strategies.calibration import calibration
 from fillsense.strategies.voting import UNDECIDED, prediction_name
 
 log = logging.getLogger(__name__)
@@ -25,53 +25,6 @@ log = logging.getLogger(__name__)
 def _atomic_write(path: Path, write) -> None:
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         write(f)
-
-
-class LearningCurve(L.Callback):
-    """``<prefix>/loss`` (NLL), ``<prefix>/accuracy`` and ``<prefix>/ece`` of each validation
-    epoch, logged where EarlyStopping and ModelCheckpoint read them (the inner validation
-    set of a unimodal net's model selection). ``logits``: each epoch's logits of the inner
-    rows (a unimodal module's), and ``labels`` theirs, in loader order: the temperature is
-    fitted on those of the epoch that the kept net trains for."""
-
-    def __init__(self, prefix: str) -> None:
-        self.prefix = prefix
-        self._probs: list[torch.Tensor] = []
-        self._labels: list[torch.Tensor] = []
-        self._logits: list[torch.Tensor] = []
-        self.logits: list[torch.Tensor] = []
-        self.labels: torch.Tensor | None = None
-
-    def on_validation_epoch_start(self, trainer, pl_module) -> None:
-        self._probs, self._labels, self._logits = [], [], []
-
-    def on_validation_batch_end(
-        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
-    ) -> None:
-        self._probs.append(outputs["probs"].detach().float().cpu())
-        self._labels.append(outputs["label"].detach().cpu())
-        if "logits" in outputs:
-            self._logits.append(outputs["logits"].detach().float().cpu())
-
-    def on_validation_epoch_end(self, trainer, pl_module) -> None:
-        if not self._probs:
-            return
-        probs, labels = torch.cat(self._probs), torch.cat(self._labels)
-        if self._logits and not trainer.sanity_checking:
-            self.logits.append(torch.cat(self._logits))
-            self.labels = labels
-        cal = calibration(probs, labels)
-        accuracy = float((probs.argmax(-1) == labels).float().mean())
-        # the loss the net would have after temperature scaling: what its probabilities rank
-        # right, without the over-confidence that one temperature takes away afterwards
-        calibrated = calibrated_nll(probs.clamp_min(EPS).log(), labels)
-        for name, value in (
-            ("loss", cal["nll"]),
-            ("calibrated_loss", calibrated),
-            ("accuracy", accuracy),
-            ("ece", cal["ece"]),
-        ):
-            pl_module.log(f"{self.prefix}/{name}", value, sync_dist=False)
 
 
 class FillMetrics(L.Callback):

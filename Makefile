@@ -27,7 +27,7 @@ setup:
 	fi
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=10
 
 # The tests not marked slow (no training of the tiny dataset's nets): a check while editing.
 test-fast: setup

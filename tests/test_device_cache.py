@@ -105,6 +105,8 @@ def test_same_seed_same_metrics_with_and_without_the_device_cache(tiny_cache_cfg
     assert [p.name for p in a] == [p.name for p in b]
     for pa, pb in zip(a, b, strict=True):
         sa, sb = torch.load(pa, weights_only=True), torch.load(pb, weights_only=True)
+        # exact: identical batches (copies, and the same elementwise normalisation of each
+        # value), so the same kernels run on the same shapes in both modes
         assert all(torch.equal(sa[k], sb[k]) and sb[k].device.type == "cpu" for k in sa)
 
 

@@ -1,7 +1,7 @@
 """A known answer (issue #12): bags of another robot (one WrenchStamped per finger, a
 30-joint JointState of which the config reads 10) with class-conditional Gaussian features,
 whose Bayes-optimal accuracy the test computes. With the default recipe every unimodal net
-and the best fusion come within 3 points of it and do not fall below a logistic regression
+and the best fusion come within 3 points of it and within 1 point of a logistic regression
 fitted on the same cached features and split."""
 
 from __future__ import annotations
@@ -13,10 +13,13 @@ from conftest import known_answer_config
 from fillsense.data import build_datamodule
 from fillsense.train import run
 
-BAYES_MARGIN = 0.03  # the issue's target
-# "not below a logistic regression": on ~1100 validation samples two good classifiers that
-# disagree on ~8 % of them differ by ~0.8 points (one standard error) by chance alone
-LOGISTIC_MARGIN = 0.015
+BAYES_MARGIN = 0.03  # issue #12's target
+# Issue #22's: the default recipe, which chooses the capacity (a linear model among its
+# candidates), within 1 point of a logistic regression on the same cached features and
+# split, on every seed 0-2 (the README's table; this test runs seed 0). On ~1100 validation
+# samples two good classifiers that disagree on ~8 % of them differ by ~0.8 points (one
+# standard error) by chance alone, so this is as tight as the data can tell.
+LOGISTIC_MARGIN = 0.01
 
 
 @pytest.mark.slow

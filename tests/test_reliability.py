@@ -176,5 +176,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
     assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log
     a = __import__("json").loads((tmp_path / "whole" / "metrics.json").read_text())
     b = __import__("json").loads((killed / "metrics.json").read_text())
+    # exact: the same computation run twice (the same kernels on the same shapes, on this
+    # machine), the resumed run restoring weights, optimizer state and the epoch's shuffle
     for key in ("accuracy", "per_class_accuracy", "confusion_matrix", "n_val"):
         assert a[key] == b[key], key

@@ -134,6 +134,8 @@ def test_a_killed_run_resumes_only_from_its_own_configs_checkpoint(tiny_cache_cf
     run(cfg(0.001), killed)  # another learning rate in the same directory
     run(cfg(0.001), tmp_path / "fresh")
     a, b = _final_weights(killed), _final_weights(tmp_path / "fresh")
+    # exact: the same config trained twice on this machine runs the same kernels on the same
+    # shapes (a resume from another config's checkpoint would differ by far more)
     assert all(torch.equal(a[k], b[k]) for k in b), "resumed from another config's checkpoint"
     # and a checkpoint of the same config is still resumed: the same result as uninterrupted
     (killed / "metrics.json").unlink()

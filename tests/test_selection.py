@@ -529,8 +529,10 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
             "strategy.epochs=2",
             "unimodal.tactile.epochs=6",
             "unimodal.proprio.epochs=6",
-            "unimodal.tactile.selection.capacity=[{hidden:[]},{hidden:[12]}]",
-            "unimodal.proprio.selection.capacity=[{hidden:[]},{hidden:[12]}]",
+            "unimodal.tactile.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
+            "{net:{hidden:[12]}}]",
+            "unimodal.proprio.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
+            "{net:{hidden:[12]}}]",
         ],
     )
     run(cfg, tmp_path / "run")
@@ -546,6 +548,8 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
         assert info["as_selected_for"]["epochs"] == chosen["epochs"] == chosen["refit_epochs"]
         # the capacity the whole split's selection chose
         assert info["as_selected_for"]["architecture"] == chosen["net"]
+        assert info["as_selected_for"]["optimizer"] == chosen.get("optimizer", {})
+        assert ("optimizer" in chosen) == (chosen["net"]["hidden"] == [])
         fold_state = torch.load(store / f"{key}.pt", weights_only=True)
         whole_state = torch.load(store / f"{whole}.pt", weights_only=True)
         assert {k: v.shape for k, v in fold_state.items()} == {
@@ -567,7 +571,7 @@ def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, 
     from fillsense.runs import load_run
 
     store = tmp_path / "store"
-    capacity = [{"hidden": []}, {"hidden": [7]}]
+    capacity = [{"hidden": []}, {"hidden": [7]}]  # the linear one with its own lr
     cfg = train_config(
         tiny_cache_cfg,
         store,
@@ -577,7 +581,8 @@ def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, 
             "data.split.method=sample",
             "unimodal.proprio.epochs=4",
             "unimodal.proprio.selection.folds=2",
-            "unimodal.proprio.selection.capacity=[{hidden:[]},{hidden:[7]}]",
+            "unimodal.proprio.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
+            "{net:{hidden:[7]}}]",
         ],
     )
     metrics = run(cfg, tmp_path / "run")

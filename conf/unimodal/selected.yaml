@@ -35,7 +35,7 @@ image: &image
   # calibrated (README "Model selection and calibration").
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true,
-     capacity: [{channels: 8}, {channels: 16}]}
+     capacity: [{net: {channels: 8}}, {net: {channels: 16}}]}
   calibrate: true
 vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
@@ -46,8 +46,9 @@ vector: &vector
   batches_per_read: 16
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true,
-     capacity: [{hidden: []}, {hidden: [100]}, {hidden: [100, 100]}, {hidden: [100, 100, 100]},
-                {hidden: [100, 100, 100, 100]}]}
+     capacity: [{net: {hidden: []}, optimizer: {lr: 0.005}},
+                {net: {hidden: [100]}}, {net: {hidden: [100, 100]}},
+                {net: {hidden: [100, 100, 100]}}, {net: {hidden: [100, 100, 100, 100]}}]}
   calibrate: true
 vision: *image
 tactile: *vector

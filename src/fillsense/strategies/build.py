@@ -72,11 +72,20 @@ def check_selection(where: str, c: DictConfig) -> None:
         )
     listed = sel.get("capacity")
     if listed is not None and (
-        not OmegaConf.is_list(listed) or not all(OmegaConf.is_dict(c) for c in listed)
+        not OmegaConf.is_list(listed)
+        or not all(
+            OmegaConf.is_dict(c)
+            and set(c) <= {"net", "optimizer"}
+            and all(c.get(k) is None or OmegaConf.is_dict(c.get(k)) for k in ("net", "optimizer"))
+            and not {"_target_", "_partial_"} & set(c.get("optimizer") or {})
+            for c in listed
+        )
     ):
         raise StrategyError(
-            f"{where}.selection.capacity must be a list of the net builder's keywords (e.g. "
-            f"[{{hidden: []}}, {{hidden: [100]}}]), got {listed!r}"
+            f"{where}.selection.capacity must be a list of candidates, each with the net "
+            "builder's keywords (net) and the optimizer settings it changes (optimizer, not "
+            "its _target_), e.g. [{net: {hidden: []}, optimizer: {lr: 0.005}}, "
+            f"{{net: {{hidden: [100]}}}}]; got {listed!r}"
         )
     if not isinstance(sel.get("refit", False), bool):
         raise StrategyError(
@@ -213,6 +222,7 @@ def unimodal_net(
             "epochs": chosen["epochs"],
             "temperature": chosen.get("temperature"),
             "architecture": chosen["net"],  # the capacity the selection chose
+            "optimizer": chosen.get("optimizer") or {},  # and its optimizer settings
             "fallback": chosen.get("fallback"),
         }
         material["as_selected_for"] = {"net": whole, **fixed}
@@ -246,7 +256,11 @@ def unimodal_net(
             return training.train(rows, new_net, material.get("selection_plan"))
         # a net trained as another was selected: its net, epochs and temperature
         net = new_net(fixed["architecture"])
-        recipe = _fallback_recipe(cfg, modality, kind) if fixed.get("fallback") else ucfg
+        recipe = (
+            _fallback_recipe(cfg, modality, kind)
+            if fixed.get("fallback")
+            else with_optimizer(ucfg, fixed["optimizer"])
+        )
         base = net.net if isinstance(net, TemperatureScaled) else net
         _fit_epochs(cfg, recipe, dm, store, modality, rows, base, fixed["epochs"], name)
         if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
@@ -296,15 +310,31 @@ def _net_config(ucfg: DictConfig, chosen: dict | None) -> dict:
 
 
 def capacities(ucfg: DictConfig) -> list[dict]:
-    """The nets a recipe's selection chooses among: ``ucfg.net`` with each entry of
-    ``selection.capacity`` (a dict of the builder's keywords) laid over it; ``ucfg.net`` alone
-    where there is none."""
+    """The candidates a recipe's selection chooses among, each ``{"net": the builder config,
+    "optimizer": the optimizer settings it changes}``: every entry of ``selection.capacity``
+    (``net``: builder keywords laid over ``ucfg.net``; ``optimizer``: e.g. its own ``lr``)
+    or, where there is none, ``ucfg.net`` alone."""
     base = OmegaConf.to_container(ucfg.net, resolve=True)
     sel = ucfg.get("selection")
     listed = sel.get("capacity") if sel is not None else None
     if not listed:
-        return [base]
-    return [{**base, **OmegaConf.to_container(c, resolve=True)} for c in listed]
+        return [{"net": base, "optimizer": {}}]
+    out = []
+    for entry in OmegaConf.to_container(OmegaConf.create(list(listed)), resolve=True):
+        out.append(
+            {"net": {**base, **entry.get("net", {})}, "optimizer": entry.get("optimizer", {})}
+        )
+    return out
+
+
+def with_optimizer(ucfg: DictConfig, settings: dict | None) -> DictConfig:
+    """``ucfg`` with its optimizer's ``settings`` (a chosen candidate's) laid over it."""
+    if not settings:
+        return ucfg
+    recipe = ucfg.copy()
+    with open_dict(recipe):
+        recipe.optimizer = OmegaConf.merge(recipe.optimizer, settings)
+    return recipe
 
 
 def selection_plan(
@@ -468,7 +498,7 @@ class UnimodalTraining:
         the inner rows and left at its best epoch (``search``): their CandidateFits and
         nets."""
         sel, n = self.ucfg.selection, len(candidates)
-        nets = [_base(new_net(c)) for c in candidates]  # the same initial weights every fold
+        nets = [_base(new_net(c["net"])) for c in candidates]  # the same initial weights each fold
 
         def logger(c: int):
             tag = self.name if n == 1 else f"{self.name}_c{c}"
@@ -485,6 +515,7 @@ class UnimodalTraining:
             nets=nets,
             modality=self.modality,
             optimizer=instantiate(self.ucfg.optimizer),
+            group_settings=[c["optimizer"] for c in candidates],
             step_rows=int(self.ucfg.batch_size),
             lr_schedule=_lr_schedule(self.ucfg),
         )
@@ -520,7 +551,8 @@ class UnimodalTraining:
         )
         if len(candidates) > 1:
             summary.update(capacity=best, capacity_scores=scores)
-        net = new_net(candidates[best])
+        chosen = candidates[best]
+        net = new_net(chosen["net"])
         base = _base(net)
         if isinstance(net, TemperatureScaled):
             t = fit_temperature(logits, labels)
@@ -534,11 +566,12 @@ class UnimodalTraining:
             # temperature fitted on the inner rows is kept: the refit net has seen them, so
             # nothing is left to refit it on (it may be a little more confident than the nets
             # the temperature was fitted to; README "Model selection and calibration").
-            self.fit_epochs(self.ucfg, rows, base, epochs, f"{self.name}_refit")
+            recipe = with_optimizer(self.ucfg, chosen["optimizer"])
+            self.fit_epochs(recipe, rows, base, epochs, f"{self.name}_refit")
             summary["refit_epochs"] = epochs
         else:
             base.load_state_dict(fold_net.state_dict())
-        log.info("%s: %s (net %s)", self.name, summary, candidates[best])
+        log.info("%s: %s (candidate %s)", self.name, summary, chosen)
         logger = _net_logger(self.store, self.name)
         if logger:
             for key, v in summary.items():
@@ -546,7 +579,10 @@ class UnimodalTraining:
                     logger.experiment.add_scalar(f"selection/{key}", value, step)
             logger.experiment.flush()
         # the kept net's epochs: the best checkpoint's, or the refit's as many
-        return net, {**summary, "epochs": epochs, "net": candidates[best]}
+        kept = {"epochs": epochs, "net": chosen["net"]}
+        if chosen["optimizer"]:
+            kept["optimizer"] = chosen["optimizer"]
+        return net, {**summary, **kept}
 
 
 def _base(net: nn.Module) -> nn.Module:

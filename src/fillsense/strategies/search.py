@@ -35,11 +35,25 @@ class CandidatesModule(Classifier):
         modality: str,
         optimizer: Callable,
         step_rows: int,
+        group_settings: list[dict] | None = None,
         lr_schedule: Callable | None = None,
     ) -> None:
         super().__init__(optimizer, step_rows, lr_schedule)
         self.nets, self.modality = nn.ModuleList(nets), modality
+        self.group_settings = group_settings or [{} for _ in nets]
         self.stopped = [False] * len(nets)
+
+    def configure_optimizers(self):
+        # one parameter group per candidate: its own settings (a linear model's larger lr),
+        # each scaled alike by the schedule
+        groups = [
+            {"params": list(net.parameters()), **settings}
+            for net, settings in zip(self.nets, self.group_settings, strict=True)
+        ]
+        optimizer = self.optimizer_factory(groups)
+        if self.lr_schedule_factory is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": self.lr_schedule_factory(optimizer)}
 
     def active(self) -> list[int]:
         return [i for i, s in enumerate(self.stopped) if not s]

@@ -14,6 +14,23 @@ from omegaconf import OmegaConf
 from fillsense import config as fillsense_config
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def _share_the_cores() -> None:
+    """Under pytest-xdist (``make test``: ``-n 2``) each worker gets its share of the cores
+    for torch, in its own process and (OMP_NUM_THREADS) in the commands it runs: two workers
+    of 2 threads each on 2 cores make every op of a small net wait on a descheduled thread
+    (README "Sweeps, experiments and the report": 10x slower)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
+        import torch
+
+        share = max(1, len(os.sched_getaffinity(0)) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(share)
+        torch.set_num_threads(share)
+
+
+_share_the_cores()
 # shared/ lies beside the checkout (CI, the developers' machines); FILLSENSE_SHARED overrides.
 FIXTURES = Path(os.environ.get("FILLSENSE_SHARED", REPO.parent / "shared")) / "fixtures"
 
@@ -70,9 +87,11 @@ def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
 
 
 # The tiny dataset has 2 lifts per class: the recording split leaves one per class for
-# training, too few to carve an inner validation set from by recording, so the tiny runs use
-# the paper's recipe (fixed epochs). The default recipe (unimodal=selected) is tested on the
-# known-answer data (tests/test_known_answer.py) and on the tiny data under split=sample.
+# training, nothing to select on, where the default recipe (unimodal=selected) falls back on
+# the paper recipe's fixed epochs (test_the_default_recipe_falls_back_on_one_lift_per_class).
+# The tiny runs use the paper's recipe directly, with fewer epochs. The default recipe's
+# selection is tested on the known-answer data (tests/test_known_answer.py) and on the tiny
+# data under split=sample.
 TINY_TRAINING = [
     "unimodal=paper",
     "unimodal.vision.epochs=2",

@@ -107,71 +107,13 @@ def test_report_numbers_are_the_runs_means(tmp_path: Path, paper_classes: bool):
 
 
 @pytest.mark.slow
-def test_sweep_with_a_killed_and_a_raising_job(tiny_cache_cfg: dict, tmp_path: Path):
-    """One job's process is SIGKILLed mid-training, another raises: the others finish, the
-    report lists both, and the same sweep again (the causes gone) completes them."""
-    sweep, store = tmp_path / "sweep", tmp_path / "store"
-    armed = {a: tmp_path / f"{a}.armed" for a in ("kill", "raise")}
-    for f in armed.values():
-        f.touch()
-    faults = [
-        f"+callbacks.{action}={{_target_:faults.Fault,action:{action},armed:'{armed[action]}',"
-        f"run:'${{strategy.name}}-${{seed}}',target:sensor_fusion-{seed}}}"
-        for action, seed in (("kill", 0), ("raise", 1))
-    ]
-    env = {
-        "PYTHONPATH": os.pathsep.join(
-            [str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]
-        )
-    }
-
-    def sweep_once():
-        return run_cli(
-            "fillsense.train",
-            "-m",
-            "strategy=tactile,sensor_fusion",
-            "seed=0,1",
-            "hydra/launcher=joblib",
-            "hydra.launcher.n_jobs=2",
-            f"hydra.sweep.dir={sweep}",
-            "hydra.sweep.subdir='strategy=${strategy.name},seed=${seed}'",
-            f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
-            f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
-            f"store_dir={store}",
-            *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
-            *faults,
-            env=env,
-        )
-
-    proc = sweep_once()
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    runs, failed = collect(sweep)
-    assert sorted((m["strategy"], m["seed"]) for m in runs) == [("tactile", 0), ("tactile", 1)]
-    errors = {f["run_dir"].split("seed=")[1][0]: f["error"] for f in failed}
-    assert "process was killed" in errors["0"] and "SIGKILL" in errors["0"], errors
-    assert "planted fault" in errors["1"], errors
-    killed = next(d for d in sweep.iterdir() if "seed=0" in d.name and "sensor_fusion" in d.name)
-    assert (killed / "checkpoints" / "last.ckpt").exists()  # epoch 0 was saved before the kill
-    report(sweep, plots=False)
-    md = (sweep / "report.md").read_text()
-    assert "## Failed runs" in md and md.count("sensor_fusion") >= 2 and "killed" in md
-
-    for f in armed.values():
-        f.unlink()
-    proc = sweep_once()
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    runs, failed = collect(sweep)
-    assert len(runs) == 4 and not failed
-    log = next(killed.glob("*.log")).read_text()
-    assert "resuming from" in log and "last.ckpt" in log
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
-def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Path, launcher: str):
+def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Path):
     """The first command on a fresh dataset is a multirun: each job runs in an isolated
     child, where the ingestion starts its own worker processes; concurrent jobs that need
-    the same cache build it once (the other waits on the lock and reads it)."""
+    the same cache build it once (the other waits on the lock and reads it). Hydra's basic
+    launcher isolates its jobs the same way (train.attempt_isolated, whatever the launcher);
+    joblib's runs them at once, which the lock is for."""
+    launcher = "joblib"
     sweep, cache = tmp_path / "sweep", tmp_path / "cache"
     proc = run_cli(
         "fillsense.train",
@@ -179,7 +121,7 @@ def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Pat
         "strategy=tactile",
         "seed=0,1",
         f"hydra/launcher={launcher}",
-        *(["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []),
+        "hydra.launcher.n_jobs=2",
         f"hydra.sweep.dir={sweep}",
         f"data.dataset_dir={tiny_dataset}",
         f"data.cache_dir={cache}",

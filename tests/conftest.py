@@ -60,17 +60,43 @@ def run_cli(
     )
 
 
+def shared_by_workers(tmp_path_factory, name: str, build):
+    """``build(folder)`` (a JSON value) of a session fixture, made once for all pytest-xdist
+    workers (under a lock, in the folder they share) rather than once by each: what one
+    built, the others read."""
+    import json
+
+    from fillsense.atomic import file_lock
+
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return build(tmp_path_factory.mktemp(name))
+    root = tmp_path_factory.getbasetemp().parent / f"shared-{name}"
+    done = root.with_suffix(".json")
+    with file_lock(root.with_suffix(".lock")):
+        if not done.exists():
+            root.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(build(root)))
+    return json.loads(done.read_text())
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     """``python -m fillsense.simulate scale=tiny`` as a user runs it (2 worker processes)."""
-    out = tmp_path_factory.mktemp("sim") / "tiny"
-    logs = tmp_path_factory.mktemp("simlogs")
-    proc = run_cli(
-        "fillsense.simulate", "scale=tiny", f"out_dir={out}", "workers=2", f"hydra.run.dir={logs}"
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "14 recordings" in proc.stdout, proc.stdout
-    return out
+
+    def simulate(root: Path) -> str:
+        out, logs = root / "sim" / "tiny", root / "simlogs"
+        proc = run_cli(
+            "fillsense.simulate",
+            "scale=tiny",
+            f"out_dir={out}",
+            "workers=2",
+            f"hydra.run.dir={logs}",
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert "14 recordings" in proc.stdout, proc.stdout
+        return str(out)
+
+    return Path(shared_by_workers(tmp_path_factory, "tiny", simulate))
 
 
 data_config = fillsense_config.data_config
@@ -81,9 +107,12 @@ def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
     """Data config of the tiny dataset, its cache built once per session."""
     from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
-    cfg = data_config(tiny_dataset, tmp_path_factory.mktemp("cache"))
-    ingest(ingest_settings(parse_data_config(cfg)), progress=False)
-    return cfg
+    def build(root: Path) -> dict:
+        cfg = data_config(tiny_dataset, root / "cache")
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
+        return cfg
+
+    return shared_by_workers(tmp_path_factory, "tiny-cache", build)
 
 
 # The tiny dataset has 2 lifts per class: the recording split leaves one per class for
@@ -132,13 +161,17 @@ def known_answer(tmp_path_factory) -> dict:
     import knownanswer
     from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
-    root = tmp_path_factory.mktemp("knownanswer")
-    dataset = knownanswer.write_dataset(root / "dataset")
-    conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
-    data = knownanswer.data_config(dataset, root / "cache")
-    # its seed is Hydra's interpolation (resolved in a composed config); the cache has none
-    cache = ingest(ingest_settings(parse_data_config({**data, "seed": 0})), progress=False)
-    return {"root": root, "dataset": dataset, "conf": conf, "cache": cache, "data": data}
+    def build(root: Path) -> dict:
+        dataset = knownanswer.write_dataset(root / "dataset")
+        conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
+        data = knownanswer.data_config(dataset, root / "cache")
+        # its seed is Hydra's interpolation (resolved in a composed config); the cache has none
+        cache = ingest(ingest_settings(parse_data_config({**data, "seed": 0})), progress=False)
+        paths = {"root": root, "dataset": dataset, "conf": conf, "cache": cache}
+        return {**{k: str(v) for k, v in paths.items()}, "data": data}
+
+    ka = shared_by_workers(tmp_path_factory, "knownanswer", build)
+    return {**{k: Path(ka[k]) for k in ("root", "dataset", "conf", "cache")}, "data": ka["data"]}
 
 
 def searched_data_config(

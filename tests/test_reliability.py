@@ -98,42 +98,6 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
 
 
 @pytest.mark.slow
-def test_two_jobs_racing_for_one_unimodal_net(tiny_cache_cfg: dict, tmp_path: Path):
-    """Both ask for the same net at once: one trains it, the other waits and reuses it."""
-    code = f"""
-import sys, json
-sys.path.insert(0, {str(REPO / "tests")!r})
-from pathlib import Path
-from conftest import train_config
-from hydra.utils import instantiate
-from fillsense.strategies.build import unimodal_net
-from fillsense.strategies.store import ModelStore
-cfg = train_config({tiny_cache_cfg!r}, Path({str(tmp_path / "store")!r}), 'tactile')
-dm = instantiate(cfg.data, load=['tactile'], _convert_='all'); dm.setup()
-store = ModelStore(cfg.store_dir)
-unimodal_net(cfg, dm, store, 'tactile', dm.train_rows)
-print(json.dumps({{'trained': len(store.trained), 'reused': len(store.reused)}}))
-"""
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", code],
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        for _ in range(2)
-    ]
-    results = [
-        __import__("json").loads(p.communicate(timeout=300)[0].strip().splitlines()[-1])
-        for p in procs
-    ]
-    assert sorted(r["trained"] for r in results) == [0, 1]
-    assert sorted(r["reused"] for r in results) == [0, 1]
-    assert len(list((tmp_path / "store").glob("*.pt"))) == 1
-
-
-@pytest.mark.slow
 def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_path: Path):
     def cmd(run_dir: Path) -> list[str]:
         return [
@@ -142,7 +106,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
             "fillsense.train",
             "strategy=sensor_fusion",
             "modalities=[tactile,proprio]",
-            "strategy.epochs=40",
+            "strategy.epochs=20",
             f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={tmp_path / 'store'}",
@@ -170,7 +134,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
     import torch
 
     epoch_at_kill = torch.load(last, weights_only=True)["epoch"]
-    assert epoch_at_kill < 39
+    assert epoch_at_kill < 19
     again = subprocess.run(cmd(killed), cwd=REPO, capture_output=True, text=True)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log

@@ -500,6 +500,7 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         "modalities=[tactile,proprio]",
         "strategy.epochs=2",
         "strategy.batch_size=8",
+        "strategy.batches_per_read=4",  # DDP: one step per read all the same
         *(["strategy.stacking=in_sample"] if strategy == "mid_fusion" else []),
         "unimodal=paper",
         "unimodal.tactile.epochs=1",
@@ -524,6 +525,8 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         if strategy == "sensor_fusion":
             a, b = (set(s["rows"]) for s in seen)
             assert a | b == set(train) and len(a & b) == 2 * half - n  # padding only
+    assert (tmp_path / "run" / "train_ddp_process_1.log").exists()  # the second rank's log
+    # both ranks' validation rows, each once
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["n_val"] == len(
         json.loads((tmp_path / "run" / "split.json").read_text())["val"]
     )
@@ -589,25 +592,17 @@ def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
     from collections import Counter, defaultdict
 
     from fillsense.report import report
+    from fillsense.train import run
 
+    # the jobs of such a sweep, run in this process (the sweep's launchers and isolation have
+    # tests of their own: tests/test_sweep.py)
     sweep = tmp_path / "sweep"
-    proc = run_cli(
-        "fillsense.train",
-        "-m",
-        "strategy=tactile,proprio",
-        "data.split.method=sample,recording",
-        "seed=0,1",
-        "unimodal=paper",
-        "unimodal.tactile.epochs=2",
-        "unimodal.proprio.epochs=3",
-        "hydra/launcher=joblib",
-        "hydra.launcher.n_jobs=2",
-        f"hydra.sweep.dir={sweep}",
-        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
-        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
-        f"store_dir={tmp_path / 'store'}",
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    for strategy in ("tactile", "proprio"):
+        for method in ("sample", "recording"):
+            for seed in (0, 1):
+                extra = [f"data.split.method={method}", f"seed={seed}", "~logger"]
+                cfg = train_config(tiny_cache_cfg, tmp_path / "store", strategy, extra)
+                run(cfg, sweep / f"seed={seed},split={method},strategy={strategy}")
     text = report(sweep, plots=False)
     assert "nothing else differs" in text  # the split is a column, not a variant
     with open(sweep / "table.csv") as f:

@@ -224,27 +224,6 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
 
 
 @pytest.mark.slow
-def test_ddp_sim_fit_on_two_cpu_processes(tiny_cache_cfg, tmp_path):
-    proc = run_cli(
-        "fillsense.train",
-        "strategy=sensor_fusion",
-        "trainer=ddp_sim",
-        "modalities=[tactile,proprio]",
-        "strategy.epochs=1",
-        "strategy.batches_per_read=4",  # DDP: one step per read all the same
-        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
-        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
-        f"store_dir={tmp_path / 'store'}",
-        f"hydra.run.dir={tmp_path / 'run'}",
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert (tmp_path / "run" / "train_ddp_process_1.log").exists()
-    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    split = json.loads((tmp_path / "run" / "split.json").read_text())
-    assert metrics["n_val"] == len(split["val"])  # both ranks' rows, each once
-
-
-@pytest.mark.slow
 def test_ddp_sim_in_a_multirun_runs_in_the_launchers_process(tiny_cache_cfg, tmp_path):
     """Lightning starts the second rank by re-running the launcher's command line, which
     an isolated job's child process does not have: such a job is not isolated."""

@@ -34,13 +34,13 @@ def _sweep(cfg: dict, sweep: Path, store: Path, *extra: str):
 @pytest.mark.slow
 def test_sweep_with_a_failing_job_report_and_resume(tiny_cache_cfg: dict, tmp_path: Path):
     sweep, store = tmp_path / "sweep", tmp_path / "store"
-    # mid_fusion cannot split 11 training recordings into 50 folds: a planted failure
-    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.folds=50")
+    # a planted failure: mid_fusion's stacking does not exist (the tactile runs ignore it)
+    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.stacking=bogus")
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs, failed = collect(sweep)
     assert sorted((m["strategy"], m["seed"]) for m in runs) == [("tactile", 0), ("tactile", 1)]
     assert len(failed) == 2 and all("mid_fusion" in f["run_dir"] for f in failed)
-    assert all("folds=50" in f["error"] for f in failed)
+    assert all("strategy.stacking must be one of" in f["error"] for f in failed)
     assert all("seed=" in m["run_dir"] and "strategy=" in m["run_dir"] for m in runs)
 
     text = report(sweep)
@@ -62,7 +62,7 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_cache_cfg: dict, tmp_pa
     stamps = {
         m["run_dir"]: (sweep / m["run_dir"] / "metrics.json").stat().st_mtime_ns for m in runs
     }
-    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.folds=50")
+    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.stacking=bogus")
     assert proc.returncode == 0
     assert sorted(store.glob("*.pt")) == nets
     assert {d: (sweep / d / "metrics.json").stat().st_mtime_ns for d in stamps} == stamps

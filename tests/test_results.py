@@ -487,14 +487,24 @@ def test_per_class_png_is_a_heatmap_of_strategy_by_class_per_protocol(tmp_path):
 @pytest.mark.parametrize("strategy", ["sensor_fusion", "mid_fusion"])
 def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strategy):
     """Under DDP each rank trains on its own half of the training rows (together all of
-    them), so an epoch takes half the steps of one process."""
+    them), so an epoch takes half the steps of one process. The sensor-fusion run is a
+    multirun's job: Lightning starts the second rank by re-running the launcher's command
+    line, which an isolated job's child process does not have, so such a job runs in the
+    launcher's process."""
     import math
     import os
 
     probe = tmp_path / "probe"
     tests = str(Path(__file__).parent)
+    multirun = strategy == "sensor_fusion"
+    where = (
+        ["-m", f"hydra.sweep.dir={tmp_path / 'sweep'}", "hydra.sweep.subdir=run"]
+        if multirun
+        else [f"hydra.run.dir={tmp_path / 'run'}"]
+    )
     proc = run_cli(
         "fillsense.train",
+        *where,
         f"strategy={strategy}",
         "trainer=ddp_sim",
         "modalities=[tactile,proprio]",
@@ -509,11 +519,14 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
         f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
         f"store_dir={tmp_path / 'store'}",
-        f"hydra.run.dir={tmp_path / 'run'}",
         env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    train = json.loads((tmp_path / "run" / "split.json").read_text())["train"]
+    run_dir = tmp_path / ("sweep" if multirun else "") / "run"
+    if multirun:
+        assert (run_dir / "metrics.json").exists(), (run_dir / "FAILED.txt").read_text()[-2000:]
+        assert "starts its own DDP processes" in (run_dir / "train.log").read_text()
+    train = json.loads((run_dir / "split.json").read_text())["train"]
     n, half = len(train), math.ceil(len(train) / 2)
     ranks = [json.loads((probe / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert [r["world_size"] for r in ranks] == [2, 2]
@@ -525,10 +538,10 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         if strategy == "sensor_fusion":
             a, b = (set(s["rows"]) for s in seen)
             assert a | b == set(train) and len(a & b) == 2 * half - n  # padding only
-    assert (tmp_path / "run" / "train_ddp_process_1.log").exists()  # the second rank's log
+    assert (run_dir / "train_ddp_process_1.log").exists()  # the second rank's log
     # both ranks' validation rows, each once
-    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["n_val"] == len(
-        json.loads((tmp_path / "run" / "split.json").read_text())["val"]
+    assert json.loads((run_dir / "metrics.json").read_text())["n_val"] == len(
+        json.loads((run_dir / "split.json").read_text())["val"]
     )
 
 

@@ -223,29 +223,6 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
     assert "soft_vote" in proc.stderr
 
 
-@pytest.mark.slow
-def test_ddp_sim_in_a_multirun_runs_in_the_launchers_process(tiny_cache_cfg, tmp_path):
-    """Lightning starts the second rank by re-running the launcher's command line, which
-    an isolated job's child process does not have: such a job is not isolated."""
-    proc = run_cli(
-        "fillsense.train",
-        "-m",
-        "strategy=sensor_fusion",
-        "trainer=ddp_sim",
-        "modalities=[tactile,proprio]",
-        "strategy.epochs=1",
-        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
-        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
-        f"store_dir={tmp_path / 'store'}",
-        f"hydra.sweep.dir={tmp_path / 'sweep'}",
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (run_dir,) = [d for d in (tmp_path / "sweep").iterdir() if d.is_dir()]
-    assert (run_dir / "metrics.json").exists(), (run_dir / "FAILED.txt").read_text()[-2000:]
-    assert (run_dir / "train_ddp_process_1.log").exists()
-    assert "starts its own DDP processes" in (run_dir / "train.log").read_text()
-
-
 def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
     """Reading 4 batches at once and stepping through them is the same training as one
     batch per Lightning step: the same weights after two epochs (the last read is short)."""

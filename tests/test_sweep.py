@@ -14,7 +14,7 @@ from conftest import TINY_TRAINING, run_cli
 from fillsense.report import collect, report
 
 
-def _sweep(cfg: dict, sweep: Path, store: Path, *extra: str):
+def _sweep(cfg: dict, sweep: Path, store: Path, cache: Path, *extra: str):
     return run_cli(
         "fillsense.train",
         "-m",
@@ -24,7 +24,8 @@ def _sweep(cfg: dict, sweep: Path, store: Path, *extra: str):
         "hydra.launcher.n_jobs=2",
         f"hydra.sweep.dir={sweep}",
         f"data.dataset_dir={cfg['dataset_dir']}",
-        f"data.cache_dir={cfg['cache_dir']}",
+        f"data.cache_dir={cache}",
+        "data.ingest_workers=2",
         f"store_dir={store}",
         *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
         *extra,
@@ -32,11 +33,27 @@ def _sweep(cfg: dict, sweep: Path, store: Path, *extra: str):
 
 
 @pytest.mark.slow
-def test_sweep_with_a_failing_job_report_and_resume(tiny_cache_cfg: dict, tmp_path: Path):
-    sweep, store = tmp_path / "sweep", tmp_path / "store"
+def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path: Path):
+    """A sweep onto a dataset never ingested, as a first command: each job runs in an
+    isolated child, where the ingestion starts its own worker processes, and the concurrent
+    jobs that need the cache build it once (the other waits on the lock and reads it); a job
+    that raises fails alone, the report lists it, and the same sweep again resumes."""
+    sweep, store, cache = tmp_path / "sweep", tmp_path / "store", tmp_path / "cache"
+    data = {"dataset_dir": str(tiny_dataset)}
     # a planted failure: mid_fusion's stacking does not exist (the tactile runs ignore it)
-    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.stacking=bogus")
+    proc = _sweep(data, sweep, store, cache, "++strategy.stacking=bogus")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job
+    # and the failed jobs' errors; the details (Lightning's lines among them) are in each
+    # job's train.log
+    console = [ln for ln in (proc.stdout + proc.stderr).split("\n") if ln.strip()]
+    assert len(console) <= 12, "\n".join(console)
+    assert sum(line.startswith("[job ") and "accuracy" in line for line in console) == 2
+    logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
+    assert "GPU available" in logs and "training unimodal net" in logs
+    assert logs.count("ingested 14 recordings (14 built)") == 1, logs[-3000:]
+    assert logs.count("is up to date") == 1, logs[-3000:]
+    assert len(list(cache.glob("*/meta.json"))) == 1
     runs, failed = collect(sweep)
     assert sorted((m["strategy"], m["seed"]) for m in runs) == [("tactile", 0), ("tactile", 1)]
     assert len(failed) == 2 and all("mid_fusion" in f["run_dir"] for f in failed)
@@ -62,7 +79,7 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_cache_cfg: dict, tmp_pa
     stamps = {
         m["run_dir"]: (sweep / m["run_dir"] / "metrics.json").stat().st_mtime_ns for m in runs
     }
-    proc = _sweep(tiny_cache_cfg, sweep, store, "++strategy.stacking=bogus")
+    proc = _sweep(data, sweep, store, cache, "++strategy.stacking=bogus")
     assert proc.returncode == 0
     assert sorted(store.glob("*.pt")) == nets
     assert {d: (sweep / d / "metrics.json").stat().st_mtime_ns for d in stamps} == stamps
@@ -106,47 +123,6 @@ def test_report_numbers_are_the_runs_means(tmp_path: Path, paper_classes: bool):
     assert ("paper Table 1" in text) == paper_classes
 
 
-@pytest.mark.slow
-def test_a_sweep_onto_a_dataset_never_ingested(tiny_dataset: Path, tmp_path: Path):
-    """The first command on a fresh dataset is a multirun: each job runs in an isolated
-    child, where the ingestion starts its own worker processes; concurrent jobs that need
-    the same cache build it once (the other waits on the lock and reads it). Hydra's basic
-    launcher isolates its jobs the same way (train.attempt_isolated, whatever the launcher);
-    joblib's runs them at once, which the lock is for."""
-    launcher = "joblib"
-    sweep, cache = tmp_path / "sweep", tmp_path / "cache"
-    proc = run_cli(
-        "fillsense.train",
-        "-m",
-        "strategy=tactile",
-        "seed=0,1",
-        f"hydra/launcher={launcher}",
-        "hydra.launcher.n_jobs=2",
-        f"hydra.sweep.dir={sweep}",
-        f"data.dataset_dir={tiny_dataset}",
-        f"data.cache_dir={cache}",
-        "data.ingest_workers=2",
-        f"store_dir={tmp_path / 'store'}",
-        *TINY_TRAINING[:4],
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert not list(sweep.rglob("FAILED.txt")), [
-        p.read_text()[-2000:] for p in sweep.rglob("FAILED.txt")
-    ]
-    runs, failed = collect(sweep)
-    assert sorted(m["seed"] for m in runs) == [0, 1] and not failed
-    # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job;
-    # the details (Lightning's lines among them) are in each job's train.log
-    console = [ln for ln in (proc.stdout + proc.stderr).split("\n") if ln.strip()]
-    assert len(console) <= 8, "\n".join(console)
-    assert sum(line.startswith("[job ") and "accuracy" in line for line in console) == 2
-    logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
-    assert "GPU available" in logs and "training unimodal net" in logs
-    assert logs.count("ingested 14 recordings (14 built)") == 1, logs[-3000:]
-    assert logs.count("is up to date") == 1, logs[-3000:]
-    assert len(list(cache.glob("*/meta.json"))) == 1
-
-
 def test_report_lists_the_recordings_a_cache_left_out(tmp_path: Path):
     for seed in (0, 1):
         d = tmp_path / f"strategy=tactile,seed={seed}"
@@ -179,10 +155,11 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
     tiny_cache_cfg: dict, tmp_path: Path
 ):
     """The cluster path on one machine: Hydra's submitit_local launcher (the stand-in for
-    SLURM: each job a process of its own, submitted and waited on by submitit) with a shared
-    store and cache. Two jobs that need the same unimodal nets (both votes of seed 0) train
-    each net once between them; a job killed mid-training (SIGKILL, as a preempted or
-    out-of-memory job) and submitted again resumes from its own last checkpoint."""
+    SLURM: each job a process of its own, submitted and waited on by submitit, all at once)
+    with a shared store and cache. Two jobs that need the same unimodal nets (the soft vote
+    and mid fusion of seed 0) train each net once between them; a job killed mid-training
+    (SIGKILL, as a preempted or out-of-memory job) and submitted again resumes from its own
+    last checkpoint."""
     sweep, store = tmp_path / "sweep", tmp_path / "store"
     armed = tmp_path / "kill.armed"
     armed.touch()
@@ -196,7 +173,7 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
         return run_cli(
             "fillsense.train",
             "-m",
-            "strategy=soft_vote,product_vote,sensor_fusion",
+            "strategy=soft_vote,mid_fusion",
             "seed=0",
             "modalities=[tactile,proprio]",
             "hydra/launcher=submitit_local",
@@ -208,34 +185,35 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={store}",
             *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
+            "++strategy.folds=2",
             f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
-            "run:'${strategy.name}',target:sensor_fusion}",
+            "run:'${strategy.name}',target:mid_fusion}",
             env=env,
         )
 
     proc = submit()
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert len(list((sweep / ".submitit").glob("*/*_submitted.pkl"))) == 3  # submitit's jobs
+    assert len(list((sweep / ".submitit").glob("*/*_submitted.pkl"))) == 2  # submitit's jobs
     runs, failed = collect(sweep)
-    assert sorted(m["strategy"] for m in runs) == ["product_vote", "soft_vote"]
-    assert [f["run_dir"] for f in failed] == ["sensor_fusion"]
+    assert [m["strategy"] for m in runs] == ["soft_vote"]
+    assert [f["run_dir"] for f in failed] == ["mid_fusion"]
     assert "process was killed" in failed[0]["error"]
-    assert (sweep / "sensor_fusion" / "checkpoints" / "last.ckpt").exists()
-    # the votes of one seed share its tactile and proprio nets: trained once between them
-    assert len(list(store.glob("*.pt"))) == 2
-    counts = [
-        re.search(r"store: (\d+) trained, (\d+) reused", (sweep / s / "train.log").read_text())
-        for s in ("soft_vote", "product_vote")
-    ]
-    assert sorted(int(c[1]) for c in counts) in ([0, 2], [1, 1]), counts
-    assert sum(int(c[1]) + int(c[2]) for c in counts) == 4
+    assert (sweep / "mid_fusion" / "checkpoints" / "last.ckpt").exists()
+    # both need seed 0's tactile and proprio nets of the whole training split (mid fusion
+    # its cross-fit fold nets too): no net trained twice between the two jobs
+    infos = [json.loads(p.read_text()) for p in store.glob("*.json")]
+    assert sorted(i["modality"] for i in infos if i["fold"] is None) == ["proprio", "tactile"]
+    logs = "".join((sweep / s / "train.log").read_text() for s in ("soft_vote", "mid_fusion"))
+    trained = re.findall(r"training unimodal net (\w+)", logs)
+    assert sorted(trained) == sorted(p.stem for p in store.glob("*.pt")), trained
 
     armed.unlink()
+    nets = sorted(store.glob("*.pt"))
     proc = submit()
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs, failed = collect(sweep)
-    assert len(runs) == 3 and not failed
-    log = (sweep / "sensor_fusion" / "train.log").read_text()
+    assert len(runs) == 2 and not failed
+    log = (sweep / "mid_fusion" / "train.log").read_text()
     assert "resuming from" in log and "last.ckpt" in log
     assert "already done" in (sweep / "soft_vote" / "train.log").read_text()
-    assert len(list(store.glob("*.pt"))) == 2  # nothing trained again
+    assert sorted(store.glob("*.pt")) == nets  # nothing trained again

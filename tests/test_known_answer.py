@@ -1,7 +1,7 @@
 """A known answer (issue #12): bags of another robot (one WrenchStamped per finger, a
 30-joint JointState of which the config reads 10) with class-conditional Gaussian features,
 whose Bayes-optimal accuracy the test computes. With the default recipe every unimodal net
-and the best fusion come within 3 points of it and within 1 point of a logistic regression
+and the product vote come within 3 points of it and within 1 point of a logistic regression
 fitted on the same cached features and split."""
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_pa
         "fusion": knownanswer.validation_reference(dm, ["proprio", "tactile"]),
     }
     got = {}
-    for strategy in ("tactile", "proprio", "product_vote", "soft_vote", "sensor_fusion"):
+    # the product vote is the fusion that the data's answer is known for (the senses are
+    # independent given the class); the other fusions are measured in the README
+    for strategy in ("tactile", "proprio", "product_vote"):
         mods = [] if strategy in ("tactile", "proprio") else ["modalities=[tactile,proprio]"]
         cfg = known_answer_config(known_answer, strategy, ["~logger", *mods])
         got[strategy] = run(cfg, tmp_path / strategy)["accuracy"]
@@ -41,8 +43,6 @@ def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_pa
     for sense in ("tactile", "proprio"):
         assert got[sense] >= ref[sense]["bayes"] - BAYES_MARGIN, (sense, ref, table)
         assert got[sense] >= ref[sense]["logistic"] - LOGISTIC_MARGIN, (sense, ref, table)
-    best = max(got[s] for s in ("product_vote", "soft_vote", "sensor_fusion"))
-    assert best >= ref["fusion"]["bayes"] - BAYES_MARGIN, (ref, table)
-    assert best >= ref["fusion"]["logistic"] - LOGISTIC_MARGIN, (ref, table)
     # the Bayes-consistent vote on senses independent given the class
     assert got["product_vote"] >= ref["fusion"]["bayes"] - BAYES_MARGIN, (ref, table)
+    assert got["product_vote"] >= ref["fusion"]["logistic"] - LOGISTIC_MARGIN, (ref, table)

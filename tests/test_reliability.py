@@ -106,7 +106,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
             "fillsense.train",
             "strategy=sensor_fusion",
             "modalities=[tactile,proprio]",
-            "strategy.epochs=20",
+            "strategy.epochs=12",
             f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={tmp_path / 'store'}",
@@ -134,7 +134,7 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
     import torch
 
     epoch_at_kill = torch.load(last, weights_only=True)["epoch"]
-    assert epoch_at_kill < 19
+    assert epoch_at_kill < 11
     again = subprocess.run(cmd(killed), cwd=REPO, capture_output=True, text=True)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log

@@ -194,3 +194,21 @@ def searched_data_config(
 def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None):
     """The train config on the known-answer data."""
     return searched_data_config(ka["conf"], "knownanswer", ka["root"] / "store", strategy, extra)
+
+
+# The files that take longest (make test prints the 10 slowest tests), first: pytest-xdist
+# hands whole files to its workers in collection order (--dist loadfile), so the long ones
+# start early and the short ones fill in around them instead of leaving one worker a tail.
+LONGEST_FIRST = (
+    "test_known_answer.py",
+    "test_sweep.py",
+    "test_signal.py",
+    "test_reliability.py",
+    "test_results.py",
+    "test_robustness.py",
+)
+
+
+def pytest_collection_modifyitems(items) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))

@@ -29,6 +29,7 @@ def touch_and_joints(tmp_path_factory) -> dict:
         f"scale.episodes_per_class={PER_CLASS}",
         "scale.image_width=96",
         "scale.image_height=64",
+        "scale.move_s=[1.0,1.5]",  # shorter moves: the lifts differ as much, in fewer frames
         f"out_dir={root / 'ds'}",
         "workers=2",
         f"hydra.run.dir={root / 'logs'}",

@@ -11,7 +11,6 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
@@ -430,12 +429,12 @@ class UnimodalTraining:
     ``name``: its learning curves' name). Without ``selection``, the recipe's fixed epochs.
     With it, inner validation rows are carved from the rows by the outer split's rule: one
     inner set (``folds: 1``, ``FillDataModule.inner_split``) or k folds of them (each fold held
-    out once, as cross-fit stacking deals them). Each capacity (``selection.capacity``) is
-    fitted on each fold's rest while Lightning's EarlyStopping and ModelCheckpoint watch the
-    inner metric; the capacity with the best mean inner metric is kept, with its folds' mean
-    best epoch count; with ``calibrate`` the temperature is fitted on its inner logits at that
-    epoch count. Learning curves go to TensorBoard under the run that trains the net
-    (``<run>/nets/<name>[_<capacity>][_cv<i>of<k>]/``)."""
+    out once, as cross-fit stacking deals them). The capacities (``selection.capacity``) are
+    fitted side by side on each fold's rest, each stopped early on its own inner metric and
+    kept at its best epoch (``search.InnerSelection``); the capacity with the best mean inner
+    metric is kept, with its folds' mean best epoch count; with ``calibrate`` the temperature
+    is fitted on its inner logits at that epoch count. Learning curves go to TensorBoard under
+    the run that trains the net (``<run>/nets/<name>[_c<capacity>][_cv<i>of<k>]/``)."""
 
     def __init__(
         self,
@@ -667,7 +666,7 @@ def _unimodal_trainer(cfg: DictConfig, epochs: int, logger, callbacks: list) -> 
         cfg,
         max_epochs=epochs,
         logger=logger,
-        enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in callbacks),
+        enable_checkpointing=False,  # the inner fits keep their best weights in memory
         enable_model_summary=False,
         callbacks=callbacks,
         devices=1,

@@ -25,7 +25,9 @@ def _share_the_cores() -> None:
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
         import torch
 
-        share = max(1, len(os.sched_getaffinity(0)) // workers)
+        from fillsense.train import job_threads
+
+        share = job_threads("auto", {"n_jobs": workers})  # the train app's own rule
         os.environ["OMP_NUM_THREADS"] = str(share)
         torch.set_num_threads(share)
 

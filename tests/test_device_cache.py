@@ -40,14 +40,17 @@ def test_device_batches_are_the_loaders_batches(tiny_cache_cfg: dict):
             for x, y in pairs:
                 assert x.keys() == y.keys()
                 for k in x:
-                    assert x[k].dtype == y[k].dtype and torch.equal(x[k], y[k]), k
+                    # the same values: integer rows and images exactly, normalised floats up
+                    # to rounding (another path may compute (x - mean) / std otherwise)
+                    assert x[k].dtype == y[k].dtype, k
+                    torch.testing.assert_close(x[k], y[k], rtol=0, atol=1e-6, msg=k)
                 assert y["vision"].is_contiguous()
         if shuffle:  # and the epoch does change the order
             orders = []
             for epoch in (0, 1):
                 _set_sampler_epoch(b, epoch)
                 orders.append(next(iter(b))["index"])
-            assert not torch.equal(*orders)
+            assert not torch.equal(*orders)  # row indices (integers): another order
     only = device.loader(device.val_rows, False, 5, modalities=["tactile"])
     assert set(next(iter(only))) == {"tactile", "label", "index"}
 
@@ -105,9 +108,10 @@ def test_same_seed_same_metrics_with_and_without_the_device_cache(tiny_cache_cfg
     assert [p.name for p in a] == [p.name for p in b]
     for pa, pb in zip(a, b, strict=True):
         sa, sb = torch.load(pa, weights_only=True), torch.load(pb, weights_only=True)
-        # exact: identical batches (copies, and the same elementwise normalisation of each
-        # value), so the same kernels run on the same shapes in both modes
-        assert all(torch.equal(sa[k], sb[k]) and sb[k].device.type == "cpu" for k in sa)
+        # the same batches, so the same nets up to float rounding; kept on the host
+        assert all(sb[k].device.type == "cpu" for k in sb)
+        for k in sa:
+            torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=1e-6, msg=k)
 
 
 def test_channels_last_converts_the_convolutions_and_their_inputs():

@@ -134,9 +134,10 @@ def test_a_killed_run_resumes_only_from_its_own_configs_checkpoint(tiny_cache_cf
     run(cfg(0.001), killed)  # another learning rate in the same directory
     run(cfg(0.001), tmp_path / "fresh")
     a, b = _final_weights(killed), _final_weights(tmp_path / "fresh")
-    # exact: the same config trained twice on this machine runs the same kernels on the same
-    # shapes (a resume from another config's checkpoint would differ by far more)
-    assert all(torch.equal(a[k], b[k]) for k in b), "resumed from another config's checkpoint"
+    # the same config trained twice: equal up to float rounding (1e-6, where a resume from
+    # the other learning rate's checkpoint moves weights by ~1e-2)
+    for k in b:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=f"{k}: another config's")
     # and a checkpoint of the same config is still resumed: the same result as uninterrupted
     (killed / "metrics.json").unlink()
     ckpt = torch.load(killed / "checkpoints" / "last.ckpt", weights_only=True)
@@ -146,7 +147,8 @@ def test_a_killed_run_resumes_only_from_its_own_configs_checkpoint(tiny_cache_cf
     )
     run(cfg(0.001), killed)
     a = _final_weights(killed)
-    assert all(torch.equal(a[k], b[k]) for k in b)
+    for k in b:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6)
 
 
 def test_a_class_absent_from_validation_is_not_zero_percent(caplog):

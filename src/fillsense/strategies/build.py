@@ -246,7 +246,7 @@ def unimodal_net(
         L.seed_everything(seed, workers=True, verbose=False)
         net = build({"net": net_cfg})
         if cfg.get("channels_last"):
-            use_channels_last(net.net if isinstance(net, TemperatureScaled) else net)
+            use_channels_last(_base(net))
         return net
 
     def train() -> tuple[nn.Module, dict | None]:
@@ -260,7 +260,7 @@ def unimodal_net(
             if fixed.get("fallback")
             else with_optimizer(ucfg, fixed["optimizer"])
         )
-        base = net.net if isinstance(net, TemperatureScaled) else net
+        base = _base(net)
         _fit_epochs(cfg, recipe, dm, store, modality, rows, base, fixed["epochs"], name)
         if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
             net.temperature.fill_(float(fixed["temperature"]))

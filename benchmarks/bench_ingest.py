@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fillsense.config import data_config
+from fillsense.utils.compose import data_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
 def _peak_rss_mb(dataset: Path) -> float:
     code = (
         "import tempfile, resource;"
-        "from fillsense.config import data_config; from fillsense.ingest import ingest, "
+        "from fillsense.utils.compose import data_config; from fillsense.ingest import ingest, "
         "ingest_settings, parse_data_config; from pathlib import Path;"
         f"d = data_config(Path('{dataset}'), Path(tempfile.mkdtemp()), ['data.ingest_workers=1']);"
         "ingest(ingest_settings(parse_data_config(d)), progress=False);"

@@ -303,8 +303,8 @@ def main() -> None:
     stages["report"] = run_stage("report", ["fillsense.report", str(work / "sweep")], logs)
     runs = len(list((work / "sweep").rglob("metrics.json")))
 
-    from fillsense.config import compose_config
     from fillsense.data import build_datamodule
+    from fillsense.utils.compose import compose_config
 
     cfg = compose_config("train", ["experiment=paper", *data, *on_gpu])
     dm = build_datamodule(cfg.data, load=["vision"])

@@ -19,8 +19,8 @@ import torch
 from hydra.utils import instantiate
 from torch.nn import functional as F
 
-from fillsense.config import compose_config
 from fillsense.data import build_datamodule
+from fillsense.utils.compose import compose_config
 
 REPO = Path(__file__).resolve().parents[1]
 REPEATS = 5

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from fillsense import config as fillsense_config
+from fillsense.utils import compose as fillsense_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,7 +25,7 @@ def _share_the_cores() -> None:
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
         import torch
 
-        from fillsense.train import job_threads
+        from fillsense.apps.train import job_threads
 
         share = job_threads("auto", {"n_jobs": workers})  # the train app's own rule
         os.environ["OMP_NUM_THREADS"] = str(share)
@@ -68,7 +68,7 @@ def shared_by_workers(tmp_path_factory, name: str, build):
     built, the others read."""
     import json
 
-    from fillsense.atomic import file_lock
+    from fillsense.utils.atomic import file_lock
 
     if "PYTEST_XDIST_WORKER" not in os.environ:
         return build(tmp_path_factory.mktemp(name))

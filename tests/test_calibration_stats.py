@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fillsense.reliability import bins_of, ece_of, lift_bootstrap
+from fillsense.utils.reliability import bins_of, ece_of, lift_bootstrap
 
 MC_DRAWS = 4000
 
@@ -41,7 +41,7 @@ def _check_band(band, mc: np.ndarray) -> None:
 def test_the_band_is_where_a_calibrated_predictors_ece_falls(n):
     """Correctness drawn from each sample's confidence (calibrated by construction): the ECEs
     of many such draws have the band's percentiles, which the band gets from the bins alone."""
-    from fillsense.reliability import calibrated_ece
+    from fillsense.utils.reliability import calibrated_ece
 
     rng = np.random.default_rng(3)
     conf = _confidences(rng, n)
@@ -56,7 +56,7 @@ def test_the_lift_wise_band_is_where_a_calibrated_predictor_erring_a_lift_at_a_t
     """Frames of a lift right or wrong together (one uniform per lift), calibrated frame by
     frame: the ECEs of such draws have the lift-wise band's percentiles, which lie far above
     the independent samples' band of the same confidences."""
-    from fillsense.reliability import calibrated_ece, lift_wise_calibrated_ece
+    from fillsense.utils.reliability import calibrated_ece, lift_wise_calibrated_ece
 
     rng = np.random.default_rng(1)
     lifts = np.repeat(np.arange(40), 25)  # 40 lifts of 25 frames
@@ -80,7 +80,7 @@ def test_an_over_confident_predictor_is_over_the_band_where_the_samples_can_tell
     samples, in few on one run's 300 (a calibrated predictor's ECE spreads as wide there).
     8 points over-confident erring a lift at a time: over the lift-wise band in most draws on
     1000 lifts of 3 frames, in few on 40 lifts of 25 frames (as many frames)."""
-    from fillsense.reliability import calibrated_ece, lift_wise_calibrated_ece
+    from fillsense.utils.reliability import calibrated_ece, lift_wise_calibrated_ece
 
     rng = np.random.default_rng(7)
     share = {}
@@ -174,7 +174,7 @@ def test_the_report_judges_each_run_and_the_mean_per_run_ece_against_the_band(tm
     in the pooled bins (the pooled ECE, shown beside, is never above the mean per-run ECE).
     The mean's band is that of the mean of independent calibrated runs: narrower than one
     run's."""
-    from fillsense.report import calibration_summary
+    from fillsense.apps.report import calibration_summary
 
     runs = []
     for seed in range(4):
@@ -220,7 +220,7 @@ def _lift_frames(right_lifts: int, lifts: int = 14, frames: int = 21, conf: floa
 def test_a_run_erring_a_lift_at_a_time_is_inside_the_lift_wise_band_only(tmp_path):
     """14 lifts at confidence 0.7, 8 of them right: an ECE of 0.13, far over what 294
     independent samples allow, well inside what 14 lifts allow."""
-    from fillsense.report import calibration_md, calibration_summary, write_calibration_csv
+    from fillsense.apps.report import calibration_md, calibration_summary, write_calibration_csv
 
     frames = _lift_frames(8)
     correct = sum(right for _, right, _ in frames)
@@ -245,7 +245,7 @@ def test_the_lift_bootstrap_draws_physical_recordings_with_all_their_runs_frames
     run alike (the recording effect dominates): the interval is the cluster bootstrap over the
     12 recordings, computed here directly, and far wider than resampling the 60 (run,
     recording) pairs as if they were independent."""
-    from fillsense.report import calibration_summary
+    from fillsense.apps.report import calibration_summary
 
     rng = np.random.default_rng(5)
     # as predictions.csv writes them (6 decimals)
@@ -282,7 +282,7 @@ def test_the_lift_bootstrap_draws_physical_recordings_with_all_their_runs_frames
 def test_the_calibration_table_keeps_senses_apart_as_the_accuracy_table_does(tmp_path):
     """``strategy=unimodal`` on tactile and on proprioception: two calibration rows, as the
     accuracy table has; the calibration groups are the accuracy table's."""
-    from fillsense.report import calibration_summary, summarise
+    from fillsense.apps.report import calibration_summary, summarise
 
     bins = _gapped(0.0)
     runs = [
@@ -323,8 +323,8 @@ def test_a_runs_metrics_hold_the_expected_ece_and_band_of_its_bins(tmp_path):
 
     import torch
 
-    from fillsense.reliability import calibrated_ece
     from fillsense.strategies.metrics import FillMetrics
+    from fillsense.utils.reliability import calibrated_ece
 
     g = torch.Generator().manual_seed(0)
     probs = (1.5 * torch.randn(300, 3, generator=g)).softmax(-1)

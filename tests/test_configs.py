@@ -8,9 +8,9 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fillsense.config import compose_config
-from fillsense.paths import CONF_DIR
 from fillsense.strategies.kinds import strategy_of
+from fillsense.utils.compose import compose_config
+from fillsense.utils.paths import CONF_DIR
 
 APPS = ("train", "ingest", "simulate")  # the primary configs, conf/<app>.yaml
 
@@ -69,7 +69,7 @@ def test_every_experiment_composes_with_every_strategy_it_sweeps(experiment):
 
 def test_the_strategy_list_lives_once():
     """The experiments sweep the list of conf/train.yaml; the report's order follows it."""
-    from fillsense.report import strategy_order
+    from fillsense.apps.report import strategy_order
 
     lists = compose_config("train").strategies
     own_sweeps = 0

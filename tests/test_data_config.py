@@ -10,7 +10,6 @@ import pytest
 import yaml
 
 from conftest import data_config
-from fillsense.config import load_data_config
 from fillsense.data import build_datamodule
 from fillsense.ingest import (
     DataConfigError,
@@ -19,7 +18,8 @@ from fillsense.ingest import (
     ingest_settings,
     parse_data_config,
 )
-from fillsense.paths import CONF_DIR
+from fillsense.utils.compose import load_data_config
+from fillsense.utils.paths import CONF_DIR
 
 SECTIONS = ("held", "sync", "preprocess", "split")
 
@@ -134,8 +134,8 @@ def test_the_datamodule_is_built_from_the_parsed_config(tiny_cache_cfg):
 
 
 def test_inspect_and_export_frames_report_the_parsers_error(tmp_path: Path, capsys):
-    from fillsense.export_frames import main as export_main
-    from fillsense.inspect import main as inspect_main
+    from fillsense.apps.export_frames import main as export_main
+    from fillsense.apps.inspect import main as inspect_main
 
     cfg = yaml.safe_load((Path(CONF_DIR) / "data" / "simulated.yaml").read_text())
     del cfg["streams"]["vision"]["every_nth"]

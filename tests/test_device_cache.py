@@ -11,12 +11,12 @@ from lightning.fabric.utilities.data import _set_sampler_epoch
 from torch import nn
 
 from conftest import compose_config, train_config
+from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.data.device_cache import DeviceBatches, choose_device
 from fillsense.ingest import DataConfigError
 from fillsense.ingest.data_config import device_cache_mode as cache_mode
 from fillsense.nets import build_cnn, use_channels_last
-from fillsense.train import run
 
 
 def _dm(cfg: dict, **changes):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from conftest import FIXTURES, run_cli
+from fillsense.apps.export_frames import export_frames
 from fillsense.bags import BagWriter
 from fillsense.bags.reader import Bag
-from fillsense.export_frames import export_frames
 
 CAMERA = "/head_camera/color/image_raw/compressed"
 REC = "rec_0002"
@@ -105,7 +105,7 @@ def test_missing_topic(tiny_dataset, tmp_path):
 
 
 def test_unreadable_bag_and_unwritable_out(tiny_dataset, tmp_path, capsys):
-    from fillsense.export_frames import main
+    from fillsense.apps.export_frames import main
 
     good = tiny_dataset / "recordings" / REC
     cut = tmp_path / "cut.mcap"

@@ -575,8 +575,8 @@ def test_sqlite3_bags_give_the_same_cache_as_mcap_bags(tiny_dataset: Path, tmp_p
     bag = Bag(tmp_path / "sqlite3" / "recordings" / recs[0])
     assert bag.storage == "sqlite3"
     # annotating: the same frames from either storage
-    from fillsense.export_frames import export_frames
-    from fillsense.inspect import inspect_bag
+    from fillsense.apps.export_frames import export_frames
+    from fillsense.apps.inspect import inspect_bag
 
     topic = "/head_camera/color/image_raw/compressed"
     coco = {

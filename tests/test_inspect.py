@@ -15,9 +15,9 @@ import yaml
 from mcap.reader import make_reader
 
 from conftest import FIXTURES, run_cli
-from fillsense.config import load_data_config
+from fillsense.apps.inspect import format_report, inspect_paths, main
 from fillsense.ingest import parse_data_config
-from fillsense.inspect import format_report, inspect_paths, main
+from fillsense.utils.compose import load_data_config
 
 BAGS = FIXTURES / "rosbag2"
 CAMERA = "/head_camera/color/image_raw/compressed"
@@ -275,7 +275,7 @@ def test_json_cli_is_parseable(tmp_path):
 
 def test_data_config_by_path_outside_the_checkout(capsys, tiny_dataset, tmp_path):
     """A robot's data config kept in its own folder: --data takes its path."""
-    from fillsense.paths import CONF_DIR
+    from fillsense.utils.paths import CONF_DIR
 
     text = (Path(CONF_DIR) / "data" / "simulated.yaml").read_text()
     robot = tmp_path / "robot" / "conf" / "data"
@@ -292,7 +292,7 @@ def test_data_config_by_path_outside_the_checkout(capsys, tiny_dataset, tmp_path
     with pytest.raises(Exception, match=r"nowhere\.yaml: no such data config file"):
         load_data_config(str(tmp_path / "nowhere.yaml"))
 
-    from fillsense.export_frames import main as export_main
+    from fillsense.apps.export_frames import main as export_main
 
     camera = robot / "cam.yaml"
     camera.write_text(text.replace(CAMERA, "/other/camera"))

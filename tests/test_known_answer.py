@@ -10,8 +10,8 @@ import pytest
 
 import knownanswer
 from conftest import known_answer_config
+from fillsense.apps.train import run
 from fillsense.data import build_datamodule
-from fillsense.train import run
 
 BAYES_MARGIN = 0.03  # issue #12's target
 # Issue #22's: the default recipe, which chooses the capacity (a linear model among its

@@ -99,11 +99,11 @@ def toy(tmp_path: Path, monkeypatch) -> Path:
 def test_a_toy_strategy_trains_predicts_and_shows_in_robustness_and_the_report(
     toy, tiny_cache_cfg, tiny_dataset, tmp_path
 ):
-    from fillsense.predict import predict
-    from fillsense.report import main as report
-    from fillsense.robustness import main as robustness
-    from fillsense.runs import load_run
-    from fillsense.train import run
+    from fillsense.apps.predict import predict
+    from fillsense.apps.report import main as report
+    from fillsense.apps.robustness import main as robustness
+    from fillsense.apps.train import run
+    from fillsense.rundir.load import load_run
 
     sweep, store = tmp_path / "sweep", tmp_path / "store"
     searchpath = [f"hydra.searchpath=[file://{toy}]"]

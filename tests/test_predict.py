@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from conftest import FIXTURES, run_cli, train_config
-from fillsense.predict import PredictError, format_table, predict
-from fillsense.runs import RunError, TrainedRun, load_run, pick_run
-from fillsense.train import run
+from fillsense.apps.predict import PredictError, format_table, predict
+from fillsense.apps.train import run
+from fillsense.rundir.load import RunError, TrainedRun, load_run, pick_run
 
 
 @pytest.fixture(scope="module")

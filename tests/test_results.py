@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from conftest import run_cli, train_config
-from fillsense.config import compose_config
-from fillsense.report import PAPER_CLASSES, collect
+from fillsense.apps.report import PAPER_CLASSES, collect
+from fillsense.apps.train import run
 from fillsense.strategies.kinds import Unimodal, strategy_of
-from fillsense.train import run
+from fillsense.utils.compose import compose_config
 
 
 def test_the_paper_experiment_runs_the_papers_mid_fusion():
@@ -230,7 +230,7 @@ def _fake_run(
 
 
 def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
-    from fillsense.report import report
+    from fillsense.apps.report import report
 
     sweep = tmp_path / "sweep"
     lifts = {  # majority right, majority wrong, a tie (wrong)
@@ -318,7 +318,7 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
 
 
 def test_report_of_one_protocol_says_which(tmp_path):
-    from fillsense.report import report
+    from fillsense.apps.report import report
 
     for seed in (0, 1):
         _fake_run(tmp_path, f"r{seed}", "tactile", seed, 0.5, "recording", {"r1": (A, [A])})
@@ -342,7 +342,7 @@ def test_a_confusion_figure_has_an_undecided_column_and_rows_over_all_samples():
     (not 50 / 60 = 0.83 over the decided samples), 0.40 undecided, the row summing to 1."""
     from matplotlib import pyplot as plt
 
-    from fillsense.plots import confusion_figure
+    from fillsense.utils.plots import confusion_figure
 
     fig = confusion_figure(
         np.array([[50, 10], [5, 95]]), ["a", "b"], show="fraction", undecided=np.array([40, 0])
@@ -407,8 +407,8 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
     """The report sums the runs' confusion matrices and undecided counts: 50 right, 10 wrong,
     40 undecided over two runs shows 0.50 on the diagonal. Runs older than the per-class
     undecided counts get the decided samples only, and the title says so."""
-    import fillsense.report as report_module
-    from fillsense.plots import confusion_figure
+    import fillsense.apps.report as report_module
+    from fillsense.utils.plots import confusion_figure
 
     drawn = {}
 
@@ -448,7 +448,7 @@ def test_per_class_png_is_a_heatmap_of_strategy_by_class_per_protocol(tmp_path):
     and written with its mean accuracy, "n/a" where a class has no validation sample."""
     from matplotlib import pyplot as plt
 
-    from fillsense.report import PAPER, per_class_figure, report, summarise
+    from fillsense.apps.report import PAPER, per_class_figure, report, summarise
 
     strategies = list(PAPER)
     for i, strategy in enumerate(strategies):
@@ -554,7 +554,7 @@ def test_cross_fit_mid_fusion_can_be_evaluated_on_the_mean_of_its_fold_nets(
     """``strategy.evaluate_with=fold_mean``: the fusion net sees at validation what it was
     trained on, the fold nets' probabilities (their mean), not the full nets'; the run
     loads back (predict, robustness) with its fold nets."""
-    from fillsense.runs import load_run
+    from fillsense.rundir.load import load_run
     from fillsense.strategies.build import FoldMean, StrategyError
 
     common = ["modalities=[tactile,proprio]", "strategy.folds=3", "data.split.method=sample"]
@@ -606,8 +606,8 @@ def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
     import csv
     from collections import Counter, defaultdict
 
-    from fillsense.report import report
-    from fillsense.train import run
+    from fillsense.apps.report import report
+    from fillsense.apps.train import run
 
     # the jobs of such a sweep, run in this process (the sweep's launchers and isolation have
     # tests of their own: tests/test_sweep.py)

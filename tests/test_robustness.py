@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from conftest import run_cli, train_config
-from fillsense.robustness import corrupt, evaluate_run
-from fillsense.runs import load_run
-from fillsense.train import run
+from fillsense.apps.robustness import corrupt, evaluate_run
+from fillsense.apps.train import run
+from fillsense.rundir.load import load_run
 
 
 @pytest.fixture(scope="module")

@@ -14,16 +14,16 @@ import pytest
 import torch
 
 from conftest import train_config
-from fillsense.config import compose_config
+from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
 from fillsense.nets import build_mlp
-from fillsense.reliability import RELIABILITY_KEYS, pooled_ece
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.calibration import TemperatureScaled, calibration, ece, fit_temperature
 from fillsense.strategies.modules import VoteModule
 from fillsense.strategies.voting import class_prior, product_vote, soft_vote
-from fillsense.train import run
+from fillsense.utils.compose import compose_config
+from fillsense.utils.reliability import RELIABILITY_KEYS, pooled_ece
 
 
 @pytest.mark.parametrize("method", ["recording", "sample"])
@@ -163,7 +163,12 @@ def test_the_lift_wise_expected_ece_is_what_a_calibrated_net_with_lift_errors_me
     """Frames of a lift right or wrong together, calibrated frame by frame: their mean ECE is
     the lift-wise expected ECE, far above the independent samples' expected ECE; independent
     draws measure the latter. The lift bootstrap interval holds the measured ECE."""
-    from fillsense.reliability import ece_of, expected_ece, lift_bootstrap, lift_wise_calibrated_ece
+    from fillsense.utils.reliability import (
+        ece_of,
+        expected_ece,
+        lift_bootstrap,
+        lift_wise_calibrated_ece,
+    )
 
     rng = np.random.default_rng(1)
     lifts = np.repeat(np.arange(40), 25)  # 40 lifts of 25 frames
@@ -320,8 +325,8 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     assert set(metrics["modality_calibration"]) == {"proprio", "tactile"}
     # the run loads back with its prior and temperatures: robustness gives its accuracy,
     # and answers without a sense
-    from fillsense.robustness import evaluate_run
-    from fillsense.runs import load_run
+    from fillsense.apps.robustness import evaluate_run
+    from fillsense.rundir.load import load_run
 
     trained = load_run(tmp_path / "run")
     assert trained.module.log_prior.exp().sum().item() == pytest.approx(1.0)
@@ -417,7 +422,7 @@ def _copy_with_new_times(src: Path, dst: Path) -> Path:
 
 @pytest.mark.slow
 def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_dataset, tmp_path):
-    from fillsense.config import data_config
+    from fillsense.utils.compose import data_config
 
     copy = _copy_with_new_times(tiny_dataset, tmp_path / "elsewhere" / "copy")
     keys, results = [], []
@@ -461,7 +466,7 @@ def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_da
 def test_report_calibration_section_and_reliability_diagram(tmp_path):
     """Runs of two recipes: one calibration row each (the recipe is a variant), the bins
     summed over seeds, a hard vote left out, one reliability diagram per row."""
-    from fillsense.report import calibration_md, calibration_summary, reliability_plots
+    from fillsense.apps.report import calibration_md, calibration_summary, reliability_plots
 
     def metrics(recipe, seed, strategy="tactile", ece_=0.1):
         return {
@@ -567,8 +572,8 @@ def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, 
     """Among the recipe's capacities (neither of them the recipe's own ``net``), the one of
     best mean inner loss over the folds is kept, stored with the net and with the run; the run
     loads back as that net (predict, robustness)."""
-    from fillsense.robustness import evaluate_run
-    from fillsense.runs import load_run
+    from fillsense.apps.robustness import evaluate_run
+    from fillsense.rundir.load import load_run
 
     store = tmp_path / "store"
     capacity = [{"hidden": []}, {"hidden": [7]}]  # the linear one with its own lr

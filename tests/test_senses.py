@@ -13,9 +13,9 @@ import pytest
 import yaml
 
 from conftest import searched_data_config
-from fillsense import config as fillsense_config
 from fillsense.bags import BagWriter
 from fillsense.ingest import DataConfigError, ingest, ingest_settings, parse_data_config
+from fillsense.utils import compose as fillsense_config
 
 CLASSES = ["empty", "half", "full"]
 RECORDINGS_PER_CLASS = 3
@@ -268,8 +268,8 @@ def test_the_ablation_sweeps_every_subset_of_the_datas_senses(arm):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from fillsense.config import sense_subsets
-    from fillsense.paths import CONF_DIR
+    from fillsense.utils.compose import sense_subsets
+    from fillsense.utils.paths import CONF_DIR
 
     assert sense_subsets(["vision", "tactile", "proprio"]) == (
         "[vision,tactile],[vision,proprio],[tactile,proprio],[vision,tactile,proprio]"
@@ -293,12 +293,12 @@ def test_the_ablation_sweeps_every_subset_of_the_datas_senses(arm):
 def test_four_senses_through_every_strategy_predict_robustness_and_the_report(arm, tmp_path):
     import torch
 
-    from fillsense.predict import predict
-    from fillsense.report import main as report
-    from fillsense.robustness import main as robustness
-    from fillsense.runs import load_run
+    from fillsense.apps.predict import predict
+    from fillsense.apps.report import main as report
+    from fillsense.apps.robustness import main as robustness
+    from fillsense.apps.train import run
+    from fillsense.rundir.load import load_run
     from fillsense.strategies.build import StrategyError
-    from fillsense.train import run
 
     sweep = tmp_path / "sweep"
     for m in SENSES:  # any one sense alone

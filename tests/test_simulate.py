@@ -15,7 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from conftest import run_cli
-from fillsense.report import PAPER_CLASSES
+from fillsense.apps.report import PAPER_CLASSES
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.dataset import (
     SimConfigError,

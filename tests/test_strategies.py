@@ -13,12 +13,12 @@ from hydra.utils import get_class
 from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
-from fillsense.paths import CONF_DIR
-from fillsense.report import strategy_order
+from fillsense.apps.report import strategy_order
+from fillsense.apps.train import run
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
-from fillsense.train import run
+from fillsense.utils.paths import CONF_DIR
 
 
 def _listed(fuses: bool) -> list[str]:

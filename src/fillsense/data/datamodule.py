@@ -20,10 +20,8 @@ from torch.utils.data import (
     SequentialSampler,
 )
 
-from fillsense.atomic import write_text
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.splits import recording_split, sample_split
-from fillsense.hashing import json_digest
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -32,6 +30,8 @@ from fillsense.ingest import (
     ingest_settings,
     parse_data_config,
 )
+from fillsense.utils.atomic import write_text
+from fillsense.utils.hashing import json_digest
 
 log = logging.getLogger(__name__)
 # A camera's per-channel statistics come from this many training images drawn at random:

@@ -22,12 +22,12 @@ from joblib.externals.loky import ProcessPoolExecutor
 from tqdm import tqdm
 
 from fillsense import __version__
-from fillsense.atomic import file_lock, write_text
 from fillsense.bags.reader import BagReadError, recording_name
-from fillsense.hashing import json_digest
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording
+from fillsense.utils.atomic import file_lock, write_text
+from fillsense.utils.hashing import json_digest
 
 log = logging.getLogger(__name__)
 CACHE_FORMAT = 1

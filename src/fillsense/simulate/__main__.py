@@ -1,26 +1,6 @@
-"""``python -m fillsense.simulate``: write a simulated dataset folder (Hydra app)."""
+"""``python -m fillsense.simulate``: the entry point of the app ``fillsense.apps.simulate``."""
 
-from __future__ import annotations
-
-import sys
-
-import hydra
-from omegaconf import DictConfig, OmegaConf
-
-from fillsense.paths import CONF_DIR
-
-
-@hydra.main(config_path=str(CONF_DIR), config_name="simulate", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    from fillsense.simulate.dataset import SimConfigError, format_summary, simulate_dataset
-
-    try:
-        info = simulate_dataset(OmegaConf.to_container(cfg, resolve=True))
-    except SimConfigError as e:
-        print(f"fillsense.simulate: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    print(format_summary(info))
-
+from fillsense.apps.simulate import main
 
 if __name__ == "__main__":
     main()

@@ -18,7 +18,6 @@ import numpy as np
 from tqdm import tqdm
 
 from fillsense import __version__
-from fillsense.hashing import json_digest
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.containers import ClassSpec, build_containers
 from fillsense.simulate.motion import EpisodeKnobs, GripKnobs
@@ -33,6 +32,7 @@ from fillsense.simulate.recording import (
 from fillsense.simulate.render import RendererKnobs
 from fillsense.simulate.robot import ArmKnobs
 from fillsense.simulate.tactile import TactileKnobs
+from fillsense.utils.hashing import json_digest
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchmetrics.functional.classification import multiclass_calibration_error
 
-from fillsense.reliability import N_BINS, bins_of, calibrated_ece
+from fillsense.utils.reliability import N_BINS, bins_of, calibrated_ece
 
 EPS = 1e-12  # probabilities are clamped here before the log (a hard vote's zeros)
 

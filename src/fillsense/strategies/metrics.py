@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
-from fillsense.atomic import atomic_path
 from fillsense.strategies.calibration import calibration
 from fillsense.strategies.voting import UNDECIDED, prediction_name
+from fillsense.utils.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ class FillMetrics(L.Callback):
             return
         from matplotlib import pyplot as plt
 
-        from fillsense.plots import confusion_figure
+        from fillsense.utils.plots import confusion_figure
 
         c = len(self.class_names)
         undecided = cm[:, c] if self.can_abstain else None

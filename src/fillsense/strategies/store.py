@@ -13,9 +13,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from fillsense.atomic import file_lock
-from fillsense.atomic import write_text as atomic_write_text
-from fillsense.hashing import json_digest
+from fillsense.utils.atomic import file_lock
+from fillsense.utils.atomic import write_text as atomic_write_text
+from fillsense.utils.hashing import json_digest
 
 log = logging.getLogger(__name__)
 

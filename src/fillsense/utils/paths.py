@@ -7,4 +7,4 @@ from pathlib import Path
 
 # The repository's conf/ next to src/; FILLSENSE_CONF points elsewhere (an installed wheel,
 # a lab's own config tree).
-CONF_DIR = Path(os.environ.get("FILLSENSE_CONF", Path(__file__).resolve().parents[2] / "conf"))
+CONF_DIR = Path(os.environ.get("FILLSENSE_CONF", Path(__file__).resolve().parents[3] / "conf"))

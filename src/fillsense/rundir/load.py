@@ -79,7 +79,7 @@ def group_note(sweep: Path, best: Path) -> str:
     """The picked run's group (the report's: strategy, senses, variant and split, over
     seeds) as mean +- std: the best of several runs is a maximum, which overstates what the
     picked model will do on new lifts; its group's mean does not."""
-    from fillsense.report import ReportError, collect, summarise, variants
+    from fillsense.apps.report import ReportError, collect, summarise, variants
 
     optimistic = "the maximum over runs is optimistic"
     try:

@@ -12,7 +12,7 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
 from fillsense.ingest.data_config import DataConfigError
-from fillsense.paths import CONF_DIR
+from fillsense.utils.paths import CONF_DIR
 
 
 def sense_subsets(senses: Sequence[str]) -> str:

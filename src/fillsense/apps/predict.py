@@ -1,0 +1,233 @@
+"""``python -m fillsense.predict RUN RECORDING [RECORDING ...]``: what is in the container?
+
+RUN is a trained run directory, or a sweep directory (its best run, ``--strategy`` to pick
+one). Each recording (a rosbag2 folder or an .mcap, no manifest needed) goes through the
+run's own ingestion (held phase, synchronisation, preprocessing, normalisation); the answer
+is per sample and per recording (mean probability over the lift, and the majority vote)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+
+from fillsense.bags.reader import Bag, BagReadError, recording_name
+from fillsense.data.datamodule import to_batch
+from fillsense.ingest import DataConfigError, IngestError, ingest_settings, parse_data_config
+from fillsense.ingest.annotations import AnnotationError, Boxes
+from fillsense.ingest.images import decode
+from fillsense.ingest.recording import ingest_recording
+from fillsense.rundir.load import RunError, TrainedRun, load_run
+from fillsense.strategies.voting import UNDECIDED, prediction_name
+from fillsense.utils.atomic import write_text
+
+log = logging.getLogger("fillsense.predict")
+
+
+class PredictError(ValueError):
+    pass
+
+
+class FixedBox:
+    """The container stands at a known spot: one box for every frame."""
+
+    def __init__(self, box: list[float], size: tuple[int, int]) -> None:
+        self.box, self.size = tuple(float(v) for v in box), size
+
+    def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
+        return self.box
+
+    def frame_size(self, recording: str) -> tuple[int, int]:
+        return self.size
+
+
+def _settings(run: TrainedRun):
+    raw = OmegaConf.to_container(run.cfg.data, resolve=True)
+    try:
+        data = parse_data_config(raw)
+    except DataConfigError as e:
+        raise PredictError(f"{run.path}: the run's data config does not parse: {e}") from None
+    if data.held.method == "manifest":
+        # a new recording has no manifest row: find the held phase from the force sense
+        force = data.held.modality
+        method = "force" if force in data.modalities and data.kind(force) == "vector" else "none"
+        log.warning(
+            "the run used data.held.method=manifest; new recordings have no manifest, using %s",
+            method,
+        )
+        data = parse_data_config({**raw, "held": {**raw["held"], "method": method}})
+    return ingest_settings(data)
+
+
+def _boxes(
+    run: TrainedRun, settings, recordings: list[Path], annotations: Path | dict | None
+) -> dict[str, Any]:
+    """Each camera's container boxes: its file of ``annotations`` (one file for every
+    camera, or a file per image sense), else the run's ``data.preprocess.fixed_box``."""
+    if not isinstance(annotations, dict):
+        annotations = {m: annotations for m in settings.images} if annotations else {}
+    if unknown := sorted(set(annotations) - set(settings.images)):
+        raise PredictError(
+            f"--annotations names {unknown}, not an image sense of the run's data "
+            f"({list(settings.images)})"
+        )
+    fixed = (run.cfg.data.get("preprocess") or {}).get("fixed_box")
+    out: dict[str, Any] = {}
+    for m, camera in settings.images.items():
+        if m in annotations:
+            try:
+                out[m] = Boxes.load(annotations[m])
+            except AnnotationError as e:
+                raise PredictError(str(e)) from None
+            continue
+        if fixed:
+            for _, _, _, msg in Bag(recordings[0]).messages([camera.topic], lazy=[camera.topic]):
+                img, _ = decode(msg.decode())
+                out[m] = FixedBox(list(fixed), (img.shape[1], img.shape[0]))
+                break
+            continue
+        uses_images = any(m in settings.images for m in run.modalities)
+        raise PredictError(
+            f"{m} needs the container's box: pass --annotations (a COCO file, e.g. from "
+            "fillsense.export_frames and CVAT; [SENSE=]FILE per camera) or set "
+            "data.preprocess.fixed_box in the run's data config"
+            + (
+                "; or use a run of a strategy without a camera (e.g. tactile, proprio, or a "
+                "fusion with modalities=[tactile,proprio])"
+                if uses_images
+                else ""
+            )
+        )
+    return out
+
+
+def predict(
+    run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
+) -> list[dict[str, Any]]:
+    """``annotations``: one COCO file for every camera, or {image sense: file}."""
+    settings = _settings(run)
+    boxes = _boxes(run, settings, recordings, annotations)
+    names = run.class_names
+    out = []
+    for path in recordings:
+        name = recording_name(path)
+        try:
+            arrays, stats = ingest_recording(path, name, None, boxes, settings)
+        except BagReadError as e:
+            raise PredictError(
+                f"{e} (the model {run.info['strategy']} needs {run.modalities})"
+            ) from None
+        except IngestError as e:
+            raise PredictError(str(e)) from None
+        batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm, settings.images)
+        with torch.no_grad():
+            rec = run.module.evaluate(batch)
+        probs = rec["probs"].numpy()
+        preds = rec["pred"].numpy()
+        mean = probs.mean(0)
+        votes = Counter(int(p) for p in preds if p != UNDECIDED)
+        majority, count = votes.most_common(1)[0] if votes else (UNDECIDED, 0)
+        out.append(
+            {
+                "recording": name,
+                "path": str(path),
+                "samples": int(len(preds)),
+                "dropped": stats["dropped"],
+                "verdict": {
+                    "mean_probability": {
+                        "class": names[int(mean.argmax())],
+                        "confidence": float(mean.max()),
+                    },
+                    "majority": {
+                        "class": prediction_name(majority, names),
+                        "fraction": count / max(len(preds), 1),
+                    },
+                },
+                "per_sample": [
+                    {
+                        "stamp_ns": int(t),
+                        "pred": prediction_name(int(p), names),
+                        "probs": {c: round(float(v), 5) for c, v in zip(names, pr, strict=True)},
+                    }
+                    for t, p, pr in zip(arrays["lead_ns"], preds, probs, strict=True)
+                ],
+            }
+        )
+    return out
+
+
+def format_table(results: list[dict], run: TrainedRun) -> str:
+    lines = [
+        f"model: {run.info['strategy']} {run.modalities} from {run.path}",
+        *(
+            ["picked: " + run.picked.replace("\n", "\n        ")]
+            if run.picked != "the run given"
+            else []
+        ),
+        f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}",
+    ]
+    for r in results:
+        mp, mj = r["verdict"]["mean_probability"], r["verdict"]["majority"]
+        mean_txt = f"{mp['class']} ({mp['confidence']:.2f})"
+        major_txt = f"{mj['class']} ({mj['fraction']:.0%} of samples)"
+        lines.append(f"{r['recording']:<22}{r['samples']:>8}  {mean_txt:<28}{major_txt:<26}")
+    return "\n".join(lines)
+
+
+def _annotation_files(given: list[str] | None) -> Path | dict[str, Path] | None:
+    if not given:
+        return None
+    if len(given) == 1 and "=" not in given[0]:
+        return Path(given[0])
+    out = {}
+    for g in given:
+        sense, eq, file = g.partition("=")
+        if not eq:
+            raise PredictError(f"--annotations {g}: with several, give each as SENSE=FILE")
+        out[sense] = Path(file)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m fillsense.predict", description=__doc__)
+    ap.add_argument("run", type=Path, help="a trained run directory or a sweep directory")
+    ap.add_argument("recordings", type=Path, nargs="+")
+    ap.add_argument("--strategy", help="with a sweep directory: the best run of this strategy")
+    ap.add_argument(
+        "--annotations",
+        action="append",
+        metavar="[SENSE=]FILE",
+        help="COCO boxes of the container: one file for every camera, or SENSE=FILE for each",
+    )
+    ap.add_argument("--output", type=Path, help="write the predictions as JSON here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    try:
+        run = load_run(args.run, args.strategy)
+        results = predict(run, args.recordings, _annotation_files(args.annotations))
+    except (RunError, PredictError) as e:
+        print(f"fillsense.predict: error: {e}", file=sys.stderr)
+        return 2
+    print(format_table(results, run))
+    if args.output:
+        write_text(
+            args.output,
+            json.dumps(
+                {
+                    "run": str(run.path),
+                    "strategy": run.info["strategy"],
+                    "modalities": run.modalities,
+                    "recordings": results,
+                },
+                indent=1,
+            ),
+        )
+        print(f"written: {args.output}")
+    return 0

@@ -116,7 +116,7 @@ def _sync(device: torch.device) -> None:
 
 def _vision_net(ucfg, dm, channels_last: bool):
     from fillsense.nets import use_channels_last
-    from fillsense.strategies.build import net_inputs
+    from fillsense.strategies.recipes import net_inputs
 
     L.seed_everything(0, verbose=False)
     net = instantiate(
@@ -126,13 +126,13 @@ def _vision_net(ucfg, dm, channels_last: bool):
 
 
 def lightning_seconds(dm, ucfg, trainer_kw: dict, channels_last: bool, epochs: int) -> float:
-    """``epochs`` of the vision net through the strategies' UnimodalModule, fed by the data
+    """``epochs`` of the vision net through the strategies' Classifier, fed by the data
     module's loader (the device cache where it is on), as a sweep job trains it."""
-    from fillsense.strategies.modules import UnimodalModule
+    from fillsense.strategies.inference import UnimodalInference
+    from fillsense.strategies.modules import Classifier
 
-    module = UnimodalModule(
-        net=_vision_net(ucfg, dm, channels_last),
-        modality="vision",
+    module = Classifier(
+        UnimodalInference(_vision_net(ucfg, dm, channels_last), "vision"),
         optimizer=instantiate(ucfg.optimizer),
         step_rows=int(ucfg.batch_size),
     )

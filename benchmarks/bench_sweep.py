@@ -84,7 +84,7 @@ def main() -> None:
     rows = []
     # cross_fit (ours) trains fold nets that only mid fusion uses; in_sample is the paper's
     for stacking in args.stacking:
-        extra = [*common, f"++strategy.stacking={stacking}"]
+        extra = [*common, f"stacking={stacking}"]
         t_store, runs, nets_store = _sweep(
             tmp / stacking / "store_sweep", extra, tmp / stacking / "store"
         )

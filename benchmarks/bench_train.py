@@ -66,8 +66,14 @@ def _lightning(module, loader, epochs: int) -> tuple[float, int]:
 def main() -> None:
     from fillsense.data import identity_collate
     from fillsense.data.datamodule import EpochShuffle
-    from fillsense.strategies.build import FeatureSet, net_inputs, sample_shape
-    from fillsense.strategies.modules import MidFusionModule, SensorFusionModule, UnimodalModule
+    from fillsense.strategies.inference import (
+        MidFusionInference,
+        SensorFusionInference,
+        UnimodalInference,
+    )
+    from fillsense.strategies.modules import Classifier, MidFusionModule
+    from fillsense.strategies.recipes import net_inputs, sample_shape
+    from fillsense.strategies.stacking import FeatureSet
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--dataset", type=Path, default=REPO / "data" / "simulated" / "demo")
@@ -98,9 +104,8 @@ def main() -> None:
             **net_inputs(dm.config.kind(m), dm.dims[m]),
             num_classes=nc,
         )
-        return UnimodalModule(
-            net=net,
-            modality=m,
+        return Classifier(
+            UnimodalInference(net, m),
             optimizer=instantiate(cfg.unimodal[m].optimizer),
             step_rows=int(cfg.unimodal[m].batch_size),
         )
@@ -112,10 +117,9 @@ def main() -> None:
             images=[m for m in dm.dims if dm.config.kind(m) == "image"],
             num_classes=nc,
         )
-        return SensorFusionModule(
-            net=net,
-            modalities=list(dm.dims),
-            shapes={m: sample_shape(dm.config.kind(m), dm.dims[m]) for m in dm.dims},
+        shapes = {m: sample_shape(dm.config.kind(m), dm.dims[m]) for m in dm.dims}
+        return Classifier(
+            SensorFusionInference(net, list(dm.dims), shapes),
             optimizer=instantiate(cfg.strategy.optimizer),
             step_rows=int(cfg.strategy.batch_size),
         )
@@ -125,9 +129,7 @@ def main() -> None:
     def mid():
         fusion = instantiate(mid_cfg.net, in_dim=3 * nc, num_classes=nc)
         return MidFusionModule(
-            nets={},
-            fusion=fusion,
-            num_classes=nc,
+            MidFusionInference({}, fusion, nc),
             optimizer=instantiate(mid_cfg.optimizer),
             step_rows=int(mid_cfg.batch_size),
         )

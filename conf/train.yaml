@@ -4,6 +4,7 @@ defaults:
   - data: simulated
   - unimodal: selected        # model selection + calibration; unimodal=paper: the paper's fixed epochs
   - strategy: tactile
+  - stacking: cross_fit       # mid fusion's training inputs (conf/stacking/); stacking=in_sample: the paper's
   - trainer: cpu
   - logger: tensorboard
   - callbacks: default

@@ -151,8 +151,7 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
     own = fillsense_config.compose_config("train", overrides + extra).strategy
     if strategy_of(own).trains:
         overrides += [o for o in TINY_TRAINING if o.startswith("strategy.")]
-    if "folds" in own:
-        overrides.append("strategy.folds=2")
+    overrides.append("++stacking.folds=2")  # cross-fit stacking's fold nets: two
     return fillsense_config.compose_config("train", overrides + extra)
 
 

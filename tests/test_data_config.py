@@ -90,7 +90,7 @@ def test_bad_values_name_the_key(shipped):
     cases = [
         (bad("held", "smooth_s", -1), r"data.held.smooth_s must be a number >= 0"),
         (bad("split", "val_fraction", 1.5), r"data.split.val_fraction must be in \(0, 1\)"),
-        (bad("split", "method", "fold"), r"data.split.method must be one of"),
+        (bad("split", "method", 3), r"data.split.method must name a split method"),
         (bad("preprocess", "invert", "yes"), r"data.preprocess.invert must be true or false"),
         (bad("preprocess", "fixed_box", [1, 2]), r"data.preprocess.fixed_box must be null or"),
         (shipped | {"ingest_workers": 0}, r"data.ingest_workers must be an integer >= 1"),

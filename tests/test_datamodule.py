@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hydra.utils import instantiate
 
-from fillsense.data import FillDataModule
+from fillsense.data import FillDataModule, build_datamodule
 from fillsense.ingest import DataConfigError, parse_data_config
 
 
@@ -76,3 +76,43 @@ def test_only_the_modalities_a_strategy_loads_are_served(tiny_cache_cfg: dict):
     }
     with pytest.raises(DataConfigError, match=r"\['vision'\] are needed.*add them"):
         FillDataModule(parse_data_config(cfg), load=["vision"])
+
+
+def test_a_new_split_method_is_one_splitter_in_one_place(tiny_cache_cfg: dict, monkeypatch):
+    """A toy split method (each class's latest take held out), registered once: the outer
+    split, an inner set, the folds and the selection's plan all follow its rule; an unknown
+    method is an error naming the key and the methods there are."""
+    from fillsense.data import splits
+    from fillsense.strategies.unimodal import selection_plan
+    from fillsense.utils.compose import compose_config
+
+    class LatestTake(splits.Splitter):
+        method, unit, keeps_lifts_whole = "latest_take", "recording", True
+
+        def units(self, rows):
+            return self.recordings[rows]
+
+        def _holdout(self, rows, fraction, seed):
+            recs, labels = self.recordings[rows], self.labels[rows]
+            latest = {c: max(recs[labels == c]) for c in np.unique(labels)}
+            return np.flatnonzero([r == latest[c] for r, c in zip(recs, labels, strict=True)])
+
+    monkeypatch.setitem(splits.SPLITTERS, "latest_take", LatestTake)
+    dm = _dm(tiny_cache_cfg, split={"method": "latest_take", "val_fraction": 0.2})
+    by_class = {}
+    for r, c in zip(dm.recordings, dm.labels, strict=True):
+        by_class.setdefault(c, set()).add(r)
+    assert set(dm.recordings[dm.val_rows]) == {max(recs) for recs in by_class.values()}
+    assert dm.split_info()["method"] == "latest_take"
+    # one take per class is left for training: an inner set would take them all
+    with pytest.raises(DataConfigError, match="latest_take .* left an empty side"):
+        dm.splitter.holdout(dm.train_rows, 0.2, seed=0, what="inner split")
+    folds = dm.splitter.folds(dm.train_rows, 2, seed=0, knob="stacking.folds")
+    assert sorted(np.concatenate(folds).tolist()) == dm.train_rows.tolist()
+    assert not set(dm.recordings[folds[0]]) & set(dm.recordings[folds[1]])  # whole takes
+    ucfg = compose_config("train", []).unimodal.tactile
+    assert selection_plan(dm, ucfg, dm.train_rows, "unimodal.tactile.selection", warn=False) == {
+        "fallback": "paper"
+    }
+    with pytest.raises(DataConfigError, match=r"data.split.method must be one of \['latest_take"):
+        build_datamodule(tiny_cache_cfg | {"split": {"method": "fold", "val_fraction": 0.2}})

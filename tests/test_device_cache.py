@@ -92,7 +92,7 @@ def test_same_seed_same_metrics_with_and_without_the_device_cache(tiny_cache_cfg
             tiny_cache_cfg,
             tmp_path / mode / "store",  # each trains its own nets
             "mid_fusion",
-            [f"data.device_cache={mode}", "strategy.stacking=in_sample"],
+            [f"data.device_cache={mode}", "stacking=in_sample"],
         )
         run(cfg, tmp_path / mode / "run")
         metrics = json.loads((tmp_path / mode / "run" / "metrics.json").read_text())

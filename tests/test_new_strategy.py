@@ -21,35 +21,35 @@ import functools
 import torch
 from torch import nn
 
+from fillsense.strategies.inference import Inference, batch_length, missing_input, scored
 from fillsense.strategies.kinds import Strategy
 from fillsense.strategies.modules import Classifier
 
 
-class LinearModule(Classifier):
-    def __init__(self, *, widths, num_classes, optimizer=None):
-        super().__init__(optimizer)
+class LinearInference(Inference):
+    def __init__(self, widths, num_classes):
+        super().__init__()
         self.widths = dict(sorted(widths.items()))
+        self.senses = list(self.widths)
         self.linear = nn.Linear(sum(self.widths.values()), num_classes)
 
-    def forward(self, batch):
-        n = len(next(batch[m] for m in self.widths if m in batch))
-        # a missing sense (robustness) is its training mean: zeros after normalisation
-        parts = [batch[m] if m in batch else torch.zeros(n, w) for m, w in self.widths.items()]
+    def logits(self, batch):
+        n = batch_length(batch, self.senses)
+        parts = [
+            batch[m] if m in batch else missing_input(n, (w,), batch[next(iter(batch))])
+            for m, w in self.widths.items()
+        ]
         return self.linear(torch.cat(parts, 1))
 
-    def train_logits(self, batch):
-        return self(batch)
-
     def evaluate(self, batch):
-        probs = self(batch).softmax(-1)
-        return {"pred": probs.argmax(-1), "probs": probs, "modality_probs": {}}
+        return scored(self.logits(batch))
 
 
 class Linear(Strategy):
     trains = True
 
-    def __init__(self, *, name, modalities, lr, epochs, **shared):
-        super().__init__(name=name, modalities=modalities, **shared)
+    def __init__(self, *, name, modalities, lr, epochs):
+        super().__init__(name=name, modalities=modalities)
         self.lr, self._epochs = lr, epochs
 
     @property
@@ -59,18 +59,17 @@ class Linear(Strategy):
     def unimodal_nets(self, modalities):
         return []
 
-    def build(self, cfg, dm, store, modalities, world_size=1):
-        torch.manual_seed(int(cfg.seed))
-        optimizer = functools.partial(torch.optim.SGD, lr=self.lr)
-        module = self._module(dm.dims, dm.num_classes, modalities, optimizer)
-        return module, lambda: dm.loader(dm.train_rows, True, 32)
+    def inference(self, cfg, spec, nets, dm):
+        return LinearInference({m: spec.dims[m][0] for m in spec.senses}, spec.num_classes)
 
-    def skeleton(self, cfg, dims, num_classes, modalities):
-        return self._module(dims, num_classes, modalities)
+    def module(self, model):
+        return Classifier(model, optimizer=functools.partial(torch.optim.SGD, lr=self.lr))
 
-    def _module(self, dims, num_classes, modalities, optimizer=None):
-        widths = {m: dims[m][0] for m in modalities}
-        return LinearModule(widths=widths, num_classes=num_classes, optimizer=optimizer)
+    def own_net(self, model):
+        return model.linear
+
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        return lambda: dm.loader(dm.train_rows, True, 32)
 '''
 
 TOY_CONFIG = """

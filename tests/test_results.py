@@ -23,8 +23,8 @@ def test_the_paper_experiment_runs_the_papers_mid_fusion():
     """The paper trains its fusion net on the unimodal nets' own training outputs."""
     for experiment in ("paper", "leakfree"):
         cfg = compose_config("train", [f"experiment={experiment}", "strategy=mid_fusion"])
-        assert cfg.strategy.stacking == "in_sample", experiment
-    assert compose_config("train", ["strategy=mid_fusion"]).strategy.stacking == "cross_fit"
+        assert cfg.stacking.method == "in_sample", experiment
+    assert compose_config("train", ["strategy=mid_fusion"]).stacking.method == "cross_fit"
     # the other strategies of the paper sweep compose as before
     tactile = compose_config("train", ["experiment=paper", "strategy=tactile"]).strategy
     assert isinstance(strategy_of(tactile), Unimodal)
@@ -33,16 +33,16 @@ def test_the_paper_experiment_runs_the_papers_mid_fusion():
 def test_cross_fit_folds_are_stratified_by_class():
     """Every fold holds out recordings (or samples) of every class that has enough of them,
     so no fold net misses a class."""
-    from fillsense.strategies.build import _folds
+    from fillsense.data.splits import SPLITTERS
 
     n_classes, per_class, frames = 7, 3, 4
     recordings = np.repeat([f"r{i:02d}" for i in range(n_classes * per_class)], frames)
     labels = np.repeat(np.arange(n_classes).repeat(per_class), frames)
     rows = np.arange(len(labels))
     for method in ("recording", "sample"):
-        dm = SimpleNamespace(split_method=method, recordings=recordings, labels=labels)
+        splitter = SPLITTERS[method](recordings, labels, [str(c) for c in range(n_classes)])
         for seed in range(5):
-            folds = _folds(dm, rows, 3, seed)
+            folds = splitter.folds(rows, 3, seed, "stacking.folds")
             assert np.array_equal(np.sort(np.concatenate(folds)), rows)
             for held_out in folds:
                 assert set(labels[held_out]) == set(range(n_classes)), (method, seed)
@@ -57,7 +57,7 @@ def test_the_model_store_key_holds_the_code_and_format_version(
 ):
     """A new fillsense version trains its nets again instead of reusing older ones."""
     import fillsense
-    from fillsense.strategies import build, store
+    from fillsense.strategies import store
 
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", "tactile")
     run(cfg, tmp_path / "a")
@@ -66,14 +66,14 @@ def test_the_model_store_key_holds_the_code_and_format_version(
         (fillsense.__version__, store.STORE_FORMAT)
     ]
     trained = []
-    real = build.ModelStore.get_or_train
+    real = store.ModelStore.get_or_train
 
     def spy(self, key, material, net, train):
         out = real(self, key, material, net, train)
         trained.extend(self.trained)
         return out
 
-    monkeypatch.setattr(build.ModelStore, "get_or_train", spy)
+    monkeypatch.setattr(store.ModelStore, "get_or_train", spy)
     run(cfg, tmp_path / "b")
     assert trained == []  # the same version reuses
     monkeypatch.setattr(fillsense, "__version__", "99.0.0")
@@ -513,7 +513,7 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         "strategy.epochs=2",
         "strategy.batch_size=8",
         "strategy.batches_per_read=4",  # DDP: one step per read all the same
-        *(["strategy.stacking=in_sample"] if strategy == "mid_fusion" else []),
+        *(["stacking=in_sample"] if strategy == "mid_fusion" else []),
         "unimodal=paper",
         "unimodal.tactile.epochs=1",
         "unimodal.proprio.epochs=1",
@@ -551,22 +551,23 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
 def test_cross_fit_mid_fusion_can_be_evaluated_on_the_mean_of_its_fold_nets(
     tiny_cache_cfg, tmp_path
 ):
-    """``strategy.evaluate_with=fold_mean``: the fusion net sees at validation what it was
+    """``stacking.evaluate_with=fold_mean``: the fusion net sees at validation what it was
     trained on, the fold nets' probabilities (their mean), not the full nets'; the run
     loads back (predict, robustness) with its fold nets."""
     from fillsense.rundir.load import load_run
-    from fillsense.strategies.build import FoldMean, StrategyError
+    from fillsense.strategies.errors import StrategyError
+    from fillsense.strategies.stacking import FoldMean
 
-    common = ["modalities=[tactile,proprio]", "strategy.folds=3", "data.split.method=sample"]
+    common = ["modalities=[tactile,proprio]", "stacking.folds=3", "data.split.method=sample"]
     store = tmp_path / "store"
     full = run(train_config(tiny_cache_cfg, store, "mid_fusion", common), tmp_path / "full")
     cfg = train_config(
-        tiny_cache_cfg, store, "mid_fusion", [*common, "strategy.evaluate_with=fold_mean"]
+        tiny_cache_cfg, store, "mid_fusion", [*common, "stacking.evaluate_with=fold_mean"]
     )
     mean = run(cfg, tmp_path / "mean")
-    assert mean["config"]["strategy.evaluate_with"] == "fold_mean"
+    assert mean["config"]["stacking.evaluate_with"] == "fold_mean"
     trained = load_run(tmp_path / "mean")
-    nets = trained.module.nets
+    nets = trained.module.model.nets
     assert all(isinstance(nets[m], FoldMean) and len(nets[m].nets) == 3 for m in nets)
     batch = {
         "tactile": torch.randn(6, 15),
@@ -579,20 +580,20 @@ def test_cross_fit_mid_fusion_can_be_evaluated_on_the_mean_of_its_fold_nets(
             assert torch.allclose(nets[m](batch[m]).softmax(-1), folds, atol=1e-6)
         out = trained.module.evaluate(batch)
     assert torch.allclose(
-        out["modality_probs"]["tactile"],
+        out.sense_probs["tactile"],
         folds.new_tensor(0)
         + torch.stack([n(batch["tactile"]).softmax(-1) for n in nets["tactile"].nets]).mean(0),
         atol=1e-6,
     )
     # the same fold nets and fusion training, another evaluation: the store reused every net
     assert full["n_val"] == mean["n_val"]
-    with pytest.raises(StrategyError, match="strategy.evaluate_with"):
+    with pytest.raises(StrategyError, match="stacking.evaluate_with"):
         run(
             train_config(
                 tiny_cache_cfg,
                 store,
                 "mid_fusion",
-                [*common, "strategy.stacking=in_sample", "strategy.evaluate_with=fold_mean"],
+                [*common, "stacking.method=in_sample", "stacking.evaluate_with=fold_mean"],
             ),
             tmp_path / "bad",
         )

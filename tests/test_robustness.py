@@ -45,8 +45,8 @@ def test_level_zero_is_the_runs_accuracy_and_unused_senses_change_nothing(fusion
             batch, "tactile", "gaussian", 2.0, trained.norm, torch.Generator().manual_seed(0)
         )
         with torch.no_grad():
-            clean_p = trained.module.evaluate(batch)["probs"]
-            noisy_p = trained.module.evaluate(noisy)["probs"]
+            clean_p = trained.module.evaluate(batch).scores
+            noisy_p = trained.module.evaluate(noisy).scores
         assert not torch.allclose(clean_p, noisy_p), strategy
 
 
@@ -64,7 +64,7 @@ def test_missing_sense_per_strategy(fusion_runs):
         gone = corrupt(batch, "proprio", "missing", 1.0, trained.norm, torch.Generator())
         assert "proprio" not in gone
         out = trained.module.evaluate(gone)
-        assert out["pred"].shape == (4,) and torch.isfinite(out["probs"]).all()
+        assert out.pred.shape == (4,) and torch.isfinite(out.scores).all()
 
 
 @pytest.mark.slow

@@ -18,10 +18,10 @@ from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
 from fillsense.nets import build_mlp
-from fillsense.strategies.build import StrategyError
 from fillsense.strategies.calibration import TemperatureScaled, calibration, ece, fit_temperature
-from fillsense.strategies.modules import VoteModule
-from fillsense.strategies.voting import class_prior, product_vote, soft_vote
+from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import VoteInference
+from fillsense.strategies.voting import ProductVote, class_prior, product_vote, soft_vote
 from fillsense.utils.compose import compose_config
 from fillsense.utils.reliability import RELIABILITY_KEYS, pooled_ece
 
@@ -31,7 +31,7 @@ def test_the_inner_split_is_carved_from_the_training_split_by_the_outer_rule(kno
     data = {**known_answer["data"], "seed": 0, "split": {"method": method, "val_fraction": 0.2}}
     dm = build_datamodule(data, load=["tactile"])
     dm.setup("fit")
-    fit, inner = dm.inner_split(dm.train_rows, 0.25, seed=5)
+    fit, inner = dm.splitter.holdout(dm.train_rows, 0.25, seed=5)
     assert len(fit) and len(inner)
     assert sorted(np.concatenate([fit, inner]).tolist()) == sorted(dm.train_rows.tolist())
     assert not set(inner.tolist()) & set(dm.val_rows.tolist())  # the outer split untouched
@@ -43,7 +43,7 @@ def test_the_inner_split_is_carved_from_the_training_split_by_the_outer_rule(kno
             recs = set(dm.recordings[dm.train_rows][dm.labels[dm.train_rows] == c])
             if len(recs) >= 2:
                 assert recs & inner_recs, c
-    again = dm.inner_split(dm.train_rows, 0.25, seed=5)
+    again = dm.splitter.holdout(dm.train_rows, 0.25, seed=5)
     assert all(np.array_equal(a, b) for a, b in zip((fit, inner), again, strict=True))
 
 
@@ -211,14 +211,14 @@ def test_product_vote_is_the_posterior_of_independent_senses():
 def test_product_vote_without_a_sense_uses_the_remaining_ones():
     torch.manual_seed(0)
     nets = {m: build_mlp(in_dim=4, num_classes=3, hidden=[8]) for m in ("proprio", "tactile")}
-    module = VoteModule(nets=nets, rule="product", prior=torch.tensor([0.5, 0.3, 0.2]))
+    module = VoteInference(nets, ProductVote(), prior=torch.tensor([0.5, 0.3, 0.2]))
     batch = {"tactile": torch.randn(6, 4), "proprio": torch.randn(6, 4), "label": torch.zeros(6)}
     full = module.evaluate(batch)
     gone = module.evaluate({k: v for k, v in batch.items() if k != "proprio"})
-    torch.testing.assert_close(gone["probs"], nets["tactile"](batch["tactile"]).softmax(-1))
-    assert torch.allclose(full["probs"].sum(-1), torch.ones(6))
+    torch.testing.assert_close(gone.scores, nets["tactile"](batch["tactile"]).softmax(-1))
+    assert torch.allclose(full.scores.sum(-1), torch.ones(6))
     with pytest.raises(ValueError, match="prior"):
-        VoteModule(nets=nets, rule="product")
+        VoteInference(nets, ProductVote())
 
 
 def test_a_class_absent_from_training_does_not_outvote_confident_senses(caplog):
@@ -232,15 +232,15 @@ def test_a_class_absent_from_training_does_not_outvote_confident_senses(caplog):
     (warning,) = [r.getMessage() for r in caplog.records]
     assert "'full'" in warning and "'half'" not in warning and "'empty'" not in warning
     nets = {m: torch.nn.Identity() for m in ("proprio", "tactile", "vision")}  # logits in
-    module = VoteModule(nets=nets, rule="product", prior=prior)
+    module = VoteInference(nets, ProductVote(), prior=prior)
     confident = torch.tensor([[0.9, 0.09, 0.01]]).log()
-    assert module.evaluate({m: confident for m in nets})["pred"].tolist() == [0]
+    assert module.evaluate({m: confident for m in nets}).pred.tolist() == [0]
     caplog.clear()
     with caplog.at_level("WARNING", logger="fillsense.strategies.voting"):
         class_prior(np.array([0, 1, 2, 2]), names)
     assert not caplog.records  # every class seen: nothing to say
     with pytest.raises(ValueError, match="prior"):  # a zero prior would win every vote
-        VoteModule(nets=nets, rule="product", prior=torch.tensor([0.5, 0.5, 0.0]))
+        VoteInference(nets, ProductVote(), prior=torch.tensor([0.5, 0.5, 0.0]))
 
 
 def test_recipes_paper_stays_the_paper_and_selected_is_the_default():
@@ -329,7 +329,7 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     from fillsense.rundir.load import load_run
 
     trained = load_run(tmp_path / "run")
-    assert trained.module.log_prior.exp().sum().item() == pytest.approx(1.0)
+    assert trained.module.model.log_prior.exp().sum().item() == pytest.approx(1.0)
     rows = evaluate_run(trained, ["tactile"])
     zero = [r for r in rows if r["level"] == 0.0 and r["corruption"] == "gaussian"]
     assert zero[0]["accuracy"] == pytest.approx(metrics["accuracy"], abs=1e-6)
@@ -344,7 +344,6 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
 
 
 def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(known_answer):
-    from fillsense.strategies.build import _selection_folds
 
     data = {
         **known_answer["data"],
@@ -353,18 +352,22 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
     }
     dm = build_datamodule(data, load=["tactile"])
     dm.setup("fit")
-    splits = _selection_folds(dm, dm.train_rows, 3, 7, "selection.folds")
+    held = dm.splitter.folds(dm.train_rows, 3, 7, "selection.folds")
+    splits = [(np.setdiff1d(dm.train_rows, h), h) for h in held]
     inner = np.concatenate([held for _, held in splits])
     assert sorted(inner.tolist()) == sorted(dm.train_rows.tolist())  # each row once
     for fit, held in splits:
         assert not set(dm.recordings[fit]) & set(dm.recordings[held])  # whole lifts
         assert set(dm.labels[held]) <= set(dm.labels[fit])  # a fold net saw every class
-    # a class with one training lift cannot be held out and trained on at once
+    # a class with one training lift cannot be held out and trained on at once: the plan
+    # falls back to the paper recipe rather than deal folds that miss it
+    from fillsense.strategies.unimodal import selection_plan
+
     rows = dm.train_rows
     lifts = np.unique(dm.recordings[rows][dm.labels[rows] == dm.labels[rows][0]])
     keep = rows[~np.isin(dm.recordings[rows], lifts[1:])]
-    with pytest.raises(Exception, match=r">= 2 training recordings .*unimodal=paper"):
-        _selection_folds(dm, keep, 3, 7, "selection.folds")
+    ucfg = compose_config("train", []).unimodal.tactile
+    assert selection_plan(dm, ucfg, keep, "unimodal.tactile.selection") == {"fallback": "paper"}
 
 
 @pytest.mark.slow
@@ -530,7 +533,7 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
             "unimodal=selected",
             "data.split.method=sample",
             "modalities=[tactile,proprio]",
-            "strategy.folds=2",
+            "stacking.folds=2",
             "strategy.epochs=2",
             "unimodal.tactile.epochs=6",
             "unimodal.proprio.epochs=6",
@@ -619,7 +622,7 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
 
     store = tmp_path / "store"
     cfg = train_config(tiny_cache_cfg, store, "tactile", ["unimodal=selected"])
-    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.build"):
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal"):
         metrics = run(cfg, tmp_path / "run")
     warned = [r.getMessage() for r in caplog.records if "none to hold out" in r.getMessage()]
     assert warned and "unimodal.tactile.selection" in warned[0], caplog.text
@@ -638,7 +641,7 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
 def test_selection_uses_as_many_folds_as_every_class_can_fill(known_answer, caplog):
     import logging
 
-    from fillsense.strategies.build import selection_plan
+    from fillsense.strategies.unimodal import selection_plan
 
     dm = build_datamodule({**known_answer["data"], "seed": 0}, load=["tactile"])
     dm.setup("fit")
@@ -648,7 +651,7 @@ def test_selection_uses_as_many_folds_as_every_class_can_fill(known_answer, capl
     first = dm.labels[rows][0]
     lifts = np.unique(dm.recordings[rows][dm.labels[rows] == first])
     two = rows[~np.isin(dm.recordings[rows], lifts[2:])]  # 2 training lifts of that class
-    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.build"):
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal"):
         assert selection_plan(dm, ucfg, two, "unimodal.tactile.selection") == {"folds": 2}
     assert f"{dm.class_names[first]} has 2 training recordings, fewer than folds=3" in caplog.text
     one = rows[~np.isin(dm.recordings[rows], lifts[1:])]

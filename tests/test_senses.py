@@ -166,7 +166,7 @@ def train_config(arm: dict, strategy: str, extra: list[str] | None = None):
             "unimodal.vector.epochs=2",
             *(["strategy.epochs=2"] if strategy in ("mid_fusion", "sensor_fusion") else []),
             # in-sample stacking: no fold nets to train (cross_fit is tested on the tiny data)
-            *(["strategy.stacking=in_sample"] if strategy == "mid_fusion" else []),
+            *(["stacking=in_sample"] if strategy == "mid_fusion" else []),
             *(extra or []),
         ],
     )
@@ -204,7 +204,7 @@ def test_the_senses_are_the_data_configs(arm):
 
 
 def test_a_sense_without_a_recipe_of_its_own_gets_its_types(arm):
-    from fillsense.strategies.build import recipe_key
+    from fillsense.strategies.recipes import recipe_key
 
     cfg = train_config(arm, "soft_vote", ["+unimodal.joints={epochs: 3}"])
     assert recipe_key(cfg.unimodal, "scene", "image") == "image"
@@ -298,7 +298,7 @@ def test_four_senses_through_every_strategy_predict_robustness_and_the_report(ar
     from fillsense.apps.robustness import main as robustness
     from fillsense.apps.train import run
     from fillsense.rundir.load import load_run
-    from fillsense.strategies.build import StrategyError
+    from fillsense.strategies.errors import StrategyError
 
     sweep = tmp_path / "sweep"
     for m in SENSES:  # any one sense alone
@@ -314,11 +314,11 @@ def test_four_senses_through_every_strategy_predict_robustness_and_the_report(ar
 
     # sensor fusion: a conv arm for the camera, one dense arm over the three vector senses
     fusion = load_run(sweep / "sensor_fusion")
-    net = fusion.module.net
+    net = fusion.module.model.net
     assert list(net.conv) == ["scene"] and net.dense_inputs == ["fingers", "joints", "wrist"]
     assert net.dense[0].in_features == 18
     state = torch.load(sweep / "sensor_fusion" / "checkpoints" / "final.pt", weights_only=True)
-    assert any(k.startswith("net.conv.scene.") for k in state)
+    assert any(k.startswith("model.net.conv.scene.") for k in state)
 
     # predict: a recording through each run's own ingestion, the camera's boxes given
     recording = arm["dataset"] / "recordings" / "arm_full_0"
@@ -355,8 +355,8 @@ def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monke
     its net's store key, so a net never meets inputs normalised otherwise than in training."""
     from fillsense.data import datamodule
     from fillsense.data.datamodule import FillDataModule
-    from fillsense.strategies.build import _keyed, _net_material
     from fillsense.strategies.store import store_key
+    from fillsense.strategies.unimodal import UnimodalTraining
 
     monkeypatch.setattr(datamodule, "NORM_IMAGES", 40)  # a draw of some training images
     data = parse_data_config(two_cameras(arm))
@@ -374,7 +374,8 @@ def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monke
     cfg = train_config(arm, "unimodal")
 
     def key(dm: FillDataModule) -> str:
-        return store_key(_keyed(_net_material(cfg, dm, "overview", dm.train_rows, None), dm))
+        training = UnimodalTraining(cfg, dm, None, "overview")
+        return store_key(training._keyed(training.material(dm.train_rows, None)))
 
     assert key(alone) == key(both)
     mean, std = both.norm["overview"]

@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from conftest import run_cli, train_config
 from fillsense.apps.report import strategy_order
 from fillsense.apps.train import run
-from fillsense.strategies.build import StrategyError
+from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
 from fillsense.utils.paths import CONF_DIR
@@ -157,29 +157,30 @@ def test_same_config_twice_gives_identical_metrics(tiny_cache_cfg, tmp_path):
 
 @pytest.mark.slow
 def test_cross_fit_never_feeds_a_samples_own_prediction(tiny_cache_cfg, tmp_path, monkeypatch):
-    import fillsense.strategies.build as build
+    import fillsense.strategies.stacking as stacking
+    import fillsense.strategies.unimodal as unimodal
 
     seen = []
-    real = build.unimodal_net
+    real = unimodal.UnimodalTraining.net
 
-    def spy(cfg, dm, store, modality, rows, fold=None):
+    def spy(self, rows, fold=None):
         seen.append((fold, set(rows.tolist())))
-        return real(cfg, dm, store, modality, rows, fold)
+        return real(self, rows, fold)
 
     predicted = []
-    real_predict = build.predict_probs
+    real_predict = stacking.predict_probs
 
     def spy_predict(net, modality, dm, rows):
         predicted.append(set(rows.tolist()))
         return real_predict(net, modality, dm, rows)
 
-    monkeypatch.setattr(build, "unimodal_net", spy)
-    monkeypatch.setattr(build, "predict_probs", spy_predict)
+    monkeypatch.setattr(unimodal.UnimodalTraining, "net", spy)
+    monkeypatch.setattr(stacking, "predict_probs", spy_predict)
     cfg = train_config(
         tiny_cache_cfg,
         tmp_path / "store",
         "mid_fusion",
-        ["modalities=[tactile,proprio]", "strategy.folds=3"],
+        ["modalities=[tactile,proprio]", "stacking.folds=3"],
     )
     run(cfg, tmp_path / "run")
     folds = [rows for fold, rows in seen if fold is not None]
@@ -234,8 +235,9 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
     from fillsense.data import identity_collate
     from fillsense.data.datamodule import EpochShuffle
     from fillsense.nets import build_mlp
-    from fillsense.strategies.build import FeatureSet
+    from fillsense.strategies.inference import MidFusionInference
     from fillsense.strategies.modules import MidFusionModule
+    from fillsense.strategies.stacking import FeatureSet
 
     g = torch.Generator().manual_seed(0)
     ds = FeatureSet(torch.rand(203, 6, generator=g), torch.randint(0, 3, (203,), generator=g))
@@ -243,9 +245,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
     def trained(per_read: int) -> dict[str, torch.Tensor]:
         L.seed_everything(0, verbose=False)
         module = MidFusionModule(
-            nets={},
-            fusion=build_mlp(in_dim=6, num_classes=3, hidden=[8]),
-            num_classes=3,
+            MidFusionInference({}, build_mlp(in_dim=6, num_classes=3, hidden=[8]), 3),
             optimizer=functools.partial(torch.optim.Adam, lr=0.01, fused=True),
             step_rows=5,
         )
@@ -264,7 +264,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         )
         trainer.fit(module, train_dataloaders=loader)
         assert trainer.global_step == 2 * 41  # optimizer steps, whatever the reads
-        return {k: v.clone() for k, v in module.fusion.state_dict().items()}
+        return {k: v.clone() for k, v in module.model.fusion.state_dict().items()}
 
     one, four = trained(1), trained(4)
     # Not bit for bit: a batch stepped as a view into a larger read may take other SIMD paths

@@ -40,8 +40,8 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path
     that raises fails alone, the report lists it, and the same sweep again resumes."""
     sweep, store, cache = tmp_path / "sweep", tmp_path / "store", tmp_path / "cache"
     data = {"dataset_dir": str(tiny_dataset)}
-    # a planted failure: mid_fusion's stacking does not exist (the tactile runs ignore it)
-    proc = _sweep(data, sweep, store, cache, "++strategy.stacking=bogus")
+    # a planted failure: mid_fusion's stacking method does not exist (tactile reads none)
+    proc = _sweep(data, sweep, store, cache, "stacking.method=bogus")
     assert proc.returncode == 0, proc.stderr[-3000:]
     # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job
     # and the failed jobs' errors; the details (Lightning's lines among them) are in each
@@ -57,7 +57,7 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path
     runs, failed = collect(sweep)
     assert sorted((m["strategy"], m["seed"]) for m in runs) == [("tactile", 0), ("tactile", 1)]
     assert len(failed) == 2 and all("mid_fusion" in f["run_dir"] for f in failed)
-    assert all("strategy.stacking must be one of" in f["error"] for f in failed)
+    assert all("stacking.method must be one of" in f["error"] for f in failed)
     assert all("seed=" in m["run_dir"] and "strategy=" in m["run_dir"] for m in runs)
 
     text = report(sweep)
@@ -79,7 +79,7 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path
     stamps = {
         m["run_dir"]: (sweep / m["run_dir"] / "metrics.json").stat().st_mtime_ns for m in runs
     }
-    proc = _sweep(data, sweep, store, cache, "++strategy.stacking=bogus")
+    proc = _sweep(data, sweep, store, cache, "stacking.method=bogus")
     assert proc.returncode == 0
     assert sorted(store.glob("*.pt")) == nets
     assert {d: (sweep / d / "metrics.json").stat().st_mtime_ns for d in stamps} == stamps
@@ -185,7 +185,7 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={store}",
             *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
-            "++strategy.folds=2",
+            "stacking.folds=2",
             f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
             "run:'${strategy.name}',target:mid_fusion}",
             env=env,

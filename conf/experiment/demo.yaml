@@ -13,7 +13,7 @@ experiment_name: demo
 data:
   split: {val_fraction: 0.2}
   preprocess: {image_size: 64}
-strategy:
+stacking:
   folds: 2
 
 hydra:

@@ -5,13 +5,12 @@
 #   python -m fillsense.train -m experiment=paper [hydra/launcher=joblib]
 defaults:
   - override /unimodal: paper
+  - override /stacking: in_sample
 
 experiment_name: paper
 data:
   split: {method: sample, val_fraction: 0.2}
   preprocess: {image_size: 256}
-strategy:
-  stacking: in_sample        # read by mid_fusion only
 
 hydra:
   sweep:

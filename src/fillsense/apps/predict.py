@@ -129,8 +129,8 @@ def predict(
         batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm, settings.images)
         with torch.no_grad():
             rec = run.module.evaluate(batch)
-        probs = rec["probs"].numpy()
-        preds = rec["pred"].numpy()
+        probs = rec.scores.numpy()
+        preds = rec.pred.numpy()
         mean = probs.mean(0)
         votes = Counter(int(p) for p in preds if p != UNDECIDED)
         majority, count = votes.most_common(1)[0] if votes else (UNDECIDED, 0)

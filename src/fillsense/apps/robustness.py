@@ -109,7 +109,7 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
         right = total = 0
         with torch.no_grad():
             for b in batches:
-                pred = run.module.evaluate(corrupt(b, m, kind, level, dm.norm, gen))["pred"]
+                pred = run.module.evaluate(corrupt(b, m, kind, level, dm.norm, gen)).pred
                 right += int((pred == b["label"]).sum())  # an abstention equals no label
                 total += len(pred)
         return right / total

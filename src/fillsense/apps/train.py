@@ -169,12 +169,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import torch
 
     from fillsense.data import build_datamodule
-    from fillsense.strategies.build import StrategyError, save_final
-    from fillsense.strategies.kinds import strategy_of
+    from fillsense.strategies.errors import StrategyError
+    from fillsense.strategies.kinds import strategy_of, with_aliases
     from fillsense.strategies.metrics import FillMetrics
     from fillsense.strategies.store import ModelStore
 
     run_dir.mkdir(parents=True, exist_ok=True)
+    cfg = with_aliases(cfg)
     torch.set_num_threads(job_threads(cfg.get("threads", "auto")))
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
@@ -237,7 +238,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if trainer.global_rank != 0:
         return {}
     metrics = metrics_cb.write(run_dir, header, dm.index)
-    save_final(module, run_dir)
+    path = run_dir / "checkpoints" / "final.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(module.state_dict(), path)
     if logger:
         logger.log_hyperparams(
             {
@@ -298,7 +301,7 @@ def clear_results(run_dir: Path) -> None:
 def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]:
     """``run``, with a failure recorded in the run directory: (metrics, exit status)."""
     from fillsense.ingest import DataConfigError, IngestError
-    from fillsense.strategies.build import StrategyError
+    from fillsense.strategies.errors import StrategyError
 
     try:
         return run(cfg, run_dir), 0

@@ -21,7 +21,7 @@ from torch.utils.data import (
 )
 
 from fillsense.data.device_cache import DeviceCache, choose_device
-from fillsense.data.splits import recording_split, sample_split
+from fillsense.data.splits import Splitter, splitter_class
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -142,6 +142,7 @@ class FillDataModule(L.LightningDataModule):
         self.config = config
         self.settings = ingest_settings(config)
         self.split_method = config.split.method
+        self._splitter_class = splitter_class(self.split_method)  # an unknown method fails here
         self.val_fraction = config.split.val_fraction
         self.load = list(load or config.modalities)
         if missing := [m for m in self.load if m not in config.modalities]:
@@ -185,17 +186,12 @@ class FillDataModule(L.LightningDataModule):
         self.recordings = np.array([r["recording"] for r in rows])
         self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
         self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
-        if self.split_method == "recording":
-            self.train_rows, self.val_rows = recording_split(
-                self.recordings, self.labels, self.val_fraction, self.seed
-            )
-        else:
-            self.train_rows, self.val_rows = sample_split(len(rows), self.val_fraction, self.seed)
-        if len(self.train_rows) == 0 or len(self.val_rows) == 0:
-            raise DataConfigError(
-                f"the {self.split_method} split of {len(rows)} samples left "
-                "an empty side; use more recordings or split.method=sample"
-            )
+        self.splitter: Splitter = self._splitter_class(
+            self.recordings, self.labels, self.class_names
+        )
+        self.train_rows, self.val_rows = self.splitter.holdout(
+            np.arange(len(rows)), self.val_fraction, self.seed
+        )
         self.norm = self._normalisation()
 
     def _normalisation(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -249,30 +245,6 @@ class FillDataModule(L.LightningDataModule):
             "train": self.train_rows.tolist(),
             "val": self.val_rows.tolist(),
         }
-
-    def inner_split(
-        self, rows: np.ndarray, fraction: float, seed: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """An inner validation set carved from ``rows`` (the training split, or a fold of it)
-        by the outer split's rule: whole recordings, stratified by class, under
-        ``split.method=recording``; random samples under ``sample``. Model selection reads
-        only these rows, never the outer validation split. Returns (fit rows, inner rows),
-        both cache row indices."""
-        if not 0 < fraction < 1:
-            raise DataConfigError(f"inner validation fraction must be in (0, 1), got {fraction}")
-        rows = np.asarray(rows)
-        if self.split_method == "recording":
-            fit, inner = recording_split(self.recordings[rows], self.labels[rows], fraction, seed)
-        else:
-            fit, inner = sample_split(len(rows), fraction, seed)
-        if len(fit) == 0 or len(inner) == 0:
-            raise DataConfigError(
-                f"the inner {self.split_method} split of {len(rows)} training samples left an "
-                "empty side (a class needs >= 2 training recordings to give one to it); use "
-                "more recordings, unimodal=paper (fixed epochs, no selection) or "
-                "data.split.method=sample"
-            )
-        return rows[fit], rows[inner]
 
     def save_split(self, path: str | os.PathLike) -> None:
         path = Path(path)

@@ -18,7 +18,6 @@ from fillsense.ingest.fields import FieldError, Source, sources_from_config
 HELD_METHODS = ("force", "manifest", "none")
 TIME_BASES = ("header", "log")
 ON_BAD_RECORDING = ("fail", "skip")
-SPLIT_METHODS = ("recording", "sample")
 # Hydra's key: it names what the config builds (the DataModule), no setting of the data.
 HYDRA_TARGET = "_target_"
 
@@ -301,7 +300,11 @@ def _split(cfg: Any) -> SplitConfig:
     fraction = c["val_fraction"]
     if not isinstance(fraction, int | float) or isinstance(fraction, bool) or not 0 < fraction < 1:
         raise DataConfigError(f"data.split.val_fraction must be in (0, 1), got {fraction!r}")
-    return SplitConfig(_choice(c["method"], "data.split.method", SPLIT_METHODS), float(fraction))
+    method = c["method"]
+    if not isinstance(method, str) or not method:
+        # which methods exist is the splitters' to say (data/splits.py), when the data loads
+        raise DataConfigError(f"data.split.method must name a split method, got {method!r}")
+    return SplitConfig(method, float(fraction))
 
 
 def parse_data_config(data: dict[str, Any]) -> DataConfig:

@@ -109,7 +109,7 @@ def group_note(sweep: Path, best: Path) -> str:
 
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
-    from fillsense.strategies.build import StrategyError
+    from fillsense.strategies.errors import StrategyError
     from fillsense.strategies.kinds import strategy_of
 
     path, picked = pick_run(Path(path), strategy)
@@ -132,7 +132,7 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
     except StrategyError as e:
         raise RunError(f"{path}: {e}") from None
     from fillsense.ingest import DataConfigError
-    from fillsense.strategies.build import with_selected_nets
+    from fillsense.strategies.recipes import with_selected_nets
 
     try:
         # the nets as the run's selection chose them (their capacity), not the recipe's default

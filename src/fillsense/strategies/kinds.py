@@ -1,60 +1,95 @@
-"""The kinds of strategy, one class each, named by ``_target_`` in conf/strategy/<name>.yaml.
+"""The strategy classes, one each, named by ``_target_`` in conf/strategy/<name>.yaml.
 
-A kind knows which senses it fuses, how it builds its module for training and its skeleton
-for loading a trained run, whether it trains, whether it can abstain and which unimodal nets
-it needs; train, predict, robustness and the tests ask it, and nothing dispatches on a name.
-A new strategy is one yaml and one subclass of ``Strategy`` (README: "How to add a
-strategy")."""
+A strategy knows which senses it fuses, whether it trains, whether it can abstain and which
+unimodal nets it needs; its one ``inference`` method lays out its path (a plain module,
+``inference.py``) from the unimodal nets it is given: trained ones when a run builds it
+(``build``), untrained ones when a trained run is loaded (``skeleton``), so the two cannot
+disagree. Train, predict, robustness and the tests ask it; nothing dispatches on a name. A
+strategy's config is strict: a key its class does not take is an error. A new strategy is
+one yaml and one subclass of ``Strategy`` (docs: architecture)."""
 
 from __future__ import annotations
 
+import inspect
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
 
 import lightning as L
 import torch
 from hydra.errors import InstantiationException
-from hydra.utils import instantiate
-from omegaconf import DictConfig
+from hydra.utils import get_class, instantiate
+from omegaconf import DictConfig, open_dict
+from torch import nn
 from torch.utils.data import DataLoader
 
 from fillsense.data import FillDataModule, identity_collate
 from fillsense.data.datamodule import batch_sampler
 from fillsense.nets import use_channels_last
-from fillsense.strategies.build import (
-    FeatureSet,
-    FoldMean,
-    StrategyError,
+from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import (
+    Inference,
+    MidFusionInference,
+    SensorFusionInference,
+    UnimodalInference,
+    VoteInference,
+)
+from fillsense.strategies.modules import Classifier, MidFusionModule
+from fillsense.strategies.recipes import (
     check_batching,
     check_selection,
     recipe_key,
     sample_shape,
     sense_kinds,
-    stacking_features,
-    unimodal_net,
     unimodal_recipe,
     unimodal_skeleton,
 )
-from fillsense.strategies.modules import (
-    Classifier,
-    MidFusionModule,
-    SensorFusionModule,
-    UnimodalModule,
-    VoteModule,
-)
+from fillsense.strategies.stacking import FeatureSet, FoldMean, Stacking, stacking_features
 from fillsense.strategies.store import ModelStore
+from fillsense.strategies.unimodal import TrainedNets
 from fillsense.strategies.voting import VOTE_RULES, class_prior
 
 log = logging.getLogger(__name__)
 # What ``trainer.fit`` trains on, made in Lightning's ``train_dataloader`` hook: under DDP the
 # process group exists only then, and each rank's loader must batch its own share.
 LoaderFactory = Callable[[], DataLoader]
+# Keys mid fusion's yaml had before they moved to the experiment-wide stacking group
+# (conf/stacking/). Its yaml keeps them as null aliases, so that a command line like
+# strategy.stacking=in_sample keeps working: read as the new key, with a warning (docs:
+# training and strategies). No class takes them.
+ALIASES = {"stacking": "method", "folds": "folds", "evaluate_with": "evaluate_with"}
+
+
+def with_aliases(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with the old ``strategy.stacking``/``folds``/``evaluate_with`` moved to
+    ``stacking.method``/``folds``/``evaluate_with`` (null ones dropped)."""
+    old = [k for k in ALIASES if k in cfg.strategy]
+    if not old:
+        return cfg
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        for k in old:
+            value = cfg.strategy.pop(k)
+            if value is None:
+                continue
+            log.warning(
+                "strategy.%s is the old name of stacking.%s: read as stacking.%s=%s",
+                k,
+                ALIASES[k],
+                ALIASES[k],
+                value,
+            )
+            if cfg.get("stacking") is None:
+                cfg.stacking = {}
+            cfg.stacking[ALIASES[k]] = value
+    return cfg
 
 
 def strategy_of(node: DictConfig) -> Strategy:
-    """The kind that a strategy config names (``_target_``), built from the config's keys."""
+    """The strategy that a strategy config names (``_target_``), built from its keys, each
+    of which the class must take."""
     name = node.get("name", "?")
     if "_target_" not in node:
         raise StrategyError(
@@ -62,27 +97,89 @@ def strategy_of(node: DictConfig) -> Strategy:
             "older fillsense; see conf/strategy/*.yaml for the form, or retrain the run"
         )
     try:
+        cls = get_class(node._target_)
+    except Exception as e:
+        raise StrategyError(f"strategy {name}: {node._target_} is not a class ({e})") from None
+    if not (isinstance(cls, type) and issubclass(cls, Strategy)):
+        raise StrategyError(
+            f"strategy {name}: {node._target_} is not a fillsense.strategies.kinds.Strategy"
+        )
+    takes = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+    aliases = [k for k in ALIASES if k in node and node[k] is None]  # unset (with_aliases)
+    if unknown := sorted(set(node) - set(takes) - {"_target_", *aliases}):
+        moved = [k for k in unknown if k in ALIASES]
+        raise StrategyError(
+            f"strategy {name}: {', '.join(f'strategy.{k}' for k in unknown)} is not a setting "
+            f"of {cls.__name__} (its settings: {', '.join(takes)})"
+            + (
+                f"; {', '.join(moved)} moved to the stacking group (stacking.method, "
+                "stacking.folds, stacking.evaluate_with)"
+                if moved
+                else "; check the spelling in conf/strategy/ or in the override"
+            )
+        )
+    if aliases:
+        node = node.copy()
+        with open_dict(node):
+            for k in aliases:
+                node.pop(k)
+    try:
         # the nets' and optimizers' _target_ are built later, with their inputs
-        kind = instantiate(node, _recursive_=False)
+        return instantiate(node, _recursive_=False)
     except InstantiationException as e:
         if isinstance(e.__cause__, StrategyError):
             raise e.__cause__ from None
         raise StrategyError(f"strategy {name}: {e}") from None
-    if not isinstance(kind, Strategy):
-        raise StrategyError(
-            f"strategy {name}: {node._target_} is not a fillsense.strategies.kinds.Strategy"
-        )
-    return kind
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What a strategy's path is laid out for: its senses, each sense's type (image,
+    vector) and cache dims, and the number of classes."""
+
+    senses: list[str]
+    types: dict[str, str]
+    dims: dict[str, tuple[int, ...]]
+    num_classes: int
+
+    @classmethod
+    def of_data(cls, dm: FillDataModule, senses: list[str]) -> ModelSpec:
+        types = {m: dm.config.kind(m) for m in senses}
+        return cls(sorted(senses), types, dict(dm.dims), dm.num_classes)
+
+
+class NetSource(Protocol):
+    """Where a path's unimodal nets come from: trained (``unimodal.TrainedNets``) or
+    untrained, to load a run's weights into (``SkeletonNets``)."""
+
+    def net(self, sense: str) -> nn.Module: ...
+
+    def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]: ...
+
+
+class SkeletonNets:
+    """Untrained unimodal nets by the config's recipe (a run's: with the capacities its
+    selection chose, ``recipes.with_selected_nets``)."""
+
+    def __init__(self, cfg: DictConfig, spec: ModelSpec) -> None:
+        self.cfg, self.spec = cfg, spec
+
+    def net(self, sense: str) -> nn.Module:
+        kind = self.spec.types[sense]
+        ucfg = unimodal_recipe(self.cfg.unimodal, sense, kind)
+        return unimodal_skeleton(ucfg, kind, self.spec.dims[sense], self.spec.num_classes)
+
+    def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
+        return [self.net(sense) for _ in range(k)]
 
 
 class Strategy(ABC):
-    """A kind of strategy. ``shared``: keys an experiment sets for every strategy of its
-    sweep (``strategy.stacking``, ``strategy.folds``), read by the kinds that have them."""
+    """A kind of strategy."""
 
     fuses: ClassVar[bool] = True  # over two senses or more; False: exactly one
     trains: ClassVar[bool] = False  # the run fits the module (``trainer.fit``)
 
-    def __init__(self, *, name: str, modalities: list[str], **shared: Any) -> None:
+    def __init__(self, *, name: str, modalities: list[str]) -> None:
         self.name = name
         self.modalities = sorted(modalities)
 
@@ -129,7 +226,7 @@ class Strategy(ABC):
         self, modalities: list[str], available: list[str], cfg: DictConfig | None = None
     ) -> None:
         """Before any work: its senses and, given the composed config, the recipe of every
-        unimodal net it uses (a kind with settings of its own checks them too)."""
+        unimodal net it uses (a strategy with settings of its own checks them too)."""
         name = self.name
         if missing := [m for m in modalities if m not in available]:
             raise StrategyError(
@@ -156,6 +253,25 @@ class Strategy(ABC):
                 check_selection(f"unimodal.{key}", cfg.unimodal[key])
 
     @abstractmethod
+    def inference(
+        self, cfg: DictConfig, spec: ModelSpec, nets: NetSource, dm: FillDataModule | None
+    ) -> Inference:
+        """Its path from the unimodal nets ``nets``; ``dm``: the training data, for what the
+        path takes from it (a class prior), None for a skeleton."""
+
+    def module(self, model: Inference) -> Classifier:
+        """The LightningModule that trains and validates ``model``."""
+        return Classifier(model)
+
+    def own_net(self, model: Inference) -> nn.Module | None:
+        """The part of ``model`` that the run trains (not from the store), if any."""
+        return None
+
+    def train_loader(
+        self, cfg: DictConfig, dm: FillDataModule, nets: TrainedNets, senses, world_size: int
+    ) -> LoaderFactory:
+        raise NotImplementedError(f"strategy {self.name} trains nothing")
+
     def build(
         self,
         cfg: DictConfig,
@@ -164,21 +280,32 @@ class Strategy(ABC):
         modalities: list[str],
         world_size: int = 1,
     ) -> tuple[Classifier, LoaderFactory | None]:
-        """The module to evaluate and, where the kind trains, its training loader's factory."""
+        """The module to evaluate and, where the strategy trains, its training loader's
+        factory. The unimodal nets and what the training loader needs (stacking features) are
+        made first, then the run's seed starts the path's own net, whether or not the store
+        had the unimodal nets already."""
+        nets = TrainedNets(cfg, dm, store)
+        for m in self.unimodal_nets(modalities):
+            nets.net(m)  # trained (or loaded) first: the seed below starts the path's own net
+        loader = self.train_loader(cfg, dm, nets, modalities, world_size) if self.trains else None
+        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        model = self.inference(cfg, ModelSpec.of_data(dm, modalities), nets, dm)
+        if cfg.get("channels_last") and (own := self.own_net(model)) is not None:
+            use_channels_last(own)
+        return self.module(model), loader
 
-    @abstractmethod
     def skeleton(
         self, cfg: DictConfig, dims: dict[str, list[int]], num_classes: int, modalities: list[str]
     ) -> Classifier:
         """The module with untrained weights, to load a run's checkpoint into."""
-
-
-def unimodal_skeleton_of(cfg: DictConfig, sense: str, dims: dict, num_classes: int):
-    """The untrained unimodal net of ``sense`` by the config's recipe (conf/unimodal/)."""
-    kind = sense_kinds(cfg)[sense]
-    return unimodal_skeleton(
-        unimodal_recipe(cfg.unimodal, sense, kind), kind, dims[sense], num_classes
-    )
+        types = sense_kinds(cfg)
+        spec = ModelSpec(
+            sorted(modalities),
+            {m: types[m] for m in modalities},
+            {m: tuple(d) for m, d in dims.items()},
+            num_classes,
+        )
+        return self.module(self.inference(cfg, spec, SkeletonNets(cfg, spec), None))
 
 
 class Unimodal(Strategy):
@@ -186,48 +313,41 @@ class Unimodal(Strategy):
 
     fuses = False
 
-    def build(self, cfg, dm, store, modalities, world_size=1):
-        (m,) = modalities
-        net = unimodal_net(cfg, dm, store, m, dm.train_rows)
-        return UnimodalModule(net=net, modality=m), None
-
-    def skeleton(self, cfg, dims, num_classes, modalities):
-        (m,) = modalities
-        return UnimodalModule(net=unimodal_skeleton_of(cfg, m, dims, num_classes), modality=m)
+    def inference(self, cfg, spec, nets, dm):
+        (m,) = spec.senses
+        return UnimodalInference(nets.net(m), m)
 
 
 class Vote(Strategy):
-    """Decision fusion of the unimodal nets by ``rule``: hard (a tie is undecided), soft or
-    product (modules.VoteModule)."""
+    """Decision fusion of the unimodal nets by ``rule`` (a name of ``voting.VOTE_RULES``:
+    hard, soft, product)."""
 
-    def __init__(self, *, name: str, modalities: list[str], rule: str, **shared: Any) -> None:
-        super().__init__(name=name, modalities=modalities, **shared)
+    def __init__(self, *, name: str, modalities: list[str], rule: str) -> None:
+        super().__init__(name=name, modalities=modalities)
         if rule not in VOTE_RULES:
-            raise StrategyError(f"strategy {name}: rule must be one of {VOTE_RULES}, got {rule!r}")
-        self.rule = rule
+            raise StrategyError(
+                f"strategy {name}: rule must be one of {sorted(VOTE_RULES)}, got {rule!r}"
+            )
+        self.rule = VOTE_RULES[rule]()
 
     @property
     def can_abstain(self) -> bool:
-        return self.rule == "hard"
+        return self.rule.abstains
 
     @property
     def scores_are_probabilities(self) -> bool:
-        return self.rule != "hard"  # a hard vote's scores are vote shares
+        return self.rule.probabilistic
 
-    def build(self, cfg, dm, store, modalities, world_size=1):
-        nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in modalities}
-        prior = (
-            class_prior(dm.labels[dm.train_rows], dm.class_names)
-            if self.rule == "product"
-            else None
-        )
-        return VoteModule(nets=nets, rule=self.rule, prior=prior), None
-
-    def skeleton(self, cfg, dims, num_classes, modalities):
-        nets = {m: unimodal_skeleton_of(cfg, m, dims, num_classes) for m in modalities}
-        # the prior is a buffer of the checkpoint: a placeholder until it is loaded
-        prior = torch.full((num_classes,), 1.0 / num_classes) if self.rule == "product" else None
-        return VoteModule(nets=nets, rule=self.rule, prior=prior)
+    def inference(self, cfg, spec, nets, dm):
+        prior = None
+        if self.rule.needs_prior:
+            # a skeleton's is a placeholder until the run's checkpoint (a buffer) is loaded
+            prior = (
+                class_prior(dm.labels[dm.train_rows], dm.class_names)
+                if dm is not None
+                else torch.full((spec.num_classes,), 1.0 / spec.num_classes)
+            )
+        return VoteInference({m: nets.net(m) for m in spec.senses}, self.rule, prior)
 
 
 class TrainedFusion(Strategy):
@@ -247,9 +367,8 @@ class TrainedFusion(Strategy):
         epochs: int,
         batch_size: int,
         batches_per_read: int,
-        **shared: Any,
     ) -> None:
-        super().__init__(name=name, modalities=modalities, **shared)
+        super().__init__(name=name, modalities=modalities)
         self.net, self.optimizer = net, optimizer
         self._epochs, self.batch_size, self.batches_per_read = epochs, batch_size, batches_per_read
 
@@ -263,6 +382,11 @@ class TrainedFusion(Strategy):
             "strategy", {"batch_size": self.batch_size, "batches_per_read": self.batches_per_read}
         )
 
+    def module(self, model: Inference) -> Classifier:
+        return Classifier(
+            model, optimizer=instantiate(self.optimizer), step_rows=int(self.batch_size)
+        )
+
     def train_batch(self, world_size: int) -> int:
         """Rows per loader read. Under DDP one step per read, so each step goes through DDP's
         own forward as DDP expects (a multi-GPU step is seldom bound by Lightning's per-batch
@@ -270,76 +394,52 @@ class TrainedFusion(Strategy):
         return int(self.batch_size) * (int(self.batches_per_read) if world_size == 1 else 1)
 
 
-EVALUATE_WITH = ("full", "fold_mean")
-STACKING = ("in_sample", "cross_fit")
-
-
 class MidFusion(TrainedFusion):
     """A net on the concatenated class probabilities of the unimodal nets, trained on their
-    training-split outputs: in-sample (``stacking: in_sample``, the paper) or out-of-fold
-    (``cross_fit`` over ``folds``). Under cross_fit it is evaluated through the unimodal nets
-    of the whole training split (``evaluate_with: full``) or the mean of the fold nets
-    (``fold_mean``, the inputs it was trained on)."""
+    training-split outputs as the experiment's ``stacking`` group says (conf/stacking/:
+    in-sample, the paper's, or cross-fit over folds; evaluated through the whole split's
+    nets or the mean of the fold nets)."""
 
-    def __init__(
-        self,
-        *,
-        stacking: str,
-        folds: int,
-        evaluate_with: str = "full",
-        **settings: Any,
-    ) -> None:
-        super().__init__(**settings)
-        if stacking not in STACKING:
-            raise StrategyError(f"strategy.stacking must be one of {STACKING}, got {stacking!r}")
-        if evaluate_with not in EVALUATE_WITH:
-            raise StrategyError(
-                f"strategy.evaluate_with must be one of {EVALUATE_WITH}, got {evaluate_with!r}"
-            )
-        if evaluate_with == "fold_mean" and stacking != "cross_fit":
-            raise StrategyError(
-                "strategy.evaluate_with=fold_mean needs strategy.stacking=cross_fit (in_sample "
-                f"trains no fold nets), got stacking={stacking!r}"
-            )
-        self.stacking, self.folds, self.evaluate_with = stacking, int(folds), evaluate_with
+    def check(self, modalities, available, cfg=None) -> None:
+        super().check(modalities, available, cfg)
+        if cfg is not None:
+            Stacking.of(cfg)
 
-    def build(self, cfg, dm, store, modalities, world_size=1):
-        nets = {m: unimodal_net(cfg, dm, store, m, dm.train_rows) for m in modalities}
-        feats, fold_nets = stacking_features(
-            cfg, dm, store, modalities, nets, self.stacking, self.folds
+    def module(self, model: Inference) -> Classifier:
+        return MidFusionModule(
+            model, optimizer=instantiate(self.optimizer), step_rows=int(self.batch_size)
         )
-        if self.evaluate_with == "fold_mean":  # validation inputs like the training inputs
-            nets = {m: FoldMean(fold_nets[m]) for m in modalities}
-        labels = torch.from_numpy(dm.labels[dm.train_rows])
-        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-        fusion = instantiate(self.net, in_dim=feats.shape[1], num_classes=dm.num_classes)
-        module = MidFusionModule(
-            nets=nets,
-            fusion=fusion,
-            num_classes=dm.num_classes,
-            optimizer=instantiate(self.optimizer),
-            step_rows=int(self.batch_size),
+
+    def own_net(self, model):
+        return model.fusion
+
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        ds = FeatureSet(
+            stacking_features(Stacking.of(cfg), nets, sorted(senses)),
+            torch.from_numpy(dm.labels[dm.train_rows]),
         )
-        ds = FeatureSet(feats, labels)
 
         def loader() -> DataLoader:
             sampler = batch_sampler(ds, True, self.train_batch(world_size), int(cfg.seed))
             return DataLoader(ds, batch_sampler=sampler, collate_fn=identity_collate)
 
-        return module, loader
+        return loader
 
-    def skeleton(self, cfg, dims, num_classes, modalities):
-        def uni(m: str):
-            return unimodal_skeleton_of(cfg, m, dims, num_classes)
-
-        if self.evaluate_with == "fold_mean":
-            nets = {m: FoldMean([uni(m) for _ in range(self.folds)]) for m in modalities}
+    def inference(self, cfg, spec, nets, dm):
+        stacking = Stacking.of(cfg)
+        if stacking.evaluate_with == "fold_mean":  # validation inputs like the training inputs
+            unimodal = {
+                m: FoldMean(nets.fold_nets(m, stacking.folds, "stacking.folds"))
+                for m in spec.senses
+            }
         else:
-            nets = {m: uni(m) for m in modalities}
+            unimodal = {m: nets.net(m) for m in spec.senses}
         fusion = instantiate(
-            self.net, in_dim=len(modalities) * num_classes, num_classes=num_classes
+            self.net,
+            in_dim=MidFusionInference.in_dim(spec.senses, spec.num_classes),
+            num_classes=spec.num_classes,
         )
-        return MidFusionModule(nets=nets, fusion=fusion, num_classes=num_classes)
+        return MidFusionInference(unimodal, fusion, spec.num_classes)
 
 
 class SensorFusion(TrainedFusion):
@@ -348,31 +448,18 @@ class SensorFusion(TrainedFusion):
     def unimodal_nets(self, modalities: list[str]) -> list[str]:
         return []
 
-    def build(self, cfg, dm, store, modalities, world_size=1):
-        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-        module = self._module(
-            dm.dims,
-            {m: dm.config.kind(m) for m in modalities},
-            dm.num_classes,
-            modalities,
-            optimizer=instantiate(self.optimizer),
-            step_rows=int(self.batch_size),
-        )
-        if cfg.get("channels_last"):
-            use_channels_last(module.net)
-        return module, lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
+    def own_net(self, model):
+        return model.net
 
-    def skeleton(self, cfg, dims, num_classes, modalities):
-        return self._module(dims, sense_kinds(cfg), num_classes, modalities)
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        return lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
 
-    def _module(
-        self, dims, kinds: dict[str, str], num_classes: int, modalities: list[str], **training: Any
-    ) -> SensorFusionModule:
+    def inference(self, cfg, spec, nets, dm):
         net = instantiate(
             self.net,
-            dims={m: tuple(dims[m]) for m in modalities},
-            images=[m for m in modalities if kinds[m] == "image"],
-            num_classes=num_classes,
+            dims={m: tuple(spec.dims[m]) for m in spec.senses},
+            images=[m for m in spec.senses if spec.types[m] == "image"],
+            num_classes=spec.num_classes,
         )
-        shapes = {m: sample_shape(kinds[m], dims[m]) for m in modalities}
-        return SensorFusionModule(net=net, modalities=modalities, shapes=shapes, **training)
+        shapes = {m: sample_shape(spec.types[m], spec.dims[m]) for m in spec.senses}
+        return SensorFusionInference(net, spec.senses, shapes)

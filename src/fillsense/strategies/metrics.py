@@ -16,6 +16,7 @@ import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
 from fillsense.strategies.calibration import calibration
+from fillsense.strategies.modules import Validated
 from fillsense.strategies.voting import UNDECIDED, prediction_name
 from fillsense.utils.atomic import atomic_path
 
@@ -28,7 +29,7 @@ def _atomic_write(path: Path, write) -> None:
 
 
 class FillMetrics(L.Callback):
-    """Collects the validation records of any strategy module (see ``modules.Classifier``).
+    """Collects the validation records of any strategy module (``modules.Validated``).
     ``can_abstain``: the strategy's undecided rate is reported; ``scores_are_probabilities``:
     its class scores are calibrated (ECE, NLL), not a hard vote's vote shares (the strategy
     kind says both: ``kinds.Strategy``)."""
@@ -49,16 +50,16 @@ class FillMetrics(L.Callback):
         self.records = []
 
     def on_validation_batch_end(
-        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+        self, trainer, pl_module, outputs: Validated, batch, batch_idx, dataloader_idx=0
     ) -> None:
+        ev = outputs.evaluation.cpu()
         self.records.append(
             {
-                k: (
-                    v.detach().cpu()
-                    if torch.is_tensor(v)
-                    else {m: p.detach().cpu() for m, p in v.items()}
-                )
-                for k, v in outputs.items()
+                "pred": ev.pred,
+                "probs": ev.scores,
+                "modality_probs": ev.sense_probs,
+                "label": outputs.label.detach().cpu(),
+                "index": outputs.index.detach().cpu(),
             }
         )
 

@@ -1,19 +1,26 @@
-"""One LightningModule per strategy. Each ``evaluate`` returns the same record, which the
-shared metrics callback collects: final prediction, final class scores, and for fusion
-strategies each modality's class probabilities."""
+"""The LightningModules: a strategy's inference path (``inference``, a plain ``nn.Module``)
+wrapped for training and validation. ``evaluate`` gives the path's ``Evaluation``, which the
+shared metrics callback collects with each row's label and index."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import lightning as L
 import torch
-from torch import nn
 from torch.nn import functional as F
 
-from fillsense.strategies.voting import VOTE_RULES, hard_vote, product_vote, soft_vote
+from fillsense.strategies.inference import Batch, Evaluation, Inference, MidFusionInference
 
-Batch = dict[str, torch.Tensor]
+
+@dataclass
+class Validated:
+    """One validation batch's evaluation, with its rows' labels and cache indices."""
+
+    evaluation: Evaluation
+    label: torch.Tensor
+    index: torch.Tensor
 
 
 class Classifier(L.LightningModule):
@@ -26,21 +33,27 @@ class Classifier(L.LightningModule):
 
     def __init__(
         self,
+        model: Inference | None = None,
+        *,
         optimizer: Callable | None = None,
         step_rows: int | None = None,
         lr_schedule: Callable | None = None,
     ) -> None:
         super().__init__()
+        self.model = model  # None: a module of its own kind (search.CandidatesModule)
         self.optimizer_factory = optimizer
         self.lr_schedule_factory = lr_schedule
         self.step_rows = step_rows
         self.automatic_optimization = False
 
-    def evaluate(self, batch: Batch) -> dict:
-        raise NotImplementedError
+    def evaluate(self, batch: Batch) -> Evaluation:
+        return self.model.evaluate(batch)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.model(batch)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
-        raise NotImplementedError
+        return self.model.logits(batch)
 
     def training_step(self, batch: Batch, batch_idx: int) -> None:
         opt = self.optimizers()
@@ -53,10 +66,8 @@ class Classifier(L.LightningModule):
             self.manual_backward(loss)
             opt.step()
 
-    def validation_step(self, batch: Batch, batch_idx: int) -> dict:
-        out = self.evaluate(batch)
-        out.update(label=batch["label"], index=batch["index"])
-        return out
+    def validation_step(self, batch: Batch, batch_idx: int) -> Validated:
+        return Validated(self.evaluate(batch), batch["label"], batch["index"])
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
@@ -85,153 +96,12 @@ class Classifier(L.LightningModule):
             schedule.step()  # manual optimization: Lightning leaves it to the module
 
 
-def _probs_record(logits: torch.Tensor) -> dict:
-    probs = logits.softmax(-1)
-    return {"pred": probs.argmax(-1), "probs": probs, "modality_probs": {}}
-
-
-class UnimodalModule(Classifier):
-    """One sense, one net (the paper's CNN or MLP)."""
-
-    def __init__(
-        self,
-        *,
-        net: nn.Module,
-        modality: str,
-        optimizer: Callable | None = None,
-        step_rows: int | None = None,
-        lr_schedule: Callable | None = None,
-    ):
-        super().__init__(optimizer, step_rows, lr_schedule)
-        self.net, self.modality = net, modality
-
-    def forward(self, batch: Batch) -> torch.Tensor:
-        return self.net(batch[self.modality])
-
-    def train_logits(self, batch: Batch) -> torch.Tensor:
-        return self(batch)
-
-    def evaluate(self, batch: Batch) -> dict:
-        logits = self(batch)
-        return {**_probs_record(logits), "logits": logits}
-
-
-def _modality_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor]:
-    """Class probabilities of each sense present in the batch (a missing sense is absent)."""
-    return {m: nets[m](batch[m]).softmax(-1) for m in sorted(nets.keys()) if m in batch}
-
-
-class VoteModule(Classifier):
-    """Hard (one vote per sense, ties undecided), soft (summed probabilities) or product
-    (summed log-probabilities minus (n-1) log priors: the posterior of senses independent
-    given the class) voting over trained unimodal nets. ``prior``: the class frequencies of
-    the training split, which the product rule needs (a buffer: saved with the run)."""
-
-    def __init__(
-        self, *, nets: dict[str, nn.Module], rule: str, prior: torch.Tensor | None = None
-    ) -> None:
-        super().__init__()
-        if rule not in VOTE_RULES:
-            raise ValueError(f"rule must be one of {VOTE_RULES}, got {rule!r}")
-        self.nets, self.rule = nn.ModuleDict(nets), rule
-        if rule == "product":
-            if prior is None:
-                raise ValueError("the product rule needs the class prior (training split)")
-            if not bool((prior > 0).all()):
-                # divided by n-1 times, a zero prior wins every vote: smooth it first
-                raise ValueError(
-                    f"the product rule's prior must be positive (class_prior), got {prior}"
-                )
-            self.register_buffer("log_prior", prior.double().log().float())
-
-    def evaluate(self, batch: Batch) -> dict:
-        per = _modality_probs(self.nets, batch)
-        stacked = torch.stack(list(per.values()))  # (M, N, C)
-        if self.rule == "hard":
-            pred = hard_vote(stacked.argmax(-1), stacked.shape[-1])
-            scores = F.one_hot(stacked.argmax(-1), stacked.shape[-1]).float().mean(0)
-        elif self.rule == "product":
-            scores = product_vote(stacked, self.log_prior)
-            pred = scores.argmax(-1)
-        else:
-            pred = soft_vote(stacked)
-            scores = stacked.mean(0)
-        return {"pred": pred, "probs": scores, "modality_probs": per}
-
-
 class MidFusionModule(Classifier):
-    """A net trained on the concatenated class probabilities of frozen unimodal nets. It
-    trains on feature batches ``{"features", "label"}`` (in-sample or out-of-fold outputs) and
-    is evaluated on raw batches through the unimodal nets, each giving ``num_classes``
-    probabilities."""
+    """Mid fusion trains its fusion net on feature batches ``{"features", "label"}`` (the
+    unimodal nets' in-sample or out-of-fold outputs) and is validated on raw batches through
+    the unimodal nets."""
 
-    def __init__(
-        self,
-        *,
-        nets: dict[str, nn.Module],
-        fusion: nn.Module,
-        num_classes: int,
-        optimizer: Callable | None = None,
-        step_rows: int | None = None,
-    ) -> None:
-        super().__init__(optimizer, step_rows)
-        self.num_classes = num_classes
-        self.nets = nn.ModuleDict(nets)
-        for p in self.nets.parameters():
-            p.requires_grad_(False)
-        self.fusion = fusion
-
-    def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        per = _modality_probs(self.nets, batch)
-        n = len(batch["label"]) if "label" in batch else len(next(iter(per.values())))
-        c = self.num_classes
-        # A missing sense says nothing: a uniform distribution in its place.
-        blocks = [
-            per[m] if m in per else torch.full((n, c), 1.0 / c, device=self.device)
-            for m in sorted(self.nets.keys())
-        ]
-        return torch.cat(blocks, dim=1), per
+    model: MidFusionInference
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
-        return self.fusion(batch["features"])
-
-    def evaluate(self, batch: Batch) -> dict:
-        feats, per = self.features(batch)
-        out = _probs_record(self.fusion(feats))
-        out["modality_probs"] = per
-        return out
-
-
-class SensorFusionModule(Classifier):
-    """One net over the raw senses, trained end to end. ``shapes``: one sample's shape of
-    each sense (an image's channels first), what a missing sense is fed in."""
-
-    def __init__(
-        self,
-        *,
-        net: nn.Module,
-        modalities: list[str],
-        shapes: dict[str, tuple[int, ...]],
-        optimizer: Callable | None = None,
-        step_rows: int | None = None,
-    ) -> None:
-        super().__init__(optimizer, step_rows)
-        self.net, self.modalities = net, sorted(modalities)
-        self.shapes = {m: tuple(shapes[m]) for m in self.modalities}
-
-    def forward(self, batch: Batch) -> torch.Tensor:
-        inputs = {}
-        for m in self.modalities:
-            if m in batch:
-                inputs[m] = batch[m]
-            else:
-                # A missing sense is fed as its training mean: zeros after normalisation.
-                n, device = len(batch["label"]), batch["label"].device
-                inputs[m] = torch.zeros(n, *self.shapes[m], device=device)
-        return self.net(inputs)
-
-    def train_logits(self, batch: Batch) -> torch.Tensor:
-        return self(batch)
-
-    def evaluate(self, batch: Batch) -> dict:
-        return _probs_record(self(batch))
+        return self.model.fusion(batch["features"])

@@ -38,7 +38,7 @@ class CandidatesModule(Classifier):
         group_settings: list[dict] | None = None,
         lr_schedule: Callable | None = None,
     ) -> None:
-        super().__init__(optimizer, step_rows, lr_schedule)
+        super().__init__(optimizer=optimizer, step_rows=step_rows, lr_schedule=lr_schedule)
         self.nets, self.modality = nn.ModuleList(nets), modality
         self.group_settings = group_settings or [{} for _ in nets]
         self.stopped = [False] * len(nets)
@@ -81,9 +81,9 @@ class CandidatesModule(Classifier):
         if (schedule := self.lr_schedulers()) is not None:
             schedule.step()  # manual optimization: Lightning leaves it to the module
 
-    def evaluate(self, batch: Batch) -> dict:
+    def validation_step(self, batch: Batch, batch_idx: int) -> dict:
         x = batch[self.modality]
-        return {"logits": {i: self.nets[i](x) for i in self.active()}}
+        return {"logits": {i: self.nets[i](x) for i in self.active()}, "label": batch["label"]}
 
 
 @dataclass

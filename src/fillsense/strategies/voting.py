@@ -1,15 +1,18 @@
-"""Decision fusion: votes over the unimodal nets' outputs. No parameters, no training."""
+"""Decision fusion: votes over the unimodal nets' outputs. No parameters, no training. A vote
+rule is one ``VoteRule`` subclass here, registered in ``VOTE_RULES`` by its name (the
+``rule`` of a ``Vote`` strategy's yaml); nothing else switches on a rule."""
 
 from __future__ import annotations
 
 import logging
+from abc import ABC, abstractmethod
+from typing import ClassVar
 
 import numpy as np
 import torch
 
 log = logging.getLogger(__name__)
 UNDECIDED = -1
-VOTE_RULES = ("hard", "soft", "product")
 
 
 def prediction_name(pred: int, class_names: list[str]) -> str:
@@ -56,3 +59,54 @@ def product_vote(probs: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
     n = probs.shape[0]
     log_post = probs.clamp_min(1e-12).log().sum(0) - (n - 1) * log_prior.to(probs.dtype)
     return log_post.log_softmax(-1).exp()
+
+
+class VoteRule(ABC):
+    """How the senses' class probabilities ``probs`` (senses, N, C) become one prediction
+    (N,) and class scores (N, C). ``abstains``: its prediction can be UNDECIDED (counted
+    wrong); ``probabilistic``: its scores are probabilities (calibration is measured), not
+    vote shares; ``needs_prior``: it reads the training split's class prior."""
+
+    name: ClassVar[str]
+    abstains: ClassVar[bool] = False
+    probabilistic: ClassVar[bool] = True
+    needs_prior: ClassVar[bool] = False
+
+    @abstractmethod
+    def __call__(
+        self, probs: torch.Tensor, log_prior: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(prediction, class scores)."""
+
+
+class HardVote(VoteRule):
+    """One vote per sense; a tie for the most votes is undecided (the paper's)."""
+
+    name, abstains, probabilistic = "hard", True, False
+
+    def __call__(self, probs, log_prior):
+        votes = probs.argmax(-1)
+        c = probs.shape[-1]
+        return hard_vote(votes, c), torch.nn.functional.one_hot(votes, c).float().mean(0)
+
+
+class SoftVote(VoteRule):
+    """The argmax of the summed probabilities (the paper's); scores: their mean."""
+
+    name = "soft"
+
+    def __call__(self, probs, log_prior):
+        return soft_vote(probs), probs.mean(0)
+
+
+class ProductVote(VoteRule):
+    """The posterior of senses independent given the class (``product_vote``)."""
+
+    name, needs_prior = "product", True
+
+    def __call__(self, probs, log_prior):
+        scores = product_vote(probs, log_prior)
+        return scores.argmax(-1), scores
+
+
+VOTE_RULES: dict[str, type[VoteRule]] = {r.name: r for r in (HardVote, SoftVote, ProductVote)}

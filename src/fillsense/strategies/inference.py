@@ -1,0 +1,177 @@
+"""Each strategy's path from normalised senses to class scores as a plain ``nn.Module``,
+without Lightning: what its LightningModule (``modules``) wraps for training and validation,
+and what predict, robustness and an exported model run. ``forward`` gives the class scores
+(N, C); ``evaluate`` the whole ``Evaluation``. A sense absent from the batch is missing: the
+policy for it is here, once (``missing_probs``, ``missing_input``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from fillsense.strategies.voting import VoteRule
+
+Batch = dict[str, torch.Tensor]
+
+
+@dataclass
+class Evaluation:
+    """What a strategy says about a batch: its prediction (N,) (``voting.UNDECIDED`` where it
+    abstains), its class scores (N, C) (probabilities, or a hard vote's vote shares), each
+    fused sense's class probabilities, and the logits where the scores are a softmax of them."""
+
+    pred: torch.Tensor
+    scores: torch.Tensor
+    sense_probs: dict[str, torch.Tensor] = field(default_factory=dict)
+    logits: torch.Tensor | None = None
+
+    def cpu(self) -> Evaluation:
+        return Evaluation(
+            pred=self.pred.detach().cpu(),
+            scores=self.scores.detach().cpu(),
+            sense_probs={m: p.detach().cpu() for m, p in self.sense_probs.items()},
+            logits=None if self.logits is None else self.logits.detach().cpu(),
+        )
+
+
+def batch_length(batch: Batch, senses: list[str]) -> int:
+    for m in senses:
+        if m in batch:
+            return len(batch[m])
+    if "label" in batch:
+        return len(batch["label"])
+    raise ValueError(f"a batch with none of the senses {senses} and no labels: nothing to size")
+
+
+def missing_probs(n: int, num_classes: int, like: torch.Tensor) -> torch.Tensor:
+    """A missing sense's class probabilities: uniform (it says nothing)."""
+    return torch.full((n, num_classes), 1.0 / num_classes, device=like.device)
+
+
+def missing_input(n: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """A missing sense's raw input: its training mean, zeros after normalisation."""
+    return torch.zeros(n, *shape, device=like.device)
+
+
+def _any_tensor(batch: Batch) -> torch.Tensor:
+    return next(iter(batch.values()))
+
+
+def scored(logits: torch.Tensor, sense_probs: dict | None = None) -> Evaluation:
+    probs = logits.softmax(-1)
+    return Evaluation(probs.argmax(-1), probs, sense_probs or {}, logits)
+
+
+class Inference(nn.Module):
+    """A strategy's inference path. ``senses``: the senses it reads."""
+
+    senses: list[str]
+
+    def evaluate(self, batch: Batch) -> Evaluation:
+        raise NotImplementedError
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.evaluate(batch).scores
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        """What its training loss reads (a kind that trains this path end to end)."""
+        raise NotImplementedError(f"{type(self).__name__} is not trained end to end")
+
+
+def sense_probs(nets: nn.ModuleDict, batch: Batch) -> dict[str, torch.Tensor]:
+    """Class probabilities of each sense present in the batch (a missing one is absent)."""
+    return {m: nets[m](batch[m]).softmax(-1) for m in sorted(nets.keys()) if m in batch}
+
+
+class UnimodalInference(Inference):
+    """One sense, one net (the paper's CNN or MLP)."""
+
+    def __init__(self, net: nn.Module, sense: str) -> None:
+        super().__init__()
+        self.net, self.sense, self.senses = net, sense, [sense]
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        return self.net(batch[self.sense])
+
+    def evaluate(self, batch: Batch) -> Evaluation:
+        return scored(self.logits(batch))
+
+
+class VoteInference(Inference):
+    """Decision fusion of unimodal nets by a vote rule (``voting``) over the senses present.
+    ``prior``: the training split's class frequencies, for a rule that needs them (a buffer:
+    saved with the run)."""
+
+    def __init__(
+        self, nets: dict[str, nn.Module], rule: VoteRule, prior: torch.Tensor | None = None
+    ) -> None:
+        super().__init__()
+        self.nets, self.rule, self.senses = nn.ModuleDict(nets), rule, sorted(nets)
+        if rule.needs_prior:
+            if prior is None:
+                raise ValueError(f"the {rule.name} rule needs the class prior (training split)")
+            if not bool((prior > 0).all()):
+                # divided by n-1 times, a zero prior wins every vote: smooth it first
+                raise ValueError(
+                    f"the {rule.name} rule's prior must be positive (class_prior), got {prior}"
+                )
+            self.register_buffer("log_prior", prior.double().log().float())
+        else:
+            self.log_prior = None
+
+    def evaluate(self, batch: Batch) -> Evaluation:
+        per = sense_probs(self.nets, batch)
+        pred, scores = self.rule(torch.stack(list(per.values())), self.log_prior)
+        return Evaluation(pred, scores, per)
+
+
+class MidFusionInference(Inference):
+    """A net on the concatenated class probabilities of frozen unimodal nets, each giving
+    ``num_classes`` of them (its input width: ``in_dim``)."""
+
+    def __init__(self, nets: dict[str, nn.Module], fusion: nn.Module, num_classes: int) -> None:
+        super().__init__()
+        self.nets, self.senses = nn.ModuleDict(nets), sorted(nets)
+        for p in self.nets.parameters():
+            p.requires_grad_(False)
+        self.fusion, self.num_classes = fusion, num_classes
+
+    @staticmethod
+    def in_dim(senses: list[str], num_classes: int) -> int:
+        return len(senses) * num_classes
+
+    def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        per = sense_probs(self.nets, batch)
+        n = batch_length(batch, self.senses)
+        blocks = [
+            per[m] if m in per else missing_probs(n, self.num_classes, _any_tensor(batch))
+            for m in self.senses
+        ]
+        return torch.cat(blocks, dim=1), per
+
+    def evaluate(self, batch: Batch) -> Evaluation:
+        feats, per = self.features(batch)
+        return scored(self.fusion(feats), per)
+
+
+class SensorFusionInference(Inference):
+    """One net over the raw senses. ``shapes``: one sample's shape of each sense (an image's
+    channels first), what a missing sense is fed in."""
+
+    def __init__(self, net: nn.Module, senses: list[str], shapes: dict[str, tuple]) -> None:
+        super().__init__()
+        self.net, self.senses = net, sorted(senses)
+        self.shapes = {m: tuple(shapes[m]) for m in self.senses}
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        n = batch_length(batch, self.senses)
+        inputs = {
+            m: batch[m] if m in batch else missing_input(n, self.shapes[m], _any_tensor(batch))
+            for m in self.senses
+        }
+        return self.net(inputs)
+
+    def evaluate(self, batch: Batch) -> Evaluation:
+        return scored(self.logits(batch))

@@ -1,0 +1,476 @@
+"""The unimodal nets of a seed: trained by their recipe (conf/unimodal/) or taken from the
+store. ``UnimodalTraining`` is one sense's training (its config, recipe, data, store);
+``TrainedNets`` the nets a strategy asks for, the whole training split's and the stacking's
+fold nets."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from lightning.pytorch.loggers import TensorBoardLogger
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+
+from fillsense.data import FillDataModule
+from fillsense.ingest import DataConfigError
+from fillsense.nets import use_channels_last
+from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
+from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import UnimodalInference
+from fillsense.strategies.modules import Classifier
+from fillsense.strategies.recipes import (
+    capacities,
+    fallback_recipe,
+    net_config,
+    recipe_key,
+    unimodal_recipe,
+    unimodal_skeleton,
+    with_optimizer,
+)
+from fillsense.strategies.search import CandidatesModule, InnerSelection
+from fillsense.strategies.store import ModelStore, store_key, versioned
+
+log = logging.getLogger(__name__)
+
+
+def seeded(seed: int, channels_last: bool, make: Callable[[], nn.Module]) -> nn.Module:
+    """``make()`` with every RNG seeded first, its convolutions channels-last where the run
+    asks (``channels_last``): how every net a run trains is started."""
+    L.seed_everything(seed, workers=True, verbose=False)
+    net = make()
+    if channels_last:
+        use_channels_last(base_net(net))
+    return net
+
+
+def base_net(net: nn.Module) -> nn.Module:
+    """The net under its temperature (the one that trains)."""
+    return net.net if isinstance(net, TemperatureScaled) else net
+
+
+def _seed_for(key: str) -> int:
+    return int(key[:8], 16) % (2**31)
+
+
+def predict_probs(net: nn.Module, sense: str, dm: FillDataModule, rows: np.ndarray) -> torch.Tensor:
+    """The class probabilities of ``net`` on cache ``rows``."""
+    net.eval()
+    out = []
+    home = next(net.parameters()).device
+    try:
+        with torch.no_grad():
+            for batch in dm.loader(rows, shuffle=False, batch_size=256, modalities=[sense]):
+                x = batch[sense]  # on the training device under data.device_cache
+                out.append(net.to(x.device)(x).cpu())
+    finally:
+        net.to(home)  # the store keeps the weights where they were (host ones load anywhere)
+    logits = torch.cat(out) if out else torch.zeros(0, dm.num_classes)
+    return logits.softmax(-1)
+
+
+def selection_plan(
+    dm: FillDataModule, ucfg: DictConfig, rows: np.ndarray, where: str, warn: bool = True
+) -> dict:
+    """How a recipe's selection can run on ``rows``: ``{"folds": k}``, k the recipe's folds
+    or, where a class has fewer training units (what the split holds out whole: recordings,
+    samples) than that, as many as every class can give one of to each fold; or
+    ``{"fallback": "paper"}`` where a class has a single one (nothing to hold out): the paper
+    recipe's fixed epochs, temperature 1. Each fallback is a warning naming what it does."""
+    k = int(ucfg.selection.get("folds", 1))
+    counts = dm.splitter.unit_counts(rows)
+    present = np.unique(dm.labels[rows])
+    fewest = int(counts[present].min()) if len(present) else 0
+    short = ", ".join(dm.class_names[c] for c in present if counts[c] == fewest)
+    unit = f"training {dm.splitter.unit}"
+    if fewest >= max(k, 2):
+        return {"folds": k}
+    if fewest >= 2 and k > 1:
+        if warn:
+            log.warning(
+                "%s: %s has %d %ss, fewer than folds=%d: selecting on %d folds",
+                where,
+                short,
+                fewest,
+                unit,
+                k,
+                fewest,
+            )
+        return {"folds": fewest}
+    if warn:
+        log.warning(
+            "%s: %s has %d %s, none to hold out for selection: training by the paper recipe's "
+            "fixed epochs (unimodal.fallback), temperature 1; record more lifts per class to "
+            "select",
+            where,
+            short,
+            fewest,
+            unit,
+        )
+    return {"fallback": "paper"}
+
+
+class UnimodalTraining:
+    """The training of one sense's net by its recipe (``unimodal.<sense>`` or its type's
+    entry). ``net(rows)`` is the net trained on ``rows`` (the training split, or a stacking
+    fold of it), from the store where this seed has trained it already.
+
+    Without ``selection``, the recipe's fixed epochs. With it, inner validation rows are
+    carved from the rows by the split's rule (``dm.splitter``): one inner set (``folds: 1``)
+    or k folds (each held out once). The capacities (``selection.capacity``) are fitted side
+    by side on each fold's rest, each stopped early on its own inner metric and kept at its
+    best epoch (``search.InnerSelection``); the capacity with the best mean inner metric is
+    kept, with its folds' mean best epoch count; with ``calibrate`` the temperature is fitted
+    on its inner logits at that epoch count. Learning curves go to TensorBoard under the run
+    that trains the net (``<run>/nets/<name>[_c<capacity>][_cv<i>of<k>]/``)."""
+
+    def __init__(self, cfg: DictConfig, dm: FillDataModule, store: ModelStore, sense: str) -> None:
+        self.cfg, self.dm, self.store, self.sense = cfg, dm, store, sense
+        self.sense_type = dm.config.kind(sense)
+        self.ucfg = unimodal_recipe(cfg.unimodal, sense, self.sense_type)
+        self.where = f"unimodal.{recipe_key(cfg.unimodal, sense, self.sense_type)}"
+
+    # -- the store key
+    def material(self, rows: np.ndarray, fold: tuple[int, int] | None) -> dict:
+        """What the weights of the net on ``rows`` depend on (its store key's material,
+        before what decides only whether a stored net can be reused: ``_keyed``)."""
+        dm = self.dm
+        material = {
+            "cache": dm.meta["key"],
+            "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
+            "seed": int(self.cfg.seed),
+            "modality": self.sense,
+            "fold": fold,
+            "rows": store_key({"rows": rows.tolist()}),
+            # how many batches a read holds changes no weight (the same steps): not in the key
+            "net": {
+                k: v
+                for k, v in OmegaConf.to_container(self.ucfg, resolve=True).items()
+                if k != "batches_per_read"
+            },
+        }
+        precision = str(self.cfg.trainer.get("precision", "32-true"))
+        if precision not in ("32", "32-true"):  # a bf16-trained net is another net
+            material["precision"] = precision
+        return material
+
+    def planned_material(self, rows: np.ndarray, fold: tuple[int, int] | None, warn: bool) -> dict:
+        """The material of a net that its recipe trains itself (not as another was
+        selected), with the selection's plan where the data decided otherwise than the
+        recipe (fewer folds, or the fallback: ``selection_plan``)."""
+        material = self.material(rows, fold)
+        if self.ucfg.get("selection") is None:
+            return material
+        plan = selection_plan(self.dm, self.ucfg, rows, f"{self.where}.selection", warn=warn)
+        if plan != {"folds": int(self.ucfg.selection.get("folds", 1))}:
+            material["selection_plan"] = plan
+        return material
+
+    def _keyed(self, material: dict) -> dict:
+        """``material`` with what decides whether a stored net can be reused but not its
+        seed: the code's version, and the digest of the sense's normalisation (a net is never
+        reused on inputs normalised otherwise)."""
+        return versioned({**material, "normalisation": self.dm.normalisation_digest(self.sense)})
+
+    # -- the net
+    def net(self, rows: np.ndarray, fold: tuple[int, int] | None = None) -> nn.Module:
+        """The net trained on ``rows``. Under a recipe that selects, a fold net of the
+        training split is not selected again on an inner set of its own fold: it is the net
+        (capacity), trained for the epochs and with the temperature, that the whole training
+        split's selection chose (a nested selection on half the lifts would hold out one lift
+        per class or none; the stacking's fold nets are the same learner on fewer rows)."""
+        cfg, dm, store, sense = self.cfg, self.dm, self.store, self.sense
+        fixed = None
+        if fold is None or self.ucfg.get("selection") is None:
+            material = self.planned_material(rows, fold, warn=True)
+        else:
+            material = self.material(rows, fold)
+            whole = store_key(self._keyed(self.planned_material(dm.train_rows, None, False)))
+            if not store.path(whole).exists():
+                self.net(dm.train_rows)  # selects, and stores it
+            chosen = store.selected(whole)
+            if not chosen or "epochs" not in chosen or "net" not in chosen:
+                raise StrategyError(
+                    f"the stored {sense} net {whole} of seed {cfg.seed} says nothing of what "
+                    f"its training selected ({store.path(whole).with_suffix('.json')}); remove "
+                    f"it from {store.root} to train it again"
+                )
+            fixed = {
+                "epochs": chosen["epochs"],
+                "temperature": chosen.get("temperature"),
+                "architecture": chosen["net"],  # the capacity the selection chose
+                "optimizer": chosen.get("optimizer") or {},  # and its optimizer settings
+                "fallback": chosen.get("fallback"),
+            }
+            material["as_selected_for"] = {"net": whole, **fixed}
+        # the net's seed comes from what its weights depend on; the key adds the code's version
+        seed = _seed_for(store_key(material))
+        material = self._keyed(material)
+        key = store_key(material)
+        if cfg.get("reuse_only") and not store.path(key).exists():
+            raise StrategyError(
+                f"strategy {cfg.strategy.name}: no trained {sense} net for seed {cfg.seed} on "
+                f"this data and split in {store.root} (reuse_only=true); train it first with "
+                f"strategy=unimodal modalities=[{sense}] seed={cfg.seed}, or drop reuse_only"
+            )
+        name = sense + (f"_fold{fold[0]}of{fold[1]}" if fold else "") + f"_{key[:8]}"
+
+        def build(selected: dict | None) -> nn.Module:
+            # a stored net's own selection, else (a stacking fold net) the whole split's
+            net_cfg = (selected or {}).get("net") or (fixed or {}).get("architecture")
+            return self.skeleton(net_cfg)
+
+        def new_net(net_cfg: dict | None) -> nn.Module:
+            return seeded(seed, bool(cfg.get("channels_last")), lambda: self.skeleton(net_cfg))
+
+        def train() -> tuple[nn.Module, dict | None]:
+            if fixed is None:
+                return self._train(rows, new_net, name, seed, material.get("selection_plan"))
+            # a net trained as another was selected: its net, epochs and temperature
+            net = new_net(fixed["architecture"])
+            recipe = (
+                fallback_recipe(cfg, sense, self.sense_type)
+                if fixed.get("fallback")
+                else with_optimizer(self.ucfg, fixed["optimizer"])
+            )
+            self._fit_epochs(recipe, rows, base_net(net), fixed["epochs"], name)
+            if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
+                net.temperature.fill_(float(fixed["temperature"]))
+            return net, None
+
+        net = store.get_or_train(key, material, build, train)
+        if fold is None:
+            store.nets[sense] = net_config(self.ucfg, (store.selected(key) or {}).get("net"))
+        return net
+
+    def skeleton(self, net_cfg: dict | None = None) -> nn.Module:
+        return unimodal_skeleton(
+            self.ucfg, self.sense_type, self.dm.dims[self.sense], self.dm.num_classes, net_cfg
+        )
+
+    # -- training
+    def _train(self, rows, new_net, name: str, seed: int, plan: dict | None):
+        """The trained net (``new_net(net_config)`` builds a seeded untrained one) and what
+        its training selected (None without ``selection``)."""
+        ucfg, sel = self.ucfg, self.ucfg.get("selection")
+        if sel is None:
+            net = new_net(None)
+            self._fit_epochs(ucfg, rows, base_net(net), int(ucfg.epochs), name)
+            return net, None
+        plan = plan or {"folds": int(sel.get("folds", 1))}
+        if "fallback" in plan:
+            recipe = fallback_recipe(self.cfg, self.sense, self.sense_type)
+            chosen = OmegaConf.to_container(recipe.net, resolve=True)
+            net = new_net(chosen)  # the temperature stays 1
+            self._fit_epochs(recipe, rows, base_net(net), int(recipe.epochs), name)
+            summary = {"fallback": "paper", "epochs": int(recipe.epochs), "temperature": 1.0}
+            return net, {**summary, "net": chosen}
+        k = int(plan["folds"])
+        splitter = self.dm.splitter
+        try:
+            if k == 1:
+                splits = [splitter.holdout(rows, float(sel.inner_fraction), seed, "inner split")]
+            else:
+                held = splitter.folds(rows, k, seed, f"{self.where}.selection.folds")
+                splits = [(np.setdiff1d(rows, h), h) for h in held]
+        except DataConfigError as e:
+            raise StrategyError(f"{self.where}.selection: {e}") from None
+        candidates = capacities(ucfg)
+        folds = [
+            self._fit_fold(new_net, candidates, name, f, fit_rows, inner, k)
+            for f, (fit_rows, inner) in enumerate(splits)
+        ]
+        # each capacity's mean best inner metric over the folds
+        scores = [
+            float(np.mean([fold[0][c].best_value for fold in folds]))
+            for c in range(len(candidates))
+        ]
+        best = _best_capacity(scores, str(sel.monitor))
+        kept = [fold[0][best] for fold in folds]
+        return self._keep(rows, new_net, name, candidates, kept, folds[-1][1][best], scores, best)
+
+    def _fit_fold(self, new_net, candidates: list[dict], name: str, f: int, fit_rows, inner, k):
+        """Every capacity fitted on fold ``f``'s fit rows side by side, each stopped early on
+        the inner rows and left at its best epoch (``search``): their CandidateFits and
+        nets."""
+        sel, n = self.ucfg.selection, len(candidates)
+        nets = [base_net(new_net(c["net"])) for c in candidates]  # the same initial weights
+
+        def logger(c: int):
+            tag = name if n == 1 else f"{name}_c{c}"
+            return self._logger(tag if k == 1 else f"{tag}_cv{f}of{k}")
+
+        selection = InnerSelection(
+            n,
+            str(sel.monitor),
+            int(sel.patience),
+            float(sel.get("min_delta", 0.0)),
+            [logger(c) for c in range(n)],
+        )
+        module = CandidatesModule(
+            nets=nets,
+            modality=self.sense,
+            optimizer=instantiate(self.ucfg.optimizer),
+            group_settings=[c["optimizer"] for c in candidates],
+            step_rows=int(self.ucfg.batch_size),
+            lr_schedule=_lr_schedule(self.ucfg),
+        )
+        trainer = self._trainer(int(self.ucfg.epochs), False, [selection])
+        trainer.fit(
+            module,
+            train_dataloaders=self._train_loader(self.ucfg, fit_rows),
+            val_dataloaders=self.dm.loader(
+                inner, shuffle=False, batch_size=1024, modalities=[self.sense]
+            ),
+        )
+        return selection.fits, nets
+
+    def _keep(self, rows, new_net, name, candidates, kept, fold_net, scores, best: int):
+        """The chosen capacity's net: its temperature from its folds' inner logits, and
+        (``refit``) trained again from its initial weights on all ``rows``; without refit
+        (one inner set) the fold's net at its best epoch."""
+        sel, k = self.ucfg.selection, len(kept)
+        best_epochs = [fit.best_epoch for fit in kept]
+        epochs_run = [fit.epochs_run for fit in kept]
+        labels = torch.cat([fit.labels for fit in kept])
+        # k folds: the mean of their best epoch counts (each fold net saw (k-1)/k of the rows)
+        epochs = best_epochs[0] + 1 if k == 1 else int(np.rint(np.mean(best_epochs) + 1))
+        # The temperature is fitted on the inner logits of nets trained as the kept net is:
+        # each fold's at that many epochs (or its last, where it stopped sooner), not at its own
+        # best epoch; a net trained longer is more confident, and the refit trains for the mean.
+        logits = torch.cat([fit.logits[min(epochs, len(fit.logits)) - 1] for fit in kept])
+        before = calibration(logits.softmax(-1), labels)
+        summary: dict = (
+            {"best_epoch": best_epochs[0], "epochs_run": epochs_run[0]}
+            if k == 1
+            else {"folds": k, "best_epoch": best_epochs, "epochs_run": epochs_run}
+        )
+        if len(candidates) > 1:
+            summary.update(capacity=best, capacity_scores=scores)
+        chosen = candidates[best]
+        net = new_net(chosen["net"])
+        base = base_net(net)
+        if isinstance(net, TemperatureScaled):
+            t = fit_temperature(logits, labels)
+            net.temperature.fill_(t)
+            after = calibration((logits / t).softmax(-1), labels)
+            summary.update(temperature=t, ece_before=before["ece"], ece_after=after["ece"])
+        if bool(sel.get("refit", False)):  # k folds: always (recipes.check_selection)
+            # A selected net saw only its fit rows: with lifts held out, fewer lifts is less of
+            # what generalises. The same initial weights are trained again on all the training
+            # rows for the selected number of epochs, on the same learning-rate schedule. The
+            # temperature fitted on the inner rows is kept: the refit net has seen them, so
+            # nothing is left to refit it on (it may be a little more confident than the nets
+            # the temperature was fitted to; docs: model selection and calibration).
+            recipe = with_optimizer(self.ucfg, chosen["optimizer"])
+            self._fit_epochs(recipe, rows, base, epochs, f"{name}_refit")
+            summary["refit_epochs"] = epochs
+        else:
+            base.load_state_dict(fold_net.state_dict())
+        log.info("%s: %s (candidate %s)", name, summary, chosen)
+        logger = self._logger(name)
+        if logger:
+            for key, v in summary.items():
+                for step, value in enumerate(v if isinstance(v, list) else [v]):
+                    logger.experiment.add_scalar(f"selection/{key}", value, step)
+            logger.experiment.flush()
+        # the kept net's epochs: the best checkpoint's, or the refit's as many
+        kept = {"epochs": epochs, "net": chosen["net"]}
+        if chosen["optimizer"]:
+            kept["optimizer"] = chosen["optimizer"]
+        return net, {**summary, **kept}
+
+    def _fit_epochs(self, recipe: DictConfig, rows, base: nn.Module, epochs: int, name: str):
+        """``epochs`` of the recipe's training of ``base`` on ``rows``, on its learning-rate
+        schedule, with nothing held out: a recipe without selection (the paper's fixed
+        epochs), the refit, and a stacking fold net trained as the whole split's net was
+        selected. Its learning curve goes under ``name``."""
+        module = Classifier(
+            UnimodalInference(base, self.sense),
+            optimizer=instantiate(recipe.optimizer),
+            step_rows=int(recipe.batch_size),
+            lr_schedule=_lr_schedule(recipe),
+        )
+        self._trainer(int(epochs), self._logger(name), []).fit(
+            module, train_dataloaders=self._train_loader(recipe, rows)
+        )
+
+    def _logger(self, version: str) -> TensorBoardLogger | bool:
+        """Learning curves of a net the store trains, under the run that trains it."""
+        if self.store.log_dir is None:
+            return False
+        return TensorBoardLogger(
+            save_dir=str(self.store.log_dir), name="nets", version=version, default_hp_metric=False
+        )
+
+    def _trainer(self, epochs: int, logger, callbacks: list) -> L.Trainer:
+        # One device: the store trains under a file lock, which a DDP launch (the other ranks
+        # re-run the script and would wait on that lock) cannot share; the unimodal nets are
+        # small, and the ranks then find them in the store.
+        return instantiate(
+            self.cfg.trainer,
+            max_epochs=epochs,
+            logger=logger,
+            enable_checkpointing=False,  # the inner fits keep their best weights in memory
+            enable_model_summary=False,
+            callbacks=callbacks,
+            devices=1,
+            num_nodes=1,
+            strategy="auto",
+        )
+
+    def _train_loader(self, recipe: DictConfig, rows: np.ndarray):
+        return self.dm.loader(
+            rows,
+            shuffle=True,
+            batch_size=int(recipe.batch_size) * int(recipe.batches_per_read),
+            modalities=[self.sense],
+        )
+
+
+def _lr_schedule(ucfg: DictConfig):
+    return instantiate(ucfg.lr_schedule) if ucfg.get("lr_schedule") else None
+
+
+def _best_capacity(scores: list[float], monitor: str) -> int:
+    """The capacity with the best mean inner metric (the first, the smallest listed, of
+    equals)."""
+    return int(np.argmax(scores) if monitor == "accuracy" else np.argmin(scores))
+
+
+class TrainedNets:
+    """The unimodal nets a strategy of this run uses: each sense's on the whole training
+    split (``net``) and, for stacking, its fold nets (``fold_nets``) with the folds they were
+    trained without (``folds``, dealt by the split's rule). Each is trained once."""
+
+    def __init__(self, cfg: DictConfig, dm: FillDataModule, store: ModelStore) -> None:
+        self.cfg, self.dm, self.store = cfg, dm, store
+        self._nets: dict[str, nn.Module] = {}
+        self._fold_nets: dict[tuple[str, int], list[nn.Module]] = {}
+
+    def net(self, sense: str) -> nn.Module:
+        if sense not in self._nets:
+            training = UnimodalTraining(self.cfg, self.dm, self.store, sense)
+            self._nets[sense] = training.net(self.dm.train_rows)
+        return self._nets[sense]
+
+    def folds(self, k: int, knob: str) -> list[np.ndarray]:
+        """The k folds of the training split (held-out rows of each)."""
+        try:
+            return self.dm.splitter.folds(self.dm.train_rows, k, int(self.cfg.seed), knob)
+        except DataConfigError as e:
+            raise StrategyError(str(e)) from None
+
+    def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
+        if (sense, k) not in self._fold_nets:
+            training = UnimodalTraining(self.cfg, self.dm, self.store, sense)
+            rows = self.dm.train_rows
+            self._fold_nets[sense, k] = [
+                training.net(np.setdiff1d(rows, held), fold=(f, k))
+                for f, held in enumerate(self.folds(k, knob))
+            ]
+        return self._fold_nets[sense, k]

@@ -1,0 +1,29 @@
+# The manual (docs/): `.venv/bin/python -m mkdocs build --strict` builds it into site/;
+# tests/test_docs.py builds it the same way and fails on any warning.
+site_name: fillsense
+docs_dir: docs
+strict: true
+theme:
+  name: material
+markdown_extensions:
+  - tables
+  - toc:
+      permalink: true
+validation:
+  omitted_files: warn      # a page left out of nav fails the build
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn            # a link to a missing heading fails too
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Your own robot's bags: bags.md
+  - The simulator: simulator.md
+  - Training and strategies: training.md
+  - Model selection and calibration: selection.md
+  - Sweeps and the report: sweeps.md
+  - GPU and clusters: gpu.md
+  - Predict and robustness: predict.md
+  - Architecture: architecture.md
+  - Benchmarks: benchmarks.md
+  - Measurements log: measurements.md

@@ -1,5 +1,6 @@
-"""The manual: the book in docs/ builds without a warning, and every command that it and the
-README show is run by a test or a benchmark, or says why it is not.
+"""The manual: the book in docs/ builds without a warning (mkdocs.yml, strict), the files it
+names exist, and every command that it and the README show is run by a test or a benchmark, or
+says why it is not.
 
 The convention. Every fenced block in README.md and docs/*.md names its language (``text`` for
 a tree, a diagram or output). A block of commands (``bash``, ``sh``, ``shell``, ``console``,
@@ -19,7 +20,10 @@ and each command of a "run by" block must be mentioned by one of its runners: an
 module (``fillsense.train`` or ``fillsense.apps.train``: run_cli's or a subprocess's argument,
 or an import), ``make <target>`` by the target, a script by its file name, any other program by
 its name. A test function's mentions include those of the fixtures and helpers of its file and
-of conftest.py that it names. A wrong or stale reference fails; so does a block with no mark.
+of conftest.py that it names, and the modules of the names it imports. A wrong or stale
+reference fails; so does a block with no mark. A "not run here" reason says why in words a
+reader can check (a GPU, a cluster, hours of training) and, where one exists, which test or
+benchmark runs the nearest thing.
 """
 
 from __future__ import annotations
@@ -353,3 +357,25 @@ def test_the_readmes_links_point_at_files():
     local = [link.split("#")[0] for link in links if not re.match(r"^(https?:|mailto:|#)", link)]
     assert local, "the README links into docs/"
     assert [link for link in local if not (REPO / link).exists()] == []
+
+
+def test_the_files_the_docs_name_exist():
+    """A path in backticks (``tests/test_x.py::test_y``, ``benchmarks/bench_x.py``,
+    ``fillsense/<package>/<module>.py``) names a file that is there, and a test by a name it
+    has: code that moves takes its references along."""
+    named = set()
+    for path in documents():
+        named |= set(
+            re.findall(
+                r"`((?:tests|benchmarks|fillsense)/[\w/]+\.py)(?:::(\w+))?", path.read_text()
+            )
+        )
+    assert len(named) >= 10
+    gone = []
+    for file, name in sorted(named):
+        where = REPO / "src" / file if file.startswith("fillsense/") else REPO / file
+        if not where.is_file():
+            gone.append(file)
+        elif name and name not in parsed(where).functions:
+            gone.append(f"{file}::{name}")
+    assert gone == []

@@ -31,10 +31,25 @@ GROUP_OPTIONS = [
 EXPERIMENTS = _options("experiment")
 
 
+def _nested_groups() -> set[str]:
+    """The config groups that options of the apps' groups compose by an absolute path in
+    their own defaults lists (``- /optimizer@image.optimizer: adam``)."""
+    found = set()
+    for path in CONF_DIR.glob("*/*.yaml"):
+        defaults = OmegaConf.to_container(OmegaConf.load(path)).get("defaults") or []
+        for d in defaults:
+            for k in d if isinstance(d, dict) else []:
+                if k.startswith("/"):
+                    found.add(k[1:].split("@")[0].split("/")[0])
+    return found
+
+
 def test_every_config_group_belongs_to_an_app():
     used = {group for app in APPS for group in _groups(app)}
     folders = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
-    assert folders == used, f"config folders no app composes: {sorted(folders - used)}"
+    composed = used | _nested_groups()
+    assert folders == composed, f"config folders no app composes: {sorted(folders - composed)}"
+    assert "optimizer" in composed - used  # the recipes' optimizers (conf/unimodal/)
     assert len(GROUP_OPTIONS) >= 20 and "experiment" in used
 
 

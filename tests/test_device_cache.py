@@ -14,6 +14,7 @@ from conftest import compose_config, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.data.device_cache import DeviceBatches, choose_device
+from fillsense.data.normalise import denormalise, normalise
 from fillsense.ingest import DataConfigError
 from fillsense.ingest.data_config import device_cache_mode as cache_mode
 from fillsense.nets import build_cnn, use_channels_last
@@ -53,6 +54,26 @@ def test_device_batches_are_the_loaders_batches(tiny_cache_cfg: dict):
             assert not torch.equal(*orders)  # row indices (integers): another order
     only = device.loader(device.val_rows, False, 5, modalities=["tactile"])
     assert set(next(iter(only))) == {"tactile", "label", "index"}
+
+
+def test_denormalise_undoes_normalise():
+    gen = torch.Generator().manual_seed(0)
+    pixels = torch.randint(0, 256, (4, 8, 8, 3), dtype=torch.uint8, generator=gen)
+    mean, std = torch.tensor([0.2, 0.5, 0.9]), torch.tensor([0.01, 0.3, 2.0])
+    x = normalise(pixels, mean, std, image=True)
+    assert x.shape == (4, 3, 8, 8) and x.dtype == torch.float32 and x.is_contiguous()
+    back = denormalise(x, mean, std, image=True)
+    # six float32 operations there and back, each off by at most 2**-24 of values of at most
+    # 1 (pixel / 255, mean, their difference: / std and * std err relative to it), the last
+    # scaled by 255: 6 * 255 * 2**-24 = 9.1e-5 at most, far below the half grey level that
+    # rounding back to uint8 forgives
+    torch.testing.assert_close(back, pixels.to(torch.float32), rtol=0, atol=1e-4)
+    assert torch.equal(back.round().to(torch.uint8), pixels)
+    vectors = 100 * torch.rand(16, 5, generator=gen) - 50
+    mean, std = torch.rand(5, generator=gen), torch.tensor([1e-3, 0.1, 1.0, 3.0, 50.0])
+    z = normalise(vectors, mean, std, image=False)
+    # four operations, each off by at most 2**-24 of values under 51 (x, x - mean): 1.2e-5
+    torch.testing.assert_close(denormalise(z, mean, std, image=False), vectors, rtol=0, atol=1.2e-5)
 
 
 def test_device_cache_modes_and_where_they_go():
@@ -115,13 +136,14 @@ def test_same_seed_same_metrics_with_and_without_the_device_cache(tiny_cache_cfg
 
 
 def test_channels_last_converts_the_convolutions_and_their_inputs():
-    net = use_channels_last(build_cnn(image_size=32, num_classes=3, blocks=2))
+    sizes = {"image_size": 32, "num_classes": 3, "blocks": 2, "channels": 16, "dense": 64}
+    net = use_channels_last(build_cnn(**sizes))
     seen = []
     for m in net.modules():
         if isinstance(m, nn.Conv2d):
             assert m.weight.is_contiguous(memory_format=torch.channels_last)
             m.register_forward_hook(lambda mod, args, out: seen.append(args[0]))
-    reference = build_cnn(image_size=32, num_classes=3, blocks=2)
+    reference = build_cnn(**sizes)
     reference.load_state_dict(net.state_dict())  # the same weights in either layout
     x = torch.randn(4, 3, 32, 32)
     assert torch.allclose(net(x), reference(x), atol=1e-5)

@@ -256,7 +256,15 @@ def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
 
     dims = {"scene": (16, 16, 3), "overview": (16, 16, 3), "wrist": (6,), "joints": (6,)}
     net = build_sensor_fusion(
-        dims=dims, images=["scene", "overview"], num_classes=3, conv_blocks=2, channels=4
+        dims=dims,
+        images=["scene", "overview"],
+        num_classes=3,
+        conv_blocks=2,
+        channels=4,
+        conv_dense=100,
+        arm=[100, 100, 100, 100],
+        join=100,
+        head=[100, 100, 100],
     )
     assert list(net.conv) == ["overview", "scene"] and net.dense_inputs == ["joints", "wrist"]
     batch = {m: torch.zeros(5, 3, 16, 16) for m in ("scene", "overview")}

@@ -1,5 +1,10 @@
 defaults:
   - paper@fallback
+  - /optimizer@image.optimizer: adamw
+  - /optimizer@vector.optimizer: adamw
+  - /optimizer@vision.optimizer: adamw
+  - /optimizer@tactile.optimizer: adamw
+  - /optimizer@proprio.optimizer: adamw
   - _self_
 # The default recipe: the paper's nets with model selection. Inner validation rows are carved
 # from the training split by the outer split's rule (whole recordings, stratified by class,
@@ -23,7 +28,6 @@ name: selected
 # sense without an entry is trained by its type's recipe.
 image: &image
   net: {_target_: fillsense.nets.build_cnn, blocks: 8, channels: 16, dense: 64}
-  optimizer: {_target_: torch.optim.AdamW, _partial_: true, lr: 0.001, weight_decay: 0.01, fused: true}
   lr_schedule: {_target_: torch.optim.lr_scheduler.CosineAnnealingLR, _partial_: true, T_max: "${..epochs}"}
   epochs: 30             # at most
   batch_size: 32
@@ -39,7 +43,7 @@ image: &image
   calibrate: true
 vector: &vector
   net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
-  optimizer: {_target_: torch.optim.AdamW, _partial_: true, lr: 0.0005, weight_decay: 0.01, fused: true}
+  optimizer: {lr: 0.0005}  # over conf/optimizer/adamw.yaml's; the aliases below copy it
   lr_schedule: {_target_: torch.optim.lr_scheduler.CosineAnnealingLR, _partial_: true, T_max: "${..epochs}"}
   epochs: 100            # at most
   batch_size: 64

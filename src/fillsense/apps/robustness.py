@@ -21,6 +21,7 @@ import torch
 from torch.nn import functional as F
 
 from fillsense.data import build_datamodule
+from fillsense.data.normalise import denormalise, normalise
 from fillsense.rundir.load import RunError, TrainedRun, load_run
 from fillsense.utils.atomic import atomic_path
 
@@ -77,8 +78,9 @@ def corrupt(
             x0 = int(torch.randint(0, w - side + 1, (1,), generator=gen))
             x[i, :, y0 : y0 + side, x0 : x0 + side] = 0.0
     elif kind == "brightness":
-        mean, std = (torch.from_numpy(a).view(1, -1, 1, 1) for a in norm[modality])
-        x = (((x * std + mean) * (1 + level)).clamp(0, 1) - mean) / std
+        mean, std = (torch.from_numpy(a) for a in norm[modality])
+        pixels = denormalise(x, mean, std, image=True) * (1 + level)
+        x = normalise(pixels.clamp(0, 255), mean, std, image=True)
     else:
         raise ValueError(f"unknown corruption {kind!r}")
     out[modality] = x

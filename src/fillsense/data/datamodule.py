@@ -21,6 +21,7 @@ from torch.utils.data import (
 )
 
 from fillsense.data.device_cache import DeviceCache, choose_device
+from fillsense.data.normalise import normalise
 from fillsense.data.splits import recording_split, sample_split
 from fillsense.ingest import (
     DataConfig,
@@ -50,16 +51,18 @@ def to_batch(
     images: Collection[str],
 ) -> dict[str, torch.Tensor]:
     """Cache-format arrays (images uint8 N x S x S x 3, for the senses in ``images``) to
-    normalised network inputs; the one transform of training, validation and prediction."""
-    batch: dict[str, torch.Tensor] = {}
-    for m, x in arrays.items():
-        mean, std = norm[m]
-        if m in images:
-            x = (x.astype(np.float32) / 255.0 - mean) / std
-            batch[m] = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-        else:
-            batch[m] = torch.from_numpy(((x - mean) / std).astype(np.float32))
-    return batch
+    normalised network inputs (``normalise``); the one transform of training, validation and
+    prediction."""
+    return {
+        m: normalise(_tensor(x), *(_tensor(s) for s in norm[m]), image=m in images)
+        for m, x in arrays.items()
+    }
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    """``a`` as a tensor (its memory where numpy lets torch write to it: a memory map the
+    cache opened read-only is copied)."""
+    return torch.from_numpy(a if a.flags.writeable else np.array(a))
 
 
 class EpochShuffle(torch.utils.data.Sampler):

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler
 
+from fillsense.data.normalise import normalise
 from fillsense.ingest import DataConfigError
 
 log = logging.getLogger(__name__)
@@ -102,18 +103,12 @@ class DeviceCache:
         )
 
     def batch(self, rows: torch.Tensor, modalities: list[str]) -> dict[str, torch.Tensor]:
-        """The normalised batch of cache ``rows`` (a tensor on the device), in the host
-        loader's arithmetic (``datamodule.to_batch``: float32, the same operations in the
-        same order), so both paths give the same numbers."""
+        """The normalised batch of cache ``rows`` (a tensor on the device), by the host
+        loader's ``normalise``, so both paths give the same numbers (on a CUDA device up to
+        rounding: its division by a scalar multiplies by the reciprocal)."""
         batch: dict[str, torch.Tensor] = {}
         for m in modalities:
-            x = self.arrays[m][rows]
-            mean, std = self.norm[m]
-            if m in self.images:  # uint8 N x S x S x 3 -> float N x 3 x S x S, as to_batch
-                x = ((x.to(torch.float32) / 255.0 - mean) / std).permute(0, 3, 1, 2).contiguous()
-            else:
-                x = (x - mean) / std
-            batch[m] = x
+            batch[m] = normalise(self.arrays[m][rows], *self.norm[m], image=m in self.images)
         batch["label"] = self.labels[rows]
         batch["index"] = rows
         return batch

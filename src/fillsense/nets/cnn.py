@@ -26,11 +26,13 @@ def build_cnn(
     *,
     image_size: int,
     num_classes: int,
-    blocks: int | None = 8,
-    channels: int = 16,
-    dense: int = 64,
+    blocks: int | None,
+    channels: int,
+    dense: int,
 ) -> nn.Sequential:
-    """3x3 conv + ReLU + 2x2 max-pool blocks, a dense ReLU layer, the output layer."""
+    """3x3 conv + ReLU + 2x2 max-pool blocks, a dense ReLU layer, the output layer. ``blocks``
+    None: as many as the image side allows. The hyperparameters have no defaults here: the
+    recipes of conf/unimodal/ give them."""
     convs, flat = conv_stack(
         image_size=image_size, blocks=conv_blocks_for(image_size, blocks), channels=channels
     )

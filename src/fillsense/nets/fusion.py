@@ -12,7 +12,8 @@ from fillsense.nets.mlp import dense_stack
 class SensorFusionNet(nn.Module):
     """Early fusion: a convolutional arm for each image sense (``images``, in sorted order)
     and one dense arm over the vector senses (concatenated in sorted order), joined and
-    classified. Arms follow the inputs: without an image sense there is no conv arm."""
+    classified. Arms follow the inputs: without an image sense there is no conv arm. The
+    hyperparameters have no defaults here: conf/strategy/sensor_fusion.yaml gives them."""
 
     def __init__(
         self,
@@ -20,12 +21,12 @@ class SensorFusionNet(nn.Module):
         dims: dict[str, tuple[int, ...]],
         num_classes: int,
         images: Sequence[str] = (),
-        conv_blocks: int = 4,
-        channels: int = 16,
-        conv_dense: int = 100,
-        arm: Sequence[int] = (100, 100, 100, 100),
-        join: int = 100,
-        head: Sequence[int] = (100, 100, 100),
+        conv_blocks: int | None,
+        channels: int,
+        conv_dense: int,
+        arm: Sequence[int],
+        join: int,
+        head: Sequence[int],
     ) -> None:
         super().__init__()
         self.dims = {m: tuple(d) for m, d in dims.items()}
@@ -56,4 +57,6 @@ class SensorFusionNet(nn.Module):
 
 
 def build_sensor_fusion(**kwargs) -> SensorFusionNet:
+    """``SensorFusionNet(**kwargs)``: every keyword of it, its hyperparameters without
+    defaults."""
     return SensorFusionNet(**kwargs)

@@ -13,9 +13,8 @@ def dense_stack(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Sequential, int]
     return nn.Sequential(*layers), in_dim
 
 
-def build_mlp(
-    *, in_dim: int, num_classes: int, hidden: Sequence[int] = (100, 100, 100, 100)
-) -> nn.Sequential:
-    """Dense ReLU layers and an output layer (the paper's tactile / proprioception net)."""
+def build_mlp(*, in_dim: int, num_classes: int, hidden: Sequence[int]) -> nn.Sequential:
+    """Dense ReLU layers and an output layer (the paper's tactile / proprioception net); the
+    widths ``hidden`` come from the config (conf/unimodal/, conf/strategy/mid_fusion.yaml)."""
     body, width = dense_stack(in_dim, hidden)
     return nn.Sequential(*body, nn.Linear(width, num_classes))

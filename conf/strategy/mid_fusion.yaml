@@ -1,10 +1,13 @@
 # A net on the concatenated unimodal outputs, trained on their training-split outputs as the
 # experiment's stacking group says (conf/stacking/: cross_fit by default, in_sample the paper's).
+defaults:
+  - /optimizer@optimizer: adam   # conf/optimizer/
+  - _self_
+
 _target_: fillsense.strategies.kinds.MidFusion
 name: mid_fusion
 modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset
 net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
-optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
 epochs: 10
 batch_size: 5
 batches_per_read: 16       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)

@@ -1,5 +1,9 @@
 # One net over the raw senses: a conv arm (4 blocks, dense) for each image sense, a dense arm
 # (4 x 100) over the vector senses, joined in 100 units, three more dense layers, the output layer.
+defaults:
+  - /optimizer@optimizer: adam   # conf/optimizer/
+  - _self_
+
 _target_: fillsense.strategies.kinds.SensorFusion
 name: sensor_fusion
 modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset
@@ -11,7 +15,6 @@ net:
   arm: [100, 100, 100, 100]
   join: 100
   head: [100, 100, 100]
-optimizer: {_target_: torch.optim.Adam, _partial_: true, lr: 0.001, fused: true}
 epochs: 10
 batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)

@@ -87,7 +87,7 @@ def main() -> None:
         "train",
         [
             "strategy=sensor_fusion",
-            "unimodal=paper",  # the nets, optimizer and batch sizes of the README's table
+            "unimodal=paper",  # the nets, optimizer and batch sizes of docs/benchmarks.md's table
             f"store_dir={tmp / 'store'}",
             *[f"data.{k}={v}" for k, v in data.items()],
         ],

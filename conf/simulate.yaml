@@ -74,7 +74,7 @@ episode:
 
 # ---- Difficulty knobs. Calibrated so that the paper's protocol (random 80:20 split, its
 # epochs) lands near its unimodal accuracies: tactile ~75 %, vision ~61 %, proprio ~43 %
-# (README: "Calibration"). Fusion results were not tuned. ----
+# (docs/simulator.md). Fusion results were not tuned. ----
 grip:
   base_force_n: [3.0, 8.0]      # grip controller's minimum force: hides light loads
   slip_margin: 1.4

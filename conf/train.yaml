@@ -17,7 +17,7 @@ modalities: null            # null: the strategy's own (a fusion: every sense of
 store_dir: outputs/store    # trained unimodal nets, shared by strategies and sweep jobs
 reuse_only: false           # true: a strategy fails instead of training a missing unimodal net
 channels_last: true         # the CNNs' images and conv weights in NHWC layout: faster on a GPU
-                            #   (trainer=gpu, README "On a GPU") and on a CPU (a sensor-fusion job
+                            #   (trainer=gpu, docs/gpu.md) and on a CPU (a sensor-fusion job
                             #   of the demo 1.5x faster: max-pooling is slow in NCHW); the same
                             #   nets up to rounding
 # torch's CPU threads per job. auto: this machine's cores (its CPU affinity) shared among the

@@ -20,7 +20,7 @@ def _share_the_cores() -> None:
     """Under pytest-xdist (``make test``: ``-n 2``) each worker gets its share of the cores
     for torch, in its own process and (OMP_NUM_THREADS) in the commands it runs: two workers
     of 2 threads each on 2 cores make every op of a small net wait on a descheduled thread
-    (README "Sweeps, experiments and the report": 10x slower)."""
+    (docs/sweeps.md: 10x slower)."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
         import torch

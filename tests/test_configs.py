@@ -99,3 +99,30 @@ def test_the_strategy_list_lives_once():
     paper = tuple(lists.paper.split(","))
     assert strategy_order()[: len(paper)] == paper
     assert set(strategy_order()) == {s for names in lists.values() for s in names.split(",")}
+
+
+def test_a_strategy_config_is_strict_and_the_old_stacking_keys_are_aliases(caplog):
+    """A key its class does not take is an error naming it (a misspelt yaml key is not
+    ignored); mid fusion's old stacking keys still work, read as the stacking group's."""
+    import pytest
+
+    from fillsense.strategies.errors import StrategyError
+    from fillsense.strategies.kinds import with_aliases
+    from fillsense.strategies.stacking import Stacking
+
+    cfg = compose_config("train", ["strategy=soft_vote", "+strategy.rules=hard"])
+    with pytest.raises(StrategyError, match=r"strategy.rules is not a setting of Vote.*rule"):
+        strategy_of(cfg.strategy)
+    cfg = compose_config("train", ["strategy=mid_fusion", "++strategy.fold=3"])
+    with pytest.raises(StrategyError, match="strategy.fold is not a setting of MidFusion"):
+        strategy_of(cfg.strategy)
+    old = compose_config(
+        "train", ["strategy=mid_fusion", "strategy.stacking=in_sample", "strategy.folds=3"]
+    )
+    with caplog.at_level("WARNING", logger="fillsense.strategies.kinds"):
+        new = with_aliases(old)
+    assert Stacking.of(new) == Stacking("in_sample", 3, "full")
+    assert "strategy.stacking is the old name of stacking.method" in caplog.text
+    assert strategy_of(new.strategy).name == "mid_fusion"
+    with pytest.raises(StrategyError, match="moved to the stacking group"):
+        strategy_of(compose_config("train", ["strategy=tactile", "+strategy.stacking=x"]).strategy)

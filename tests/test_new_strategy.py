@@ -1,4 +1,4 @@
-"""A new strategy is one yaml and one class (README: "How to add a strategy"): a toy 8th,
+"""A new strategy is one yaml and one class (docs/architecture.md): a toy 8th,
 written by this test into a config folder and a module of its own, trains, predicts, shows
 in robustness and in the report, with no file of fillsense changed."""
 

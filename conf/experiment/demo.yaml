@@ -3,8 +3,9 @@
 # the paper's nets and epochs (unimodal=paper), 7 strategies x 3 seeds under both protocols,
 # the paper's random sample split and whole lifts held out (the report puts them side by side,
 # with the leakage gap), 64 px, two local jobs at a time. This is the simulator's calibration
-# run (README: "Calibration of the simulator"). 2-fold cross-fit stacking: a third less
-# training than 3 folds, and on this data no worse (87.5 vs 84.5 % with lifts held out).
+# run (docs/simulator.md). 2-fold cross-fit stacking: a third less
+# training than 3 folds, and on this data no worse (87.5 vs 84.5 % with lifts held out,
+# measured 2026-12-14 before the default recipe selected capacities).
 defaults:
   - override /unimodal: paper
   - override /hydra/launcher: joblib

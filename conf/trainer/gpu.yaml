@@ -1,6 +1,6 @@
 # One GPU. With the device cache (data.device_cache=auto: the cached arrays live in GPU memory,
 # batches are drawn there) and channels_last=true, the paper's small nets keep it busy; several
-# sweep jobs can share it: hydra/launcher=joblib hydra.launcher.n_jobs=4 (README "On a GPU").
+# sweep jobs can share it: hydra/launcher=joblib hydra.launcher.n_jobs=4 (docs/gpu.md).
 _target_: lightning.Trainer
 accelerator: gpu
 devices: 1

@@ -10,18 +10,18 @@ defaults:
 # from the training split by the outer split's rule (whole recordings, stratified by class,
 # under split=recording; the outer validation split is never seen before the final
 # evaluation): `folds` of them, each held out once (k-fold cross-validation; folds: 1 is one
-# inner set of `inner_fraction` instead). On each, the net trains for at most `epochs`,
-# EarlyStopping stops it when the inner `monitor` has not improved for `patience` epochs and
-# ModelCheckpoint keeps its best epoch; one temperature per net is fitted on the kept nets'
-# logits of all inner rows (calibrated probabilities for the votes and the stacking). refit:
+# inner set of `inner_fraction` instead). On each, every candidate of `capacity` trains for at
+# most `epochs`, stops when its inner `monitor` has not improved for `patience` epochs and is
+# kept at its best epoch (strategies/search.py); the best candidate by mean inner metric wins,
+# and one temperature per net is fitted on its logits of all inner rows (calibrated probabilities for the votes and the stacking). refit:
 # the same initial weights are then trained on the whole training split for the folds' mean
 # best epoch count (keeping the temperature), so the kept net has seen every training lift
 # (folds > 1 needs it). 3 folds against one inner set of a fifth: every training lift helps
-# select and calibrate (README "Model selection and calibration"). AdamW: decoupled weight
+# select and calibrate (docs/selection.md). AdamW: decoupled weight
 # decay; the learning rate follows a cosine over the epochs. batch_size / batches_per_read as
 # in conf/unimodal/paper.yaml. The MLPs: half the paper's learning rate on twice its batch (a
 # steadier inner loss for the early stopping to read; measured on the known-answer data of
-# tests/knownanswer.py, README "Model selection and calibration").
+# tests/knownanswer.py, docs/selection.md).
 name: selected
 # The recipe of each type of sense (image: a CNN, vector: an MLP), and one entry per sense
 # that has its own (here the paper's three; unimodal.<sense>.epochs=.. overrides one); a
@@ -36,7 +36,7 @@ image: &image
   # with lifts held out its inner loss is lowest after 3-5 epochs, while its accuracy on new
   # lifts still rises (frames of a wrong lift grow confident); selected on the loss it was
   # 3.6 points under the paper's fixed 10 epochs, on accuracy level with them and better
-  # calibrated (README "Model selection and calibration").
+  # calibrated (docs/selection.md).
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true,
      capacity: [{net: {channels: 8}}, {net: {channels: 16}}]}

@@ -43,4 +43,6 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [hydra.launcher.n_jobs, data.dataset_dir, data.cache_dir, store_dir, isolate_jobs, threads]
+        # the overrides left out of a job's directory name (they change no result):
+        # fillsense/rundir/keys.py's DIRNAME_EXCLUDES, the one list of what changes none
+        exclude_keys: ${fillsense.dirname_excludes:}

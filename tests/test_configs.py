@@ -69,7 +69,7 @@ def test_every_experiment_composes_with_every_strategy_it_sweeps(experiment):
 
 def test_the_strategy_list_lives_once():
     """The experiments sweep the list of conf/train.yaml; the report's order follows it."""
-    from fillsense.apps.report import strategy_order
+    from fillsense.rundir.scan import strategy_order
 
     lists = compose_config("train").strategies
     own_sweeps = 0

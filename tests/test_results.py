@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from conftest import run_cli, train_config
-from fillsense.apps.report import PAPER_CLASSES, collect
+from fillsense.apps.report import PAPER_CLASSES
 from fillsense.apps.train import run
+from fillsense.rundir.scan import collect
 from fillsense.strategies.kinds import Unimodal, strategy_of
 from fillsense.utils.compose import compose_config
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from conftest import TINY_TRAINING, run_cli
-from fillsense.apps.report import collect, report
+from fillsense.apps.report import report
+from fillsense.rundir.scan import collect
 
 
 def _sweep(cfg: dict, sweep: Path, store: Path, cache: Path, *extra: str):

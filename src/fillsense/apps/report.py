@@ -1,17 +1,16 @@
 """``python -m fillsense.report SWEEP_DIR``: the paper's tables and figures from a sweep.
 
-Reads run directories only (metrics.json, predictions.csv, failure markers), never torch,
-so it works on a sweep copied off a cluster. Writes report.md, table.csv, per_class.csv,
-per_class.png, one confusion_<group>.png per group, calibration.csv, calibration_runs.csv and
-one reliability_<group>.png per calibrated group into SWEEP_DIR and prints the main table."""
+Reads run directories only (metrics.json, predictions.csv, failure markers; found and
+grouped by ``fillsense.rundir.scan``), never torch, so it works on a sweep copied off a
+cluster. Writes report.md, table.csv, per_class.csv, per_class.png, one
+confusion_<group>.png per group, calibration.csv, calibration_runs.csv and one
+reliability_<group>.png per calibrated group into SWEEP_DIR and prints the main table."""
 
 from __future__ import annotations
 
 import argparse
 import csv
-import functools
 import hashlib
-import json
 import re
 import sys
 from collections import Counter, defaultdict
@@ -19,11 +18,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import OmegaConf
 
-from fillsense.rundir.files import FAILURE_MARKER
+from fillsense.rundir import files
+from fillsense.rundir.files import RunDirError
+from fillsense.rundir.scan import (
+    SPLIT_KEY,
+    collect,
+    config_matches,
+    group_runs,
+    mean_std,
+    missing_runs,
+    rank,
+    run_config,
+)
 from fillsense.utils.atomic import atomic_path, write_text
-from fillsense.utils.paths import CONF_DIR
 from fillsense.utils.plots import confusion_figure
 from fillsense.utils.reliability import (
     RELIABILITY_KEYS,
@@ -36,15 +44,19 @@ from fillsense.utils.reliability import (
     pooled_ece,
 )
 
-# Table 1 of the paper: validation accuracy over ten runs (mean, std), in %.
-PAPER = {
-    "tactile": (74.9, 2.2),
-    "proprio": (43.3, 1.4),
-    "vision": (60.9, 8.2),
-    "hard_vote": (65.4, 5.8),
-    "soft_vote": (83.5, 4.9),
-    "mid_fusion": (90.6, 3.7),
-    "sensor_fusion": (82.8, 6.8),
+# Table 1 of the paper: validation accuracy over ten runs (mean, std) in %, by strategy, each
+# with the config it was measured under (``when``: dotted keys of a run's config, old runs'
+# names read too, scan.RENAMED_KEYS): a group is set beside the paper's figure only where its
+# config matches. Mid fusion is the paper's with in-sample stacking (cross_fit is not what
+# the paper measured).
+PAPER: dict[str, dict[str, Any]] = {
+    "tactile": {"figure": (74.9, 2.2)},
+    "proprio": {"figure": (43.3, 1.4)},
+    "vision": {"figure": (60.9, 8.2)},
+    "hard_vote": {"figure": (65.4, 5.8)},
+    "soft_vote": {"figure": (83.5, 4.9)},
+    "mid_fusion": {"figure": (90.6, 3.7), "when": {"stacking.method": "in_sample"}},
+    "sensor_fusion": {"figure": (82.8, 6.8)},
 }
 # The paper's senses: its fusions fuse all three (conf/data/simulated.yaml keeps the names).
 PAPER_SENSES = ("vision", "tactile", "proprio")
@@ -60,7 +72,7 @@ PAPER_CLASSES = (
 )
 
 
-class ReportError(ValueError):
+class ReportError(RunDirError):
     pass
 
 
@@ -68,139 +80,33 @@ PROTOCOLS = {
     "sample": "paper protocol (split=sample)",
     "recording": "lifts held out (split=recording)",
 }
-SPLIT_KEY = "data.split.method"
-# Pooled over (seeds), or a column of their own (the senses): never a variant.
-NOT_VARIANTS = ("seed", "modalities")
-
-
-@functools.cache
-def strategy_order() -> tuple[str, ...]:
-    """The strategies in the report's order: the experiments' lists (conf/train.yaml:
-    ``strategies``) in turn, each once; a strategy in none of them follows, by name."""
-    lists = OmegaConf.load(CONF_DIR / "train.yaml").get("strategies") or {}
-    order: list[str] = []
-    for names in lists.values():
-        order += [s for s in str(names).split(",") if s not in order]
-    return tuple(order)
-
-
-def _rank(key: str, known) -> int:
-    known = list(known)
-    return known.index(key) if key in known else len(known)
 
 
 def _protocol(split: str) -> str:
     return PROTOCOLS.get(split, f"split={split}")
 
 
-def collect(sweep: Path) -> tuple[list[dict[str, Any]], list[dict[str, str]]]:
-    """The finished runs below ``sweep`` (their metrics.json) and the failed ones."""
-    runs, failed = [], []
-    for path in sorted(sweep.rglob("metrics.json")):
-        try:
-            m = json.loads(path.read_text())
-            for key in ("strategy", "modalities", "seed", "accuracy", "class_names"):
-                m[key]  # noqa: B018 - a metrics.json without them is not a run's
-        except (json.JSONDecodeError, KeyError) as e:
-            raise ReportError(
-                f"{path}: not a run's metrics.json ({type(e).__name__}: {e})"
-            ) from None
-        m["run_dir"] = str(path.parent.relative_to(sweep))
-        m["path"] = path.parent
-        runs.append(m)
-    for path in sorted(sweep.rglob(FAILURE_MARKER)):
-        if not (path.parent / "metrics.json").exists():
-            text = path.read_text().strip().splitlines()
-            failed.append(
-                {"run_dir": str(path.parent.relative_to(sweep)), "error": text[-1] if text else "?"}
-            )
-    return runs, failed
-
-
-def missing_runs(sweep: Path) -> list[str]:
-    """Run directories (Hydra's ``.hydra/``, or a started run's split.json) with neither
-    metrics.json nor FAILED.txt: killed without a marker, or still running."""
-    dirs = {p.parent for p in sweep.rglob(".hydra") if p.is_dir()}
-    dirs |= {p.parent for p in sweep.rglob("split.json")}
-    return sorted(
-        str(d.relative_to(sweep)) or "."
-        for d in dirs
-        if not (d / "metrics.json").exists() and not (d / FAILURE_MARKER).exists()
-    )
-
-
-def _flat(m: dict) -> dict[str, Any]:
-    """A run's config by dotted key (metrics.json's ``config``; older runs: the split only)."""
-    flat = dict(m.get("config") or {})
-    flat[SPLIT_KEY] = m.get("split", flat.get(SPLIT_KEY))
-    return flat
-
-
-def _value(v: Any) -> str:
-    return v if isinstance(v, str) else json.dumps(v, sort_keys=True)
-
-
-def _follows_seed(seeds: list[int], values: list[str]) -> bool:
-    """Whether a key's value is one-to-one with the seed (``data.seed: ${seed}``): it differs
-    because the seed does, and is pooled with it."""
-    pairs = set(zip(seeds, values, strict=True))
-    return len(pairs) > 1 and len(pairs) == len(set(seeds)) == len(set(values))
-
-
-def variant_keys(runs: list[dict]) -> dict[str, list[str]]:
-    """Per strategy, the config keys whose values differ between its runs (split method,
-    stacking, image size, ...), less the seed and what follows it one-to-one: runs that
-    differ in any of them are never pooled."""
-    by_strategy: dict[str, list[dict]] = defaultdict(list)
-    for m in runs:
-        by_strategy[m["strategy"]].append(m)
-    out = {}
-    for strategy, ms in by_strategy.items():
-        flats = [_flat(m) for m in ms]
-        seeds = [int(m["seed"]) for m in ms]
-        keys = sorted(set().union(*flats) - set(NOT_VARIANTS))
-        out[strategy] = [
-            k
-            for k in keys
-            if len(set(values := [_value(f.get(k)) for f in flats])) > 1
-            and not _follows_seed(seeds, values)
-        ]
-    return out
-
-
-def variants(runs: list[dict]) -> dict[str, str]:
-    """Each run's variant (``run_dir`` -> ``"strategy.stacking=in_sample"``, "" where nothing
-    varies): what the report, and robustness, group by besides strategy, senses and split."""
-    keys = variant_keys(runs)
-    return {
-        m["run_dir"]: ", ".join(
-            f"{k}={_value(_flat(m).get(k))}" for k in keys[m["strategy"]] if k != SPLIT_KEY
-        )
-        for m in runs
-    }
-
-
 def _paper(
     strategy: str, modalities: list[str], flat: dict, class_names: list[str]
 ) -> tuple[float, float] | None:
     """The paper's number, where the run is the paper's task (its seven classes) and method:
-    fusions of all three senses, mid fusion trained in-sample (cross_fit is not what the
-    paper measured)."""
+    fusions of all three senses, under the config of the paper's figure (``PAPER``)."""
     if set(class_names) != set(PAPER_CLASSES) or len(class_names) != len(PAPER_CLASSES):
         return None
     fusion = len(modalities) > 1
     if fusion and sorted(modalities) != sorted(PAPER_SENSES):
         return None
-    if strategy == "mid_fusion" and flat.get("strategy.stacking") != "in_sample":
+    paper = PAPER.get(strategy)
+    if paper is None or not config_matches(flat, paper.get("when", {})):
         return None
-    return PAPER.get(strategy)
+    return paper["figure"]
 
 
 def predictions(run: dict) -> list[dict[str, str]] | None:
     """A run's predictions.csv rows (None without the file), read once per run: the lift
     accuracy and the lift-wise calibration both read them."""
     if "predictions" not in run:
-        path = Path(run.get("path", run["run_dir"])) / "predictions.csv"
+        path = Path(run.get("path", run["run_dir"])) / files.PREDICTIONS
         if path.exists():
             with open(path, newline="") as f:
                 run["predictions"] = list(csv.DictReader(f))
@@ -233,48 +139,13 @@ def _undecided_by_class(runs: list[dict]) -> np.ndarray | None:
     return None if any(u is None for u in per_run) else np.sum(per_run, axis=0)
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
-    a = np.array(values) * 100
-    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
-
-
-def senses_vary(runs: list[dict]) -> bool:
-    """Whether some strategy ran on several sets of senses (``strategy=unimodal`` on each
-    sense, a fusion over subsets): then every table keeps the senses apart."""
-    by_strategy = defaultdict(set)
-    for m in runs:
-        by_strategy[m["strategy"]].add(tuple(m["modalities"]))
-    return any(len(v) > 1 for v in by_strategy.values())
-
-
-def group_key(m: dict, variant: dict[str, str], vary: bool) -> tuple[str, str, str, str]:
-    """A run's group in every table: strategy, senses (where they vary), variant, split."""
-    mods = "+".join(m["modalities"]) if vary else ""
-    return (m["strategy"], mods, variant[m["run_dir"]], _flat(m)[SPLIT_KEY])
-
-
 def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
-    """One row per strategy x senses x variant x split; seeds pooled, each seed once."""
-    variant = variants(runs)
-    keys = variant_keys(runs)
-    vary = senses_vary(runs)
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for m in sorted(runs, key=lambda m: m["run_dir"]):
-        groups[group_key(m, variant, vary)].append(m)
-
-    def order(key):
-        s, mods, var, split = key
-        return (_rank(s, strategy_order()), s, mods, var, split)
-
-    rows, duplicates = [], []
-    for key in sorted(groups, key=order):
-        kept, first = [], {}
-        for m in groups[key]:
-            if m["seed"] in first:  # the same config and seed twice: counted once, said so
-                duplicates.append((m["run_dir"], first[m["seed"]]))
-                continue
-            first[m["seed"]] = m["run_dir"]
-            kept.append(m)
+    """One row per strategy x senses x variant x split (``scan.group_runs``); seeds pooled,
+    each seed once (the same config and seed twice: counted once, said so)."""
+    grouping = group_runs(runs)
+    rows = []
+    for group in grouping.groups:
+        key, kept = group.key, group.runs
         names = kept[0]["class_names"]
         per, absent = {}, {}
         for c in names:
@@ -286,7 +157,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
         lifts = [lift_accuracy(predictions(m)) for m in kept] if key[3] == "recording" else []
         lifts = [x for x in lifts if x is not None]
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
-        mean, std = _mean_std([m["accuracy"] for m in kept])
+        mean, std = mean_std([m["accuracy"] for m in kept])
         rows.append(
             {
                 "strategy": key[0],
@@ -298,8 +169,8 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "mean": mean,
                 "std": std,
                 "seeds": sorted(m["seed"] for m in kept),
-                "lift": _mean_std(lifts) if lifts else None,
-                "paper": _paper(key[0], kept[0]["modalities"], _flat(kept[0]), names),
+                "lift": mean_std(lifts) if lifts else None,
+                "paper": _paper(key[0], kept[0]["modalities"], run_config(kept[0]), names),
                 "per_class": per,
                 "absent": absent,
                 "class_names": names,
@@ -308,13 +179,12 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "undecided": float(np.mean(und)) * 100 if und else None,
             }
         )
-    grouping = {
-        "vary_modalities": vary,
-        "keys": sorted({k for ks in keys.values() for k in ks}),
-        "splits": sorted({r["split"] for r in rows}, key=lambda s: (_rank(s, PROTOCOLS), s)),
-        "duplicates": duplicates,
+    return rows, {
+        "vary_modalities": grouping.vary_modalities,
+        "keys": grouping.keys,
+        "splits": sorted({r["split"] for r in rows}, key=lambda s: (rank(s, PROTOCOLS), s)),
+        "duplicates": grouping.duplicates,
     }
-    return rows, grouping
 
 
 def _pm(mean_std: tuple[float, float] | None, n: int | None = None) -> str:
@@ -410,7 +280,7 @@ def per_class_grids(rows: list[dict]) -> dict[str, tuple[list[str], np.ndarray]]
     and their mean accuracy per class in %, groups x classes (NaN where a class has no
     validation sample): what per_class.png draws."""
     names = rows[0]["class_names"]
-    splits = sorted({r["split"] for r in rows}, key=lambda s: (_rank(s, PROTOCOLS), s))
+    splits = sorted({r["split"] for r in rows}, key=lambda s: (rank(s, PROTOCOLS), s))
     grids = {}
     for split in splits:
         mine = [r for r in rows if r["split"] == split]
@@ -617,20 +487,15 @@ def calibration_summary(runs: list[dict]) -> list[dict]:
     and samples, the mean per-run ECE against the band of such a mean, and the pooled ECE
     beside (``_group_calibration``); mean NLL, each fused sense's mean ECE, and the bins
     summed over runs (the reliability diagram)."""
-    variant = variants(runs)
-    vary = senses_vary(runs)  # of all runs, hard votes too: the accuracy table's groups
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for m in sorted(runs, key=lambda m: m["run_dir"]):
-        if m.get("ece") is None or not m.get("reliability") or not sum(m["reliability"]["count"]):
-            continue
-        groups[group_key(m, variant, vary)].append(m)
 
-    def order(key):
-        return (_rank(key[0], strategy_order()), *key)
+    def calibrated(m: dict) -> bool:
+        bins = m.get("reliability")
+        return m.get("ece") is not None and bool(bins) and sum(bins["count"]) > 0
 
     out = []
-    for key in sorted(groups, key=order):
-        ms = groups[key]
+    # the variants and senses of all runs, hard votes too: the accuracy table's groups
+    for group in group_runs(runs, select=calibrated, once_per_seed=False).groups:
+        key, ms = group.key, group.runs
         senses = sorted({s for m in ms for s in m.get("modality_calibration") or {}})
         out.append(
             {
@@ -969,7 +834,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         print(report(args.sweep_dir, plots=not args.no_plots))
-    except ReportError as e:
+    except RunDirError as e:
         print(f"fillsense.report: error: {e}", file=sys.stderr)
         return 2
     print(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -21,7 +20,10 @@ import torch
 from torch.nn import functional as F
 
 from fillsense.data import build_datamodule
+from fillsense.rundir import files
+from fillsense.rundir.files import RunDirError
 from fillsense.rundir.load import RunError, TrainedRun, load_run
+from fillsense.rundir.scan import trained_runs, variants
 from fillsense.utils.atomic import atomic_path
 
 LEVELS = {
@@ -146,26 +148,22 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
 
 
 def _runs(paths: list[Path]) -> list[Path]:
-    found = []
-    for p in paths:
-        if (p / "model.json").exists():
-            found.append(p)
-        else:
-            found += sorted(m.parent for m in p.rglob("model.json"))
+    found = [run for p in paths for run in trained_runs(p)]
     if not found:
-        raise RunError(f"no trained run (model.json) in {[str(p) for p in paths]}")
+        raise RunError(f"no trained run ({files.MODEL}) in {[str(p) for p in paths]}")
     return found
 
 
 def run_variants(paths: list[Path]) -> dict[Path, str]:
     """Each run's variant as the report groups it (what differs between the runs' configs
     besides strategy, senses and seed, split included), from their metrics.json."""
-    from fillsense.apps.report import variants
-
     ms = []
     for p in paths:
-        if (p / "metrics.json").exists():
-            m = json.loads((p / "metrics.json").read_text())
+        if (p / files.METRICS).exists():
+            try:
+                m = files.read_metrics(p)
+            except RunDirError as e:
+                raise RunError(str(e)) from None
             m["run_dir"] = str(p)
             ms.append(m)
     found = variants(ms) if ms else {}

@@ -20,8 +20,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from fillsense.rundir.files import FAILURE_MARKER
-from fillsense.utils.compose import sense_subsets  # noqa: F401  (registers ${fillsense.subsets:..})
+from fillsense.rundir import files
+from fillsense.rundir.files import clear_results, write_failure
+from fillsense.rundir.keys import RUN_ONLY_KEYS
+from fillsense.utils.compose import sense_subsets  # noqa: F401  (registers conf/'s resolvers)
 from fillsense.utils.hashing import json_digest
 from fillsense.utils.paths import CONF_DIR
 
@@ -31,9 +33,8 @@ log = logging.getLogger("fillsense.train")
 def config_content(cfg: DictConfig) -> dict[str, Any]:
     """What a run's result depends on: the composed config, data included."""
     content = OmegaConf.to_container(cfg, resolve=True)
-    # how it runs, and which strategies the experiments sweep, change no result (the CPU
-    # threads at most a float rounding of a reduction split across them)
-    for where in ("store_dir", "reuse_only", "isolate_jobs", "strategies", "threads"):
+    # where and how it runs, and which strategies the experiments sweep, change no result
+    for where in RUN_ONLY_KEYS:
         content.pop(where, None)
     return content
 
@@ -92,7 +93,7 @@ def save_run_info(
 
     from fillsense import __version__
 
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    OmegaConf.save(cfg, run_dir / files.CONFIG, resolve=True)
     info = {
         "fillsense_version": __version__,
         "strategy": cfg.strategy.name,
@@ -104,9 +105,9 @@ def save_run_info(
         "data_modalities": list(dm.settings.modalities),
         "unimodal_nets": nets,
     }
-    (run_dir / "model.json").write_text(json.dumps(info, indent=1))
+    (run_dir / files.MODEL).write_text(json.dumps(info, indent=1))
     np.savez(
-        run_dir / "normalisation.npz",
+        run_dir / files.NORMALISATION,
         **{
             f"{m}_{k}": v
             for m, (mean, std) in dm.norm.items()
@@ -184,7 +185,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")
-    dm.save_split(run_dir / "split.json")
+    dm.save_split(run_dir / files.SPLIT)
     metrics_cb = FillMetrics(
         dm.class_names,
         can_abstain=kind.can_abstain,
@@ -211,7 +212,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         )
     if kind.trains:
         # a run killed midway goes on from its last epoch (same run directory, same config)
-        last = run_dir / "checkpoints" / "last.ckpt"
+        last = run_dir / files.LAST_CHECKPOINT
         resume = _resumable(last, stamp)
         if resume:
             log.info("resuming from %s", last)
@@ -274,27 +275,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     return metrics
 
 
-# What a run writes as its result; a run directory holds them for its current config or not at all.
-RESULTS = (
-    "metrics.json",
-    "predictions.csv",
-    "split.json",
-    "model.json",
-    "config.yaml",
-    "normalisation.npz",
-    "hparams.yaml",
-    "events.out.tfevents.*",  # TensorBoard: the old config's curves and hparams
-)
-
-
-def clear_results(run_dir: Path) -> None:
-    """Remove a run's result, TensorBoard events and checkpoints (another config's)."""
-    for pattern in RESULTS:
-        for path in run_dir.glob(pattern):
-            path.unlink(missing_ok=True)
-    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # never resume from it
-
-
 def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]:
     """``run``, with a failure recorded in the run directory: (metrics, exit status)."""
     from fillsense.ingest import DataConfigError, IngestError
@@ -305,8 +285,8 @@ def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]
     except Exception as e:
         # The sweep goes on; the marker tells the report (and the user) what happened. A
         # failed run has no result, even where it got as far as writing one.
-        (run_dir / "metrics.json").unlink(missing_ok=True)
-        (run_dir / FAILURE_MARKER).write_text(traceback.format_exc())
+        (run_dir / files.METRICS).unlink(missing_ok=True)
+        write_failure(run_dir, traceback.format_exc())
         if isinstance(e, StrategyError | DataConfigError | IngestError):
             print(f"fillsense.train: error: {e}", file=sys.stderr)
             return None, 2
@@ -344,9 +324,9 @@ def attempt_isolated(
         message = (
             f"the run's process was killed ({codes[1] if codes else 'exit status unknown'}): "
             "out of memory, or a signal; "
-            "the same sweep again resumes it from checkpoints/last.ckpt"
+            f"the same sweep again resumes it from {files.LAST_CHECKPOINT}"
         )
-        (run_dir / FAILURE_MARKER).write_text(f"{e}\n{message}\n")
+        write_failure(run_dir, f"{e}\n{message}\n")
         log.error("%s: %s", run_dir, message)
         return None, 1
 
@@ -377,9 +357,8 @@ def main(cfg: DictConfig) -> float | None:
     verbose = bool(hc.verbose)  # hydra.verbose=true (or a logger's name): details on the console
     quiet_console(verbose)
     started = time.perf_counter()
-    done = run_dir / "metrics.json"
-    if done.exists():
-        previous = json.loads(done.read_text())
+    if (run_dir / files.METRICS).exists():
+        previous = files.read_metrics(run_dir)
         if previous.get("config_hash") == config_hash(cfg):
             # a re-run of the same sweep resumes: finished runs are kept as they are
             log.info("%s has metrics.json of this config: already done, skipped", run_dir)
@@ -395,7 +374,7 @@ def main(cfg: DictConfig) -> float | None:
             run_dir,
         )
         clear_results(run_dir)
-    (run_dir / FAILURE_MARKER).unlink(missing_ok=True)
+    (run_dir / files.FAILURE_MARKER).unlink(missing_ok=True)
     try:
         cfg.threads = job_threads(cfg.get("threads", "auto"), hc.launcher)
     except ValueError as e:

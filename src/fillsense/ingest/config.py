@@ -9,6 +9,7 @@ from typing import Any
 
 from fillsense.ingest.data_config import DataConfig, HeldConfig, ImageStream, VectorStream
 from fillsense.ingest.fields import Source
+from fillsense.rundir.keys import INGEST_ONLY_KEYS
 
 
 @dataclass(frozen=True)
@@ -32,9 +33,10 @@ class IngestSettings:
     on_bad_recording: str  # fail | skip; the cache key names what was skipped
 
     def fingerprint(self) -> dict[str, Any]:
-        """Everything that changes what ingestion produces (not where, not how fast)."""
+        """Everything that changes what ingestion produces (not where, not how fast: the
+        settings of ``rundir.keys.INGEST_ONLY_KEYS`` are left out)."""
         d = asdict(self)
-        for k in ("dataset_dir", "cache_dir", "workers", "on_bad_recording"):
+        for k in INGEST_ONLY_KEYS:
             d.pop(k)
         # which COCO file holds the boxes changes nothing: their content keys each shard
         images = {m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()}

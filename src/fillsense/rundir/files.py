@@ -1,5 +1,105 @@
-"""Names of the files in a run directory that more than one app reads (train writes them,
-report reads them; both without importing each other)."""
+"""The names of a run directory's files, what counts as a run's result, and the small readers
+and writers that more than one app shares (train writes a run; report, predict and
+robustness read it, none importing another). Torch-free: the standard library only.
 
+A run directory (``python -m fillsense.train``; a sweep job's is Hydra's ``subdir``)::
+
+    .hydra/                      Hydra's composed config and overrides (a job started)
+    split.json                   the validation split (written first: a run started)
+    config.yaml                  the resolved config                \\
+    model.json                   the model's inputs and nets         | what predict and
+    normalisation.npz            the inputs' normalisation           | robustness rebuild
+    checkpoints/final.pt         the trained weights                /  the model from
+    checkpoints/last.ckpt        Lightning's last epoch: a killed run resumes from it
+    metrics.json                 the result (written last: a run finished)
+    predictions.csv              each validation sample's prediction
+    hparams.yaml, events.out.tfevents.*   TensorBoard's (logger=tensorboard)
+    nets/<net>/                  the learning curves of the unimodal nets the run trained
+    FAILED.txt                   a failed run's error and traceback
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+METRICS = "metrics.json"
+PREDICTIONS = "predictions.csv"
+SPLIT = "split.json"
+MODEL = "model.json"
+CONFIG = "config.yaml"
+NORMALISATION = "normalisation.npz"
+HPARAMS = "hparams.yaml"  # TensorBoard's hyperparameters
+TENSORBOARD_EVENTS = "events.out.tfevents.*"  # a glob pattern: TensorBoard's event files
+CHECKPOINTS = "checkpoints"  # a folder
+FINAL = "final.pt"  # the trained weights, a state dict (in CHECKPOINTS)
+LAST = "last.ckpt"  # Lightning's checkpoint of the last epoch (in CHECKPOINTS)
+FINAL_CHECKPOINT = f"{CHECKPOINTS}/{FINAL}"  # relative to the run directory
+LAST_CHECKPOINT = f"{CHECKPOINTS}/{LAST}"
 # A run that failed: the error and traceback. A sweep job's failure stays beside its config.
 FAILURE_MARKER = "FAILED.txt"
+NETS = "nets"  # a folder: the learning curves of the unimodal nets the run trained
+HYDRA = ".hydra"  # a folder: Hydra's record of a job (its config and overrides)
+
+# What a run writes as its result; a run directory holds them for its current config or not at all.
+RESULTS = (
+    METRICS,
+    PREDICTIONS,
+    SPLIT,
+    MODEL,
+    CONFIG,
+    NORMALISATION,
+    HPARAMS,
+    TENSORBOARD_EVENTS,  # the old config's curves and hparams
+)
+
+
+class RunDirError(ValueError):
+    """A run directory, or a sweep of them, that cannot be read as one; says why."""
+
+
+def read_json(path: Path, what: str | None = None, required: tuple[str, ...] = ()) -> dict:
+    """A run's JSON file (``path``), with ``required`` keys; RunDirError names the file and
+    what is wrong with it (``what``: what it should be, default its name), FileNotFoundError
+    where there is none."""
+    what = what or f"a run's {Path(path).name}"
+    try:
+        data = json.loads(Path(path).read_text())
+        if not isinstance(data, dict):
+            raise TypeError(f"a {type(data).__name__}, not an object")
+        for key in required:
+            data[key]  # noqa: B018 - a file without them is not a run's
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{path}: not {what} ({type(e).__name__}: {e})") from None
+    return data
+
+
+def read_metrics(run_dir: Path, required: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A run's metrics.json (``strategies.metrics.FillMetrics.write``)."""
+    return read_json(Path(run_dir) / METRICS, required=required)
+
+
+def read_model_info(run_dir: Path) -> dict[str, Any]:
+    """A trained run's model.json (``apps.train.save_run_info``)."""
+    return read_json(Path(run_dir) / MODEL)
+
+
+def write_failure(run_dir: Path, text: str) -> None:
+    """Mark ``run_dir`` failed: the error (its last line what the report quotes)."""
+    (Path(run_dir) / FAILURE_MARKER).write_text(text)
+
+
+def failure(run_dir: Path) -> str:
+    """A failed run's error: the last line of its marker ("?" where it is empty)."""
+    text = (Path(run_dir) / FAILURE_MARKER).read_text().strip().splitlines()
+    return text[-1] if text else "?"
+
+
+def clear_results(run_dir: Path) -> None:
+    """Remove a run's result, TensorBoard events and checkpoints (another config's)."""
+    for pattern in RESULTS:
+        for path in Path(run_dir).glob(pattern):
+            path.unlink(missing_ok=True)
+    shutil.rmtree(Path(run_dir) / CHECKPOINTS, ignore_errors=True)  # never resume from it

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,9 +10,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from fillsense import __version__
+from fillsense.rundir import files
+from fillsense.rundir.files import RunDirError
+from fillsense.rundir.scan import finished_runs, finished_trained_runs, group_runs, mean_std
 
 
-class RunError(ValueError):
+class RunError(RunDirError):
     """A directory that is not a usable trained run; says what is missing."""
 
 
@@ -35,27 +37,20 @@ class TrainedRun:
         return self.info["class_names"]
 
 
-def find_run(path: Path, strategy: str | None = None) -> Path:
-    """``path`` itself, or the best finished run of that strategy below a sweep directory."""
-    return pick_run(path, strategy)[0]
-
-
 def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
-    """``find_run`` and why it picked that run. In a sweep over both splits the best
-    validation accuracy is a sample-split run's, which saw other frames of its validation
-    lifts (leaky): the lifts-held-out runs (``data.split.method=recording``) are preferred."""
-    if (path / "model.json").exists():
+    """``path`` itself, or the best finished run (of ``strategy``) below a sweep directory,
+    and why it picked that run. In a sweep over both splits the best validation accuracy is
+    a sample-split run's, which saw other frames of its validation lifts (leaky): the
+    lifts-held-out runs (``data.split.method=recording``) are preferred."""
+    if (path / files.MODEL).exists():
         return path, "the run given"
-    runs = []
-    for m in sorted(path.rglob("metrics.json")):
-        info = json.loads(m.read_text())
-        if strategy and info.get("strategy") != strategy:
-            continue
-        if (m.parent / "model.json").exists():
-            runs.append((m.parent, info))
+    try:
+        runs = finished_trained_runs(path, strategy)
+    except RunDirError as e:
+        raise RunError(str(e)) from None
     if not runs:
         raise RunError(
-            f"{path}: no trained run (model.json + checkpoints/final.pt)"
+            f"{path}: no trained run ({files.MODEL} + {files.FINAL_CHECKPOINT})"
             + (f" of strategy {strategy}" if strategy else "")
             + "; train one with python -m fillsense.train"
         )
@@ -79,31 +74,20 @@ def group_note(sweep: Path, best: Path) -> str:
     """The picked run's group (the report's: strategy, senses, variant and split, over
     seeds) as mean +- std: the best of several runs is a maximum, which overstates what the
     picked model will do on new lifts; its group's mean does not."""
-    from fillsense.apps.report import ReportError, collect, summarise, variants
-
     optimistic = "the maximum over runs is optimistic"
     try:
-        runs, _ = collect(sweep)
-        rows, _ = summarise(runs)
-    except (ReportError, KeyError) as e:
+        runs = finished_runs(sweep)
+    except RunDirError as e:
         return f"its group's mean over seeds is unknown ({e}); {optimistic}"
     picked = next(m for m in runs if m["path"] == best)
-    variant = variants(runs)[picked["run_dir"]]
+    group = group_runs(runs).group_of(picked)
+    mean, std = mean_std([m["accuracy"] for m in group.runs])
     senses = "+".join(picked["modalities"])
-    # the split as the report reads it: metrics.json's, else the config's
-    split = picked.get("split", (picked.get("config") or {}).get("data.split.method"))
-    (row,) = [
-        r
-        for r in rows
-        if (r["strategy"], r["variant"], r["split"]) == (picked["strategy"], variant, split)
-        and r["modalities"] in ("", senses)  # the report names senses only where they vary
-        and picked["seed"] in r["seeds"]
-    ]
-    group = f"{picked['strategy']} ({senses})" + (f" [{variant}]" if variant else "")
-    n = row["n_runs"]
+    name = f"{group.strategy} ({senses})" + (f" [{group.variant}]" if group.variant else "")
+    n = len(group.runs)
     return (
-        f"its group, {group} over {n} seed{'s' * (n != 1)}: "
-        f"{row['mean']:.1f} ± {row['std']:.1f} %; {optimistic}, "
+        f"its group, {name} over {n} seed{'s' * (n != 1)}: "
+        f"{mean:.1f} ± {std:.1f} %; {optimistic}, "
         "expect about the group's mean on new lifts"
     )
 
@@ -114,13 +98,15 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
 
     path, picked = pick_run(Path(path), strategy)
     try:
-        info = json.loads((path / "model.json").read_text())
-        cfg = OmegaConf.load(path / "config.yaml")
-        state = torch.load(path / "checkpoints" / "final.pt", weights_only=True)
-        with np.load(path / "normalisation.npz") as z:
+        info = files.read_model_info(path)
+        cfg = OmegaConf.load(path / files.CONFIG)
+        state = torch.load(path / files.FINAL_CHECKPOINT, weights_only=True)
+        with np.load(path / files.NORMALISATION) as z:
             norm = {m: (z[f"{m}_mean"], z[f"{m}_std"]) for m in info["dims"]}
     except FileNotFoundError as e:
         raise RunError(f"{path}: incomplete run, {Path(e.filename).name} is missing") from None
+    except RunDirError as e:  # a model.json that does not parse
+        raise RunError(str(e)) from None
     major = lambda v: v.split(".")[0]  # noqa: E731
     if major(info.get("fillsense_version", "0")) != major(__version__):
         raise RunError(

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
+from fillsense.rundir.files import METRICS, PREDICTIONS
 from fillsense.strategies.calibration import calibration
 from fillsense.strategies.voting import UNDECIDED, prediction_name
 from fillsense.utils.atomic import atomic_path
@@ -196,7 +197,7 @@ class FillMetrics(L.Callback):
             "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
             "modality_calibration": r["modality_calibration"],
         }
-        _atomic_write(run_dir / "metrics.json", lambda f: json.dump(metrics, f, indent=2))
+        _atomic_write(run_dir / METRICS, lambda f: json.dump(metrics, f, indent=2))
         rec = r["records"]
         mods = list(rec["modality_probs"])
         prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
@@ -226,5 +227,5 @@ class FillMetrics(L.Callback):
                     ]
                 )
 
-        _atomic_write(run_dir / "predictions.csv", rows)
+        _atomic_write(run_dir / PREDICTIONS, rows)
         return metrics

@@ -12,6 +12,7 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
 from fillsense.ingest.data_config import DataConfigError
+from fillsense.rundir.keys import dirname_excludes
 from fillsense.utils.paths import CONF_DIR
 
 
@@ -26,6 +27,9 @@ def sense_subsets(senses: Sequence[str]) -> str:
 
 
 OmegaConf.register_new_resolver("fillsense.subsets", sense_subsets, replace=True)
+# the overrides a sweep job's directory name leaves out (conf/train.yaml: hydra.job.config.
+# override_dirname.exclude_keys), from the one list of what changes no result
+OmegaConf.register_new_resolver("fillsense.dirname_excludes", dirname_excludes, replace=True)
 
 
 def compose_config(name: str, overrides: list[str] | None = None) -> DictConfig:

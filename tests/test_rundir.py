@@ -1,0 +1,79 @@
+"""The run directory's format in one place (issue #23): its scan reads no torch, and what
+changes no result is one list, which the config hash, the sweep's directory names and the
+cache key all follow."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+from hydra import compose, initialize_config_dir
+
+from fillsense.apps.train import config_content, config_hash
+from fillsense.ingest import IngestSettings, ingest_settings, parse_data_config
+from fillsense.rundir.keys import (
+    DIRNAME_EXCLUDES,
+    INGEST_ONLY_KEYS,
+    NET_KEY_IGNORES,
+    RUN_ONLY_KEYS,
+)
+from fillsense.utils.compose import compose_config, data_config
+from fillsense.utils.paths import CONF_DIR
+
+
+def test_the_scan_and_the_report_import_no_torch():
+    """A sweep copied off a cluster is scanned and reported where no torch is installed."""
+    code = (
+        "import sys, fillsense.rundir.scan, fillsense.rundir.files, fillsense.rundir.keys, "
+        "fillsense.apps.report; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_what_changes_no_result_is_one_list():
+    # the sweep's directory names leave out the list's keys (conf/train.yaml resolves it)
+    overrides = ["threads=3", "store_dir=/elsewhere", "isolate_jobs=false", "seed=4"]
+    overrides += ["data.dataset_dir=/data", "data.cache_dir=/cache", "reuse_only=true"]
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides, return_hydra_config=True)
+    job = cfg.hydra.job
+    assert list(job.config.override_dirname.exclude_keys) == list(DIRNAME_EXCLUDES)
+    assert job.override_dirname == "reuse_only=true,seed=4"
+    # the config hash leaves out the run-only keys, each a key of the train config
+    default = compose_config("train")
+    assert set(RUN_ONLY_KEYS) <= set(default) and not set(RUN_ONLY_KEYS) & set(
+        config_content(default)
+    )
+    how = ["threads=3", "store_dir=/elsewhere", "isolate_jobs=false", "reuse_only=true"]
+    assert config_hash(compose_config("train", how)) == config_hash(default)
+    # the cache key (the settings' fingerprint) leaves out where and how ingestion runs
+    fields = {f.name for f in dataclasses.fields(IngestSettings)}
+    assert set(INGEST_ONLY_KEYS) <= fields
+    here = ingest_settings(parse_data_config(data_config("/a/data", "/a/cache")))
+    there = dataclasses.replace(
+        here, dataset_dir="/b", cache_dir="/c", workers=7, on_bad_recording="skip"
+    )
+    assert here.fingerprint() == there.fingerprint()
+    assert not set(INGEST_ONLY_KEYS) & set(here.fingerprint())
+    # a net's store key leaves out keys of a sense's recipe
+    recipe = default.unimodal.tactile
+    assert set(NET_KEY_IGNORES) <= set(recipe)
+
+
+def test_the_papers_figure_is_beside_the_config_it_was_measured_under():
+    """Mid fusion's figure is of in-sample stacking: ``stacking.method``, or an older run's
+    ``strategy.stacking``."""
+    from fillsense.apps.report import PAPER, PAPER_CLASSES, PAPER_SENSES, _paper
+
+    def paper(flat: dict):
+        return _paper("mid_fusion", list(PAPER_SENSES), flat, list(PAPER_CLASSES))
+
+    figure = PAPER["mid_fusion"]["figure"]
+    assert paper({"stacking.method": "in_sample"}) == figure
+    assert paper({"strategy.stacking": "in_sample"}) == figure  # an older run's name
+    assert paper({"stacking.method": "cross_fit", "strategy.stacking": "in_sample"}) is None
+    assert paper({"stacking.method": "cross_fit"}) is None and paper({}) is None
+    assert _paper("tactile", ["tactile"], {}, list(PAPER_CLASSES)) == PAPER["tactile"]["figure"]

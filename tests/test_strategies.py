@@ -13,8 +13,8 @@ from hydra.utils import get_class
 from omegaconf import OmegaConf
 
 from conftest import run_cli, train_config
-from fillsense.apps.report import strategy_order
 from fillsense.apps.train import run
+from fillsense.rundir.scan import strategy_order
 from fillsense.strategies.build import StrategyError
 from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote

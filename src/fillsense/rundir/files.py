@@ -60,19 +60,18 @@ class RunDirError(ValueError):
     """A run directory, or a sweep of them, that cannot be read as one; says why."""
 
 
-def read_json(path: Path, what: str | None = None, required: tuple[str, ...] = ()) -> dict:
-    """A run's JSON file (``path``), with ``required`` keys; RunDirError names the file and
-    what is wrong with it (``what``: what it should be, default its name), FileNotFoundError
-    where there is none."""
-    what = what or f"a run's {Path(path).name}"
+def read_json(path: Path, required: tuple[str, ...] = ()) -> dict:
+    """A run's JSON file (``path``), an object with the ``required`` keys: RunDirError names
+    the file and what is wrong with it; FileNotFoundError where there is none."""
+    path = Path(path)
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(path.read_text())
         if not isinstance(data, dict):
             raise TypeError(f"a {type(data).__name__}, not an object")
         for key in required:
             data[key]  # noqa: B018 - a file without them is not a run's
     except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
-        raise RunDirError(f"{path}: not {what} ({type(e).__name__}: {e})") from None
+        raise RunDirError(f"{path}: not a run's {path.name} ({type(e).__name__}: {e})") from None
     return data
 
 

@@ -19,6 +19,8 @@ from torch import nn
 from fillsense.data import FillDataModule
 from fillsense.ingest import DataConfigError
 from fillsense.nets import use_channels_last
+from fillsense.rundir import files
+from fillsense.rundir.keys import NET_KEY_IGNORES
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import UnimodalInference
@@ -150,7 +152,7 @@ class UnimodalTraining:
             "net": {
                 k: v
                 for k, v in OmegaConf.to_container(self.ucfg, resolve=True).items()
-                if k != "batches_per_read"
+                if k not in NET_KEY_IGNORES
             },
         }
         precision = str(self.cfg.trainer.get("precision", "32-true"))
@@ -404,7 +406,10 @@ class UnimodalTraining:
         if self.store.log_dir is None:
             return False
         return TensorBoardLogger(
-            save_dir=str(self.store.log_dir), name="nets", version=version, default_hp_metric=False
+            save_dir=str(self.store.log_dir),
+            name=files.NETS,
+            version=version,
+            default_hp_metric=False,
         )
 
     def _trainer(self, epochs: int, logger, callbacks: list) -> L.Trainer:

@@ -101,7 +101,7 @@ def main() -> None:
     def unimodal(m):
         net = instantiate(
             cfg.unimodal[m].net,
-            **net_inputs(dm.config.kind(m), dm.dims[m]),
+            **net_inputs(dm.config.sense_type(m), dm.dims[m]),
             num_classes=nc,
         )
         return Classifier(
@@ -114,10 +114,10 @@ def main() -> None:
         net = instantiate(
             cfg.strategy.net,
             dims=dm.dims,
-            images=[m for m in dm.dims if dm.config.kind(m) == "image"],
+            images=[m for m in dm.dims if dm.config.sense_type(m) == "image"],
             num_classes=nc,
         )
-        shapes = {m: sample_shape(dm.config.kind(m), dm.dims[m]) for m in dm.dims}
+        shapes = {m: sample_shape(dm.config.sense_type(m), dm.dims[m]) for m in dm.dims}
         return Classifier(
             SensorFusionInference(net, list(dm.dims), shapes),
             optimizer=instantiate(cfg.strategy.optimizer),

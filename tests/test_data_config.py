@@ -52,7 +52,9 @@ def test_the_shipped_config_parses_into_typed_sections(shipped):
     assert cfg.modalities == ("vision", "tactile", "proprio")
     assert isinstance(cfg.streams["vision"], ImageStream)
     assert cfg.streams["vision"].every_nth == 10 and cfg.images == ("vision",)
-    assert isinstance(cfg.streams["tactile"], VectorStream) and cfg.kind("tactile") == "vector"
+    assert (
+        isinstance(cfg.streams["tactile"], VectorStream) and cfg.sense_type("tactile") == "vector"
+    )
     assert cfg.held.method == "force" and cfg.held.smooth_s == 0.1
     assert cfg.ingest_workers == 2 and cfg.split.method == "recording"
     assert [t.name for t in cfg.topics()] == ["vision", "tactile", "proprio"]

@@ -175,7 +175,7 @@ def train_config(arm: dict, strategy: str, extra: list[str] | None = None):
 def test_the_senses_are_the_data_configs(arm):
     cfg = parse_data_config({**arm["data"], "seed": 0})
     assert cfg.modalities == tuple(SENSES) and cfg.images == ("scene",)
-    assert [cfg.kind(m) for m in SENSES] == ["image", "vector", "vector", "vector"]
+    assert [cfg.sense_type(m) for m in SENSES] == ["image", "vector", "vector", "vector"]
     meta = json.loads((arm["cache"] / "meta.json").read_text())
     assert meta["modalities"] == SENSES
     assert meta["dims"] == {"scene": [16, 16, 3], "wrist": [6], "fingers": [6], "joints": [6]}

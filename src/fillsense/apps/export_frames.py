@@ -255,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         topic, every_nth = args.topic, args.every_nth
         if topic is None or every_nth is None:
             data = parse_data_config(load_data_config(args.data))
-            images = [m for m in data.streams if data.kind(m) == "image"]
+            images = [m for m in data.streams if data.sense_type(m) == "image"]
             if args.sense is not None and args.sense not in images:
                 raise ExportError(
                     f"--sense {args.sense}: not an image sense of data config {args.data!r} "

@@ -57,7 +57,9 @@ def _settings(run: TrainedRun):
     if data.held.method == "manifest":
         # a new recording has no manifest row: find the held phase from the force sense
         force = data.held.modality
-        method = "force" if force in data.modalities and data.kind(force) == "vector" else "none"
+        method = (
+            "force" if force in data.modalities and data.sense_type(force) == "vector" else "none"
+        )
         log.warning(
             "the run used data.held.method=manifest; new recordings have no manifest, using %s",
             method,

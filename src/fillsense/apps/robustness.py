@@ -55,23 +55,23 @@ def _blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def corrupt(
-    batch: dict, modality: str, kind: str, level: float, norm, gen: torch.Generator
+    batch: dict, modality: str, corruption: str, level: float, norm, gen: torch.Generator
 ) -> dict:
     """A copy of ``batch`` with ``modality`` corrupted; level 0 changes nothing."""
     out = dict(batch)
-    if kind == "missing":
+    if corruption == "missing":
         out.pop(modality, None)
         return out
     x = batch[modality]
     if level == 0:
         return out
-    if kind == "gaussian":
+    if corruption == "gaussian":
         x = x + level * torch.randn(x.shape, generator=gen)
-    elif kind == "dropout":
+    elif corruption == "dropout":
         x = x * (torch.rand(x.shape, generator=gen) >= level)
-    elif kind == "blur":
+    elif corruption == "blur":
         x = _blur(x, level)
-    elif kind == "occlusion":
+    elif corruption == "occlusion":
         n, _, h, w = x.shape
         side = int(round(level * min(h, w)))
         x = x.clone()
@@ -79,12 +79,12 @@ def corrupt(
             y0 = int(torch.randint(0, h - side + 1, (1,), generator=gen))
             x0 = int(torch.randint(0, w - side + 1, (1,), generator=gen))
             x[i, :, y0 : y0 + side, x0 : x0 + side] = 0.0
-    elif kind == "brightness":
+    elif corruption == "brightness":
         mean, std = (torch.from_numpy(a) for a in norm[modality])
         pixels = denormalise(x, mean, std, image=True) * (1 + level)
         x = normalise(pixels.clamp(0, 255), mean, std, image=True)
     else:
-        raise ValueError(f"unknown corruption {kind!r}")
+        raise ValueError(f"unknown corruption {corruption!r}")
     out[modality] = x
     return out
 
@@ -108,19 +108,19 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
     batches = list(dm.loader(dm.val_rows, shuffle=False, batch_size=512))
     rows = []
 
-    def accuracy(m: str, kind: str, level: float) -> float:
+    def accuracy(m: str, corruption: str, level: float) -> float:
         gen = torch.Generator().manual_seed(seed)
         right = total = 0
         with torch.no_grad():
             for b in batches:
-                pred = run.module.evaluate(corrupt(b, m, kind, level, dm.norm, gen)).pred
+                pred = run.module.evaluate(corrupt(b, m, corruption, level, dm.norm, gen)).pred
                 right += int((pred == b["label"]).sum())  # an abstention equals no label
                 total += len(pred)
         return right / total
 
     for m in modalities:
-        for kind, levels in LEVELS.items():
-            if kind in IMAGE_ONLY and dm.config.kind(m) != "image":
+        for corruption, levels in LEVELS.items():
+            if corruption in IMAGE_ONLY and dm.config.sense_type(m) != "image":
                 continue
             for level in levels:
                 rows.append(
@@ -129,9 +129,9 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
                         "modalities": "+".join(run.modalities),
                         "seed": int(run.cfg.seed),
                         "corrupted": m,
-                        "corruption": kind,
+                        "corruption": corruption,
                         "level": level,
-                        "accuracy": accuracy(m, kind, level),
+                        "accuracy": accuracy(m, corruption, level),
                     }
                 )
         if len(run.modalities) > 1 or m not in run.modalities:
@@ -192,15 +192,17 @@ def _plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    kinds = [k for k in LEVELS if any(r["corruption"] == k for r in rows)]
-    fig, axes = plt.subplots(1, len(kinds), figsize=(4 * len(kinds), 3.6), squeeze=False)
+    corruptions = [k for k in LEVELS if any(r["corruption"] == k for r in rows)]
+    fig, axes = plt.subplots(
+        1, len(corruptions), figsize=(4 * len(corruptions), 3.6), squeeze=False
+    )
     curves = defaultdict(dict)
-    for (*who, kind, level), accs in pooled(rows).items():
-        if kind != "missing":
-            curves[(kind, *who)][level] = accs
-    for ax, kind in zip(axes[0], kinds, strict=True):
+    for (*who, corruption, level), accs in pooled(rows).items():
+        if corruption != "missing":
+            curves[(corruption, *who)][level] = accs
+    for ax, corruption in zip(axes[0], corruptions, strict=True):
         for (k, *who), pts in sorted(curves.items()):
-            if k != kind:
+            if k != corruption:
                 continue
             levels = sorted(pts)
             ax.plot(
@@ -209,7 +211,7 @@ def _plot(rows: list[dict], path: Path) -> None:
                 marker="o",
                 label=_curve_label(*who),
             )
-        ax.set_title(kind)
+        ax.set_title(corruption)
         ax.set_xlabel("level")
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)

@@ -180,38 +180,38 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     torch.set_num_threads(job_threads(cfg.get("threads", "auto")))
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     s = cfg.strategy
-    kind = strategy_of(s)
-    modalities = kind.senses(cfg.modalities, list(cfg.data.modalities))
-    kind.check(modalities, list(cfg.data.modalities), cfg)
+    strategy = strategy_of(s)
+    modalities = strategy.senses(cfg.modalities, list(cfg.data.modalities))
+    strategy.check(modalities, list(cfg.data.modalities), cfg)
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")
     dm.save_split(run_dir / files.SPLIT)
     metrics_cb = FillMetrics(
         dm.class_names,
-        can_abstain=kind.can_abstain,
-        scores_are_probabilities=kind.scores_are_probabilities,
+        can_abstain=strategy.can_abstain,
+        scores_are_probabilities=strategy.scores_are_probabilities,
     )
     stamp = {"config_hash": config_hash(cfg), "cache": dm.meta["key"]}
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
     trainer = instantiate(
         cfg.trainer,
-        max_epochs=kind.epochs,
+        max_epochs=strategy.epochs,
         logger=logger,
         callbacks=[metrics_cb, _stamp_callback(stamp), *callbacks],
         default_root_dir=str(run_dir),
     )
     # the nets the store trains for this run log their learning curves under it
     store = ModelStore(cfg.store_dir, log_dir=run_dir if logger else None)
-    module, train_loader = kind.build(cfg, dm, store, modalities, world_size=trainer.world_size)
+    module, train_loader = strategy.build(cfg, dm, store, modalities, world_size=trainer.world_size)
     save_run_info(run_dir, cfg, dm, modalities, store.nets)
-    if (train_loader is not None) != kind.trains:
+    if (train_loader is not None) != strategy.trains:
         raise StrategyError(
-            f"strategy {s.name}: {s._target_} says trains={kind.trains} but its build gave "
+            f"strategy {s.name}: {s._target_} says trains={strategy.trains} but its build gave "
             f"{'a' if train_loader is not None else 'no'} training loader"
         )
-    if kind.trains:
+    if strategy.trains:
         # a run killed midway goes on from its last epoch (same run directory, same config)
         last = run_dir / files.LAST_CHECKPOINT
         resume = _resumable(last, stamp)

@@ -202,7 +202,7 @@ class FillDataModule(L.LightningDataModule):
         norm = {}
         for m, a in self.arrays.items():
             rows = self.train_rows
-            if self.config.kind(m) == "image":
+            if self.config.sense_type(m) == "image":
                 draw = min(len(rows), NORM_IMAGES)
                 rows = np.sort(self._normalisation_rng(m).choice(rows, draw, replace=False))
                 x = np.asarray(a[rows], np.float32) / 255.0

@@ -333,7 +333,7 @@ def _assemble(
             m: np.lib.format.open_memmap(
                 tmp / f"{m}.npy",
                 mode="w+",
-                dtype=np.uint8 if s.kind(m) == "image" else np.float32,
+                dtype=np.uint8 if s.sense_type(m) == "image" else np.float32,
                 shape=(n, *dims[m]),
             )
             for m in s.modalities

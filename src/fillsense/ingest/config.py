@@ -39,19 +39,12 @@ class IngestSettings:
         for k in INGEST_ONLY_KEYS:
             d.pop(k)
         # which COCO file holds the boxes changes nothing: their content keys each shard
-        images = {m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()}
-        del d["images"]
-        if set(images) <= {"vision"}:
-            # no camera, or one named vision: the form of the three fixed senses, whose keys
-            # (and so the caches, and the seeds of the nets trained on them) stay as they were
-            camera = images.get("vision")
-            d["vision_topic"] = camera["topic"] if camera else None
-            d["every_nth"] = camera["every_nth"] if camera else 1
-        else:
-            d["images"] = images
+        d["images"] = {
+            m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()
+        }
         return d
 
-    def kind(self, sense: str) -> str:
+    def sense_type(self, sense: str) -> str:
         return "image" if sense in self.images else "vector"
 
 

@@ -32,7 +32,7 @@ class ImageStream:
     around the container's COCO boxes (``annotations``, a file in the dataset folder) and
     resized."""
 
-    kind: ClassVar[str] = "image"
+    sense_type: ClassVar[str] = "image"
     topic: str
     every_nth: int
     annotations: str
@@ -42,7 +42,7 @@ class ImageStream:
 class VectorStream:
     """Numbers from one or more topics, concatenated in the order of ``sources``."""
 
-    kind: ClassVar[str] = "vector"
+    sense_type: ClassVar[str] = "vector"
     sources: tuple[Source, ...]
 
 
@@ -120,14 +120,14 @@ class DataConfig:
     device_cache_fraction: float
     device_cache_accelerator: str
 
-    def kind(self, sense: str) -> str:
+    def sense_type(self, sense: str) -> str:
         """The sense's type: ``image`` or ``vector`` (``SENSE_TYPES``)."""
-        return self.streams[sense].kind
+        return self.streams[sense].sense_type
 
     @property
     def images(self) -> tuple[str, ...]:
         """The selected image senses (cameras), in the order of ``modalities``."""
-        return tuple(m for m in self.modalities if self.kind(m) == "image")
+        return tuple(m for m in self.modalities if self.sense_type(m) == "image")
 
     def topics(self) -> list[Topic]:
         """Every topic of every configured stream, in config order (what inspect checks)."""
@@ -224,9 +224,9 @@ def _stream(name: str, cfg: Any) -> ImageStream | VectorStream:
         raise DataConfigError(f"{where} must be a mapping, got {cfg!r}")
     if "type" not in cfg:
         raise DataConfigError(f"{where}: missing key 'type' ({' or '.join(SENSE_TYPES)})")
-    kind = _choice(cfg["type"], f"{where}.type", tuple(SENSE_TYPES))
-    c = _section({k: v for k, v in cfg.items() if k != "type"}, where, SENSE_TYPES[kind])
-    if kind == "image":
+    sense_type = _choice(cfg["type"], f"{where}.type", tuple(SENSE_TYPES))
+    c = _section({k: v for k, v in cfg.items() if k != "type"}, where, SENSE_TYPES[sense_type])
+    if sense_type == "image":
         for key in ("topic", "annotations"):
             if not isinstance(c[key], str) or not c[key]:
                 raise DataConfigError(

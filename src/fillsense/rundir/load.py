@@ -114,7 +114,7 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
             f"is {__version__}; retrain the run"
         )
     try:
-        kind = strategy_of(cfg.strategy)
+        run_strategy = strategy_of(cfg.strategy)
     except StrategyError as e:
         raise RunError(f"{path}: {e}") from None
     from fillsense.ingest import DataConfigError
@@ -123,7 +123,9 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
     try:
         # the nets as the run's selection chose them (their capacity), not the recipe's default
         built = with_selected_nets(cfg, info.get("unimodal_nets"))
-        module = kind.skeleton(built, info["dims"], len(info["class_names"]), info["modalities"])
+        module = run_strategy.skeleton(
+            built, info["dims"], len(info["class_names"]), info["modalities"]
+        )
     except DataConfigError as e:
         raise RunError(
             f"{path}: its data config does not parse ({e}); a run of an older fillsense "

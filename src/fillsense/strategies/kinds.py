@@ -42,7 +42,7 @@ from fillsense.strategies.recipes import (
     check_selection,
     recipe_key,
     sample_shape,
-    sense_kinds,
+    sense_types,
     unimodal_recipe,
     unimodal_skeleton,
 )
@@ -144,7 +144,7 @@ class ModelSpec:
 
     @classmethod
     def of_data(cls, dm: FillDataModule, senses: list[str]) -> ModelSpec:
-        types = {m: dm.config.kind(m) for m in senses}
+        types = {m: dm.config.sense_type(m) for m in senses}
         return cls(sorted(senses), types, dict(dm.dims), dm.num_classes)
 
 
@@ -165,16 +165,16 @@ class SkeletonNets:
         self.cfg, self.spec = cfg, spec
 
     def net(self, sense: str) -> nn.Module:
-        kind = self.spec.types[sense]
-        ucfg = unimodal_recipe(self.cfg.unimodal, sense, kind)
-        return unimodal_skeleton(ucfg, kind, self.spec.dims[sense], self.spec.num_classes)
+        sense_type = self.spec.types[sense]
+        ucfg = unimodal_recipe(self.cfg.unimodal, sense, sense_type)
+        return unimodal_skeleton(ucfg, sense_type, self.spec.dims[sense], self.spec.num_classes)
 
     def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
         return [self.net(sense) for _ in range(k)]
 
 
 class Strategy(ABC):
-    """A kind of strategy."""
+    """A kind of strategy (its class; "kind" names nothing else in fillsense's code)."""
 
     fuses: ClassVar[bool] = True  # over two senses or more; False: exactly one
     trains: ClassVar[bool] = False  # the run fits the module (``trainer.fit``)
@@ -246,9 +246,9 @@ class Strategy(ABC):
                 f"strategy={modalities[0] if modalities else 'tactile'}"
             )
         if cfg is not None:
-            kinds = sense_kinds(cfg)
+            types = sense_types(cfg)
             for m in self.unimodal_nets(modalities):
-                key = recipe_key(cfg.unimodal, m, kinds[m])
+                key = recipe_key(cfg.unimodal, m, types[m])
                 check_batching(f"unimodal.{key}", cfg.unimodal[key])
                 check_selection(f"unimodal.{key}", cfg.unimodal[key])
 
@@ -298,7 +298,7 @@ class Strategy(ABC):
         self, cfg: DictConfig, dims: dict[str, list[int]], num_classes: int, modalities: list[str]
     ) -> Classifier:
         """The module with untrained weights, to load a run's checkpoint into."""
-        types = sense_kinds(cfg)
+        types = sense_types(cfg)
         spec = ModelSpec(
             sorted(modalities),
             {m: types[m] for m in modalities},

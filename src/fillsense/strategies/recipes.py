@@ -75,34 +75,34 @@ def check_selection(where: str, c: DictConfig) -> None:
         )
 
 
-def sense_kinds(cfg: DictConfig) -> dict[str, str]:
+def sense_types(cfg: DictConfig) -> dict[str, str]:
     """Every sense of a composed (or a run's) config and its type, ``image`` or ``vector``:
-    what its data config says (``DataConfig.kind``)."""
+    what its data config says (``DataConfig.sense_type``)."""
     data = parse_data_config(OmegaConf.to_container(cfg.data, resolve=True))
-    return {m: data.kind(m) for m in data.streams}
+    return {m: data.sense_type(m) for m in data.streams}
 
 
-def recipe_key(unimodal: DictConfig, sense: str, kind: str) -> str:
+def recipe_key(unimodal: DictConfig, sense: str, sense_type: str) -> str:
     """The entry of conf/unimodal/ that trains ``sense``: its own (``unimodal.<sense>``) where
     the recipe has one, else its type's (``unimodal.image``, ``unimodal.vector``)."""
-    return sense if sense in unimodal else kind
+    return sense if sense in unimodal else sense_type
 
 
-def unimodal_recipe(unimodal: DictConfig, sense: str, kind: str) -> DictConfig:
-    return unimodal[recipe_key(unimodal, sense, kind)]
+def unimodal_recipe(unimodal: DictConfig, sense: str, sense_type: str) -> DictConfig:
+    return unimodal[recipe_key(unimodal, sense, sense_type)]
 
 
-def net_inputs(kind: str, dims) -> dict[str, int]:
-    """The input keyword of a unimodal net builder for a sense of type ``kind`` and cache
+def net_inputs(sense_type: str, dims) -> dict[str, int]:
+    """The input keyword of a unimodal net builder for a sense of type ``sense_type`` and cache
     dims ``dims``: image side for the CNN, width for MLPs."""
-    return {"image_size": dims[0]} if kind == "image" else {"in_dim": dims[0]}
+    return {"image_size": dims[0]} if sense_type == "image" else {"in_dim": dims[0]}
 
 
-def sample_shape(kind: str, dims) -> tuple[int, ...]:
+def sample_shape(sense_type: str, dims) -> tuple[int, ...]:
     """The shape of one sample of a sense in a batch: the cache keeps an image as
     side x side x 3, a batch holds it channels first."""
     d = tuple(dims)
-    return (3, d[0], d[1]) if kind == "image" else d
+    return (3, d[0], d[1]) if sense_type == "image" else d
 
 
 def net_config(ucfg: DictConfig, chosen: dict | None) -> dict:
@@ -138,19 +138,19 @@ def with_optimizer(ucfg: DictConfig, settings: dict | None) -> DictConfig:
     return recipe
 
 
-def fallback_recipe(cfg: DictConfig, modality: str, kind: str) -> DictConfig:
+def fallback_recipe(cfg: DictConfig, modality: str, sense_type: str) -> DictConfig:
     """The paper recipe's entry for ``modality`` (``unimodal.fallback``, composed from
     conf/unimodal/paper.yaml): what a sense trains by where selection has nothing to hold
     out."""
     fallback = cfg.unimodal.get("fallback")
     if fallback is None:
         raise StrategyError(
-            f"unimodal.{recipe_key(cfg.unimodal, modality, kind)}.selection has too few "
+            f"unimodal.{recipe_key(cfg.unimodal, modality, sense_type)}.selection has too few "
             "training recordings to select on, and the recipe has no unimodal.fallback (the "
             "paper recipe, conf/unimodal/selected.yaml's defaults): add it, or use "
             "unimodal=paper"
         )
-    return unimodal_recipe(fallback, modality, kind)
+    return unimodal_recipe(fallback, modality, sense_type)
 
 
 def with_selected_nets(cfg: DictConfig, nets: dict[str, dict] | None) -> DictConfig:
@@ -160,23 +160,25 @@ def with_selected_nets(cfg: DictConfig, nets: dict[str, dict] | None) -> DictCon
     if not nets:
         return cfg
     cfg = cfg.copy()
-    kinds = sense_kinds(cfg)
+    types = sense_types(cfg)
     with open_dict(cfg):
         for sense, net in nets.items():
-            entry = unimodal_recipe(cfg.unimodal, sense, kinds[sense]).copy()
+            entry = unimodal_recipe(cfg.unimodal, sense, types[sense]).copy()
             entry.net = OmegaConf.create(net)
             cfg.unimodal[sense] = entry
     return cfg
 
 
 def unimodal_skeleton(
-    ucfg: DictConfig, kind: str, dims, num_classes: int, net: dict | None = None
+    ucfg: DictConfig, sense_type: str, dims, num_classes: int, net: dict | None = None
 ) -> nn.Module:
-    """The recipe's untrained net of a sense of type ``kind`` and cache dims ``dims`` (``net``:
-    the builder config its selection chose, else the recipe's ``net``); wrapped in a
+    """The recipe's untrained net of a sense of type ``sense_type`` and cache dims ``dims``
+    (``net``: the builder config its selection chose, else the recipe's ``net``); wrapped in a
     temperature when the recipe calibrates (``calibrate: true``), so that the temperature is
     stored with the weights."""
     built = instantiate(
-        net if net is not None else ucfg.net, **net_inputs(kind, dims), num_classes=num_classes
+        net if net is not None else ucfg.net,
+        **net_inputs(sense_type, dims),
+        num_classes=num_classes,
     )
     return TemperatureScaled(built) if ucfg.get("calibrate") else built

@@ -132,7 +132,7 @@ class UnimodalTraining:
 
     def __init__(self, cfg: DictConfig, dm: FillDataModule, store: ModelStore, sense: str) -> None:
         self.cfg, self.dm, self.store, self.sense = cfg, dm, store, sense
-        self.sense_type = dm.config.kind(sense)
+        self.sense_type = dm.config.sense_type(sense)
         self.ucfg = unimodal_recipe(cfg.unimodal, sense, self.sense_type)
         self.where = f"unimodal.{recipe_key(cfg.unimodal, sense, self.sense_type)}"
 

@@ -28,7 +28,7 @@ def _sweep(cfg: dict, sweep: Path, store: Path, cache: Path, *extra: str):
         f"data.cache_dir={cache}",
         "data.ingest_workers=2",
         f"store_dir={store}",
-        *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
+        *[o for o in TINY_TRAINING if not o.startswith("strategy.")],
         *extra,
     )
 
@@ -185,7 +185,7 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
             f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={store}",
-            *[o.replace("strategy.", "++strategy.") for o in TINY_TRAINING],
+            *[o for o in TINY_TRAINING if not o.startswith("strategy.")],
             "stacking.folds=2",
             f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
             "run:'${strategy.name}',target:mid_fusion}",

@@ -4,6 +4,8 @@ strategy the list names but conf/strategy/ lacks fails here, not hours into a sw
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
@@ -126,3 +128,29 @@ def test_a_strategy_config_is_strict_and_the_old_stacking_keys_are_aliases(caplo
     assert strategy_of(new.strategy).name == "mid_fusion"
     with pytest.raises(StrategyError, match="moved to the stacking group"):
         strategy_of(compose_config("train", ["strategy=tactile", "+strategy.stacking=x"]).strategy)
+
+
+def test_every_app_has_a_console_script_and_a_module_entry_point():
+    """Each module of fillsense/apps/ runs as ``fillsense-<app>`` (pyproject's scripts) and as
+    ``python -m fillsense.<app>`` (an entry-point module that calls the app's main)."""
+    import importlib.util
+
+    import tomllib
+
+    import fillsense.apps
+
+    apps_dir = Path(fillsense.apps.__file__).parent
+    apps = sorted(p.stem for p in apps_dir.glob("*.py") if p.stem != "__init__")
+    assert len(apps) == 8, apps
+    pyproject = tomllib.loads((apps_dir.parents[2] / "pyproject.toml").read_text())
+    scripts = pyproject["project"]["scripts"]
+    assert scripts == {
+        f"fillsense-{app.replace('_', '-')}": f"fillsense.apps.{app}:main" for app in apps
+    }
+    for app in apps:
+        module = (
+            f"fillsense.{app}" if app not in ("simulate", "ingest") else f"fillsense.{app}.__main__"
+        )
+        spec = importlib.util.find_spec(module)
+        assert spec is not None, module
+        assert f"from fillsense.apps.{app} import main" in Path(spec.origin).read_text()

@@ -297,3 +297,34 @@ def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path):
             ),
             tmp_path / "r",
         )
+
+
+def test_a_new_vote_rule_is_one_class_in_one_place(monkeypatch):
+    """A toy rule (the most confident sense decides), registered once: a Vote strategy named
+    with it says what the rule says (abstains, probabilities) and votes by it."""
+    from omegaconf import OmegaConf
+
+    from fillsense.strategies import voting
+    from fillsense.strategies.inference import VoteInference
+
+    class MostConfident(voting.VoteRule):
+        name = "most_confident"
+
+        def __call__(self, probs, log_prior):
+            best = probs.max(-1).values.argmax(0)  # (N,) the most confident sense
+            scores = probs[best, torch.arange(probs.shape[1])]
+            return scores.argmax(-1), scores
+
+    monkeypatch.setitem(voting.VOTE_RULES, "most_confident", MostConfident)
+    node = OmegaConf.create(
+        {"_target_": "fillsense.strategies.kinds.Vote", "name": "toy", "modalities": ["a", "b"]}
+        | {"rule": "most_confident"}
+    )
+    vote = strategy_of(node)
+    assert not vote.can_abstain and vote.scores_are_probabilities
+    nets = {m: torch.nn.Identity() for m in ("a", "b")}  # logits in
+    model = VoteInference(nets, vote.rule)
+    out = model.evaluate(
+        {"a": torch.tensor([[0.6, 0.3, 0.1]]).log(), "b": torch.tensor([[0.1, 0.8, 0.1]]).log()}
+    )
+    assert out.pred.tolist() == [1] and torch.allclose(out.scores, torch.tensor([[0.1, 0.8, 0.1]]))

@@ -33,6 +33,10 @@ SELECTED = JOINTS[29::-3]  # the data config reads 10 of them, by name, in anoth
 TACTILE_TOPICS = [f"/gripper/{f}/wrench" for f in FINGERS]
 PROPRIO_TOPIC = "/arm/joint_states"
 SEED = 12
+# Each class's recordings are lifts of one of these containers in turn: every container holds
+# every class, and nothing of the signal depends on it (the Bayes rule does not change), so a
+# split that holds whole containers out keeps the known answer.
+CONTAINERS = ["jar_a", "jar_b", "jar_c"]
 
 
 def parameters() -> dict[str, dict[str, np.ndarray]]:
@@ -189,12 +193,19 @@ def write_dataset(out: Path) -> Path:
                         },
                         stamp + 3_000_000,
                     )
-            rows.append({"recording": rec, "label": CLASSES[c]})
+            container = CONTAINERS[r % len(CONTAINERS)]
+            rows.append({"recording": rec, "label": CLASSES[c], "container": container})
     with open(out / "manifest.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["recording", "label"])
+        w = csv.DictWriter(f, fieldnames=["recording", "label", "container"])
         w.writeheader()
         w.writerows(rows)
     return out
+
+
+def containers(dataset: Path) -> dict[str, str]:
+    """Each recording's container, from the dataset's manifest."""
+    with open(dataset / "manifest.csv", newline="") as f:
+        return {r["recording"]: r["container"] for r in csv.DictReader(f)}
 
 
 def data_config(dataset: Path, cache: Path) -> dict:
@@ -238,7 +249,13 @@ def data_config(dataset: Path, cache: Path) -> dict:
             "box_tolerance_ms": 400.0,
             "fixed_box": None,
         },
-        "split": {"method": "recording", "val_fraction": 0.2},
+        "split": {
+            "method": "recording",
+            "val_fraction": 0.2,
+            "group": None,
+            "folds": None,
+            "fold": 0,
+        },
         "seed": "${oc.select:seed,0}",
         "ingest_workers": 2,
         "on_bad_recording": "fail",

@@ -39,7 +39,10 @@ def test_recording_split_keeps_lifts_whole_and_every_class_in_val(
 
 
 def test_sample_split_is_the_papers_80_20(tiny_cache_cfg: dict):
-    dm = _dm(tiny_cache_cfg, split={"method": "sample", "val_fraction": 0.2})
+    dm = _dm(
+        tiny_cache_cfg,
+        split={"method": "sample", "val_fraction": 0.2, "group": None, "folds": None, "fold": 0},
+    )
     n = len(dm.index)
     assert len(dm.val_rows) == round(0.2 * n)
     assert len(set(dm.train_rows) | set(dm.val_rows)) == n
@@ -90,22 +93,31 @@ def test_a_new_split_method_is_one_splitter_in_one_place(tiny_cache_cfg: dict, m
         method, unit, keeps_lifts_whole = "latest_take", "recording", True
 
         def units(self, rows):
-            return self.recordings[rows]
+            return self.table.recordings[rows]
 
         def _holdout(self, rows, fraction, seed):
-            recs, labels = self.recordings[rows], self.labels[rows]
+            recs, labels = self.table.recordings[rows], self.labels[rows]
             latest = {c: max(recs[labels == c]) for c in np.unique(labels)}
             return np.flatnonzero([r == latest[c] for r, c in zip(recs, labels, strict=True)])
 
     monkeypatch.setitem(splits.SPLITTERS, "latest_take", LatestTake)
-    dm = _dm(tiny_cache_cfg, split={"method": "latest_take", "val_fraction": 0.2})
+    dm = _dm(
+        tiny_cache_cfg,
+        split={
+            "method": "latest_take",
+            "val_fraction": 0.2,
+            "group": None,
+            "folds": None,
+            "fold": 0,
+        },
+    )
     by_class = {}
     for r, c in zip(dm.recordings, dm.labels, strict=True):
         by_class.setdefault(c, set()).add(r)
     assert set(dm.recordings[dm.val_rows]) == {max(recs) for recs in by_class.values()}
     assert dm.split_info()["method"] == "latest_take"
     # one take per class is left for training: an inner set would take them all
-    with pytest.raises(DataConfigError, match="latest_take .* left an empty side"):
+    with pytest.raises(DataConfigError, match="by latest_take .* left an empty side"):
         dm.splitter.holdout(dm.train_rows, 0.2, seed=0, what="inner split")
     folds = dm.splitter.folds(dm.train_rows, 2, seed=0, knob="stacking.folds")
     assert sorted(np.concatenate(folds).tolist()) == dm.train_rows.tolist()
@@ -114,5 +126,17 @@ def test_a_new_split_method_is_one_splitter_in_one_place(tiny_cache_cfg: dict, m
     assert selection_plan(dm, ucfg, dm.train_rows, "unimodal.tactile.selection", warn=False) == {
         "fallback": "paper"
     }
-    with pytest.raises(DataConfigError, match=r"data.split.method must be one of \['latest_take"):
-        build_datamodule(tiny_cache_cfg | {"split": {"method": "fold", "val_fraction": 0.2}})
+    known = r"data.split.method must be one of \['group', 'latest_take'"
+    with pytest.raises(DataConfigError, match=known):
+        build_datamodule(
+            tiny_cache_cfg
+            | {
+                "split": {
+                    "method": "fold",
+                    "val_fraction": 0.2,
+                    "group": None,
+                    "folds": None,
+                    "fold": 0,
+                }
+            }
+        )

@@ -46,3 +46,46 @@ def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_pa
     # the Bayes-consistent vote on senses independent given the class
     assert got["product_vote"] >= ref["fusion"]["bayes"] - BAYES_MARGIN, (ref, table)
     assert got["product_vote"] >= ref["fusion"]["logistic"] - LOGISTIC_MARGIN, (ref, table)
+
+
+@pytest.mark.slow
+def test_containers_held_out_by_3_fold_cross_validation_end_to_end(known_answer, tmp_path):
+    """A grouped split by the manifest's container column over 3 folds: every strategy trains
+    on two containers and is validated on the third, and the report pools the folds, with no
+    code change (the known-answer signal does not depend on the container)."""
+    import csv
+    import json
+
+    from fillsense.apps.report import report
+
+    split = ["data.split.method=group", "data.split.group=container", "data.split.folds=3"]
+    quick = ["~logger", "unimodal=paper", "unimodal.tactile.epochs=1", "unimodal.proprio.epochs=1"]
+    sweep = tmp_path / "sweep"
+    strategies = ("tactile", "proprio", "hard_vote", "soft_vote", "product_vote")
+    for strategy in (*strategies, "mid_fusion", "sensor_fusion"):
+        trains = strategy in ("mid_fusion", "sensor_fusion")
+        for fold in range(3) if strategy == "tactile" else [1]:
+            extra = [*split, f"data.split.fold={fold}", *quick]
+            extra += ["strategy.epochs=1", "stacking.folds=2"] if trains else []
+            run_dir = sweep / f"{strategy}_fold{fold}"
+            m = run(known_answer_config(known_answer, strategy, extra), run_dir)
+            assert (m["split"], m["folds"], m["fold"], m["lifts_held_out"]) == (
+                "group=container",
+                3,
+                fold,
+                True,
+            )
+            info = json.loads((run_dir / "split.json").read_text())
+            manifest = knownanswer.containers(known_answer["dataset"])
+            held = {manifest[r] for r in info["val_recordings"]}
+            trained = {manifest[r] for r in set(manifest) - set(info["val_recordings"])}
+            assert len(held) == 1 and not held & trained, (strategy, fold, held)
+    report(sweep, plots=False)
+    with open(sweep / "table.csv") as f:
+        table = {r["strategy"]: r for r in csv.DictReader(f)}
+    assert set(table) == {*strategies, "mid_fusion", "sensor_fusion"}
+    assert {r["split"] for r in table.values()} == {"group=container, 3 folds"}
+    assert table["tactile"]["n_runs"] == "3" and table["tactile"]["per_lift_mean"]
+    md = (sweep / "report.md").read_text()
+    assert "whole containers held out (split=group, group=container), 3 folds" in md
+    assert "## Per fold" in md

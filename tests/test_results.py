@@ -34,14 +34,16 @@ def test_the_paper_experiment_runs_the_papers_mid_fusion():
 def test_cross_fit_folds_are_stratified_by_class():
     """Every fold holds out recordings (or samples) of every class that has enough of them,
     so no fold net misses a class."""
-    from fillsense.data.splits import SPLITTERS
+    from fillsense.data.splits import SPLITTERS, SplitTable
+    from fillsense.ingest.data_config import SplitConfig
 
     n_classes, per_class, frames = 7, 3, 4
     recordings = np.repeat([f"r{i:02d}" for i in range(n_classes * per_class)], frames)
     labels = np.repeat(np.arange(n_classes).repeat(per_class), frames)
     rows = np.arange(len(labels))
     for method in ("recording", "sample"):
-        splitter = SPLITTERS[method](recordings, labels, [str(c) for c in range(n_classes)])
+        table = SplitTable(labels, [str(c) for c in range(n_classes)], {"recording": recordings})
+        splitter = SPLITTERS[method](table, SplitConfig(method, 0.2, None, None, 0))
         for seed in range(5):
             folds = splitter.folds(rows, 3, seed, "stacking.folds")
             assert np.array_equal(np.sort(np.concatenate(folds)), rows)

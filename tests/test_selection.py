@@ -28,7 +28,11 @@ from fillsense.utils.reliability import RELIABILITY_KEYS, pooled_ece
 
 @pytest.mark.parametrize("method", ["recording", "sample"])
 def test_the_inner_split_is_carved_from_the_training_split_by_the_outer_rule(known_answer, method):
-    data = {**known_answer["data"], "seed": 0, "split": {"method": method, "val_fraction": 0.2}}
+    data = {
+        **known_answer["data"],
+        "seed": 0,
+        "split": {"method": method, "val_fraction": 0.2, "group": None, "folds": None, "fold": 0},
+    }
     dm = build_datamodule(data, load=["tactile"])
     dm.setup("fit")
     fit, inner = dm.splitter.holdout(dm.train_rows, 0.25, seed=5)
@@ -348,7 +352,13 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
     data = {
         **known_answer["data"],
         "seed": 0,
-        "split": {"method": "recording", "val_fraction": 0.2},
+        "split": {
+            "method": "recording",
+            "val_fraction": 0.2,
+            "group": None,
+            "folds": None,
+            "fold": 0,
+        },
     }
     dm = build_datamodule(data, load=["tactile"])
     dm.setup("fit")

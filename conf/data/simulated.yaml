@@ -61,8 +61,16 @@ preprocess:
                            #   predict uses for a new bag that has no annotations
 
 split:
-  method: recording        # recording (whole lifts, stratified by class) | sample (paper 80:20)
-  val_fraction: 0.2
+  # recording: whole lifts held out, stratified by class (the default); sample: the paper's
+  # random 80:20 over samples; group: whole groups of a manifest column held out (group:
+  # instance holds out containers never seen in training; data/splits.py)
+  method: recording
+  val_fraction: 0.2        # the held-out share (without folds)
+  group: null              # method=group: the manifest column (instance, container, session, ...)
+  # k-fold cross-validation over the method's units: folds: k, and fold: i picks the validation
+  # fold (each unit held out once over fold=0..k-1; sweep it like a seed: data.split.fold=range(0,k))
+  folds: null
+  fold: 0
 seed: ${oc.select:seed,0}
 
 ingest_workers: 2

@@ -26,10 +26,12 @@ from fillsense.rundir.scan import (
     collect,
     config_matches,
     group_runs,
+    lifts_held_out,
     mean_std,
     missing_runs,
     rank,
     run_config,
+    run_fold,
 )
 from fillsense.utils.atomic import atomic_path, write_text
 from fillsense.utils.plots import confusion_figure
@@ -83,7 +85,21 @@ PROTOCOLS = {
 
 
 def _protocol(split: str) -> str:
-    return PROTOCOLS.get(split, f"split={split}")
+    """A split's name in the tables: what it holds out, and its folds (``scan.split_name``)."""
+    base, _, folds = split.partition(", ")
+    if base in PROTOCOLS:
+        label = PROTOCOLS[base]
+    elif base.startswith("group="):
+        column = base.removeprefix("group=")
+        label = f"whole {column}s held out (split=group, group={column})"
+    else:
+        label = f"split={base}"
+    return label + (f", {folds}" if folds else "")
+
+
+def _unseen(split: str) -> bool:
+    """A split that holds out groups coarser than lifts (containers, instances, sessions)."""
+    return split.startswith("group=") and not split.startswith("group=recording")
 
 
 def _paper(
@@ -154,7 +170,8 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
             per[c] = float(np.mean(present)) * 100 if present else None
             if len(present) < len(vals):
                 absent[c] = len(vals) - len(present)
-        lifts = [lift_accuracy(predictions(m)) for m in kept] if key[3] == "recording" else []
+        whole = all(lifts_held_out(m) for m in kept)
+        lifts = [lift_accuracy(predictions(m)) for m in kept] if whole else []
         lifts = [x for x in lifts if x is not None]
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
         mean, std = mean_std([m["accuracy"] for m in kept])
@@ -170,6 +187,12 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "std": std,
                 "seeds": sorted(m["seed"] for m in kept),
                 "lift": mean_std(lifts) if lifts else None,
+                "lifts_held_out": whole,
+                # k-fold cross-validation: each fold's runs (over seeds), pooled above
+                "per_fold": {
+                    f: mean_std([m["accuracy"] for m in kept if run_fold(m) == f])
+                    for f in sorted({run_fold(m) for m in kept} - {None})
+                },
                 "paper": _paper(key[0], kept[0]["modalities"], run_config(kept[0]), names),
                 "per_class": per,
                 "absent": absent,
@@ -202,11 +225,15 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
         lines[(r["strategy"], r["modalities"], r["variant"])][r["split"]] = r
     any_variant = any(k[2] for k in lines)
     both = "sample" in splits and "recording" in splits
+    # containers never seen: the gap from lifts held out to whole groups held out
+    unseen = [s for s in splits if _unseen(s)] if "recording" in splits else []
+    lifted = [s for s in splits if any(r["lifts_held_out"] for r in rows if r["split"] == s)]
     header = ["strategy"] + (["senses"] if grouping["vary_modalities"] else [])
     header += ["variant"] if any_variant else []
     header += [f"{_protocol(s)} %" for s in splits]
     header += ["leakage gap (sample - recording)"] if both else []
-    header += ["per lift % (split=recording)"] if "recording" in splits else []
+    header += [f"unseen gap (recording - {s})" for s in unseen]
+    header += [f"per lift % (split={s})" for s in lifted]
     # the paper's column only where some row is the paper's task and method
     with_paper = any(r["paper"] for r in rows)
     header += ["paper Table 1 % (split=sample)"] if with_paper else []
@@ -227,12 +254,38 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
                 else None
             )
             cells.append("-" if gap is None else f"{gap:+.1f}")
-        if "recording" in splits:
-            cells.append(_pm(by_split["recording"]["lift"]) if "recording" in by_split else "-")
+        for s in unseen:
+            gap = (
+                by_split["recording"]["mean"] - by_split[s]["mean"]
+                if "recording" in by_split and s in by_split
+                else None
+            )
+            cells.append("-" if gap is None else f"{gap:+.1f}")
+        for s in lifted:
+            cells.append(_pm(by_split[s]["lift"]) if s in by_split else "-")
         paper = next((r["paper"] for r in by_split.values() if r["paper"]), None)
         cells += [_pm(paper)] if with_paper else []
         body.append(cells)
     return header, body
+
+
+def _fold_table(rows: list[dict], several: bool) -> list[str]:
+    """Under k-fold cross-validation, each fold's accuracy (mean ± std over its seeds): the
+    folds hold out other groups, so their spread is the split's own."""
+    folded = [r for r in rows if r["per_fold"]]
+    if not folded:
+        return []
+    k = max(len(r["per_fold"]) for r in folded)
+    header = ["strategy", *[f"fold {f}" for f in range(k)]]
+    body = [[_tag(r, several), *[_pm(r["per_fold"].get(f)) for f in range(k)]] for r in folded]
+    return [
+        "## Per fold (k-fold cross-validation, mean ± std over seeds)",
+        "",
+        "Each fold holds out other groups; the rows above pool folds and seeds.",
+        "",
+        *_md_table(header, body),
+        "",
+    ]
 
 
 def _text_table(header: list[str], body: list[list[str]]) -> str:
@@ -793,6 +846,7 @@ def report(sweep: Path, plots: bool = True) -> str:
         "",
         *_md_table(header, body),
         "",
+        *_fold_table(rows, several),
         "## Accuracy per class (%, each row's split)",
         "",
         "| strategy | " + " | ".join(names) + " |",

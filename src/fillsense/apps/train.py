@@ -229,7 +229,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "strategy": s.name,
         "modalities": modalities,
         "seed": int(cfg.seed),
-        "split": dm.split_method,
+        # the split's name (sample, recording, group=<column>) and whether it held lifts whole
+        "split": dm.splitter.protocol,
+        "lifts_held_out": dm.splitter.keeps_lifts_whole,
+        **(
+            {"fold": dm.config.split.fold, "folds": dm.config.split.folds}
+            if dm.config.split.folds
+            else {}
+        ),
         "recipe": cfg.unimodal.get("name"),  # conf/unimodal/: paper or selected
         # bad recordings its cache left out (data.on_bad_recording=skip), with their errors
         "skipped_recordings": dm.meta.get("skipped", {}),
@@ -248,7 +255,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 "strategy": s.name,
                 "modalities": ",".join(modalities),
                 "seed": int(cfg.seed),
-                "split": dm.split_method,
+                "split": dm.splitter.protocol,
                 "recipe": str(cfg.unimodal.get("name")),
             },
             {

@@ -22,7 +22,7 @@ from torch.utils.data import (
 
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.normalise import normalise
-from fillsense.data.splits import Splitter, splitter_class
+from fillsense.data.splits import SplitTable, Splitter, splitter_class
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -189,12 +189,15 @@ class FillDataModule(L.LightningDataModule):
         self.recordings = np.array([r["recording"] for r in rows])
         self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
         self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
-        self.splitter: Splitter = self._splitter_class(
-            self.recordings, self.labels, self.class_names
-        )
-        self.train_rows, self.val_rows = self.splitter.holdout(
-            np.arange(len(rows)), self.val_fraction, self.seed
-        )
+        manifest = self.meta["manifest"]  # each recording's row (cache format 2)
+        columns = {
+            col: np.array([manifest[r].get(col, "") for r in self.recordings])
+            for col in sorted({c for row in manifest.values() for c in row})
+        }
+        columns["recording"] = self.recordings
+        table = SplitTable(self.labels, self.class_names, columns)
+        self.splitter: Splitter = self._splitter_class(table, self.config.split)
+        self.train_rows, self.val_rows = self.splitter.outer(self.seed)
         self.norm = self._normalisation()
 
     def _normalisation(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -241,6 +244,12 @@ class FillDataModule(L.LightningDataModule):
             "method": self.split_method,
             "seed": self.seed,
             "val_fraction": self.val_fraction,
+            # what the method holds out whole, and which fold of how many (k-fold)
+            "protocol": self.splitter.protocol,
+            "group": self.config.split.group,
+            "folds": self.config.split.folds,
+            "fold": self.config.split.fold,
+            "lifts_held_out": self.splitter.keeps_lifts_whole,
             "cache": self.meta["key"],
             "n_train": int(len(self.train_rows)),
             "n_val": int(len(self.val_rows)),

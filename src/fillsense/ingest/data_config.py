@@ -96,6 +96,9 @@ class PreprocessConfig:
 class SplitConfig:
     method: str
     val_fraction: float
+    group: str | None  # method=group: the manifest column whose values are held out whole
+    folds: int | None  # k-fold cross-validation: k (val_fraction unused), or None
+    fold: int  # which of the k folds is the validation split
 
 
 @dataclass(frozen=True)
@@ -304,7 +307,20 @@ def _split(cfg: Any) -> SplitConfig:
     if not isinstance(method, str) or not method:
         # which methods exist is the splitters' to say (data/splits.py), when the data loads
         raise DataConfigError(f"data.split.method must name a split method, got {method!r}")
-    return SplitConfig(method, float(fraction))
+    group = c["group"]
+    if group is not None and (not isinstance(group, str) or not group):
+        raise DataConfigError(
+            f"data.split.group must be a column of the manifest (e.g. instance), got {group!r}"
+        )
+    folds, fold = c["folds"], c["fold"]
+    if folds is not None:
+        folds = _integer(folds, "data.split.folds", 2)
+    if not isinstance(fold, int) or isinstance(fold, bool) or not 0 <= fold < (folds or 1):
+        raise DataConfigError(
+            f"data.split.fold must be an integer in [0, data.split.folds) "
+            f"({'0' if folds is None else f'0..{folds - 1}'}), got {fold!r}"
+        )
+    return SplitConfig(method, float(fraction), group, folds, fold)
 
 
 def parse_data_config(data: dict[str, Any]) -> DataConfig:

@@ -12,7 +12,13 @@ from omegaconf import DictConfig, OmegaConf
 from fillsense import __version__
 from fillsense.rundir import files
 from fillsense.rundir.files import RunDirError
-from fillsense.rundir.scan import finished_runs, finished_trained_runs, group_runs, mean_std
+from fillsense.rundir.scan import (
+    finished_runs,
+    finished_trained_runs,
+    group_runs,
+    lifts_held_out,
+    mean_std,
+)
 
 
 class RunError(RunDirError):
@@ -41,7 +47,7 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
     """``path`` itself, or the best finished run (of ``strategy``) below a sweep directory,
     and why it picked that run. In a sweep over both splits the best validation accuracy is
     a sample-split run's, which saw other frames of its validation lifts (leaky): the
-    lifts-held-out runs (``data.split.method=recording``) are preferred."""
+    runs whose split held whole lifts out (recording, group splits) are preferred."""
     if (path / files.MODEL).exists():
         return path, "the run given"
     try:
@@ -55,14 +61,16 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
             + "; train one with python -m fillsense.train"
         )
     splits = {info.get("split") for _, info in runs}
-    held_out = [r for r in runs if r[1].get("split") == "recording"]
+    held_out = [r for r in runs if lifts_held_out(r[1])]  # whole lifts (or groups) held out
     pool = held_out or runs
+    held_splits = {str(info.get("split")) for _, info in held_out}
     best, info = max(pool, key=lambda r: r[1]["accuracy"])  # the first of equals
     why = f"the best of {len(pool)} runs" + (f" of {strategy}" if strategy else "")
     why += f" (validation accuracy {info['accuracy'] * 100:.1f} %, split={info.get('split')})"
     if held_out and len(splits) > 1:
         why += (
-            f"; of the lifts-held-out runs (split=recording), not the {len(runs) - len(pool)} "
+            f"; of the lifts-held-out runs (split={', '.join(sorted(held_splits))}), "
+            f"not the {len(runs) - len(pool)} "
             "sample-split runs, whose accuracy is inflated by frames of their validation lifts"
         )
     if len(pool) > 1:

@@ -25,8 +25,9 @@ from fillsense.utils.paths import CONF_DIR
 # What a metrics.json holds to be a run's.
 RUN_KEYS = ("strategy", "modalities", "seed", "accuracy", "class_names")
 SPLIT_KEY = "data.split.method"
-# Pooled over (seeds), or a column of their own (the senses): never a variant.
-NOT_VARIANTS = ("seed", "modalities")
+# Pooled (seeds, the folds of k-fold cross-validation), a column of their own (the senses) or
+# part of the split's name (its grouping, its number of folds): never a variant.
+NOT_VARIANTS = ("seed", "modalities", "data.split.fold", "data.split.folds", "data.split.group")
 # Config keys renamed since older runs wrote their metrics.json: the key -> its old names,
 # read where a run's config lacks the key. The experiment-wide stacking of mid fusion moved
 # from the strategy's config (``strategy.stacking``, ``strategy.folds``) to a config group of
@@ -115,10 +116,28 @@ def finished_trained_runs(sweep: Path, strategy: str | None = None) -> list[tupl
 # --- the grouping ---------------------------------------------------------------------------
 
 
+def split_name(m: dict, flat: dict | None = None) -> str:
+    """A run's split as the report groups by it: metrics.json's ``split`` (sample, recording,
+    group=<column>), with its folds under k-fold cross-validation (``recording, 5 folds``)."""
+    flat = m.get("config") or {} if flat is None else flat
+    split = str(m.get("split", flat.get(SPLIT_KEY)))
+    return split + (f", {m['folds']} folds" if m.get("folds") else "")
+
+
+def lifts_held_out(m: dict) -> bool:
+    """Whether a run's split held its lifts whole (older runs: the recording split)."""
+    return bool(m.get("lifts_held_out", m.get("split") == "recording"))
+
+
+def run_fold(m: dict) -> int | None:
+    """A run's fold under k-fold cross-validation, None without."""
+    return m.get("fold") if m.get("folds") else None
+
+
 def run_config(m: dict) -> dict[str, Any]:
     """A run's config by dotted key (metrics.json's ``config``; older runs: the split only)."""
     flat = dict(m.get("config") or {})
-    flat[SPLIT_KEY] = m.get("split", flat.get(SPLIT_KEY))
+    flat[SPLIT_KEY] = split_name(m, flat)
     return flat
 
 
@@ -277,10 +296,11 @@ def group_runs(
     for key in sorted(by_key, key=order):
         kept, first = [], {}
         for m in by_key[key]:
-            if once_per_seed and m["seed"] in first:
-                duplicates.append((m["run_dir"], first[m["seed"]]))
+            draw = (m["seed"], run_fold(m))  # a seed once per fold
+            if once_per_seed and draw in first:
+                duplicates.append((m["run_dir"], first[draw]))
                 continue
-            first[m["seed"]] = m["run_dir"]
+            first[draw] = m["run_dir"]
             kept.append(m)
         groups.append(Group(*key, runs=kept))
     return Grouping(

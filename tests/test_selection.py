@@ -348,19 +348,8 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
 
 
 def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(known_answer):
-
-    data = {
-        **known_answer["data"],
-        "seed": 0,
-        "split": {
-            "method": "recording",
-            "val_fraction": 0.2,
-            "group": None,
-            "folds": None,
-            "fold": 0,
-        },
-    }
-    dm = build_datamodule(data, load=["tactile"])
+    assert known_answer["data"]["split"]["method"] == "recording"
+    dm = build_datamodule({**known_answer["data"], "seed": 0}, load=["tactile"])
     dm.setup("fit")
     held = dm.splitter.folds(dm.train_rows, 3, 7, "selection.folds")
     splits = [(np.setdiff1d(dm.train_rows, h), h) for h in held]

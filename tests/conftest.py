@@ -155,15 +155,12 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
     return fillsense_config.compose_config("train", overrides + extra)
 
 
-@pytest.fixture(scope="session")
-def known_answer(tmp_path_factory) -> dict:
-    """The known-answer recordings (tests/knownanswer.py: Gaussian features of another
-    robot's topics), their data config in a Hydra search path, the cache built once."""
+def _known_answer(tmp_path_factory, name: str, containers: bool) -> dict:
     import knownanswer
     from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     def build(root: Path) -> dict:
-        dataset = knownanswer.write_dataset(root / "dataset")
+        dataset = knownanswer.write_dataset(root / "dataset", containers=containers)
         conf = knownanswer.write_config_dir(root / "conf", dataset, root / "cache")
         data = knownanswer.data_config(dataset, root / "cache")
         # its seed is Hydra's interpolation (resolved in a composed config); the cache has none
@@ -171,8 +168,21 @@ def known_answer(tmp_path_factory) -> dict:
         paths = {"root": root, "dataset": dataset, "conf": conf, "cache": cache}
         return {**{k: str(v) for k, v in paths.items()}, "data": data}
 
-    ka = shared_by_workers(tmp_path_factory, "knownanswer", build)
+    ka = shared_by_workers(tmp_path_factory, name, build)
     return {**{k: Path(ka[k]) for k in ("root", "dataset", "conf", "cache")}, "data": ka["data"]}
+
+
+@pytest.fixture(scope="session")
+def known_answer(tmp_path_factory) -> dict:
+    """The known-answer recordings (tests/knownanswer.py: Gaussian features of another
+    robot's topics), their data config in a Hydra search path, the cache built once."""
+    return _known_answer(tmp_path_factory, "knownanswer", containers=False)
+
+
+@pytest.fixture(scope="session")
+def known_answer_containers(tmp_path_factory) -> dict:
+    """The same recordings, each a lift of one of three containers (a manifest column)."""
+    return _known_answer(tmp_path_factory, "knownanswer_containers", containers=True)
 
 
 def searched_data_config(

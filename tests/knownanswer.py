@@ -142,8 +142,9 @@ def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def write_dataset(out: Path) -> Path:
-    """OUT/recordings/<id>/ bags and OUT/manifest.csv; returns ``out``."""
+def write_dataset(out: Path, containers: bool = False) -> Path:
+    """OUT/recordings/<id>/ bags and OUT/manifest.csv (with a ``container`` column where
+    ``containers``); returns ``out``."""
     params = parameters()
     rng = np.random.default_rng(SEED + 1)
     rows = []
@@ -193,10 +194,11 @@ def write_dataset(out: Path) -> Path:
                         },
                         stamp + 3_000_000,
                     )
-            container = CONTAINERS[r % len(CONTAINERS)]
-            rows.append({"recording": rec, "label": CLASSES[c], "container": container})
+            rows.append({"recording": rec, "label": CLASSES[c]})
+            if containers:
+                rows[-1]["container"] = CONTAINERS[r % len(CONTAINERS)]
     with open(out / "manifest.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["recording", "label", "container"])
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     return out

@@ -49,7 +49,9 @@ def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_pa
 
 
 @pytest.mark.slow
-def test_containers_held_out_by_3_fold_cross_validation_end_to_end(known_answer, tmp_path):
+def test_containers_held_out_by_3_fold_cross_validation_end_to_end(
+    known_answer_containers, tmp_path
+):
     """A grouped split by the manifest's container column over 3 folds: every strategy trains
     on two containers and is validated on the third, and the report pools the folds, with no
     code change (the known-answer signal does not depend on the container)."""
@@ -68,7 +70,7 @@ def test_containers_held_out_by_3_fold_cross_validation_end_to_end(known_answer,
             extra = [*split, f"data.split.fold={fold}", *quick]
             extra += ["strategy.epochs=1", "stacking.folds=2"] if trains else []
             run_dir = sweep / f"{strategy}_fold{fold}"
-            m = run(known_answer_config(known_answer, strategy, extra), run_dir)
+            m = run(known_answer_config(known_answer_containers, strategy, extra), run_dir)
             assert (m["split"], m["folds"], m["fold"], m["lifts_held_out"]) == (
                 "group=container",
                 3,
@@ -76,7 +78,7 @@ def test_containers_held_out_by_3_fold_cross_validation_end_to_end(known_answer,
                 True,
             )
             info = json.loads((run_dir / "split.json").read_text())
-            manifest = knownanswer.containers(known_answer["dataset"])
+            manifest = knownanswer.containers(known_answer_containers["dataset"])
             held = {manifest[r] for r in info["val_recordings"]}
             trained = {manifest[r] for r in set(manifest) - set(info["val_recordings"])}
             assert len(held) == 1 and not held & trained, (strategy, fold, held)

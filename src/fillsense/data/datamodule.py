@@ -31,6 +31,7 @@ from fillsense.ingest import (
     ingest_settings,
     parse_data_config,
 )
+from fillsense.ingest.cache import read_manifest
 from fillsense.utils.atomic import write_text
 from fillsense.utils.hashing import json_digest
 
@@ -189,7 +190,9 @@ class FillDataModule(L.LightningDataModule):
         self.recordings = np.array([r["recording"] for r in rows])
         self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
         self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
-        manifest = self.meta["manifest"]  # each recording's row (cache format 2)
+        # The manifest's columns, for the split methods that group by one. Each recording's
+        # row is part of its shard's key, so this cache was built from these very rows.
+        manifest = read_manifest(self.settings.dataset_dir, self.settings.class_names)
         columns = {
             col: np.array([manifest[r].get(col, "") for r in self.recordings])
             for col in sorted({c for row in manifest.values() for c in row})

@@ -30,8 +30,7 @@ from fillsense.utils.atomic import file_lock, write_text
 from fillsense.utils.hashing import json_digest
 
 log = logging.getLogger(__name__)
-# 2: meta.json holds each recording's manifest row (its columns reach the split methods)
-CACHE_FORMAT = 2
+CACHE_FORMAT = 1
 
 
 @dataclass(frozen=True)
@@ -390,8 +389,6 @@ def _assemble(
             "dataset_dir": str(s.dataset_dir),
             "settings": s.fingerprint(),
             "recordings": per_rec,
-            # each kept recording's manifest row: the columns a split can group by
-            "manifest": {job.recording: dict(job.row) for job in jobs},
             # bad recordings left out (data.on_bad_recording=skip), with their errors
             "skipped": skipped,
         }

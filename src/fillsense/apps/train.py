@@ -50,8 +50,8 @@ def job_threads(setting: Any, launcher: Any = None) -> int:
     launcher runs at once (``hydra.launcher.n_jobs``; one for a launcher that runs them in
     turn), or the ``hydra.launcher.cpus_per_task`` that submitit gives each job. An op of a
     small net split over more threads than there are free cores waits on the descheduled
-    one: two jobs of 2 threads on 2 cores train an MLP 10x slower than two of 1 (README
-    "Sweeps, experiments and the report"). ``OMP_NUM_THREADS``, where set, wins."""
+    one: two jobs of 2 threads on 2 cores train an MLP 10x slower than two of 1
+    (docs/sweeps.md). ``OMP_NUM_THREADS``, where set, wins."""
     if setting != "auto":
         if not isinstance(setting, int) or isinstance(setting, bool) or setting < 1:
             raise ValueError(f"threads must be a positive integer or auto, got {setting!r}")

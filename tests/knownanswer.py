@@ -37,6 +37,9 @@ SEED = 12
 # every class, and nothing of the signal depends on it (the Bayes rule does not change), so a
 # split that holds whole containers out keeps the known answer.
 CONTAINERS = ["jar_a", "jar_b", "jar_c"]
+# The containers' dataset is smaller (it tests the split, not the nets): two lifts of each
+# class in each container, shorter lifts.
+CONTAINER_LIFTS, CONTAINER_SAMPLES = 2, 40
 
 
 def parameters() -> dict[str, dict[str, np.ndarray]]:
@@ -150,11 +153,12 @@ def write_dataset(out: Path, containers: bool = False) -> Path:
     rows = []
     (out / "recordings").mkdir(parents=True)
     period = 1_000_000_000 // RATE_HZ
-    for c, count in enumerate(RECORDINGS_PER_CLASS):
+    per_class = [CONTAINER_LIFTS * len(CONTAINERS)] * len(CLASSES) if containers else None
+    for c, count in enumerate(per_class or RECORDINGS_PER_CLASS):
         for r in range(count):
             rec = f"ka_{CLASSES[c]}_{r:02d}"
             t0 = 1_700_000_000_000_000_000 + (len(rows) * 3600) * 1_000_000_000
-            n = SAMPLES_PER_RECORDING
+            n = CONTAINER_SAMPLES if containers else SAMPLES_PER_RECORDING
             tac = params["tactile"]["mean"][c] + params["tactile"]["std"][c] * rng.standard_normal(
                 (n, 9)
             )

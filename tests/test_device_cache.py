@@ -51,7 +51,7 @@ def test_device_batches_are_the_loaders_batches(tiny_cache_cfg: dict):
             for epoch in (0, 1):
                 _set_sampler_epoch(b, epoch)
                 orders.append(next(iter(b))["index"])
-            assert not torch.equal(*orders)  # row indices (integers): another order
+            assert orders[0].tolist() != orders[1].tolist()  # row indices: another order
     only = device.loader(device.val_rows, False, 5, modalities=["tactile"])
     assert set(next(iter(only))) == {"tactile", "label", "index"}
 
@@ -68,7 +68,8 @@ def test_denormalise_undoes_normalise():
     # scaled by 255: 6 * 255 * 2**-24 = 9.1e-5 at most, far below the half grey level that
     # rounding back to uint8 forgives
     torch.testing.assert_close(back, pixels.to(torch.float32), rtol=0, atol=1e-4)
-    assert torch.equal(back.round().to(torch.uint8), pixels)
+    # so each pixel rounds back to its own grey level (integers, compared as such)
+    assert back.round().to(torch.uint8).tolist() == pixels.tolist()
     vectors = 100 * torch.rand(16, 5, generator=gen) - 50
     mean, std = torch.rand(5, generator=gen), torch.tensor([1e-3, 0.1, 1.0, 3.0, 50.0])
     z = normalise(vectors, mean, std, image=False)

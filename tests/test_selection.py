@@ -147,7 +147,7 @@ def test_candidates_train_side_by_side_as_each_would_alone():
             torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
         assert len(fit.logits) == fit.epochs_run == 4
         torch.testing.assert_close(fit.logits[-1], own.logits[-1], rtol=0, atol=1e-5)
-        assert torch.equal(fit.labels, y)
+        assert fit.labels.tolist() == y.tolist()  # class indices, not floats
         net.eval()
         with torch.no_grad():
             torch.testing.assert_close(net(x), fit.logits[fit.best_epoch])  # its best epoch

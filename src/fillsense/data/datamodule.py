@@ -22,7 +22,7 @@ from torch.utils.data import (
 
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.normalise import normalise
-from fillsense.data.splits import SplitTable, Splitter, splitter_class
+from fillsense.data.splits import SplitError, SplitTable, Splitter, splitter_class
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -193,13 +193,17 @@ class FillDataModule(L.LightningDataModule):
         # The manifest's columns, for the split methods that group by one. Each recording's
         # row is part of its shard's key, so this cache was built from these very rows.
         manifest = read_manifest(self.settings.dataset_dir, self.settings.class_names)
+        names, of_row = np.unique(self.recordings, return_inverse=True)
         columns = {
-            col: np.array([manifest[r].get(col, "") for r in self.recordings])
-            for col in sorted({c for row in manifest.values() for c in row})
+            col: np.array([manifest[r].get(col, "") for r in names])[of_row]
+            for col in sorted({c for r in names for c in manifest[r]})
         }
         columns["recording"] = self.recordings
         table = SplitTable(self.labels, self.class_names, columns)
-        self.splitter: Splitter = self._splitter_class(table, self.config.split)
+        try:
+            self.splitter: Splitter = self._splitter_class(table, self.config.split)
+        except SplitError as e:  # a column it needs: say which manifest lacks it
+            raise SplitError(f"{self.settings.dataset_dir / 'manifest.csv'}: {e}") from None
         self.train_rows, self.val_rows = self.splitter.outer(self.seed)
         self.norm = self._normalisation()
 

@@ -201,13 +201,14 @@ class GroupSplit(Splitter):
         """Each row's stratum: its class where every group holds one, else its container
         kind where every group holds one, else one stratum for all (a stratum as fine as the
         groups themselves would deal nothing)."""
-        groups = self.table.columns[self.group]
-        names = np.unique(groups)
+        groups = self.table.columns[self.group].tolist()
+        n_groups = len(set(groups))
         for values in (self.labels, self.table.columns.get("container")):
             if (
                 values is not None
-                and len(np.unique(values)) < len(names)  # coarser than the groups themselves
-                and all(len(set(values[groups == g].tolist())) == 1 for g in names)
+                and len(np.unique(values)) < n_groups  # coarser than the groups themselves
+                # one value per group: as many (group, value) pairs as groups
+                and len(set(zip(groups, values.tolist(), strict=True))) == n_groups
             ):
                 return np.asarray(values)
         return np.zeros(len(groups), int)

@@ -102,7 +102,7 @@ def group_note(sweep: Path, best: Path) -> str:
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
     from fillsense.strategies.errors import StrategyError
-    from fillsense.strategies.kinds import strategy_of
+    from fillsense.strategies.kinds import strategy_of, with_aliases
 
     path, picked = pick_run(Path(path), strategy)
     try:
@@ -122,6 +122,7 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
             f"is {__version__}; retrain the run"
         )
     try:
+        cfg = with_aliases(cfg)  # a run of the old strategy.stacking/folds keys
         run_strategy = strategy_of(cfg.strategy)
     except StrategyError as e:
         raise RunError(f"{path}: {e}") from None

@@ -119,7 +119,7 @@ def finished_trained_runs(sweep: Path, strategy: str | None = None) -> list[tupl
 def split_name(m: dict, flat: dict | None = None) -> str:
     """A run's split as the report groups by it: metrics.json's ``split`` (sample, recording,
     group=<column>), with its folds under k-fold cross-validation (``recording, 5 folds``)."""
-    flat = m.get("config") or {} if flat is None else flat
+    flat = (m.get("config") or {}) if flat is None else flat
     split = str(m.get("split", flat.get(SPLIT_KEY)))
     return split + (f", {m['folds']} folds" if m.get("folds") else "")
 

@@ -46,6 +46,7 @@ from fillsense.strategies.recipes import (
     unimodal_recipe,
     unimodal_skeleton,
 )
+from fillsense.strategies.stacking import KNOB as STACKING_KNOB
 from fillsense.strategies.stacking import FeatureSet, FoldMean, Stacking, stacking_features
 from fillsense.strategies.store import ModelStore
 from fillsense.strategies.unimodal import TrainedNets
@@ -429,8 +430,7 @@ class MidFusion(TrainedFusion):
         stacking = Stacking.of(cfg)
         if stacking.evaluate_with == "fold_mean":  # validation inputs like the training inputs
             unimodal = {
-                m: FoldMean(nets.fold_nets(m, stacking.folds, "stacking.folds"))
-                for m in spec.senses
+                m: FoldMean(nets.fold_nets(m, stacking.folds, STACKING_KNOB)) for m in spec.senses
             }
         else:
             unimodal = {m: nets.net(m) for m in spec.senses}

@@ -100,9 +100,9 @@ def stacking_features(stacking: Stacking, nets: TrainedNets, senses: list[str]) 
     k = stacking.folds
     feats = torch.zeros(len(rows), len(senses) * dm.num_classes)
     position = {int(r): i for i, r in enumerate(rows)}
+    folds = nets.folds(k, KNOB)
     for j, m in enumerate(senses):
-        fold_nets = nets.fold_nets(m, k, KNOB)
-        for held_out, net in zip(nets.folds(k, KNOB), fold_nets, strict=True):
+        for held_out, net in zip(folds, nets.fold_nets(m, k, KNOB), strict=True):
             at = torch.as_tensor([position[int(r)] for r in held_out])
             feats[at, j * dm.num_classes : (j + 1) * dm.num_classes] = predict_probs(
                 net, m, dm, held_out

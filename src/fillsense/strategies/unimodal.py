@@ -456,6 +456,7 @@ class TrainedNets:
         self.cfg, self.dm, self.store = cfg, dm, store
         self._nets: dict[str, nn.Module] = {}
         self._fold_nets: dict[tuple[str, int], list[nn.Module]] = {}
+        self._folds: dict[int, list[np.ndarray]] = {}
 
     def net(self, sense: str) -> nn.Module:
         if sense not in self._nets:
@@ -464,11 +465,14 @@ class TrainedNets:
         return self._nets[sense]
 
     def folds(self, k: int, knob: str) -> list[np.ndarray]:
-        """The k folds of the training split (held-out rows of each)."""
-        try:
-            return self.dm.splitter.folds(self.dm.train_rows, k, int(self.cfg.seed), knob)
-        except DataConfigError as e:
-            raise StrategyError(str(e)) from None
+        """The k folds of the training split (held-out rows of each), dealt once."""
+        if k not in self._folds:
+            try:
+                rows, seed = self.dm.train_rows, int(self.cfg.seed)
+                self._folds[k] = self.dm.splitter.folds(rows, k, seed, knob)
+            except DataConfigError as e:
+                raise StrategyError(str(e)) from None
+        return self._folds[k]
 
     def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
         if (sense, k) not in self._fold_nets:

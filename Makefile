@@ -12,7 +12,7 @@ DATA ?= data
 OUTPUTS ?= outputs
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
-.PHONY: setup test test-fast demo tensorboard bench bench-paper lint clean-data
+.PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean-data
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -46,6 +46,15 @@ demo: setup
 	@echo ""
 	@echo "Report:      $(OUTPUTS)/sweeps/demo/report.md (figures beside it)"
 	@echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"
+
+# Containers never seen: make demo (resumed where done), then experiment=unseen (whole instances
+# held out, 3 folds x 3 seeds) and one report of both sweeps: the three protocols side by side.
+unseen: demo
+	$(PY) -m fillsense.train -m experiment=unseen data.dataset_dir=$(DATA)/simulated/$(SCALE) \
+		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/unseen
+	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/unseen --with $(OUTPUTS)/sweeps/demo
+	@echo ""
+	@echo "Report:      $(OUTPUTS)/sweeps/unseen/report.md (make demo's runs pooled in)"
 
 tensorboard: setup
 	$(VENV)/bin/tensorboard --logdir $(OUTPUTS) --port 6006

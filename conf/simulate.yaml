@@ -21,17 +21,53 @@ classes:
   - {label: can_empty, container: can, fill: empty}
   - {label: can_full, container: can, fill: full}
 fills: {empty: 0.0, half: 0.5, full: 1.0}   # share of the content mass
+# Each container is several physical instances (the class is still container + fill): what a
+# container sets holds for its instances unless one sets its own. They differ as real
+# containers of a kind do, so weight alone does not tell a half 1 l bottle from a full 0.5 l one.
 containers:
-  bottle:   # 0.5 l PET water bottle, side grasp
-    {kind: bottle, size: [0.033, 0.033, 0.21], grasp: side, mass_empty: 0.015,
-     content_full: 0.5, liquid: true, visual_fill: {empty: 0.0, half: 0.45, full: 0.88},
-     stiffness: {empty: 700.0, half: 2500.0, full: 12000.0}}   # N/m across the grip: capped water stiffens PET
-  spam:     # YCB potted meat can (box 0.05 x 0.097 x 0.082 m, 370 g full), top grasp
-    {kind: spam, size: [0.05, 0.097, 0.082], grasp: top, mass_empty: 0.03,
-     content_full: 0.34, liquid: false, stiffness: {empty: 25000.0, full: 50000.0}}   # steel
-  can:      # YCB tomato soup can (r 0.033, h 0.101 m, 349 g full), side grasp
-    {kind: can, size: [0.033, 0.033, 0.101], grasp: side, mass_empty: 0.045,
-     content_full: 0.304, liquid: false, stiffness: {empty: 20000.0, full: 50000.0}}
+  bottle:   # PET still-water bottles, side grasp; capped water stiffens PET
+    kind: bottle
+    grasp: side
+    liquid: true
+    visual_fill: {empty: 0.0, half: 0.45, full: 0.88}
+    instances:      # size: (r, r, h) m; stiffness: N/m across the grip per fill
+      bottle_0l5:   # 0.5 l: 6.6 cm across, 21 cm tall, 15 g of PET
+        {size: [0.033, 0.033, 0.21], mass_empty: 0.015, content_full: 0.5,
+         stiffness: {empty: 700.0, half: 2500.0, full: 12000.0}}
+      bottle_0l33:  # 0.33 l: 5.5 cm across, 17 cm tall, 11 g; the narrow wall gives less
+        {size: [0.0275, 0.0275, 0.17], mass_empty: 0.011, content_full: 0.33,
+         stiffness: {empty: 1000.0, half: 3000.0, full: 14000.0}}
+      bottle_1l0:   # 1.0 l: 8 cm across, 28 cm tall, 26 g; the wide thin wall gives more
+        {size: [0.04, 0.04, 0.28], mass_empty: 0.026, content_full: 1.0,
+         stiffness: {empty: 500.0, half: 2000.0, full: 10000.0}}
+  spam:     # meat tins (steel boxes), top grasp; size: (dx, dy, dz) m
+    kind: spam
+    grasp: top
+    liquid: false
+    instances:
+      spam_ycb:     # YCB potted meat can: 5 x 9.7 x 8.2 cm, 370 g full
+        {size: [0.05, 0.097, 0.082], mass_empty: 0.03, content_full: 0.34,
+         stiffness: {empty: 25000.0, full: 50000.0}}
+      spam_small:   # 200 g luncheon-meat tin: 4.7 x 9 x 6 cm, 225 g full
+        {size: [0.047, 0.09, 0.06], mass_empty: 0.025, content_full: 0.2,
+         stiffness: {empty: 30000.0, full: 55000.0}}
+      spam_large:   # family-size tin: 6 x 11.5 x 10 cm, 670 g full
+        {size: [0.06, 0.115, 0.1], mass_empty: 0.05, content_full: 0.62,
+         stiffness: {empty: 20000.0, full: 45000.0}}
+  can:      # food cans (steel), side grasp; size: (r, r, h) m
+    kind: can
+    grasp: side
+    liquid: false
+    instances:
+      can_ycb:      # YCB tomato soup can: r 3.3 cm, 10.1 cm tall, 349 g full
+        {size: [0.033, 0.033, 0.101], mass_empty: 0.045, content_full: 0.304,
+         stiffness: {empty: 20000.0, full: 50000.0}}
+      can_small:    # tomato-paste can: r 2.75 cm, 7.5 cm tall, 220 g full
+        {size: [0.0275, 0.0275, 0.075], mass_empty: 0.03, content_full: 0.19,
+         stiffness: {empty: 25000.0, full: 55000.0}}
+      can_large:    # 800 g tomato can: r 4.25 cm, 11.8 cm tall
+        {size: [0.0425, 0.0425, 0.118], mass_empty: 0.06, content_full: 0.74,
+         stiffness: {empty: 15000.0, full: 45000.0}}
 
 topics:     # NICOL-like names; the data config maps them to modalities
   image: /head_camera/color/image_raw/compressed
@@ -100,7 +136,7 @@ tactile:
   counts_per_newton: 100.0
   gain_spread: 0.25
   offset_sd_counts: 150.0         # raw counts are not zeroed: per-sensor offsets (the hand's)
-  episode_offset_sd_counts: 12.0  # and a re-zeroing error per episode (tared open hand)
+  episode_offset_sd_counts: 9.0   # and a re-zeroing error per episode (tared open hand)
   noise_sd_counts: 20.0           # per sample, each axis
   drift_sd_counts_per_s: 1.5
   dropout_prob: 0.003             # a message that lacks one sensor (absent from the array)

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from conftest import run_cli, train_config
-from fillsense.apps.report import PAPER_CLASSES
+from fillsense.apps.report import PAPER_CLASSES, ReportError
 from fillsense.apps.train import run
 from fillsense.rundir.scan import collect
 from fillsense.strategies.kinds import Unimodal, strategy_of
@@ -332,6 +332,55 @@ def test_report_of_one_protocol_says_which(tmp_path):
     )
     assert "nothing else differs" in text
     assert (tmp_path / "confusion_tactile.png").stat().st_size > 1000
+
+
+def test_a_report_pools_another_sweeps_runs_beside_its_own(tmp_path):
+    """experiment=unseen's containers held out beside make demo's two protocols: one
+    headline, three protocols, the gaps between them; the other sweep's runs named by path."""
+    from fillsense.apps.report import report
+
+    demo, unseen = tmp_path / "demo", tmp_path / "unseen"
+    lift = {"r1": (A, [A])}
+    for seed in (0, 1):
+        _fake_run(demo, f"s{seed}", "tactile", seed, 0.8, experiment_name="demo")
+        _fake_run(demo, f"r{seed}", "tactile", seed, 0.6, "recording", lift, experiment_name="demo")
+        for fold in range(3):
+            d = _fake_run(
+                unseen,
+                f"g{seed}_{fold}",
+                "tactile",
+                seed,
+                0.3 + 0.1 * fold,
+                "group=instance",
+                lift,
+                experiment_name="unseen",
+                **{"data.split.group": "instance", "data.split.folds": 3, "data.split.fold": fold},
+            )
+            m = json.loads((d / "metrics.json").read_text())
+            m.update(folds=3, fold=fold, lifts_held_out=True)
+            (d / "metrics.json").write_text(json.dumps(m))
+    (demo / "failed" / ".hydra").mkdir(parents=True)
+    (demo / "failed" / "FAILED.txt").write_text("RuntimeError: boom\n")
+
+    text = report(unseen, plots=False, pooled=[demo])
+    header, line = (ln for ln in text.splitlines() if ln.startswith(("strategy", "tactile")))
+    assert "variant" not in header  # the experiments' names change no result
+    for column in (
+        "paper protocol (split=sample)",
+        "lifts held out (split=recording)",
+        "whole instances held out (split=group, group=instance), 3 folds",
+        "leakage gap (sample - recording)",
+        "unseen gap (recording - group=instance, 3 folds)",
+    ):
+        assert column in header
+    assert "80.0 ± 0.0 (2)" in line and "60.0 ± 0.0 (2)" in line
+    assert "40.0 ± 8.9 (6)" in line and "+20.0" in line
+    md = (unseen / "report.md").read_text()
+    assert md.startswith("# Sweep report: unseen + demo (runs pooled)")
+    assert "- `../demo/failed`: RuntimeError: boom" in md
+    assert "## Per fold" in md and not (demo / "report.md").exists()
+    with pytest.raises(ReportError, match="nowhere: no such sweep directory"):
+        report(unseen, plots=False, pooled=[tmp_path / "nowhere"])
 
 
 def _drawn_confusion(fig) -> tuple[list[str], np.ndarray]:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -17,6 +18,7 @@ from rosbags.highlevel import AnyReader
 from conftest import run_cli
 from fillsense.apps.report import PAPER_CLASSES
 from fillsense.simulate.camera import FisheyeCamera
+from fillsense.simulate.containers import instances_of
 from fillsense.simulate.dataset import (
     SimConfigError,
     episode_specs,
@@ -25,6 +27,8 @@ from fillsense.simulate.dataset import (
 )
 from fillsense.simulate.recording import Episode, EpisodeSpec, write_recording
 from fillsense.simulate.render import SceneRenderer
+from fillsense.simulate.robot import JOINT_NAMES
+from knownanswer import logistic_regression
 
 TOPICS = {
     "image": "/head_camera/color/image_raw/compressed",
@@ -32,6 +36,9 @@ TOPICS = {
     "joints": "/right/open_manipulator_p/joint_states",
 }
 LABELS = set(PAPER_CLASSES)  # the simulator's default classes are the paper's
+# The instance of each container that the tests of physics lift: a 0.5 l bottle and the YCB
+# meat and soup cans, the same width as the bottle.
+INSTANCE = {"bottle": "bottle_0l5", "spam": "spam_ycb", "can": "can_ycb"}
 
 
 def stamp_ns(msg) -> int:
@@ -63,6 +70,7 @@ def test_dataset_layout_and_manifest(tiny_dataset: Path):
     assert list(rows[0]) == [
         "recording",
         "container",
+        "instance",
         "fill",
         "label",
         "grasp",
@@ -71,6 +79,12 @@ def test_dataset_layout_and_manifest(tiny_dataset: Path):
         "held_end_ns",
     ]
     assert len(rows) == 14 and {r["label"] for r in rows} == LABELS
+    # two lifts of each class, dealt in turn: every instance is lifted
+    assert {r["instance"] for r in rows if r["container"] == "bottle"} == {
+        "bottle_0l33",
+        "bottle_0l5",
+        "bottle_1l0",
+    }
     for r in rows:
         bag = tiny_dataset / "recordings" / r["recording"]
         assert (bag / "metadata.yaml").exists() and (bag / f"{r['recording']}_0.mcap").exists()
@@ -177,7 +191,12 @@ def test_coco_boxes_lie_in_the_image_and_name_real_frames(tiny_dataset: Path):
 def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
     """Re-render annotated frames with the container mask: the box covers every pixel."""
     settings, classes = settings_from_config(sim_cfg)
-    specs = episode_specs(classes, sim_cfg["scale"]["episodes_per_class"], sim_cfg["seed"])
+    specs = episode_specs(
+        classes,
+        sim_cfg["scale"]["episodes_per_class"],
+        sim_cfg["seed"],
+        instances_of(settings.containers),
+    )
     coco = json.loads((tiny_dataset / "annotations.json").read_text())
     boxes = {
         (im["recording"], im["stamp_ns"]): a["bbox"]
@@ -241,7 +260,7 @@ def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed
     settings, _ = settings_from_config(quiet)
     sig = {
         fill: _episode_signals(
-            EpisodeSpec(f"b_{fill}", f"bottle_{fill}", "bottle", fill, seed, 10**18),
+            EpisodeSpec(f"b_{fill}", f"bottle_{fill}", "bottle", fill, seed, 10**18, "bottle_0l5"),
             settings,
             tmp_path,
         )
@@ -257,20 +276,31 @@ def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed
 def test_top_and_side_grasps_load_different_axes(sim_cfg: dict, tmp_path: Path):
     settings, _ = settings_from_config(sim_cfg)
     top = _episode_signals(
-        EpisodeSpec("s", "spam_full", "spam", "full", 5, 10**18), settings, tmp_path
+        EpisodeSpec("s", "spam_full", "spam", "full", 5, 10**18, "spam_ycb"), settings, tmp_path
     )["tactile"]
     side = _episode_signals(
-        EpisodeSpec("c", "can_full", "can", "full", 5, 10**18), settings, tmp_path
+        EpisodeSpec("c", "can_full", "can", "full", 5, 10**18, "can_ycb"), settings, tmp_path
     )["tactile"]
     # The weight pulls along the fingers (x) from above, across them (y) from the side.
     ratio = lambda f: np.abs(f[:, 0]).sum() / np.abs(f[:, 1]).sum()  # noqa: E731
     assert ratio(top) > 1.5 and ratio(side) < 1 / 1.5
 
 
-def _held_fingers(settings, container: str, fill: str, seed: int) -> dict[str, np.ndarray]:
+def _lift(settings, container: str, fill: str, seed: int, instance: str | None = None) -> Episode:
+    """One episode's physics and sensors (nothing written) of ``instance`` (or the
+    container's instance in INSTANCE)."""
+    spec = EpisodeSpec(
+        "r", f"{container}_{fill}", container, fill, seed, 0, instance or INSTANCE[container]
+    )
+    return Episode(spec, settings)
+
+
+def _held_fingers(
+    settings, container: str, fill: str, seed: int, instance: str | None = None
+) -> dict[str, np.ndarray]:
     """Noise-free finger joint angles, grip force and sensed load of one episode while it is
     carried (physics only, nothing written)."""
-    ep = Episode(EpisodeSpec("r", f"{container}_{fill}", container, fill, seed, 0), settings)
+    ep = _lift(settings, container, fill, seed, instance)
     t = ep.stamps["joints"]
     carried = ep.motion.at(t, "carried") > 0.99
     normal = ep.motion.at(t, "normal")
@@ -315,13 +345,84 @@ def test_the_short_can_loses_the_little_finger_more_often_than_the_tall_bottle(s
     assert touching["can"][4] < touching["bottle"][4] - 0.2
 
 
+def _held_load(ep: Episode) -> float:
+    """The held phase's mean total load on the fingertip sensors (N, noise free): the
+    magnitude of the summed shear, what a weight estimate from the hand reads."""
+    t = ep.stamps["tactile"]
+    h0, h1 = ep.motion.held
+    forces = ep.fingers.forces(ep.motion, t)[(t >= h0) & (t <= h1)]
+    return float(np.linalg.norm(forces[..., :2].sum(1), axis=-1).mean())
+
+
+def test_weight_alone_does_not_tell_half_from_full_across_bottle_instances(sim_cfg: dict):
+    """A logistic regression on the held load alone, fitted on two bottle instances, tells
+    half from full on the third no better than 70 %: a half 1 l bottle weighs what a full
+    0.5 l one does. On a bottle it knows, the same load tells them apart."""
+    settings, _ = settings_from_config(sim_cfg)
+    own = instances_of(settings.containers)["bottle"]
+    lifts = [(i, f, s) for i in own for f in ("half", "full") for s in range(4)]
+    load = np.array([_held_load(_lift(settings, "bottle", f, s, i)) for i, f, s in lifts])
+    full = np.array([f == "full" for _, f, _ in lifts]).astype(np.int64)
+    group = np.array([i for i, _, _ in lifts])
+
+    def accuracy(train: np.ndarray, test: np.ndarray) -> float:
+        mu, sd = load[train].mean(), load[train].std()
+        x = torch.from_numpy((load[:, None] - mu) / sd)
+        model = logistic_regression(x[train], torch.from_numpy(full[train]), 2, l2=1e-3)
+        with torch.no_grad():
+            return float((model(x[test]).argmax(1).numpy() == full[test]).mean())
+
+    unseen = np.mean([accuracy(group != i, group == i) for i in own])
+    assert unseen <= 0.70, unseen
+    seed = np.array([s for _, _, s in lifts])
+    known = [accuracy((group == i) & (seed < 2), (group == i) & (seed >= 2)) for i in own]
+    assert min(known) >= 0.95, known
+
+
+def test_each_instance_s_size_and_mass_reach_the_hand_the_arm_and_the_camera(sim_cfg: dict):
+    quiet = json.loads(json.dumps(sim_cfg))
+    quiet["proprio"]["effort_noise_sd"] = 0.0
+    settings, _ = settings_from_config(quiet)
+    small, mid, large = "bottle_0l33", "bottle_0l5", "bottle_1l0"
+    seeds = range(6)
+    # a wider wall leaves the fingers more open
+    wrap = {
+        i: np.mean(
+            [_held_fingers(settings, "bottle", "full", s, i)["angles"].mean() for s in seeds]
+        )
+        for i in (small, mid, large)
+    }
+    assert wrap[small] > wrap[mid] > wrap[large], wrap
+    # a heavier bottle loads the fingertips and the shoulder more
+    names = list(JOINT_NAMES)
+
+    def shoulder(ep: Episode) -> float:
+        t = ep.stamps["joints"]
+        _, _, eff = ep.joints()
+        return float(np.abs(eff[ep.motion.at(t, "carried") > 0.99, names.index("r_joint2")]).mean())
+
+    eps = {i: [_lift(settings, "bottle", "full", s, i) for s in seeds] for i in (small, large)}
+    assert np.mean([_held_load(e) for e in eps[large]]) > 2 * np.mean(
+        [_held_load(e) for e in eps[small]]
+    )
+    assert np.mean([shoulder(e) for e in eps[large]]) > np.mean([shoulder(e) for e in eps[small]])
+    # the camera sees a taller bottle
+    camera = FisheyeCamera(**settings.camera)
+    heights = {}
+    for i, ep in ((small, eps[small][0]), (large, eps[large][0])):
+        renderer = SceneRenderer(camera=camera, seed=ep.render_seed, knobs=settings.vision.renderer)
+        out = renderer.render(ep.look, ep.frame_state(sum(ep.motion.held) / 2))
+        heights[i] = out.bbox[3]
+    assert heights[large] > 1.3 * heights[small], heights
+
+
 def test_the_sensed_load_is_consistent_across_lifts(sim_cfg: dict):
     """The fingertips carry most of m (g + a) in every lift: the sensed vertical shear of
     a full bottle never falls to a half bottle's, whatever the grip or finger placement."""
     settings, _ = settings_from_config(sim_cfg)
 
     def vertical_shear(fill: str, seed: int) -> float:
-        ep = Episode(EpisodeSpec("r", f"bottle_{fill}", "bottle", fill, seed, 0), settings)
+        ep = _lift(settings, "bottle", fill, seed)
         t = ep.stamps["tactile"]
         forces = ep.fingers.forces(ep.motion, t)[ep.motion.at(t, "carried") > 0.99]
         return float(np.abs(forces[..., :2]).sum(-1).sum(-1).mean())
@@ -337,7 +438,7 @@ def test_the_sensed_load_is_consistent_across_lifts(sim_cfg: dict):
 @pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_episode(sim_cfg: dict, tmp_path: Path):
     settings, _ = settings_from_config(sim_cfg)
-    spec = EpisodeSpec("r", "can_empty", "can", "empty", 7, 10**18)
+    spec = EpisodeSpec("r", "can_empty", "can", "empty", 7, 10**18, "can_ycb")
     for d in ("a", "b"):
         write_recording(spec, settings, tmp_path / d)
     write_recording(replace(spec, seed=8), settings, tmp_path / "c")
@@ -349,13 +450,24 @@ def test_same_seed_same_bytes_other_seed_other_episode(sim_cfg: dict, tmp_path: 
     assert not np.allclose(a[50][1].position, c[50][1].position)
 
 
-def test_specs_spread_classes_and_seeds(sim_cfg: dict):
-    _, classes = settings_from_config(sim_cfg)
-    specs = episode_specs(classes, 3, seed=0)
+def test_specs_spread_classes_seeds_and_instances(sim_cfg: dict):
+    settings, classes = settings_from_config(sim_cfg)
+    instances = instances_of(settings.containers)
+    assert all(len(own) >= 3 for own in instances.values()), instances
+    specs = episode_specs(classes, 3, 0, instances)
     assert len({s.seed for s in specs}) == 21 and len({s.recording for s in specs}) == 21
     assert [s.label for s in specs] != [c.label for c in classes for _ in range(3)]
-    assert episode_specs(classes, 3, seed=0) == specs
-    assert episode_specs(classes, 3, seed=1) != specs
+    assert episode_specs(classes, 3, 0, instances) == specs
+    assert episode_specs(classes, 3, 1, instances) != specs
+    # every instance holds every fill of its container, and the instances get lifts evenly
+    for container, own in instances.items():
+        held = [(s.instance, s.fill) for s in specs if s.container == container]
+        fills = {c.fill for c in classes if c.container == container}
+        assert set(held) == {(i, f) for i in own for f in fills}
+        per_instance = [sum(i == inst for i, _ in held) for inst in own]
+        assert max(per_instance) - min(per_instance) <= 1, (container, per_instance)
+    with pytest.raises(ValueError, match="instance 'can_ycb' is a can, not a bottle"):
+        Episode(replace(specs[0], container="bottle", instance="can_ycb"), settings)
 
 
 # --------------------------------------------------------------------------- bad input
@@ -369,9 +481,50 @@ def test_unknown_scale_names_the_choices(tmp_path: Path):
 
 def test_a_fill_without_a_wall_stiffness_names_the_key(sim_cfg: dict):
     cfg = json.loads(json.dumps(sim_cfg))
-    del cfg["containers"]["bottle"]["stiffness"]["half"]
-    with pytest.raises(SimConfigError, match=r"containers\.bottle\.stiffness has no value"):
+    del cfg["containers"]["bottle"]["instances"]["bottle_1l0"]["stiffness"]["half"]
+    with pytest.raises(
+        SimConfigError, match=r"containers\.bottle\.instances\.bottle_1l0\.stiffness has no value"
+    ):
         settings_from_config(cfg)
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (
+            lambda c: c["spam"]["instances"].update(bottle_0l5=c["spam"]["instances"]["spam_ycb"]),
+            r"containers\.spam\.instances\.bottle_0l5: the name is taken by an instance of bottle",
+        ),
+        (
+            lambda c: c["can"]["instances"]["can_large"].update(size=[0.04, 0.1]),
+            r"containers\.can\.instances\.can_large\.size: three lengths > 0",
+        ),
+        (
+            lambda c: c["can"].pop("grasp"),
+            r"containers\.can\.instances\.can_ycb: missing field\(s\) \['grasp'\]",
+        ),
+        (
+            lambda c: c["bottle"].update(instances=[{"size": [0.03, 0.03, 0.2]}]),
+            r"containers\.bottle\.instances: a mapping of instance name",
+        ),
+    ],
+)
+def test_a_bad_instance_names_its_key(sim_cfg: dict, edit, message):
+    cfg = json.loads(json.dumps(sim_cfg))
+    edit(cfg["containers"])
+    with pytest.raises(SimConfigError, match=message):
+        settings_from_config(cfg)
+
+
+def test_a_container_without_instances_is_its_one_instance(sim_cfg: dict):
+    cfg = json.loads(json.dumps(sim_cfg))
+    can = cfg["containers"]["can"]
+    ycb = can.pop("instances")["can_ycb"]
+    cfg["containers"]["can"] = can | ycb
+    settings, classes = settings_from_config(cfg)
+    assert instances_of(settings.containers)["can"] == ["can"]
+    specs = episode_specs(classes, 2, 0, instances_of(settings.containers))
+    assert {s.instance for s in specs if s.container == "can"} == {"can"}
 
 
 def test_a_camera_setting_left_out_is_named(sim_cfg: dict):
@@ -447,12 +600,7 @@ def test_the_dent_the_camera_sees_is_the_walls_squeeze(sim_cfg: dict):
     whatever their label says."""
     settings, _ = settings_from_config(sim_cfg)
     dent = {
-        (c, f): np.mean(
-            [
-                Episode(EpisodeSpec("r", f"{c}_{f}", c, f, s, 0), settings).look.dent_depth
-                for s in range(4)
-            ]
-        )
+        (c, f): np.mean([_lift(settings, c, f, s).look.dent_depth for s in range(4)])
         for c, fills in (
             ("bottle", ("empty", "half", "full")),
             ("spam", ("empty", "full")),

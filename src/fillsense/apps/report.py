@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
+import os
 import re
 import sys
 from collections import Counter, defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -454,7 +456,7 @@ def run_calibration(m: dict) -> dict[str, Any]:
     its band is drawn for (metrics.json's ``ece``, torchmetrics', differs from it only where a
     confidence lies exactly on a bin edge)."""
     bins = {k: np.asarray(m["reliability"][k], float) for k in RELIABILITY_KEYS}
-    seed = _draw_seed(m["run_dir"])
+    seed = _draw_seed(m.get("own_dir", m["run_dir"]))
     draws = calibrated_ece_draws(bins["count"], bins["confidence_sum"], seed=seed)
     out: dict[str, Any] = {
         "run_dir": m["run_dir"],
@@ -741,11 +743,27 @@ def _skipped(runs: list[dict]) -> dict[str, tuple[int, str]]:
     return dict(sorted(out.items()))
 
 
-def report(sweep: Path, plots: bool = True) -> str:
-    if not sweep.is_dir():
-        raise ReportError(f"{sweep}: no such sweep directory")
-    runs, failed = collect(sweep)
-    missing = missing_runs(sweep)
+def _pooled(sweep: Path, pooled: Sequence[Path]):
+    """The finished, failed and missing runs of ``sweep`` and of each ``pooled`` sweep, their
+    run directories relative to ``sweep``."""
+    runs, failed, missing = [], [], []
+    for d in [sweep, *pooled]:
+        if not d.is_dir():
+            raise ReportError(f"{d}: no such sweep directory")
+        done, bad = collect(d)
+        rel = Path(os.path.relpath(d, sweep))
+        # the draw seed keeps the run's name in its own sweep: pooling changes no verdict
+        runs += [m | {"run_dir": str(rel / m["run_dir"]), "own_dir": m["run_dir"]} for m in done]
+        failed += [f | {"run_dir": str(rel / f["run_dir"])} for f in bad]
+        missing += [str(rel / m) for m in missing_runs(d)]
+    return runs, failed, missing
+
+
+def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
+    """Write ``sweep``'s report (report.md, the CSVs, the figures) into ``sweep`` and return
+    its text summary. ``pooled``: other sweeps whose runs join the tables (make demo's two
+    protocols beside ``experiment=unseen``'s containers held out)."""
+    runs, failed, missing = _pooled(Path(sweep), [Path(p) for p in pooled])
     if not runs:
         raise ReportError(
             f"{sweep}: no finished run (no metrics.json below it)"
@@ -829,7 +847,9 @@ def report(sweep: Path, plots: bool = True) -> str:
         for c, n in r["absent"].items()
     ]
     md = [
-        f"# Sweep report: {sweep.name}",
+        f"# Sweep report: {sweep.name}"
+        + "".join(f" + {Path(p).name}" for p in pooled)
+        + (" (runs pooled)" if pooled else ""),
         "",
         f"{len(runs)} finished runs, {len(failed)} failed, {len(missing)} missing.",
         "",
@@ -883,11 +903,21 @@ def report(sweep: Path, plots: bool = True) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fillsense.report", description=__doc__)
-    ap.add_argument("sweep_dir", type=Path)
+    ap.add_argument("sweep_dir", type=Path, help="the sweep to report on; the report goes here")
+    ap.add_argument(
+        "--with",
+        dest="pooled",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="SWEEP_DIR",
+        help="pool this sweep's runs into the tables too (repeatable), e.g. make demo's "
+        "beside experiment=unseen's",
+    )
     ap.add_argument("--no-plots", action="store_true", help="tables only")
     args = ap.parse_args(argv)
     try:
-        print(report(args.sweep_dir, plots=not args.no_plots))
+        print(report(args.sweep_dir, plots=not args.no_plots, pooled=args.pooled))
     except RunDirError as e:
         print(f"fillsense.report: error: {e}", file=sys.stderr)
         return 2

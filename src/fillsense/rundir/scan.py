@@ -26,8 +26,17 @@ from fillsense.utils.paths import CONF_DIR
 RUN_KEYS = ("strategy", "modalities", "seed", "accuracy", "class_names")
 SPLIT_KEY = "data.split.method"
 # Pooled (seeds, the folds of k-fold cross-validation), a column of their own (the senses) or
-# part of the split's name (its grouping, its number of folds): never a variant.
-NOT_VARIANTS = ("seed", "modalities", "data.split.fold", "data.split.folds", "data.split.group")
+# part of the split's name (its grouping, its number of folds), or a name that changes no
+# result (the experiment's: sweeps pooled into one report, make demo's beside unseen's): never
+# a variant.
+NOT_VARIANTS = (
+    "seed",
+    "modalities",
+    "data.split.fold",
+    "data.split.folds",
+    "data.split.group",
+    "experiment_name",
+)
 # Config keys renamed since older runs wrote their metrics.json: the key -> its old names,
 # read where a run's config lacks the key. The experiment-wide stacking of mid fusion moved
 # from the strategy's config (``strategy.stacking``, ``strategy.folds``) to a config group of

@@ -11,9 +11,10 @@ G = 9.81  # m/s^2
 
 @dataclass(frozen=True)
 class Container:
-    """A container as the physics and the renderer see it (SI units)."""
+    """One physical container instance as the physics and the renderer see it (SI units)."""
 
-    name: str
+    instance: str  # this object, e.g. bottle_1l0
+    container: str  # what the classes name, e.g. bottle: the label is container + fill
     kind: str  # renderer kind: bottle | spam | can
     size: tuple[float, float, float]  # cylinder (r, r, h) or box (dx, dy, dz)
     grasp: str  # side | top
@@ -61,27 +62,59 @@ class ClassSpec:
     fill: str
 
 
+FIELDS = ("kind", "size", "grasp", "mass_empty", "content_full", "liquid", "stiffness")
+
+
+def _instance(container: str, instance: str, c: dict) -> Container:
+    key = f"containers.{container}" + (f".instances.{instance}" if instance != container else "")
+    if missing := [f for f in FIELDS if f not in c]:
+        raise ValueError(f"{key}: missing field(s) {missing} (see conf/simulate.yaml)")
+    out = Container(
+        instance=instance,
+        container=container,
+        kind=c["kind"],
+        size=tuple(float(v) for v in c["size"]),
+        grasp=c["grasp"],
+        mass_empty=float(c["mass_empty"]),
+        content_full=float(c["content_full"]),
+        liquid=bool(c["liquid"]),
+        visual_fill=dict(c.get("visual_fill") or {}),
+        stiffness={k: float(v) for k, v in c["stiffness"].items()},
+    )
+    if len(out.size) != 3 or min(out.size) <= 0:
+        raise ValueError(f"{key}.size: three lengths > 0 (m), got {list(out.size)}")
+    if min(out.stiffness.values(), default=0.0) <= 0:
+        raise ValueError(f"{key}.stiffness: each fill needs a value > 0 (N/m)")
+    if out.grasp not in ("side", "top"):
+        raise ValueError(f"{key}.grasp must be side or top, got {out.grasp!r}")
+    return out
+
+
 def build_containers(spec: dict) -> dict[str, Container]:
-    out = {}
+    """Every instance by its name. A container's settings hold for each of its ``instances``
+    unless the instance sets its own; a container without instances is its one instance."""
+    out: dict[str, Container] = {}
     for name, c in spec.items():
-        try:
-            out[name] = Container(
-                name=name,
-                kind=c["kind"],
-                size=tuple(c["size"]),
-                grasp=c["grasp"],
-                mass_empty=float(c["mass_empty"]),
-                content_full=float(c["content_full"]),
-                liquid=bool(c["liquid"]),
-                visual_fill=dict(c.get("visual_fill", {})),
-                stiffness={k: float(v) for k, v in c["stiffness"].items()},
-            )
-        except KeyError as e:
-            raise ValueError(f"containers.{name}: missing field {e.args[0]!r}") from None
-        if min(out[name].stiffness.values(), default=0.0) <= 0:
-            raise ValueError(f"containers.{name}.stiffness: each fill needs a value > 0 (N/m)")
-        if out[name].grasp not in ("side", "top"):
+        shared = {k: v for k, v in c.items() if k != "instances"}
+        instances = c.get("instances") or {name: {}}
+        if not isinstance(instances, dict):
             raise ValueError(
-                f"containers.{name}.grasp must be side or top, got {out[name].grasp!r}"
+                f"containers.{name}.instances: a mapping of instance name to its settings, "
+                f"got {type(instances).__name__}"
             )
+        for inst, own in instances.items():
+            if inst in out:
+                raise ValueError(
+                    f"containers.{name}.instances.{inst}: the name is taken by an instance of "
+                    f"{out[inst].container}; instance names are unique across containers"
+                )
+            out[inst] = _instance(name, inst, {**shared, **(own or {})})
+    return out
+
+
+def instances_of(containers: dict[str, Container]) -> dict[str, list[str]]:
+    """Each container's instance names, in config order."""
+    out: dict[str, list[str]] = {}
+    for c in containers.values():
+        out.setdefault(c.container, []).append(c.instance)
     return out

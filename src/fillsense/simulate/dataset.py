@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from fillsense import __version__
 from fillsense.simulate.camera import FisheyeCamera
-from fillsense.simulate.containers import ClassSpec, build_containers
+from fillsense.simulate.containers import ClassSpec, build_containers, instances_of
 from fillsense.simulate.motion import EpisodeKnobs, GripKnobs
 from fillsense.simulate.recording import (
     IMAGE_TYPES,
@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 MANIFEST_COLUMNS = [
     "recording",
     "container",
+    "instance",
     "fill",
     "label",
     "grasp",
@@ -85,25 +86,35 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
         raise SimConfigError(
             f"image_format must be one of {sorted(IMAGE_TYPES)}, got {cfg['image_format']!r}"
         )
-    containers = build_containers(cfg["containers"])
+    try:
+        containers = build_containers(cfg["containers"])
+    except ValueError as e:
+        raise SimConfigError(str(e)) from None
+    kinds = instances_of(containers)
     classes = []
     for i, c in enumerate(cfg["classes"]):
         spec = ClassSpec(**c)
-        if spec.container not in containers:
+        if spec.container not in kinds:
             raise SimConfigError(
                 f"classes[{i}] ({spec.label}): unknown container "
-                f"{spec.container!r}; known: {sorted(containers)}"
+                f"{spec.container!r}; known: {sorted(kinds)}"
             )
         if spec.fill not in cfg["fills"]:
             raise SimConfigError(
                 f"classes[{i}] ({spec.label}): unknown fill {spec.fill!r}; "
                 f"known: {sorted(cfg['fills'])}"
             )
-        if spec.fill not in containers[spec.container].stiffness:
-            raise SimConfigError(
-                f"classes[{i}] ({spec.label}): containers.{spec.container}.stiffness has no "
-                f"value for fill {spec.fill!r}; add one (N/m across the grip)"
-            )
+        for inst in kinds[spec.container]:
+            if spec.fill not in containers[inst].stiffness:
+                where = (
+                    spec.container
+                    if inst == spec.container
+                    else f"{spec.container}.instances.{inst}"
+                )
+                raise SimConfigError(
+                    f"classes[{i}] ({spec.label}): containers.{where}.stiffness has no "
+                    f"value for fill {spec.fill!r}; add one (N/m across the grip)"
+                )
         classes.append(spec)
     if len({c.label for c in classes}) != len(classes):
         raise SimConfigError("classes: labels must be unique")
@@ -139,13 +150,22 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     return settings, classes
 
 
-def episode_specs(classes: list[ClassSpec], per_class: int, seed: int) -> list[EpisodeSpec]:
-    """Recording ids say nothing about the class: classes are shuffled over the ids."""
-    order = [c for c in classes for _ in range(per_class)]
+def episode_specs(
+    classes: list[ClassSpec], per_class: int, seed: int, instances: dict[str, list[str]]
+) -> list[EpisodeSpec]:
+    """Each class's lifts go to its container's instances in turn, so every instance holds
+    every fill: the j-th lift of a container's k-th class to instance (j + k) mod n (the
+    offset evens out how many lifts each instance gets). Recording ids say nothing about the
+    class: classes are shuffled over the ids."""
+    order, seen = [], {}
+    for c in classes:
+        own, k = instances[c.container], seen.get(c.container, 0)
+        seen[c.container] = k + 1
+        order += [(c, own[(j + k) % len(own)]) for j in range(per_class)]
     perm = np.random.default_rng(seed).permutation(len(order))
     specs = []
     for i, j in enumerate(perm):
-        c = order[j]
+        c, instance = order[j]
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         specs.append(
             EpisodeSpec(
@@ -155,6 +175,7 @@ def episode_specs(classes: list[ClassSpec], per_class: int, seed: int) -> list[E
                 fill=c.fill,
                 seed=ep_seed,
                 t0_ns=T0_NS + i * RECORDING_GAP_NS,
+                instance=instance,
             )
         )
     return specs
@@ -272,7 +293,12 @@ def simulate_dataset(cfg: dict) -> dict[str, Any]:
             )
     _check_writable(out_dir)
 
-    specs = episode_specs(classes, cfg["scale"]["episodes_per_class"], int(cfg["seed"]))
+    specs = episode_specs(
+        classes,
+        cfg["scale"]["episodes_per_class"],
+        int(cfg["seed"]),
+        instances_of(settings.containers),
+    )
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "recordings").mkdir(parents=True)
@@ -283,7 +309,7 @@ def simulate_dataset(cfg: dict) -> dict[str, Any]:
             w = csv.DictWriter(f, fieldnames=MANIFEST_COLUMNS)
             w.writeheader()
             w.writerows(r["row"] for r in results)
-        coco = _coco(results, list(settings.containers))
+        coco = _coco(results, list(instances_of(settings.containers)))
         (tmp / "annotations.json").write_text(json.dumps(coco))
         info = _summary(results, classes, settings, tmp, time.perf_counter() - started)
         info.update(

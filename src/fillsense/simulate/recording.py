@@ -52,7 +52,7 @@ class SensorTiming:
 class SimSettings:
     """Everything one worker needs to write a recording (picklable)."""
 
-    containers: dict[str, Container]
+    containers: dict[str, Container]  # every instance by its name
     fills: dict[str, float]
     topics: dict[str, str]
     camera: dict
@@ -78,6 +78,7 @@ class EpisodeSpec:
     fill: str
     seed: int
     t0_ns: int
+    instance: str  # which of the container's instances is lifted
 
 
 def _stamps(rng: np.random.Generator, rate: float, end: float, jitter_s: float) -> np.ndarray:
@@ -108,7 +109,12 @@ class Episode:
     def __init__(self, spec: EpisodeSpec, s: SimSettings) -> None:
         self.spec, self.settings = spec, s
         rng = np.random.default_rng(spec.seed)
-        c = s.containers[spec.container]
+        c = s.containers[spec.instance]
+        if c.container != spec.container:
+            raise ValueError(
+                f"{spec.recording}: instance {spec.instance!r} is a {c.container}, "
+                f"not a {spec.container}"
+            )
         self.container = c
         fill_level = s.fills[spec.fill]
         self.motion: Motion = plan_motion(rng, c, spec.fill, fill_level, s.episode, s.grip)
@@ -313,6 +319,7 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
     row = {
         "recording": spec.recording,
         "container": spec.container,
+        "instance": spec.instance,
         "fill": spec.fill,
         "label": spec.label,
         "grasp": ep.container.grasp,

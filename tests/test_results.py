@@ -379,8 +379,52 @@ def test_a_report_pools_another_sweeps_runs_beside_its_own(tmp_path):
     assert md.startswith("# Sweep report: unseen + demo (runs pooled)")
     assert "- `../demo/failed`: RuntimeError: boom" in md
     assert "## Per fold" in md and not (demo / "report.md").exists()
+    assert "## Anytime" in md  # the lifts held out, whole: one verdict per lift
     with pytest.raises(ReportError, match="nowhere: no such sweep directory"):
         report(unseen, plots=False, pooled=[tmp_path / "nowhere"])
+
+
+def _timed_rows(lifts: dict[str, tuple[str, list[tuple[float, str, float]]]]) -> list[dict]:
+    """predictions.csv rows: recording -> (true class, [(seconds into the lift, predicted
+    class, its probability)]), the rest of the probability on the other class."""
+    rows = []
+    for rec, (label, frames) in lifts.items():
+        for t, pred, p in frames:
+            other = B if pred == A else A
+            rows.append(
+                {
+                    "recording": rec,
+                    "stamp_ns": str(10**18 + int(t * 1e9)),
+                    "label": label,
+                    "pred": pred,
+                    "confidence": f"{p:.6f}",
+                    f"prob_{pred}": f"{p:.6f}",
+                    f"prob_{other}": f"{1 - p:.6f}",
+                }
+            )
+    return rows
+
+
+def test_anytime_accuracy_reads_only_each_lifts_first_seconds():
+    from fillsense.apps.report import anytime_accuracy
+
+    rows = _timed_rows(
+        {
+            # wrong for its first second, right after: the majority ties at 2 s (wrong) and
+            # is right on the whole lift; the log-probabilities are right from 2 s on
+            "r1": (A, [(0.0, B, 0.6), (0.4, B, 0.6), (1.5, A, 0.7), (2.0, A, 0.7), (3.0, A, 0.7)]),
+            # one confident right frame outweighs two hesitant wrong ones in log-probability,
+            # not in the majority
+            "r2": (B, [(0.0, A, 0.55), (0.3, A, 0.55), (0.6, B, 0.99)]),
+        }
+    )
+    got = anytime_accuracy(rows, horizons=(0.5, 1.0, 2.0, None))
+    assert got["majority"] == {0.5: 0.0, 1.0: 0.0, 2.0: 0.0, None: 0.5}
+    assert got["log_prob"] == {0.5: 0.0, 1.0: 0.5, 2.0: 1.0, None: 1.0}
+    # a hard vote writes no probabilities: the majority only
+    votes = [{k: v for k, v in r.items() if not k.startswith("prob_")} for r in rows]
+    assert set(anytime_accuracy(votes)) == {"majority"}
+    assert anytime_accuracy([]) is None
 
 
 def _drawn_confusion(fig) -> tuple[list[str], np.ndarray]:

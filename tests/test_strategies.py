@@ -82,6 +82,15 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
         for m in modalities:
             p = np.array([[float(r[f"p_{m}_{c}"]) for c in names] for r in rows])
             assert np.allclose(p.sum(1), 1, atol=1e-4)
+    # the strategy's own probabilities, whose argmax is its prediction (a hard vote's vote
+    # shares are not probabilities: none written)
+    if kind.scores_are_probabilities:
+        own = np.array([[float(r[f"prob_{c}"]) for c in names] for r in rows])
+        assert np.allclose(own.sum(1), 1, atol=1e-4)
+        assert [names[i] for i in own.argmax(1)] == [r["pred"] for r in rows]
+        assert np.allclose(own.max(1), [float(r["confidence"]) for r in rows], atol=2e-6)
+    else:
+        assert not any(k.startswith("prob_") for k in rows[0])
     if kind.can_abstain:
         undecided = np.mean([r["pred"] == "undecided" for r in rows])
         assert metrics["undecided_rate"] == pytest.approx(undecided)

@@ -150,6 +150,56 @@ def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
     return right / len(votes) if votes else None
 
 
+# The anytime horizons: seconds from a held-out lift's first sample (None: the whole lift).
+ANYTIME_S: tuple[float | None, ...] = (0.5, 1.0, 2.0, 4.0, None)
+# How a lift's frames give one verdict: the majority of their predictions (a tie wrong), or
+# the class of the largest summed log-probability (where the run wrote its probabilities).
+LIFT_RULES = ("majority", "log_prob")
+PROB_FLOOR = 1e-12  # a probability written as 0 still counts as a very unlikely class
+
+
+def anytime_accuracy(
+    rows: list[dict[str, str]] | None, horizons: tuple[float | None, ...] = ANYTIME_S
+) -> dict[str, dict[float | None, float]] | None:
+    """Per-lift accuracy from only each held-out lift's samples stamped within the first t
+    seconds of its first one, for each t of ``horizons``, by each rule of ``LIFT_RULES``
+    (``log_prob`` only where predictions.csv holds the strategy's ``prob_<class>``
+    columns); None without predictions."""
+    if not rows:
+        return None
+    classes = [k.removeprefix("prob_") for k in rows[0] if k.startswith("prob_")]
+    with_probs = bool(classes) and rows[0][f"prob_{classes[0]}"] != ""
+    lifts: dict[str, list[dict[str, str]]] = defaultdict(list)
+    for row in rows:
+        lifts[row["recording"]].append(row)
+    out: dict[str, dict[float | None, float]] = {
+        rule: {} for rule in LIFT_RULES if rule == "majority" or with_probs
+    }
+    for t in horizons:
+        right = dict.fromkeys(out, 0)
+        for lift in lifts.values():
+            t0 = min(int(r["stamp_ns"]) for r in lift)
+            seen = [r for r in lift if t is None or int(r["stamp_ns"]) - t0 <= t * 1e9]
+            right["majority"] += lift_accuracy(seen) == 1.0
+            if "log_prob" in out:
+                logp = np.log(
+                    np.maximum([[float(r[f"prob_{c}"]) for c in classes] for r in seen], PROB_FLOOR)
+                ).sum(0)
+                right["log_prob"] += classes[int(np.argmax(logp))] == lift[0]["label"]
+        for rule in out:
+            out[rule][t] = right[rule] / len(lifts)
+    return out
+
+
+def _anytime_summary(per_run: list[dict | None]) -> dict[str, dict] | None:
+    """Mean ± std over runs of each rule's anytime accuracy (%), for the rules every run has."""
+    runs = [a for a in per_run if a is not None]
+    if not runs:
+        return None
+    rules = [r for r in LIFT_RULES if all(r in a for a in runs)]
+    return {rule: {t: mean_std([a[rule][t] for a in runs]) for t in ANYTIME_S} for rule in rules}
+
+
 def _undecided_by_class(runs: list[dict]) -> np.ndarray | None:
     """Each true class's undecided samples summed over runs (metrics.json's
     ``undecided_by_class``); None where a run predates the key."""
@@ -175,6 +225,9 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
         whole = all(lifts_held_out(m) for m in kept)
         lifts = [lift_accuracy(predictions(m)) for m in kept] if whole else []
         lifts = [x for x in lifts if x is not None]
+        anytime = (
+            _anytime_summary([anytime_accuracy(predictions(m)) for m in kept]) if whole else None
+        )
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
         mean, std = mean_std([m["accuracy"] for m in kept])
         rows.append(
@@ -189,6 +242,7 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "std": std,
                 "seeds": sorted(m["seed"] for m in kept),
                 "lift": mean_std(lifts) if lifts else None,
+                "anytime": anytime,
                 "lifts_held_out": whole,
                 # k-fold cross-validation: each fold's runs (over seeds), pooled above
                 "per_fold": {
@@ -288,6 +342,70 @@ def _fold_table(rows: list[dict], several: bool) -> list[str]:
         *_md_table(header, body),
         "",
     ]
+
+
+def _horizon(t: float | None) -> str:
+    return "whole lift" if t is None else f"{t:g} s"
+
+
+def _reaches(curve: dict, share: float = 0.9) -> str:
+    """The first horizon whose mean accuracy is at least ``share`` of the whole lift's."""
+    goal = share * curve[None][0]
+    return next(_horizon(t) for t in ANYTIME_S if t is None or curve[t][0] >= goal)
+
+
+def _anytime_table(rows: list[dict], several: bool) -> list[str]:
+    """Per-lift accuracy from the first t seconds of each held-out lift, by both rules."""
+    timed = [r for r in rows if r["anytime"]]
+    if not timed:
+        return []
+    header = ["strategy", "verdict from", *[_horizon(t) for t in ANYTIME_S], "90 % of whole by"]
+    names = {"majority": "majority of frames", "log_prob": "summed log-probabilities"}
+    body = [
+        [_tag(r, several), names[rule], *[_pm(curve[t]) for t in ANYTIME_S], _reaches(curve)]
+        for r in timed
+        for rule, curve in r["anytime"].items()
+    ]
+    return [
+        "## Anytime: one verdict per lift from its first seconds (held-out lifts)",
+        "",
+        "Per-lift accuracy % (mean ± std over runs) from only the samples within t seconds of "
+        "each held-out lift's first sample (the held phase's start): the majority of the "
+        "frames' predictions (a tie is wrong) or the class of their summed log-probabilities "
+        "(strategies that give probabilities; a hard vote gives vote shares). The last "
+        "column: how soon a verdict reaches 90 % of its whole-lift accuracy.",
+        "",
+        *_md_table(header, body),
+        "",
+    ]
+
+
+def anytime_figure(rows: list[dict], several: bool):
+    """Per-lift accuracy against the seconds of the lift seen, a line per strategy (summed
+    log-probabilities where it has them, else the majority), a panel per split."""
+    from matplotlib import pyplot as plt
+
+    timed = [r for r in rows if r["anytime"]]
+    splits = sorted({r["split"] for r in timed})
+    fig, axes = plt.subplots(1, len(splits), figsize=(5.5 * len(splits), 4), squeeze=False)
+    finite = [t for t in ANYTIME_S if t is not None]
+    xs = [*finite, 2 * finite[-1]]  # the whole lift drawn one doubling further on
+    for ax, split in zip(axes[0], splits, strict=True):
+        for r in (r for r in timed if r["split"] == split):
+            rule = "log_prob" if "log_prob" in r["anytime"] else "majority"
+            curve = r["anytime"][rule]
+            label = _tag(r, False) + ("" if rule == "log_prob" else " (majority)")
+            ax.plot(xs, [curve[t][0] for t in ANYTIME_S], marker="o", label=label)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(xs, [*(f"{t:g}" for t in finite), "whole"])
+        ax.set_xlabel("seconds of the held phase seen")
+        ax.set_ylabel("per-lift accuracy %")
+        ax.set_ylim(0, 100)
+        ax.set_title(_protocol(split), fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 def _text_table(header: list[str], body: list[list[str]]) -> str:
@@ -402,6 +520,12 @@ def _plots(sweep: Path, rows: list[dict], several: bool) -> list[str]:
         fig.savefig(tmp, dpi=120)
     plt.close(fig)
     written.append("per_class.png")
+    if any(r["anytime"] for r in rows):
+        fig = anytime_figure(rows, several)
+        with atomic_path(sweep / "anytime.png") as tmp:
+            fig.savefig(tmp, dpi=120)
+        plt.close(fig)
+        written.append("anytime.png")
     for r in rows:
         abstains = r["undecided"] is not None  # a strategy that can leave samples undecided
         rows_over = (
@@ -867,6 +991,7 @@ def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
         *_md_table(header, body),
         "",
         *_fold_table(rows, several),
+        *_anytime_table(rows, several),
         "## Accuracy per class (%, each row's split)",
         "",
         "| strategy | " + " | ".join(names) + " |",

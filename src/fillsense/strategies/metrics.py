@@ -202,15 +202,27 @@ class FillMetrics(L.Callback):
         rec = r["records"]
         mods = list(rec["modality_probs"])
         prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
-
-        # the strategy's probability of its prediction (none for a hard vote's vote shares):
-        # what a calibration read per lift needs (reliability.lift_wise_calibrated_ece)
-        confidence = rec["probs"].max(-1).values if self.scores_are_probabilities else None
+        # the strategy's own class probabilities (none for a hard vote's vote shares): what
+        # a lift's verdict from its frames' summed log-probabilities needs (the report's
+        # anytime accuracy), and their largest, the confidence, what a calibration read per
+        # lift needs (reliability.lift_wise_calibrated_ece)
+        own = rec["probs"] if self.scores_are_probabilities else None
+        own_cols = [f"prob_{c}" for c in self.class_names] if own is not None else []
+        confidence = own.max(-1).values if own is not None else None
 
         def rows(f):
             w = csv.writer(f)
             w.writerow(
-                ["index", "recording", "stamp_ns", "label", "pred", "confidence", *prob_cols]
+                [
+                    "index",
+                    "recording",
+                    "stamp_ns",
+                    "label",
+                    "pred",
+                    "confidence",
+                    *own_cols,
+                    *prob_cols,
+                ]
             )
             for i in range(len(rec["index"])):
                 row = index_rows[int(rec["index"][i])]
@@ -224,6 +236,7 @@ class FillMetrics(L.Callback):
                         row["label"],
                         prediction_name(p, self.class_names),
                         "" if confidence is None else f"{float(confidence[i]):.6f}",
+                        *([] if own is None else [f"{float(x):.6f}" for x in own[i]]),
                         *extra,
                     ]
                 )

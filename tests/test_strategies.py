@@ -165,6 +165,20 @@ def test_same_config_twice_gives_identical_metrics(tiny_cache_cfg, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_fusion_on_nets_it_trained_equals_one_on_the_same_nets_stored(tiny_cache_cfg, tmp_path):
+    """A run that trains its unimodal nets goes on with them as the store gives them back, so
+    the same config on a store that already holds them is the same computation after it."""
+    store = tmp_path / "store"
+    cfg = train_config(tiny_cache_cfg, store, "mid_fusion", ["modalities=[tactile,vision]"])
+    for d in ("cold", "warm"):
+        run(cfg, tmp_path / d)
+    a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("cold", "warm"))
+    assert a["accuracy"] == b["accuracy"] and a["confusion_matrix"] == b["confusion_matrix"]
+    preds = [(tmp_path / d / "predictions.csv").read_text() for d in ("cold", "warm")]
+    assert preds[0] == preds[1]
+
+
+@pytest.mark.slow
 def test_cross_fit_never_feeds_a_samples_own_prediction(tiny_cache_cfg, tmp_path, monkeypatch):
     import fillsense.strategies.stacking as stacking
     import fillsense.strategies.unimodal as unimodal

@@ -11,6 +11,7 @@ net: {_target_: fillsense.nets.build_mlp, hidden: [100, 100, 100, 100]}
 epochs: 10
 batch_size: 5
 batches_per_read: 16       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
+sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)
 # The old names of stacking.method, stacking.folds and stacking.evaluate_with: aliases, so that
 # strategy.stacking=in_sample keeps working (read as stacking.method=in_sample, with a warning).
 stacking: null

@@ -18,3 +18,4 @@ net:
 epochs: 10
 batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
+sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)

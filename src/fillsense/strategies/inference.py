@@ -1,8 +1,10 @@
 """Each strategy's path from normalised senses to class scores as a plain ``nn.Module``,
 without Lightning: what its LightningModule (``modules``) wraps for training and validation,
 and what predict, robustness and an exported model run. ``forward`` gives the class scores
-(N, C); ``evaluate`` the whole ``Evaluation``. A sense absent from the batch is missing: the
-policy for it is here, once (``missing_probs``, ``missing_input``)."""
+(N, C); ``evaluate`` the whole ``Evaluation``. A sense absent from the batch is missing, and
+so is a sample's sense where the batch's ``present_key(sense)`` mask is False (sense dropout
+in training, a sensor failing for some samples): the policy for it is here, once
+(``missing_probs``, ``missing_input``, ``where_present``)."""
 
 from __future__ import annotations
 
@@ -53,6 +55,43 @@ def missing_probs(n: int, num_classes: int, like: torch.Tensor) -> torch.Tensor:
 def missing_input(n: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     """A missing sense's raw input: its training mean, zeros after normalisation."""
     return torch.zeros(n, *shape, device=like.device)
+
+
+def present_key(sense: str) -> str:
+    """The batch key of a sense's per-sample presence, a bool (N,) mask: where it is False
+    the sample's sense is missing, as if the batch lacked it."""
+    return f"present/{sense}"
+
+
+def where_present(x: torch.Tensor, batch: Batch, sense: str, missing: torch.Tensor) -> torch.Tensor:
+    """``x`` (a sense's input or probabilities, (N, ...)) with ``missing`` in the rows whose
+    sense the batch's mask says is missing."""
+    present = batch.get(present_key(sense))
+    if present is None:
+        return x
+    return torch.where(present.view(-1, *([1] * (x.dim() - 1))), x, missing)
+
+
+def keep_mask(n: int, k: int, p: float, device: torch.device | str = "cpu") -> torch.Tensor:
+    """(n, k) bool: each of k senses kept with probability 1 - p, independently per sample,
+    at least one kept (a sample that drew none keeps one, drawn uniformly)."""
+    keep = torch.rand(n, k, device=device) >= p
+    none = ~keep.any(1)
+    if none.any():
+        keep[none, torch.randint(k, (int(none.sum()),), device=device)] = True
+    return keep
+
+
+def drop_senses(batch: Batch, senses: list[str], p: float) -> Batch:
+    """``batch`` with each sample's senses dropped with probability ``p`` (at least one kept):
+    their presence masks, combined with any the batch holds."""
+    n = batch_length(batch, senses)
+    keep = keep_mask(n, len(senses), p, _any_tensor(batch).device)
+    out = dict(batch)
+    for j, m in enumerate(senses):
+        old = batch.get(present_key(m))
+        out[present_key(m)] = keep[:, j] if old is None else keep[:, j] & old
+    return out
 
 
 def _any_tensor(batch: Batch) -> torch.Tensor:
@@ -145,10 +184,10 @@ class MidFusionInference(Inference):
     def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         per = sense_probs(self.nets, batch)
         n = batch_length(batch, self.senses)
-        blocks = [
-            per[m] if m in per else missing_probs(n, self.num_classes, _any_tensor(batch))
-            for m in self.senses
-        ]
+        blocks = []
+        for m in self.senses:
+            uniform = missing_probs(n, self.num_classes, _any_tensor(batch))
+            blocks.append(where_present(per[m], batch, m, uniform) if m in per else uniform)
         return torch.cat(blocks, dim=1), per
 
     def evaluate(self, batch: Batch) -> Evaluation:
@@ -167,10 +206,10 @@ class SensorFusionInference(Inference):
 
     def logits(self, batch: Batch) -> torch.Tensor:
         n = batch_length(batch, self.senses)
-        inputs = {
-            m: batch[m] if m in batch else missing_input(n, self.shapes[m], _any_tensor(batch))
-            for m in self.senses
-        }
+        inputs = {}
+        for m in self.senses:
+            missing = missing_input(n, self.shapes[m], _any_tensor(batch))
+            inputs[m] = where_present(batch[m], batch, m, missing) if m in batch else missing
         return self.net(inputs)
 
     def evaluate(self, batch: Batch) -> Evaluation:

@@ -354,7 +354,8 @@ class Vote(Strategy):
 class TrainedFusion(Strategy):
     """A fusion with a net of its own (``net``), trained for ``epochs`` with ``optimizer``
     on ``batch_size`` rows per step, ``batches_per_read`` batches per loader read (stepped
-    one by one: conf/unimodal/paper.yaml)."""
+    one by one: conf/unimodal/paper.yaml); ``sense_dropout``: the probability that a training
+    sample loses each sense (at least one kept; 0: never)."""
 
     trains = True
 
@@ -368,10 +369,12 @@ class TrainedFusion(Strategy):
         epochs: int,
         batch_size: int,
         batches_per_read: int,
+        sense_dropout: float = 0.0,
     ) -> None:
         super().__init__(name=name, modalities=modalities)
         self.net, self.optimizer = net, optimizer
         self._epochs, self.batch_size, self.batches_per_read = epochs, batch_size, batches_per_read
+        self.sense_dropout = sense_dropout
 
     @property
     def epochs(self) -> int:
@@ -382,10 +385,19 @@ class TrainedFusion(Strategy):
         check_batching(
             "strategy", {"batch_size": self.batch_size, "batches_per_read": self.batches_per_read}
         )
+        p = self.sense_dropout
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < 1:
+            raise StrategyError(
+                f"strategy.sense_dropout must be a probability in [0, 1), got {p!r} "
+                "(0: no sense dropout)"
+            )
 
     def module(self, model: Inference) -> Classifier:
         return Classifier(
-            model, optimizer=instantiate(self.optimizer), step_rows=int(self.batch_size)
+            model,
+            optimizer=instantiate(self.optimizer),
+            step_rows=int(self.batch_size),
+            sense_dropout=float(self.sense_dropout),
         )
 
     def train_batch(self, world_size: int) -> int:
@@ -408,7 +420,10 @@ class MidFusion(TrainedFusion):
 
     def module(self, model: Inference) -> Classifier:
         return MidFusionModule(
-            model, optimizer=instantiate(self.optimizer), step_rows=int(self.batch_size)
+            model,
+            optimizer=instantiate(self.optimizer),
+            step_rows=int(self.batch_size),
+            sense_dropout=float(self.sense_dropout),
         )
 
     def own_net(self, model):

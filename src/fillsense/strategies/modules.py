@@ -11,7 +11,14 @@ import lightning as L
 import torch
 from torch.nn import functional as F
 
-from fillsense.strategies.inference import Batch, Evaluation, Inference, MidFusionInference
+from fillsense.strategies.inference import (
+    Batch,
+    Evaluation,
+    Inference,
+    MidFusionInference,
+    drop_senses,
+    keep_mask,
+)
 
 
 @dataclass
@@ -29,7 +36,10 @@ class Classifier(L.LightningModule):
     one, the same updates as one batch per step, while Lightning's fixed cost per batch,
     larger than a tiny MLP's whole step, is paid once for all of them
     (benchmarks/bench_train.py). Hence manual optimization, and ``lr_schedule`` (a factory
-    of a torch scheduler over the optimizer) is stepped here once per epoch."""
+    of a torch scheduler over the optimizer) is stepped here once per epoch.
+    ``sense_dropout``: each training sample drops each of the model's senses with this
+    probability (at least one kept), through the missing-sense path evaluation uses, so that
+    a fusion learns to answer without a failed sensor."""
 
     def __init__(
         self,
@@ -38,12 +48,14 @@ class Classifier(L.LightningModule):
         optimizer: Callable | None = None,
         step_rows: int | None = None,
         lr_schedule: Callable | None = None,
+        sense_dropout: float = 0.0,
     ) -> None:
         super().__init__()
         self.model = model  # None: a module of its own kind (search.CandidatesModule)
         self.optimizer_factory = optimizer
         self.lr_schedule_factory = lr_schedule
         self.step_rows = step_rows
+        self.sense_dropout = float(sense_dropout)
         self.automatic_optimization = False
 
     def evaluate(self, batch: Batch) -> Evaluation:
@@ -53,6 +65,8 @@ class Classifier(L.LightningModule):
         return self.model(batch)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
+        if self.sense_dropout:
+            batch = drop_senses(batch, self.model.senses, self.sense_dropout)
         return self.model.logits(batch)
 
     def training_step(self, batch: Batch, batch_idx: int) -> None:
@@ -104,4 +118,11 @@ class MidFusionModule(Classifier):
     model: MidFusionInference
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
-        return self.model.fusion(batch["features"])
+        features = batch["features"]
+        if self.sense_dropout:
+            # a dropped sense's block of probabilities is what a missing sense gives: uniform
+            n, k, c = len(features), len(self.model.senses), self.model.num_classes
+            keep = keep_mask(n, k, self.sense_dropout, features.device)
+            blocks = features.view(n, k, c)
+            features = torch.where(keep[..., None], blocks, 1.0 / c).view(n, k * c)
+        return self.model.fusion(features)

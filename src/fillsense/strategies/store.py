@@ -76,16 +76,21 @@ class ModelStore:
         path = self.path(key)
         with file_lock(self.root / f"{key}.lock"):
             if path.exists():
-                net = build(self.selected(key))
-                net.load_state_dict(torch.load(path, weights_only=True))
                 self.reused.append(key)
-                return net
-            log.info("training unimodal net %s (%s)", key, material.get("modality"))
-            net, selected = train()
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            torch.save(net.state_dict(), tmp)
-            info = {**material, "selected": selected}
-            atomic_write_text(self.root / f"{key}.json", json.dumps(info, indent=1, default=str))
-            os.replace(tmp, path)
-            self.trained.append(key)
+            else:
+                log.info("training unimodal net %s (%s)", key, material.get("modality"))
+                net, selected = train()
+                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+                torch.save(net.state_dict(), tmp)
+                info = {**material, "selected": selected}
+                atomic_write_text(
+                    self.root / f"{key}.json", json.dumps(info, indent=1, default=str)
+                )
+                os.replace(tmp, path)
+                self.trained.append(key)
+            # The net as every run gets it, the one that trained it included: built and
+            # loaded from the store, so that what follows (features, a fusion trained on
+            # them) does not depend on whether the store held the net already.
+            net = build(self.selected(key))
+            net.load_state_dict(torch.load(path, weights_only=True))
             return net

@@ -1,0 +1,129 @@
+"""Sense dropout: a per-sample missing-sense mask, one path with a sense missing from the
+whole batch, and trained fusions that drop senses per training sample."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from conftest import train_config
+from fillsense.apps.train import run
+from fillsense.nets import build_mlp, build_sensor_fusion
+from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import (
+    MidFusionInference,
+    SensorFusionInference,
+    drop_senses,
+    keep_mask,
+    present_key,
+)
+from fillsense.strategies.modules import MidFusionModule
+
+# Two paths to the same numbers (other batch shapes): float32 sums in another order.
+TOL = 1e-5
+
+
+def test_a_keep_mask_keeps_each_sense_at_its_rate_and_at_least_one():
+    torch.manual_seed(0)
+    keep = keep_mask(20_000, 3, 0.5)
+    assert keep.any(1).all()
+    # kept: 1 - p, plus the share of rows that drew none and got this sense back (p^k / k)
+    expected = 0.5 + 0.5**3 / 3
+    assert keep.float().mean(0).sub(expected).abs().max() < 0.015
+    assert keep_mask(50, 3, 0.0).all()
+
+
+def _sensor_fusion() -> SensorFusionInference:
+    torch.manual_seed(0)
+    net = build_sensor_fusion(
+        dims={"proprio": (6,), "tactile": (4,)},
+        images=[],
+        num_classes=3,
+        conv_blocks=1,
+        channels=4,
+        conv_dense=8,
+        arm=[8],
+        join=8,
+        head=[8],
+    )
+    return SensorFusionInference(net, ["proprio", "tactile"], {"proprio": (6,), "tactile": (4,)})
+
+
+def _mid_fusion() -> MidFusionInference:
+    torch.manual_seed(1)
+    nets = {
+        m: build_mlp(in_dim=d, num_classes=3, hidden=[5])
+        for m, d in (("proprio", 6), ("tactile", 4))
+    }
+    return MidFusionInference(nets, build_mlp(in_dim=6, num_classes=3, hidden=[7]), 3)
+
+
+@pytest.mark.parametrize("make", [_sensor_fusion, _mid_fusion])
+def test_a_masked_samples_sense_is_missing_as_if_the_batch_lacked_it(make):
+    model = make().eval()
+    batch = {"proprio": torch.randn(8, 6), "tactile": torch.randn(8, 4)}
+    present = torch.tensor([True, False] * 4)
+    with torch.no_grad():
+        masked = model(batch | {present_key("tactile"): present})
+        full = model(batch)
+        without = model({"proprio": batch["proprio"]})
+    assert torch.allclose(masked[present], full[present], atol=TOL)
+    assert torch.allclose(masked[~present], without[~present], atol=TOL)
+    assert not torch.allclose(full[~present], without[~present], atol=TOL)
+
+
+def test_dropped_senses_combine_with_the_batchs_own_masks():
+    torch.manual_seed(0)
+    batch = {"a": torch.zeros(1000, 2), "b": torch.zeros(1000, 2)}
+    batch[present_key("b")] = torch.arange(1000) % 2 == 0
+    out = drop_senses(batch, ["a", "b"], 0.5)
+    a, b = out[present_key("a")], out[present_key("b")]
+    assert not b[1::2].any()  # missing stays missing
+    assert 0.4 < a.float().mean() < 0.85 and 0.2 < b[::2].float().mean() < 0.85
+
+
+def test_mid_fusion_training_drops_whole_blocks_to_uniform():
+    model = _mid_fusion()
+    seen = []
+    model.fusion = nn.Sequential(nn.Identity())
+    model.fusion.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    module = MidFusionModule(model, optimizer=None, step_rows=4, sense_dropout=0.5)
+    torch.manual_seed(0)
+    features = torch.rand(400, 6)
+    module.train_logits({"features": features, "label": torch.zeros(400, dtype=torch.long)})
+    blocks, orig = seen[0].view(400, 2, 3), features.view(400, 2, 3)
+    dropped = (blocks - 1 / 3).abs().amax(-1) < 1e-7
+    assert torch.equal(blocks[~dropped], orig[~dropped])
+    assert not dropped.all(1).any() and 0.3 < dropped.float().mean() < 0.6
+
+
+def test_a_bad_sense_dropout_is_named(tiny_cache_cfg, tmp_path):
+    cfg = train_config(
+        tiny_cache_cfg, tmp_path / "s", "sensor_fusion", ["strategy.sense_dropout=1.0"]
+    )
+    with pytest.raises(
+        StrategyError, match=r"strategy.sense_dropout must be a probability in \[0, 1\)"
+    ):
+        run(cfg, tmp_path / "r")
+
+
+@pytest.mark.slow
+def test_sensor_fusion_trains_with_sense_dropout(tiny_cache_cfg, tmp_path):
+    """The same seed with and without dropout: other training (the masks reach the net),
+    both runs finish and say their setting."""
+    acc = {}
+    for p in (0.0, 0.5):
+        cfg = train_config(
+            tiny_cache_cfg,
+            tmp_path / "store",
+            "sensor_fusion",
+            ["modalities=[tactile,proprio]", f"strategy.sense_dropout={p}"],
+        )
+        run(cfg, tmp_path / str(p))
+        m = json.loads((tmp_path / str(p) / "metrics.json").read_text())
+        assert m["config"]["strategy.sense_dropout"] == p
+        acc[p] = (tmp_path / str(p) / "predictions.csv").read_text()
+    assert acc[0.0] != acc[0.5]

@@ -77,3 +77,19 @@ def test_the_papers_figure_is_beside_the_config_it_was_measured_under():
     assert paper({"stacking.method": "cross_fit", "strategy.stacking": "in_sample"}) is None
     assert paper({"stacking.method": "cross_fit"}) is None and paper({}) is None
     assert _paper("tactile", ["tactile"], {}, list(PAPER_CLASSES)) == PAPER["tactile"]["figure"]
+
+
+def test_a_run_older_than_a_key_pools_with_new_runs_of_its_default():
+    from fillsense.rundir.scan import variant_keys, variants
+
+    def run(name, seed, **config):
+        return {"run_dir": name, "strategy": "sensor_fusion", "seed": seed, "config": config}
+
+    old, new = run("old", 0), run("new", 1, **{"strategy.sense_dropout": 0.0})
+    assert variant_keys([old, new]) == {"sensor_fusion": []}
+    other = run("other", 0, **{"strategy.sense_dropout": 0.3})  # the same seed: no pooling
+    assert variant_keys([old, other]) == {"sensor_fusion": ["strategy.sense_dropout"]}
+    assert variants([old, other]) == {
+        "old": "strategy.sense_dropout=0.0",
+        "other": "strategy.sense_dropout=0.3",
+    }

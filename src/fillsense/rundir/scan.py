@@ -46,6 +46,11 @@ RENAMED_KEYS: dict[str, tuple[str, ...]] = {
     "stacking.folds": ("strategy.folds",),
 }
 
+# Config keys added since older runs wrote their metrics.json, with the value that the older
+# runs ran under (what their config would have said): a run without the key is read with it,
+# so that it pools with new runs of the same setting.
+ADDED_KEYS: dict[str, Any] = {"strategy.sense_dropout": 0.0}
+
 
 # --- the scan -------------------------------------------------------------------------------
 
@@ -194,7 +199,7 @@ def variant_keys(runs: list[dict]) -> dict[str, list[str]]:
         out[strategy] = [
             k
             for k in keys
-            if len(set(values := [_value(f.get(k)) for f in flats])) > 1
+            if len(set(values := [_value(f.get(k, ADDED_KEYS.get(k))) for f in flats])) > 1
             and not _follows_seed(seeds, values)
         ]
     return out
@@ -207,7 +212,9 @@ def variants(runs: list[dict], keys: dict[str, list[str]] | None = None) -> dict
     keys = variant_keys(runs) if keys is None else keys
     return {
         m["run_dir"]: ", ".join(
-            f"{k}={_value(run_config(m).get(k))}" for k in keys[m["strategy"]] if k != SPLIT_KEY
+            f"{k}={_value(run_config(m).get(k, ADDED_KEYS.get(k)))}"
+            for k in keys[m["strategy"]]
+            if k != SPLIT_KEY
         )
         for m in runs
     }

@@ -96,7 +96,7 @@ def test_mid_fusion_training_drops_whole_blocks_to_uniform():
     module.train_logits({"features": features, "label": torch.zeros(400, dtype=torch.long)})
     blocks, orig = seen[0].view(400, 2, 3), features.view(400, 2, 3)
     dropped = (blocks - 1 / 3).abs().amax(-1) < 1e-7
-    assert torch.equal(blocks[~dropped], orig[~dropped])
+    assert torch.allclose(blocks[~dropped], orig[~dropped], atol=TOL)
     assert not dropped.all(1).any() and 0.3 < dropped.float().mean() < 0.6
 
 

@@ -173,22 +173,24 @@ def anytime_accuracy(
     for row in rows:
         lifts[row["recording"]].append(row)
     out: dict[str, dict[float | None, float]] = {
-        rule: {} for rule in LIFT_RULES if rule == "majority" or with_probs
+        rule: dict.fromkeys(horizons, 0.0)
+        for rule in LIFT_RULES
+        if rule == "majority" or with_probs
     }
-    for t in horizons:
-        right = dict.fromkeys(out, 0)
-        for lift in lifts.values():
-            t0 = min(int(r["stamp_ns"]) for r in lift)
-            seen = [r for r in lift if t is None or int(r["stamp_ns"]) - t0 <= t * 1e9]
-            right["majority"] += lift_accuracy(seen) == 1.0
-            if "log_prob" in out:
-                logp = np.log(
-                    np.maximum([[float(r[f"prob_{c}"]) for c in classes] for r in seen], PROB_FLOOR)
-                ).sum(0)
-                right["log_prob"] += classes[int(np.argmax(logp))] == lift[0]["label"]
-        for rule in out:
-            out[rule][t] = right[rule] / len(lifts)
-    return out
+    for lift in lifts.values():  # each lift's rows read once, then cut at every horizon
+        since = np.array([int(r["stamp_ns"]) for r in lift])
+        since -= since.min()
+        if with_probs:
+            logp = np.log(
+                np.maximum([[float(r[f"prob_{c}"]) for c in classes] for r in lift], PROB_FLOOR)
+            )
+        for t in horizons:
+            seen = np.ones(len(lift), bool) if t is None else since <= t * 1e9
+            out["majority"][t] += lift_accuracy([r for r, s in zip(lift, seen, strict=True) if s])
+            if with_probs:
+                best = classes[int(np.argmax(logp[seen].sum(0)))]
+                out["log_prob"][t] += best == lift[0]["label"]
+    return {rule: {t: n / len(lifts) for t, n in by_t.items()} for rule, by_t in out.items()}
 
 
 def _anytime_summary(per_run: list[dict | None]) -> dict[str, dict] | None:
@@ -223,11 +225,10 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
             if len(present) < len(vals):
                 absent[c] = len(vals) - len(present)
         whole = all(lifts_held_out(m) for m in kept)
-        lifts = [lift_accuracy(predictions(m)) for m in kept] if whole else []
-        lifts = [x for x in lifts if x is not None]
-        anytime = (
-            _anytime_summary([anytime_accuracy(predictions(m)) for m in kept]) if whole else None
-        )
+        per_run = [anytime_accuracy(predictions(m)) for m in kept] if whole else []
+        # the per-lift figure is the anytime figures' whole lift by majority
+        lifts = [a["majority"][None] for a in per_run if a is not None]
+        anytime = _anytime_summary(per_run) if whole else None
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
         mean, std = mean_std([m["accuracy"] for m in kept])
         rows.append(

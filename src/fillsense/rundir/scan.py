@@ -167,6 +167,12 @@ def config_value(flat: dict[str, Any], key: str, default: Any = None) -> Any:
     return default
 
 
+def setting(flat: dict[str, Any], key: str) -> Any:
+    """``key`` of a run's config as it ran: under an old name (``RENAMED_KEYS``), or the
+    value a run older than the key ran under (``ADDED_KEYS``); None where the kind lacks it."""
+    return config_value(flat, key, ADDED_KEYS.get(key))
+
+
 def config_matches(flat: dict[str, Any], when: dict[str, Any]) -> bool:
     """Whether a run's config has every value of ``when`` (dotted key -> value); a key the
     run lacks (under any of its names) matches nothing."""
@@ -199,7 +205,7 @@ def variant_keys(runs: list[dict]) -> dict[str, list[str]]:
         out[strategy] = [
             k
             for k in keys
-            if len(set(values := [_value(f.get(k, ADDED_KEYS.get(k))) for f in flats])) > 1
+            if len(set(values := [_value(setting(f, k)) for f in flats])) > 1
             and not _follows_seed(seeds, values)
         ]
     return out
@@ -212,7 +218,7 @@ def variants(runs: list[dict], keys: dict[str, list[str]] | None = None) -> dict
     keys = variant_keys(runs) if keys is None else keys
     return {
         m["run_dir"]: ", ".join(
-            f"{k}={_value(run_config(m).get(k, ADDED_KEYS.get(k)))}"
+            f"{k}={_value(setting(run_config(m), k))}"
             for k in keys[m["strategy"]]
             if k != SPLIT_KEY
         )

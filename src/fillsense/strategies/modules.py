@@ -18,6 +18,7 @@ from fillsense.strategies.inference import (
     MidFusionInference,
     drop_senses,
     keep_mask,
+    missing_probs,
 )
 
 
@@ -120,9 +121,9 @@ class MidFusionModule(Classifier):
     def train_logits(self, batch: Batch) -> torch.Tensor:
         features = batch["features"]
         if self.sense_dropout:
-            # a dropped sense's block of probabilities is what a missing sense gives: uniform
+            # a dropped sense's block of probabilities is what a missing sense gives
             n, k, c = len(features), len(self.model.senses), self.model.num_classes
             keep = keep_mask(n, k, self.sense_dropout, features.device)
-            blocks = features.view(n, k, c)
-            features = torch.where(keep[..., None], blocks, 1.0 / c).view(n, k * c)
+            missing = missing_probs(n, c, features)[:, None, :]
+            features = torch.where(keep[..., None], features.view(n, k, c), missing).view(n, k * c)
         return self.model.fusion(features)

@@ -76,21 +76,23 @@ class ModelStore:
         path = self.path(key)
         with file_lock(self.root / f"{key}.lock"):
             if path.exists():
+                selected, state = self.selected(key), torch.load(path, weights_only=True)
                 self.reused.append(key)
             else:
                 log.info("training unimodal net %s (%s)", key, material.get("modality"))
-                net, selected = train()
+                trained, selected = train()
+                state = trained.state_dict()
                 tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                torch.save(net.state_dict(), tmp)
+                torch.save(state, tmp)
                 info = {**material, "selected": selected}
                 atomic_write_text(
                     self.root / f"{key}.json", json.dumps(info, indent=1, default=str)
                 )
                 os.replace(tmp, path)
                 self.trained.append(key)
-            # The net as every run gets it, the one that trained it included: built and
-            # loaded from the store, so that what follows (features, a fusion trained on
-            # them) does not depend on whether the store held the net already.
-            net = build(self.selected(key))
-            net.load_state_dict(torch.load(path, weights_only=True))
-            return net
+        # The net as every run gets it, the one that trained it included: built afresh and
+        # loaded with the stored weights, so that what follows (features, a fusion trained on
+        # them) does not depend on whether the store held the net already.
+        net = build(selected)
+        net.load_state_dict(state)
+        return net

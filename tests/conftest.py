@@ -217,6 +217,7 @@ LONGEST_FIRST = (
     "test_reliability.py",
     "test_results.py",
     "test_robustness.py",
+    "test_temporal.py",
 )
 
 

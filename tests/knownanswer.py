@@ -84,6 +84,20 @@ def bayes_predict(features: dict[str, np.ndarray], log_prior: np.ndarray) -> np.
     return score.argmax(1)
 
 
+def lift_bayes_accuracy(dm, senses: list[str]) -> float:
+    """On ``dm``'s validation split: the accuracy of the Bayes rule on whole lifts (each
+    lift's samples are independent draws given its class: their log-likelihoods add up)."""
+    rows = dm.val_rows
+    score = sum(log_likelihood(s, np.asarray(dm.arrays[s][rows], np.float64)) for s in senses)
+    right = []
+    for rec in np.unique(dm.recordings[rows]):
+        mine = dm.recordings[rows] == rec
+        right.append(
+            int((score[mine].sum(0) + np.log(priors())).argmax()) == dm.labels[rows][mine][0]
+        )
+    return float(np.mean(right))
+
+
 def population_bayes_accuracy(senses: list[str], n: int = 200_000, seed: int = 1) -> float:
     """Monte Carlo accuracy of the Bayes rule under the generating distribution."""
     rng = np.random.default_rng(seed)

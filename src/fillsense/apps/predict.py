@@ -136,6 +136,12 @@ def predict(
         mean = probs.mean(0)
         votes = Counter(int(p) for p in preds if p != UNDECIDED)
         majority, count = votes.most_common(1)[0] if votes else (UNDECIDED, 0)
+        # a sequential kind's last sample read the whole lift (the samples are in time order)
+        own = (
+            {"own": {"class": names[int(probs[-1].argmax())], "confidence": float(probs[-1].max())}}
+            if getattr(run.strategy, "sequential", False) and len(probs)
+            else {}
+        )
         out.append(
             {
                 "recording": name,
@@ -151,6 +157,7 @@ def predict(
                         "class": prediction_name(majority, names),
                         "fraction": count / max(len(preds), 1),
                     },
+                    **own,
                 },
                 "per_sample": [
                     {
@@ -173,13 +180,18 @@ def format_table(results: list[dict], run: TrainedRun) -> str:
             if run.picked != "the run given"
             else []
         ),
-        f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}",
+        f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}"
+        + ("its own (whole lift)" if any("own" in r["verdict"] for r in results) else ""),
     ]
     for r in results:
         mp, mj = r["verdict"]["mean_probability"], r["verdict"]["majority"]
         mean_txt = f"{mp['class']} ({mp['confidence']:.2f})"
         major_txt = f"{mj['class']} ({mj['fraction']:.0%} of samples)"
-        lines.append(f"{r['recording']:<22}{r['samples']:>8}  {mean_txt:<28}{major_txt:<26}")
+        own = r["verdict"].get("own")
+        own_txt = f"{own['class']} ({own['confidence']:.2f})" if own else ""
+        lines.append(
+            f"{r['recording']:<22}{r['samples']:>8}  {mean_txt:<28}{major_txt:<26}{own_txt}"
+        )
     return "\n".join(lines)
 
 

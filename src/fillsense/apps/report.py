@@ -152,19 +152,22 @@ def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
 
 # The anytime horizons: seconds from a held-out lift's first sample (None: the whole lift).
 ANYTIME_S: tuple[float | None, ...] = (0.5, 1.0, 2.0, 4.0, None)
-# How a lift's frames give one verdict: the majority of their predictions (a tie wrong), or
-# the class of the largest summed log-probability (where the run wrote its probabilities).
-LIFT_RULES = ("majority", "log_prob")
+# How a lift's frames give one verdict: the majority of their predictions (a tie wrong), the
+# class of the largest summed log-probability (where the run wrote its probabilities), or a
+# sequential kind's own (its prediction at the last sample seen: it read the lift so far).
+LIFT_RULES = ("majority", "log_prob", "own")
 PROB_FLOOR = 1e-12  # a probability written as 0 still counts as a very unlikely class
 
 
 def anytime_accuracy(
-    rows: list[dict[str, str]] | None, horizons: tuple[float | None, ...] = ANYTIME_S
+    rows: list[dict[str, str]] | None,
+    horizons: tuple[float | None, ...] = ANYTIME_S,
+    sequential: bool = False,
 ) -> dict[str, dict[float | None, float]] | None:
     """Per-lift accuracy from only each held-out lift's samples stamped within the first t
     seconds of its first one, for each t of ``horizons``, by each rule of ``LIFT_RULES``
     (``log_prob`` only where predictions.csv holds the strategy's ``prob_<class>``
-    columns); None without predictions."""
+    columns, ``own`` only for a ``sequential`` run's); None without predictions."""
     if not rows:
         return None
     classes = [k.removeprefix("prob_") for k in rows[0] if k.startswith("prob_")]
@@ -172,11 +175,8 @@ def anytime_accuracy(
     lifts: dict[str, list[dict[str, str]]] = defaultdict(list)
     for row in rows:
         lifts[row["recording"]].append(row)
-    out: dict[str, dict[float | None, float]] = {
-        rule: dict.fromkeys(horizons, 0.0)
-        for rule in LIFT_RULES
-        if rule == "majority" or with_probs
-    }
+    has = {"majority": True, "log_prob": with_probs, "own": sequential}
+    out = {rule: dict.fromkeys(horizons, 0.0) for rule in LIFT_RULES if has[rule]}
     for lift in lifts.values():  # each lift's rows read once, then cut at every horizon
         since = np.array([int(r["stamp_ns"]) for r in lift])
         since -= since.min()
@@ -190,7 +190,22 @@ def anytime_accuracy(
             if with_probs:
                 best = classes[int(np.argmax(logp[seen].sum(0)))]
                 out["log_prob"][t] += best == lift[0]["label"]
+            if sequential:
+                last = int(np.flatnonzero(seen)[np.argmax(since[seen])])
+                out["own"][t] += lift[last]["pred"] == lift[0]["label"]
     return {rule: {t: n / len(lifts) for t, n in by_t.items()} for rule, by_t in out.items()}
+
+
+def _sequential(run: dict) -> bool:
+    """Whether a run's scores of a sample read its lift so far (metrics.json's
+    ``sequential``; a run older than the key was of a frame strategy)."""
+    return bool(run.get("sequential", False))
+
+
+def lift_rule(anytime: dict) -> str:
+    """The rule of a run's per-lift figure: its own verdict where it has one, else the
+    majority of frames."""
+    return "own" if "own" in anytime else "majority"
 
 
 def _anytime_summary(per_run: list[dict | None]) -> dict[str, dict] | None:
@@ -225,9 +240,14 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
             if len(present) < len(vals):
                 absent[c] = len(vals) - len(present)
         whole = all(lifts_held_out(m) for m in kept)
-        per_run = [anytime_accuracy(predictions(m)) for m in kept] if whole else []
-        # the per-lift figure is the anytime figures' whole lift by majority
-        lifts = [a["majority"][None] for a in per_run if a is not None]
+        per_run = (
+            [anytime_accuracy(predictions(m), sequential=_sequential(m)) for m in kept]
+            if whole
+            else []
+        )
+        # the per-lift figure is the anytime figures' whole lift by majority, a sequential
+        # kind's by its own verdict
+        lifts = [a[lift_rule(a)][None] for a in per_run if a is not None]
         anytime = _anytime_summary(per_run) if whole else None
         und = [m["undecided_rate"] for m in kept if m.get("undecided_rate") is not None]
         mean, std = mean_std([m["accuracy"] for m in kept])
@@ -361,7 +381,11 @@ def _anytime_table(rows: list[dict], several: bool) -> list[str]:
     if not timed:
         return []
     header = ["strategy", "verdict from", *[_horizon(t) for t in ANYTIME_S], "90 % of whole by"]
-    names = {"majority": "majority of frames", "log_prob": "summed log-probabilities"}
+    names = {
+        "majority": "majority of frames",
+        "log_prob": "summed log-probabilities",
+        "own": "its own (read the lift so far)",
+    }
     body = [
         [_tag(r, several), names[rule], *[_pm(curve[t]) for t in ANYTIME_S], _reaches(curve)]
         for r in timed
@@ -373,8 +397,10 @@ def _anytime_table(rows: list[dict], several: bool) -> list[str]:
         "Per-lift accuracy % (mean ± std over runs) from only the samples within t seconds of "
         "each held-out lift's first sample (the held phase's start): the majority of the "
         "frames' predictions (a tie is wrong) or the class of their summed log-probabilities "
-        "(strategies that give probabilities; a hard vote gives vote shares). The last "
-        "column: how soon a verdict reaches 90 % of its whole-lift accuracy.",
+        "(strategies that give probabilities; a hard vote gives vote shares), and a temporal "
+        "strategy's own verdict (its prediction at the last sample seen, having read the lift "
+        "up to it). The last column: how soon a verdict reaches 90 % of its whole-lift "
+        "accuracy.",
         "",
         *_md_table(header, body),
         "",
@@ -382,8 +408,9 @@ def _anytime_table(rows: list[dict], several: bool) -> list[str]:
 
 
 def anytime_figure(rows: list[dict], several: bool):
-    """Per-lift accuracy against the seconds of the lift seen, a line per strategy (summed
-    log-probabilities where it has them, else the majority), a panel per split."""
+    """Per-lift accuracy against the seconds of the lift seen, a line per strategy (its own
+    verdict where it has one, else summed log-probabilities where it has them, else the
+    majority), a panel per split."""
     from matplotlib import pyplot as plt
 
     timed = [r for r in rows if r["anytime"]]
@@ -393,9 +420,9 @@ def anytime_figure(rows: list[dict], several: bool):
     xs = [*finite, 2 * finite[-1]]  # the whole lift drawn one doubling further on
     for ax, split in zip(axes[0], splits, strict=True):
         for r in (r for r in timed if r["split"] == split):
-            rule = "log_prob" if "log_prob" in r["anytime"] else "majority"
+            rule = next(k for k in ("own", "log_prob", "majority") if k in r["anytime"])
             curve = r["anytime"][rule]
-            label = _tag(r, False) + ("" if rule == "log_prob" else " (majority)")
+            label = _tag(r, False) + {"own": "", "log_prob": "", "majority": " (majority)"}[rule]
             ax.plot(xs, [curve[t][0] for t in ANYTIME_S], marker="o", label=label)
         ax.set_xscale("log", base=2)
         ax.set_xticks(xs, [*(f"{t:g}" for t in finite), "whole"])
@@ -985,7 +1012,9 @@ def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
         "`split=sample` is the paper's protocol (a random 80:20 split over samples: frames of "
         "one lift on both sides); `split=recording` holds whole lifts out. The leakage gap is "
         "what a net gains from having seen other frames of the validation lifts. Per lift: "
-        "the share of held-out lifts whose samples' majority vote is right. The paper's "
+        "the share of held-out lifts whose samples' majority vote is right (a temporal "
+        "strategy's: its own verdict at each lift's last sample; its per-sample accuracy is "
+        "that of its verdicts so far, at every sample of the lift). The paper's "
         "Table 1 was measured under its protocol, with its method (mid fusion: in-sample "
         "stacking).",
         "",

@@ -105,7 +105,7 @@ def _datamodule(run: TrainedRun, extra: list[str]):
 
 def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[dict]:
     dm = _datamodule(run, modalities)
-    batches = list(dm.loader(dm.val_rows, shuffle=False, batch_size=512))
+    batches = list(run.strategy.eval_loader(dm, dm.val_rows, batch_size=512))
     rows = []
 
     def accuracy(m: str, corruption: str, level: float) -> float:

@@ -221,10 +221,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         # that each rank trains on its own share of the rows
         trainer.fit(
             module,
-            datamodule=_fit_loaders(train_loader, dm.val_dataloader),
+            datamodule=_fit_loaders(train_loader, lambda: strategy.eval_loader(dm, dm.val_rows)),
             ckpt_path=str(last) if resume else None,
         )
-    trainer.validate(module, dataloaders=dm.val_dataloader(), verbose=False)
+    trainer.validate(module, dataloaders=strategy.eval_loader(dm, dm.val_rows), verbose=False)
     header = {
         "strategy": s.name,
         "modalities": modalities,
@@ -238,6 +238,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             else {}
         ),
         "recipe": cfg.unimodal.get("name"),  # conf/unimodal/: paper or selected
+        # a sample's scores read its lift up to it: the last sample's are the lift's verdict
+        "sequential": strategy.sequential,
         # bad recordings its cache left out (data.on_bad_recording=skip), with their errors
         "skipped_recordings": dm.meta.get("skipped", {}),
         "config_hash": stamp["config_hash"],

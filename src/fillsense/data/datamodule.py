@@ -17,6 +17,7 @@ from torch.utils.data import (
     BatchSampler,
     DataLoader,
     DistributedSampler,
+    Sampler,
     SequentialSampler,
 )
 
@@ -32,6 +33,7 @@ from fillsense.ingest import (
     parse_data_config,
 )
 from fillsense.ingest.cache import read_manifest
+from fillsense.strategies.inference import LIFT_KEY
 from fillsense.utils.atomic import write_text
 from fillsense.utils.hashing import json_digest
 
@@ -100,9 +102,31 @@ def batch_sampler(dataset, shuffle: bool, batch_size: int, seed: int) -> BatchSa
     return BatchSampler(sampler, batch_size, drop_last=False)
 
 
+class LiftBatches(Sampler[list[int]]):
+    """Batches of whole lifts: ``lifts`` holds each lift's positions (in time order), and a
+    batch is ``lifts_per_batch`` of them, dealt like rows by ``batch_sampler`` (shuffled by
+    seed and epoch, or in order; under DDP, this rank's share). Lightning sets the epoch
+    through ``.sampler``, as it does for a DataLoader's batch sampler."""
+
+    def __init__(
+        self, lifts: list[np.ndarray], shuffle: bool, lifts_per_batch: int, seed: int
+    ) -> None:
+        self.lifts = lifts
+        self.batches = batch_sampler(range(len(lifts)), shuffle, lifts_per_batch, seed)
+        self.sampler = self.batches.sampler
+
+    def __iter__(self):
+        for batch in self.batches:
+            yield np.concatenate([self.lifts[i] for i in batch]).tolist()
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
 class CachedSamples(torch.utils.data.Dataset):
     """Rows of the cache; fetched a batch at a time (``__getitems__``), which keeps the
-    per-step overhead of tiny MLP batches low."""
+    per-step overhead of tiny MLP batches low. ``lift``: each cache row's lift id, given to
+    a batch as ``LIFT_KEY`` (the batches of whole lifts that a temporal kind reads)."""
 
     def __init__(
         self,
@@ -111,9 +135,10 @@ class CachedSamples(torch.utils.data.Dataset):
         rows: np.ndarray,
         norm: dict[str, tuple[np.ndarray, np.ndarray]],
         images: Collection[str],
+        lift: np.ndarray | None = None,
     ) -> None:
         self.arrays, self.labels, self.rows, self.norm = arrays, labels, rows, norm
-        self.images = images
+        self.images, self.lift = images, lift
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -130,6 +155,8 @@ class CachedSamples(torch.utils.data.Dataset):
         )
         batch["label"] = torch.from_numpy(self.labels[rows].astype(np.int64))
         batch["index"] = torch.from_numpy(rows.astype(np.int64))
+        if self.lift is not None:
+            batch[LIFT_KEY] = torch.from_numpy(self.lift[rows].astype(np.int64))
         return batch
 
     def __getitem__(self, position: int) -> dict[str, torch.Tensor]:
@@ -188,6 +215,7 @@ class FillDataModule(L.LightningDataModule):
             rows = list(csv.DictReader(f))
         self.index = rows
         self.recordings = np.array([r["recording"] for r in rows])
+        self.stamps = np.array([int(r["stamp_ns"]) for r in rows], np.int64)
         self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
         self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
         # The manifest's columns, for the split methods that group by one. Each recording's
@@ -269,9 +297,22 @@ class FillDataModule(L.LightningDataModule):
         path = Path(path)
         write_text(path, json.dumps(self.split_info()))
 
-    def dataset(self, rows: np.ndarray, modalities: list[str] | None = None) -> CachedSamples:
+    def dataset(
+        self, rows: np.ndarray, modalities: list[str] | None = None, lifts: bool = False
+    ) -> CachedSamples:
         arrays = {m: a for m, a in self.arrays.items() if modalities is None or m in modalities}
-        return CachedSamples(arrays, self.labels, rows, self.norm, self.config.images)
+        lift = np.unique(self.recordings, return_inverse=True)[1] if lifts else None
+        return CachedSamples(arrays, self.labels, rows, self.norm, self.config.images, lift)
+
+    def lifts(self, rows: np.ndarray) -> list[np.ndarray]:
+        """``rows`` dealt into lifts: each lift's cache rows in time order, the lifts in the
+        order of their recordings' names."""
+        rows = np.asarray(rows)
+        rows = rows[np.lexsort((self.stamps[rows], self.recordings[rows]))]
+        starts = np.flatnonzero(
+            np.r_[True, self.recordings[rows][1:] != self.recordings[rows][:-1]]
+        )
+        return np.split(rows, starts[1:])
 
     def loader(
         self,
@@ -279,11 +320,30 @@ class FillDataModule(L.LightningDataModule):
         shuffle: bool,
         batch_size: int | None = None,
         modalities: list[str] | None = None,
+        lifts: bool = False,
     ):
         """Batches of the given cache rows (folds, subsets, prediction), with only the given
         modalities read (default: all loaded ones); under DDP, this rank's share of them
         (``batch_sampler``: build it where Lightning asks for it, after the process group).
-        With the device cache, the same batches drawn on the training device."""
+        With the device cache, the same batches drawn on the training device. ``lifts``:
+        batches of ``batch_size`` whole lifts, each in time order with its ``LIFT_KEY``
+        (from the host: the device cache's batches are of a fixed number of rows)."""
+        if lifts:
+            if batch_size is None:
+                raise ValueError("a loader of whole lifts needs batch_size: lifts per batch")
+            rows = np.asarray(rows)
+            sorter = np.argsort(rows)
+            per_lift = [
+                sorter[np.searchsorted(rows, lift, sorter=sorter)] for lift in self.lifts(rows)
+            ]
+            return DataLoader(
+                self.dataset(rows, modalities, lifts=True),
+                num_workers=self.num_workers,
+                batch_sampler=LiftBatches(per_lift, shuffle, batch_size, self.seed),
+                collate_fn=identity_collate,
+                pin_memory=self.pin_memory,
+                persistent_workers=self.num_workers > 0,
+            )
         if (cache := self.device_cache()) is not None:
             sampler = batch_sampler(rows, shuffle, batch_size or self.batch_size, self.seed)
             return cache.batches(rows, sampler, modalities)

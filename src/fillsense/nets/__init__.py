@@ -9,12 +9,15 @@ from fillsense.nets.channels_last import use_channels_last
 from fillsense.nets.cnn import build_cnn, conv_blocks_for
 from fillsense.nets.fusion import SensorFusionNet, build_sensor_fusion
 from fillsense.nets.mlp import build_mlp
+from fillsense.nets.temporal import TemporalFusionNet, build_temporal_fusion
 
 __all__ = [
     "SensorFusionNet",
+    "TemporalFusionNet",
     "build_cnn",
     "build_mlp",
     "build_sensor_fusion",
+    "build_temporal_fusion",
     "conv_blocks_for",
     "use_channels_last",
 ]

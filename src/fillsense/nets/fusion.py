@@ -49,11 +49,17 @@ class SensorFusionNet(nn.Module):
         join_stack, out = dense_stack(width, [join, *head])
         self.head = nn.Sequential(join_stack, nn.Linear(out, num_classes))
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        self.width = out  # of ``embed``: what the output layer reads
+
+    def embed(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The joined features (N, ``width``) that the output layer reads."""
         parts = [arm(batch[m]) for m, arm in self.conv.items()]
         if self.dense is not None:
             parts.append(self.dense(torch.cat([batch[m] for m in self.dense_inputs], dim=1)))
-        return self.head(torch.cat(parts, dim=1))
+        return self.head[0](torch.cat(parts, dim=1))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.head[1](self.embed(batch))
 
 
 def build_sensor_fusion(**kwargs) -> SensorFusionNet:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,6 +34,7 @@ class TrainedRun:
     module: torch.nn.Module
     norm: dict[str, tuple[np.ndarray, np.ndarray]]
     picked: str = "the run given"  # why this run, where a sweep directory was given
+    strategy: Any = None  # its kind (strategies.kinds.Strategy): how its batches are laid out
 
     @property
     def modalities(self) -> list[str]:
@@ -148,4 +150,12 @@ def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
             "the config or fillsense changed since it was trained"
         ) from None
     module.eval()
-    return TrainedRun(path=path, cfg=cfg, info=info, module=module, norm=norm, picked=picked)
+    return TrainedRun(
+        path=path,
+        cfg=cfg,
+        info=info,
+        module=module,
+        norm=norm,
+        picked=picked,
+        strategy=run_strategy,
+    )

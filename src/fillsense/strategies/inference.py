@@ -57,6 +57,11 @@ def missing_input(n: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.T
     return torch.zeros(n, *shape, device=like.device)
 
 
+# The batch key of each row's lift id (N,), in the batches of a temporal kind's loader
+# (``FillDataModule.loader(..., lifts=True)``): whole lifts, each a run of rows in time order.
+LIFT_KEY = "lift"
+
+
 def present_key(sense: str) -> str:
     """The batch key of a sense's per-sample presence, a bool (N,) mask: where it is False
     the sample's sense is missing, as if the batch lacked it."""
@@ -84,9 +89,15 @@ def keep_mask(n: int, k: int, p: float, device: torch.device | str = "cpu") -> t
 
 def drop_senses(batch: Batch, senses: list[str], p: float) -> Batch:
     """``batch`` with each sample's senses dropped with probability ``p`` (at least one kept):
-    their presence masks, combined with any the batch holds."""
-    n = batch_length(batch, senses)
-    keep = keep_mask(n, len(senses), p, _any_tensor(batch).device)
+    their presence masks, combined with any the batch holds. In a batch of lifts
+    (``LIFT_KEY``) the sample is the lift: a failed sensor stays failed for the whole lift."""
+    device = _any_tensor(batch).device
+    lift = batch.get(LIFT_KEY)
+    if lift is None:
+        keep = keep_mask(batch_length(batch, senses), len(senses), p, device)
+    else:
+        _, of_row = torch.unique(lift, return_inverse=True)
+        keep = keep_mask(int(of_row.max()) + 1, len(senses), p, device)[of_row]
     out = dict(batch)
     for j, m in enumerate(senses):
         old = batch.get(present_key(m))
@@ -204,13 +215,30 @@ class SensorFusionInference(Inference):
         self.net, self.senses = net, sorted(senses)
         self.shapes = {m: tuple(shapes[m]) for m in self.senses}
 
-    def logits(self, batch: Batch) -> torch.Tensor:
+    def inputs(self, batch: Batch) -> Batch:
+        """Each sense's input, a missing one's (``missing_input``) where it is missing."""
         n = batch_length(batch, self.senses)
         inputs = {}
         for m in self.senses:
             missing = missing_input(n, self.shapes[m], _any_tensor(batch))
             inputs[m] = where_present(batch[m], batch, m, missing) if m in batch else missing
-        return self.net(inputs)
+        return inputs
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        return self.net(self.inputs(batch))
 
     def evaluate(self, batch: Batch) -> Evaluation:
         return scored(self.logits(batch))
+
+
+class TemporalInference(SensorFusionInference):
+    """A net over a lift's samples in time order (``nets.TemporalFusionNet``): each row's
+    scores read its lift's rows up to it, so a lift's last row holds the verdict on the whole
+    lift and any row the verdict so far. A batch without ``LIFT_KEY`` is one lift."""
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        return self.outputs(batch)[0]
+
+    def outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each row's scores (its verdict so far) and its own evidence, both logits (N, C)."""
+        return self.net.outputs(self.inputs(batch), batch.get(LIFT_KEY))

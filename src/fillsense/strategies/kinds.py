@@ -27,16 +27,18 @@ from torch.utils.data import DataLoader
 
 from fillsense.data import FillDataModule, identity_collate
 from fillsense.data.datamodule import batch_sampler
+from fillsense.data.splits import splitter_class
 from fillsense.nets import use_channels_last
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
     Inference,
     MidFusionInference,
     SensorFusionInference,
+    TemporalInference,
     UnimodalInference,
     VoteInference,
 )
-from fillsense.strategies.modules import Classifier, MidFusionModule
+from fillsense.strategies.modules import Classifier, MidFusionModule, TemporalModule
 from fillsense.strategies.recipes import (
     check_batching,
     check_selection,
@@ -179,6 +181,9 @@ class Strategy(ABC):
 
     fuses: ClassVar[bool] = True  # over two senses or more; False: exactly one
     trains: ClassVar[bool] = False  # the run fits the module (``trainer.fit``)
+    # Its scores of a sample read the lift up to that sample (batches of whole lifts in time
+    # order): a lift's last sample holds its own verdict on the lift. False: each sample alone.
+    sequential: ClassVar[bool] = False
 
     def __init__(self, *, name: str, modalities: list[str]) -> None:
         self.name = name
@@ -267,6 +272,12 @@ class Strategy(ABC):
     def own_net(self, model: Inference) -> nn.Module | None:
         """The part of ``model`` that the run trains (not from the store), if any."""
         return None
+
+    def eval_loader(self, dm: FillDataModule, rows, batch_size: int | None = None) -> DataLoader:
+        """The batches its path is evaluated on (validation, robustness), in order;
+        ``batch_size``: rows per batch (default the data's; a sequential kind batches its
+        own number of whole lifts instead)."""
+        return dm.loader(rows, shuffle=False, batch_size=batch_size)
 
     def train_loader(
         self, cfg: DictConfig, dm: FillDataModule, nets: TrainedNets, senses, world_size: int
@@ -460,6 +471,8 @@ class MidFusion(TrainedFusion):
 class SensorFusion(TrainedFusion):
     """One net over the raw senses, trained end to end; it uses no unimodal net."""
 
+    path: ClassVar[type[SensorFusionInference]] = SensorFusionInference  # its inference path
+
     def unimodal_nets(self, modalities: list[str]) -> list[str]:
         return []
 
@@ -477,4 +490,58 @@ class SensorFusion(TrainedFusion):
             num_classes=spec.num_classes,
         )
         shapes = {m: sample_shape(spec.types[m], spec.dims[m]) for m in spec.senses}
-        return SensorFusionInference(net, spec.senses, shapes)
+        return self.path(net, spec.senses, shapes)
+
+
+class Temporal(SensorFusion):
+    """A lift as a sequence (``nets.TemporalFusionNet``, whose frame encoder is the sensor
+    fusion net): trained on batches of ``batch_size`` whole lifts, its scores after each
+    sample read the lift up to it, so the last sample's are its verdict on the lift and any
+    earlier one's the verdict so far. It needs a split that keeps lifts whole (recording or
+    group)."""
+
+    sequential = True
+    path = TemporalInference
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        modalities: list[str],
+        net: DictConfig,
+        optimizer: DictConfig,
+        epochs: int,
+        batch_size: int,
+        sense_dropout: float = 0.0,
+    ) -> None:
+        # a step is one batch of lifts: its rows are never cut into steps (batches_per_read 1)
+        super().__init__(
+            name=name,
+            modalities=modalities,
+            net=net,
+            optimizer=optimizer,
+            epochs=epochs,
+            batch_size=batch_size,
+            batches_per_read=1,
+            sense_dropout=sense_dropout,
+        )
+
+    def check(self, modalities, available, cfg=None) -> None:
+        super().check(modalities, available, cfg)
+        if cfg is not None and not splitter_class(cfg.data.split.method).keeps_lifts_whole:
+            raise StrategyError(
+                f"strategy {self.name} reads whole lifts, but data.split.method="
+                f"{cfg.data.split.method} deals the samples of one lift to both training and "
+                "validation; use data.split.method=recording (or group, with data.split.group)"
+            )
+
+    def module(self, model: Inference) -> Classifier:
+        return TemporalModule(
+            model, optimizer=instantiate(self.optimizer), sense_dropout=float(self.sense_dropout)
+        )
+
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        return lambda: dm.loader(dm.train_rows, True, int(self.batch_size), lifts=True)
+
+    def eval_loader(self, dm, rows, batch_size=None):
+        return dm.loader(rows, shuffle=False, batch_size=int(self.batch_size), lifts=True)

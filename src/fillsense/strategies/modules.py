@@ -16,6 +16,7 @@ from fillsense.strategies.inference import (
     Evaluation,
     Inference,
     MidFusionInference,
+    TemporalInference,
     drop_senses,
     keep_mask,
     missing_probs,
@@ -76,7 +77,7 @@ class Classifier(L.LightningModule):
         size = self.step_rows or n
         for start in range(0, n, size):
             part = {k: v[start : start + size] for k, v in batch.items()}
-            loss = self._train_loss(self.train_logits(part), part["label"])
+            loss = self.train_loss(part)
             opt.zero_grad()
             self.manual_backward(loss)
             opt.step()
@@ -91,11 +92,16 @@ class Classifier(L.LightningModule):
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": self.lr_schedule_factory(optimizer)}
 
+    def train_loss(self, batch: Batch) -> torch.Tensor:
+        return self._train_loss(self.train_logits(batch), batch["label"])
+
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        loss = F.cross_entropy(logits, labels)
+        return self._recorded(F.cross_entropy(logits, labels), len(labels))
+
+    def _recorded(self, loss: torch.Tensor, rows: int) -> torch.Tensor:
         # Kept here, logged once per epoch: self.log on every step costs more than a tiny
         # MLP's whole step (and a list append, unlike a tensor attribute, is free).
-        self._epoch_losses.append((loss.detach(), len(labels)))
+        self._epoch_losses.append((loss.detach(), rows))
         return loss
 
     def on_train_epoch_start(self) -> None:
@@ -109,6 +115,25 @@ class Classifier(L.LightningModule):
             self.log("train/loss", (stacked * weights).sum() / weights.sum())
         if (schedule := self.lr_schedulers()) is not None:
             schedule.step()  # manual optimization: Lightning leaves it to the module
+
+
+class TemporalModule(Classifier):
+    """A temporal path (``TemporalInference``) is trained on batches of whole lifts, on two
+    targets at every sample: its verdict so far, and that sample's own evidence (the frame
+    encoder's logits) alone. The verdict's gradient reaches a sample's evidence only through
+    the running mean over the lift; the second term trains each sample's evidence as a sensor
+    fusion net is trained (rows of whole lifts are correlated, and without it the evidence
+    of a lift's frames can be wrong one by one while their mean is right)."""
+
+    model: TemporalInference
+
+    def train_loss(self, batch: Batch) -> torch.Tensor:
+        if self.sense_dropout:
+            batch = drop_senses(batch, self.model.senses, self.sense_dropout)
+        scores, evidence = self.model.outputs(batch)
+        labels = batch["label"]
+        loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
+        return self._recorded(loss, len(labels))
 
 
 class MidFusionModule(Classifier):

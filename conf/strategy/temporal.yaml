@@ -1,0 +1,24 @@
+# A lift as a sequence: each sample's senses through the sensor fusion net's arms and join
+# (its class log-probabilities, accumulated over the lift so far, are the evidence), a GRU
+# over the joined features in time order adding what unfolds over the lift. Trained on
+# whole lifts (batch_size lifts per step); needs a split that keeps lifts whole.
+defaults:
+  - /optimizer@optimizer: adam   # conf/optimizer/
+  - _self_
+
+_target_: fillsense.strategies.kinds.Temporal
+name: temporal
+modalities: ${data.modalities}   # every sense of the data; modalities=[..] picks a subset
+net:
+  _target_: fillsense.nets.build_temporal_fusion
+  conv_blocks: 4
+  channels: 16
+  conv_dense: 100
+  arm: [100, 100, 100, 100]
+  join: 100
+  head: [100, 100, 100]
+  hidden: 16                # the GRU over the evidence; 0: the accumulated evidence alone
+  layers: 1
+epochs: 40
+batch_size: 8               # whole lifts per optimizer step
+sense_dropout: 0.0          # per training lift, each sense dropped with this probability (>= 1 kept)

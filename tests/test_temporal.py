@@ -1,0 +1,237 @@
+"""The temporal strategy (issue #25, part 1): a lift as a sequence. Its net reads each lift
+causally (a row's scores depend on its lift's rows up to it, and on nothing else), its
+loader serves whole lifts in time order, it refuses the paper's sample split, and on data
+whose answer is known it reaches the per-lift Bayes accuracy."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+
+import numpy as np
+import pytest
+import torch
+
+import knownanswer
+from conftest import known_answer_config, train_config
+from fillsense.apps.train import run
+from fillsense.data import build_datamodule
+from fillsense.nets import build_temporal_fusion
+from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import LIFT_KEY, drop_senses, present_key
+
+# Float sums over other batch shapes (one lift alone vs. three in a padded batch) take other
+# kernels' summation orders: float32 rounding, ~1e-7 relative per op over a few dozen ops.
+TOL = 1e-5
+# The known-answer lifts are long (120 samples) and their evidence simple: 25 of the
+# default 40 epochs reach the per-lift Bayes accuracy (at 20: all 27 lifts; at 10: 24 of 27).
+# Validated once, at the end: a validation per epoch cost 60 % of the test's time.
+QUICK = [
+    "strategy.epochs=25",
+    "trainer.num_sanity_val_steps=0",
+    "++trainer.check_val_every_n_epoch=25",
+]
+
+
+def _net(hidden: int = 8, layers: int = 1):
+    torch.manual_seed(0)
+    return build_temporal_fusion(
+        dims={"a": (5,), "b": (3,)},
+        num_classes=4,
+        conv_blocks=None,
+        channels=4,
+        conv_dense=8,
+        arm=[16],
+        join=16,
+        head=[16],
+        hidden=hidden,
+        layers=layers,
+    ).eval()
+
+
+def _trained_like(net):
+    """The net with a correction that is not zero (as after training), so the GRU counts."""
+    with torch.no_grad():
+        net.correction.weight.normal_()
+        net.correction.bias.normal_()
+    return net
+
+
+def test_a_rows_scores_read_only_its_lift_up_to_it():
+    net = _trained_like(_net())
+    x = {"a": torch.randn(12, 5), "b": torch.randn(12, 3)}
+    lift = torch.tensor([4] * 5 + [1] * 4 + [9] * 3)
+    with torch.no_grad():
+        y = net(x, lift)
+        later = {k: v.clone() for k, v in x.items()}
+        later["a"][3:5] += 5.0  # the first lift's last two rows, and nothing else
+        y2 = net(later, lift)
+        # rows 0-2 saw nothing that changed; the other lifts never see the first
+        assert torch.allclose(y[:3], y2[:3], atol=TOL) and torch.allclose(y[5:], y2[5:], atol=TOL)
+        assert not torch.allclose(y[3:5], y2[3:5], atol=1e-3)
+        # a lift alone gives its scores in a batch of three (padding reaches no real step)
+        alone = net({k: v[5:9] for k, v in x.items()}, None)
+        assert torch.allclose(alone, y[5:9], atol=TOL)
+
+
+def test_an_untrained_correction_leaves_the_accumulated_evidence():
+    net = _net()
+    x = {"a": torch.randn(6, 5), "b": torch.randn(6, 3)}
+    with torch.no_grad():
+        y = net(x, torch.tensor([0, 0, 0, 0, 2, 2]))
+        ev = net.frame(x).log_softmax(-1)
+    steps = torch.arange(1, 5, dtype=torch.float32)[:, None]
+    assert torch.allclose(y[:4], ev[:4].cumsum(0) / steps, atol=TOL)
+    assert torch.allclose(y[4:], ev[4:].cumsum(0) / steps[:2], atol=TOL)
+
+
+def test_without_a_gru_the_scores_are_the_accumulated_evidence_alone():
+    net = _net(hidden=0, layers=1)
+    assert net.gru is None and net.correction is None
+    x = {"a": torch.randn(5, 5), "b": torch.randn(5, 3)}
+    with torch.no_grad():
+        y, own = net.outputs(x, None)
+    steps = torch.arange(1, 6, dtype=torch.float32)[:, None]
+    assert torch.allclose(y, own.log_softmax(-1).cumsum(0) / steps, atol=TOL)
+
+
+def test_the_report_takes_a_sequential_runs_verdict_at_the_last_sample_seen():
+    from fillsense.apps.report import anytime_accuracy
+
+    def row(rec, t_s, pred, label="full"):
+        return {"recording": rec, "stamp_ns": str(int(t_s * 1e9)), "pred": pred, "label": label}
+
+    # a: wrong until 2.5 s (its majority stays wrong); b: right until 1.2 s
+    rows = [row("a", 0.0, "empty"), row("a", 1.5, "empty"), row("a", 2.5, "full")]
+    rows += [row("b", 0.0, "full"), row("b", 0.3, "full"), row("b", 1.2, "empty")]
+    horizons = (0.5, 1.0, 2.0, None)
+    frames = anytime_accuracy(rows, horizons)
+    seq = anytime_accuracy(rows, horizons, sequential=True)
+    assert "own" not in frames and set(seq) == {"majority", "own"}
+    assert seq["majority"] == frames["majority"] == {0.5: 0.5, 1.0: 0.5, 2.0: 0.5, None: 0.5}
+    assert seq["own"] == {0.5: 0.5, 1.0: 0.5, 2.0: 0.0, None: 0.5}
+
+
+def test_a_lift_split_in_a_batch_is_an_error():
+    x = {"a": torch.randn(4, 5), "b": torch.randn(4, 3)}
+    with pytest.raises(ValueError, match="not contiguous"):
+        _net()(x, torch.tensor([1, 2, 1, 2]))
+
+
+def test_sense_dropout_drops_a_sense_for_a_whole_lift():
+    lift = torch.repeat_interleave(torch.arange(200), 5)
+    batch = {"a": torch.randn(1000, 5), "b": torch.randn(1000, 3), LIFT_KEY: lift}
+    out = drop_senses(batch, ["a", "b"], 0.4)
+    for m in ("a", "b"):
+        per_lift = out[present_key(m)].view(200, 5)
+        assert (per_lift == per_lift[:, :1]).all()  # one mask per lift
+    kept = torch.stack([out[present_key(m)].view(200, 5)[:, 0] for m in ("a", "b")], 1)
+    assert kept.any(1).all() and 0.2 < (~kept).float().mean() < 0.6
+
+
+def test_the_loader_of_lifts_serves_each_lift_whole_in_time_order(tiny_cache_cfg):
+    split = {**tiny_cache_cfg["split"], "method": "recording"}
+    dm = build_datamodule({**tiny_cache_cfg, "split": split})
+    dm.setup("fit")
+    rows = dm.train_rows
+    seen = []
+    for epoch in (0, 1):
+        loader = dm.loader(rows, shuffle=True, batch_size=2, lifts=True)
+        loader.batch_sampler.sampler.set_epoch(epoch)
+        order = []
+        for batch in loader:
+            index, lift = batch["index"].numpy(), batch[LIFT_KEY].numpy()
+            starts = np.flatnonzero(np.r_[True, lift[1:] != lift[:-1]])
+            assert len(starts) <= 2 and len(set(lift)) == len(starts)
+            for part in np.split(index, starts[1:]):
+                recs = set(dm.recordings[part])
+                assert len(recs) == 1  # one lift, whole, in time order
+                assert (np.diff(dm.stamps[part]) > 0).all()
+                assert len(part) == int((dm.recordings[rows] == recs.pop()).sum())
+            order.append(index)
+        seen.append(np.concatenate(order))
+        assert sorted(seen[-1].tolist()) == sorted(rows.tolist())  # every row once
+    assert not np.array_equal(seen[0], seen[1])  # another shuffle of the lifts per epoch
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("data.split.method=sample", "deals the samples of one lift to both training"),
+        ("strategy.sense_dropout=1.0", "must be a probability in"),
+    ],
+)
+def test_the_temporal_strategy_refuses_what_splits_a_lift(
+    tiny_cache_cfg, tmp_path, override, message
+):
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "temporal", [override])
+    with pytest.raises(StrategyError, match=message):
+        run(cfg, tmp_path / "r")
+
+
+def _per_lift(run_dir) -> dict[str, bool]:
+    """Whether each held-out lift's last sample (its verdict on the whole lift) is right."""
+    with open(run_dir / "predictions.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    lifts = defaultdict(list)
+    for r in rows:
+        lifts[r["recording"]].append(r)
+    return {
+        rec: (last := max(rs, key=lambda r: int(r["stamp_ns"])))["pred"] == last["label"]
+        for rec, rs in lifts.items()
+    }
+
+
+@pytest.mark.slow
+def test_the_temporal_strategy_reaches_the_per_lift_bayes_accuracy(known_answer, tmp_path):
+    """Frames drawn i.i.d. given the class: the per-lift Bayes accuracy is near 100 %, and the
+    temporal model's own verdicts, pooled over the validation lifts of seeds 0-2, reach 95 %."""
+    right, bayes, data = [], [], known_answer["data"]
+    for seed in range(3):
+        split = ["data.split.method=recording", f"seed={seed}"]
+        dm = build_datamodule(
+            {**data, "seed": seed, "split": {**data["split"], "method": "recording"}}
+        )
+        dm.setup("fit")
+        bayes.append(knownanswer.lift_bayes_accuracy(dm, ["proprio", "tactile"]))
+        cfg = known_answer_config(known_answer, "temporal", ["~logger", *split, *QUICK])
+        m = run(cfg, tmp_path / str(seed))
+        assert m["sequential"] is True and m["lifts_held_out"] is True
+        right += _per_lift(tmp_path / str(seed)).values()
+    print("known answer, per lift: bayes", bayes, "temporal", np.mean(right), len(right))
+    assert min(bayes) >= 0.95  # the data allows it
+    assert np.mean(right) >= 0.95, (np.mean(right), len(right))
+
+
+@pytest.mark.slow
+def test_a_temporal_run_is_predicted_reported_and_corrupted_like_the_rest(
+    tiny_cache_cfg, tiny_dataset, tmp_path
+):
+    from fillsense.apps.predict import predict
+    from fillsense.apps.report import report
+    from fillsense.apps.robustness import evaluate_run
+    from fillsense.rundir.load import load_run
+
+    sweep = tmp_path / "sweep"
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "temporal", ["data.split.method=recording"])
+    m = run(cfg, sweep / "temporal")
+    assert m["sequential"] is True
+    loaded = load_run(sweep / "temporal")
+    split = json.loads((sweep / "temporal" / "split.json").read_text())
+    bag = next(
+        p for p in (tiny_dataset / "recordings").iterdir() if p.name == split["val_recordings"][0]
+    )
+    (result,) = predict(loaded, [bag], tiny_dataset / "annotations.json")
+    own = result["verdict"]["own"]
+    # the verdict of a recording predicted alone is its last sample's, as in validation
+    with open(sweep / "temporal" / "predictions.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["recording"] == result["recording"]]
+    last = max(rows, key=lambda r: int(r["stamp_ns"]))
+    assert own["class"] == last["pred"]
+    assert abs(own["confidence"] - float(last["confidence"])) < 1e-4
+    rob = evaluate_run(loaded, ["tactile"])
+    assert {r["corruption"] for r in rob} >= {"missing"}
+    report(sweep, plots=False)
+    md = (sweep / "report.md").read_text()
+    assert "its own (read the lift so far)" in md

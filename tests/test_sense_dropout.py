@@ -16,11 +16,13 @@ from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
     MidFusionInference,
     SensorFusionInference,
+    VoteInference,
     drop_senses,
     keep_mask,
     present_key,
 )
 from fillsense.strategies.modules import MidFusionModule
+from fillsense.strategies.voting import VOTE_RULES
 
 # Two paths to the same numbers (other batch shapes): float32 sums in another order.
 TOL = 1e-5
@@ -61,7 +63,21 @@ def _mid_fusion() -> MidFusionInference:
     return MidFusionInference(nets, build_mlp(in_dim=6, num_classes=3, hidden=[7]), 3)
 
 
-@pytest.mark.parametrize("make", [_sensor_fusion, _mid_fusion])
+def _vote(rule: str):
+    def make() -> VoteInference:
+        torch.manual_seed(2)
+        nets = {
+            m: build_mlp(in_dim=d, num_classes=3, hidden=[5])
+            for m, d in (("proprio", 6), ("tactile", 4))
+        }
+        return VoteInference(nets, VOTE_RULES[rule](), torch.tensor([0.2, 0.3, 0.5]))
+
+    return make
+
+
+@pytest.mark.parametrize(
+    "make", [_sensor_fusion, _mid_fusion, _vote("hard"), _vote("soft"), _vote("product")]
+)
 def test_a_masked_samples_sense_is_missing_as_if_the_batch_lacked_it(make):
     model = make().eval()
     batch = {"proprio": torch.randn(8, 6), "tactile": torch.randn(8, 4)}

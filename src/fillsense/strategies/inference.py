@@ -173,7 +173,14 @@ class VoteInference(Inference):
 
     def evaluate(self, batch: Batch) -> Evaluation:
         per = sense_probs(self.nets, batch)
-        pred, scores = self.rule(torch.stack(list(per.values())), self.log_prior)
+        probs = torch.stack(list(per.values()))
+        masks = [batch.get(present_key(m)) for m in per]
+        if all(k is None for k in masks):  # a rule of two arguments works as it always did
+            pred, scores = self.rule(probs, self.log_prior)
+        else:
+            every = torch.ones(probs.shape[1], dtype=torch.bool, device=probs.device)
+            present = torch.stack([every if k is None else k for k in masks])
+            pred, scores = self.rule(probs, self.log_prior, present)
         return Evaluation(pred, scores, per)
 
 

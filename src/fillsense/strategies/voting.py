@@ -21,18 +21,42 @@ def prediction_name(pred: int, class_names: list[str]) -> str:
     return "undecided" if pred == UNDECIDED else class_names[pred]
 
 
-def hard_vote(preds: torch.Tensor, num_classes: int) -> torch.Tensor:
+def _present(probs: torch.Tensor, present: torch.Tensor | None) -> torch.Tensor:
+    """The (senses, N, 1) weight of each sense's row: 1 where it is present, else 0."""
+    if present is None:
+        return torch.ones(*probs.shape[:2], 1, dtype=probs.dtype, device=probs.device)
+    return present.to(probs.dtype)[..., None]
+
+
+def _mean(x: torch.Tensor, present: torch.Tensor | None) -> torch.Tensor:
+    """The mean over senses of ``x`` (senses, N, C), of the senses present in each row."""
+    if present is None:
+        return x.mean(0)
+    w = _present(x, present)
+    return (x * w).sum(0) / w.sum(0)
+
+
+def hard_vote(
+    preds: torch.Tensor, num_classes: int, present: torch.Tensor | None = None
+) -> torch.Tensor:
     """``preds`` (modalities, N) class indices -> (N,) winners; a tie for the most votes is
-    UNDECIDED (the paper counts it as wrong)."""
-    votes = torch.nn.functional.one_hot(preds, num_classes).sum(0)  # (N, C)
+    UNDECIDED (the paper counts it as wrong). ``present`` (modalities, N) bool: only the
+    senses present in a row vote."""
+    ballots = torch.nn.functional.one_hot(preds, num_classes)
+    if present is not None:
+        ballots = ballots * present[..., None]
+    votes = ballots.sum(0)  # (N, C)
     top = votes.max(dim=1).values
     winners = votes == top[:, None]
     decided = winners.sum(1) == 1
     return torch.where(decided, votes.argmax(1), torch.full_like(top, UNDECIDED))
 
 
-def soft_vote(probs: torch.Tensor) -> torch.Tensor:
-    """``probs`` (modalities, N, C) -> (N,) argmax of the summed probabilities."""
+def soft_vote(probs: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+    """``probs`` (modalities, N, C) -> (N,) argmax of the summed probabilities (of the
+    senses ``present`` in each row)."""
+    if present is not None:
+        probs = probs * _present(probs, present)
     return probs.sum(0).argmax(1)
 
 
@@ -51,13 +75,21 @@ def class_prior(labels: np.ndarray, class_names: list[str]) -> torch.Tensor:
     return torch.from_numpy((counts + 1) / (counts.sum() + len(class_names)))
 
 
-def product_vote(probs: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+def product_vote(
+    probs: torch.Tensor, log_prior: torch.Tensor, present: torch.Tensor | None = None
+) -> torch.Tensor:
     """``probs`` (modalities, N, C) calibrated posteriors p(c | x_m) -> (N, C) the fused
     posterior of senses that are independent given the class (a product of experts):
-    p(c | x_1..x_n) ~ prod_m p(c | x_m) / p(c)^(n-1), normalised. With n = 1 it is that
-    sense's own posterior, so a missing sense leaves the rule consistent."""
-    n = probs.shape[0]
-    log_post = probs.clamp_min(1e-12).log().sum(0) - (n - 1) * log_prior.to(probs.dtype)
+    p(c | x_1..x_n) ~ prod_m p(c | x_m) / p(c)^(n-1), normalised, over the n senses
+    ``present`` in each row. With n = 1 it is that sense's own posterior, so a missing sense
+    leaves the rule consistent."""
+    logp = probs.clamp_min(1e-12).log()
+    if present is None:
+        n, evidence = probs.shape[0], logp.sum(0)
+    else:
+        w = _present(probs, present)  # (S, N, 1)
+        n, evidence = w.sum(0), (logp * w).sum(0)
+    log_post = evidence - (n - 1) * log_prior.to(probs.dtype)
     return log_post.log_softmax(-1).exp()
 
 
@@ -74,9 +106,13 @@ class VoteRule(ABC):
 
     @abstractmethod
     def __call__(
-        self, probs: torch.Tensor, log_prior: torch.Tensor | None
+        self,
+        probs: torch.Tensor,
+        log_prior: torch.Tensor | None,
+        present: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(prediction, class scores)."""
+        """(prediction, class scores), from the senses ``present`` (senses, N) in each row
+        (None: all)."""
 
 
 class HardVote(VoteRule):
@@ -84,10 +120,10 @@ class HardVote(VoteRule):
 
     name, abstains, probabilistic = "hard", True, False
 
-    def __call__(self, probs, log_prior):
-        votes = probs.argmax(-1)
-        c = probs.shape[-1]
-        return hard_vote(votes, c), torch.nn.functional.one_hot(votes, c).float().mean(0)
+    def __call__(self, probs, log_prior, present=None):
+        votes, c = probs.argmax(-1), probs.shape[-1]
+        ballots = torch.nn.functional.one_hot(votes, c).to(probs.dtype)
+        return hard_vote(votes, c, present), _mean(ballots, present)
 
 
 class SoftVote(VoteRule):
@@ -95,8 +131,8 @@ class SoftVote(VoteRule):
 
     name = "soft"
 
-    def __call__(self, probs, log_prior):
-        return soft_vote(probs), probs.mean(0)
+    def __call__(self, probs, log_prior, present=None):
+        return soft_vote(probs, present), _mean(probs, present)
 
 
 class ProductVote(VoteRule):
@@ -104,8 +140,8 @@ class ProductVote(VoteRule):
 
     name, needs_prior = "product", True
 
-    def __call__(self, probs, log_prior):
-        scores = product_vote(probs, log_prior)
+    def __call__(self, probs, log_prior, present=None):
+        scores = product_vote(probs, log_prior, present)
         return scores.argmax(-1), scores
 
 

@@ -155,6 +155,25 @@ def test_the_loader_of_lifts_serves_each_lift_whole_in_time_order(tiny_cache_cfg
     assert not np.array_equal(seen[0], seen[1])  # another shuffle of the lifts per epoch
 
 
+def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
+    from fillsense.data.datamodule import StratifiedShuffle
+
+    strata = np.array([0] * 6 + [1] * 5 + [2] * 6 + [3] * 2)
+    order = StratifiedShuffle(strata, seed=3)
+    epochs = []
+    for epoch in (0, 1, 0):
+        order.set_epoch(epoch)
+        got = list(order)
+        assert sorted(got) == list(range(len(strata)))  # every lift once
+        rounds, start = [], 0
+        for left in (4, 4, 3, 3, 3, 2):  # the strata with a lift left, round by round
+            rounds.append(strata[got[start : start + left]])
+            start += left
+        assert all(len(set(r)) == len(r) for r in rounds)  # one of each stratum per round
+        epochs.append(got)
+    assert epochs[0] == epochs[2] and epochs[0] != epochs[1]  # by (seed, epoch) only
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [

@@ -20,5 +20,5 @@ net:
   hidden: 16                # the GRU over the evidence; 0: the accumulated evidence alone
   layers: 1
 epochs: 40
-batch_size: 8               # whole lifts per optimizer step
+batch_size: 7               # whole lifts per optimizer step, interleaved by class (7: one of each)
 sense_dropout: 0.0          # per training lift, each sense dropped with this probability (>= 1 kept)

@@ -102,17 +102,60 @@ def batch_sampler(dataset, shuffle: bool, batch_size: int, seed: int) -> BatchSa
     return BatchSampler(sampler, batch_size, drop_last=False)
 
 
+class StratifiedShuffle(Sampler[int]):
+    """Positions 0..n-1 shuffled by (seed, epoch) and interleaved by stratum: rounds of one
+    of each stratum that has one left, in a shuffled order, so that consecutive positions
+    hold other strata. Under DDP, every world-size-th (an equal count on every rank)."""
+
+    def __init__(self, strata: np.ndarray, seed: int) -> None:
+        self.strata, self.seed, self.epoch = np.asarray(strata), seed, 0
+        self.rank, self.world = 0, 1
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized():
+            self.rank, self.world = dist.get_rank(), dist.get_world_size()
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.strata) // self.world
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch])
+        left = [
+            list(rng.permutation(np.flatnonzero(self.strata == s))) for s in np.unique(self.strata)
+        ]
+        order = []
+        while any(left):
+            order += [int(left[s].pop()) for s in rng.permutation(len(left)) if left[s]]
+        return iter(order[self.rank : len(self) * self.world : self.world])
+
+
 class LiftBatches(Sampler[list[int]]):
     """Batches of whole lifts: ``lifts`` holds each lift's positions (in time order), and a
     batch is ``lifts_per_batch`` of them, dealt like rows by ``batch_sampler`` (shuffled by
-    seed and epoch, or in order; under DDP, this rank's share). Lightning sets the epoch
-    through ``.sampler``, as it does for a DataLoader's batch sampler."""
+    seed and epoch, or in order; under DDP, this rank's share). ``strata`` (each lift's
+    class), when shuffled: in the order of ``StratifiedShuffle``, so a batch of as many lifts
+    as classes holds one of each. The rows of a lift are correlated and hold one class: a
+    batch of a few random lifts misses classes, and each step pulls the net towards those it
+    holds (batches of 8 random lifts trained a frame encoder 2.3 points below one trained on
+    class-interleaved batches, docs/measurements.md). Lightning sets the epoch through
+    ``.sampler``, as it does for a DataLoader's batch sampler."""
 
     def __init__(
-        self, lifts: list[np.ndarray], shuffle: bool, lifts_per_batch: int, seed: int
+        self,
+        lifts: list[np.ndarray],
+        shuffle: bool,
+        lifts_per_batch: int,
+        seed: int,
+        strata: np.ndarray | None = None,
     ) -> None:
         self.lifts = lifts
-        self.batches = batch_sampler(range(len(lifts)), shuffle, lifts_per_batch, seed)
+        if shuffle and strata is not None:
+            order = StratifiedShuffle(strata, seed)
+            self.batches = BatchSampler(order, lifts_per_batch, drop_last=False)
+        else:
+            self.batches = batch_sampler(range(len(lifts)), shuffle, lifts_per_batch, seed)
         self.sampler = self.batches.sampler
 
     def __iter__(self):
@@ -326,7 +369,8 @@ class FillDataModule(L.LightningDataModule):
         modalities read (default: all loaded ones); under DDP, this rank's share of them
         (``batch_sampler``: build it where Lightning asks for it, after the process group).
         With the device cache, the same batches drawn on the training device. ``lifts``:
-        batches of ``batch_size`` whole lifts, each in time order with its ``LIFT_KEY``
+        batches of ``batch_size`` whole lifts (shuffled: interleaved by class,
+        ``LiftBatches``), each in time order with its ``LIFT_KEY``
         (from the host: the device cache's batches are of a fixed number of rows)."""
         if lifts:
             if batch_size is None:

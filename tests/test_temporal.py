@@ -179,6 +179,7 @@ def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
     [
         ("data.split.method=sample", "deals the samples of one lift to both training"),
         ("strategy.sense_dropout=1.0", "must be a probability in"),
+        ("strategy.net.hidden=-1", "strategy.net.hidden must be an integer >= 0"),
     ],
 )
 def test_the_temporal_strategy_refuses_what_splits_a_lift(

@@ -352,10 +352,8 @@ class FillDataModule(L.LightningDataModule):
         order of their recordings' names."""
         rows = np.asarray(rows)
         rows = rows[np.lexsort((self.stamps[rows], self.recordings[rows]))]
-        starts = np.flatnonzero(
-            np.r_[True, self.recordings[rows][1:] != self.recordings[rows][:-1]]
-        )
-        return np.split(rows, starts[1:])
+        recs = self.recordings[rows]
+        return np.split(rows, np.flatnonzero(recs[1:] != recs[:-1]) + 1)
 
     def loader(
         self,

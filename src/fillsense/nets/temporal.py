@@ -1,7 +1,5 @@
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 from torch import nn
 from torch.nn.utils.rnn import pad_sequence
@@ -35,35 +33,16 @@ class TemporalFusionNet(nn.Module):
     layer starts at zero: untrained, it leaves the accumulated evidence (the report's
     log_prob rule) and learns only what improves on it."""
 
-    def __init__(
-        self,
-        *,
-        dims: dict[str, tuple[int, ...]],
-        num_classes: int,
-        images: Sequence[str] = (),
-        conv_blocks: int | None,
-        channels: int,
-        conv_dense: int,
-        arm: Sequence[int],
-        join: int,
-        head: Sequence[int],
-        hidden: int,
-        layers: int,
-    ) -> None:
+    def __init__(self, *, num_classes: int, hidden: int, layers: int, **frame) -> None:
+        """``frame``: the frame encoder's keywords (``SensorFusionNet``'s: dims, images and
+        its hyperparameters)."""
         super().__init__()
-        self.frame = SensorFusionNet(
-            dims=dims,
-            num_classes=num_classes,
-            images=images,
-            conv_blocks=conv_blocks,
-            channels=channels,
-            conv_dense=conv_dense,
-            arm=arm,
-            join=join,
-            head=head,
-        )
+        self.frame = SensorFusionNet(num_classes=num_classes, **frame)
         if hidden < 0 or (hidden and layers < 1):
-            raise ValueError(f"hidden must be >= 0 and layers >= 1, got {hidden}, {layers}")
+            raise ValueError(
+                f"the temporal net's GRU: strategy.net.hidden must be >= 0 (0: no GRU) and "
+                f"strategy.net.layers >= 1, got hidden={hidden}, layers={layers}"
+            )
         self.gru = (
             nn.GRU(num_classes, hidden, num_layers=layers, batch_first=True) if hidden else None
         )

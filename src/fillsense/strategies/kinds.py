@@ -528,6 +528,14 @@ class Temporal(SensorFusion):
 
     def check(self, modalities, available, cfg=None) -> None:
         super().check(modalities, available, cfg)
+        hidden, layers = self.net.get("hidden"), self.net.get("layers")
+        if not (
+            isinstance(hidden, int) and hidden >= 0 and isinstance(layers, int) and layers >= 1
+        ):
+            raise StrategyError(
+                f"strategy {self.name}: strategy.net.hidden must be an integer >= 0 (0: no GRU) "
+                f"and strategy.net.layers >= 1, got hidden={hidden!r}, layers={layers!r}"
+            )
         if cfg is not None and not splitter_class(cfg.data.split.method).keeps_lifts_whole:
             raise StrategyError(
                 f"strategy {self.name} reads whole lifts, but data.split.method="

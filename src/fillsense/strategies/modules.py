@@ -67,9 +67,13 @@ class Classifier(L.LightningModule):
         return self.model(batch)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
+        return self.model.logits(self.with_dropout(batch))
+
+    def with_dropout(self, batch: Batch) -> Batch:
+        """A training batch with its senses dropped per sample (``sense_dropout``)."""
         if self.sense_dropout:
             batch = drop_senses(batch, self.model.senses, self.sense_dropout)
-        return self.model.logits(batch)
+        return batch
 
     def training_step(self, batch: Batch, batch_idx: int) -> None:
         opt = self.optimizers()
@@ -128,9 +132,7 @@ class TemporalModule(Classifier):
     model: TemporalInference
 
     def train_loss(self, batch: Batch) -> torch.Tensor:
-        if self.sense_dropout:
-            batch = drop_senses(batch, self.model.senses, self.sense_dropout)
-        scores, evidence = self.model.outputs(batch)
+        scores, evidence = self.model.outputs(self.with_dropout(batch))
         labels = batch["label"]
         loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
         return self._recorded(loss, len(labels))

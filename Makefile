@@ -20,9 +20,9 @@ setup:
 	else \
 		set -e; \
 		[ -x "$(PY)" ] || $(PYTHON) -m venv $(VENV); \
-		echo "setup: installing $(TORCH_SPEC) first, then fillsense[dev]"; \
+		echo "setup: installing $(TORCH_SPEC) first, then fillsense[dev,deploy]"; \
 		$(PY) -m pip install --quiet $(TORCH_SPEC); \
-		$(PY) -m pip install --quiet -e '.[dev]'; \
+		$(PY) -m pip install --quiet -e '.[dev,deploy]'; \
 		echo "$(SETUP_KEY)" > $(STAMP); \
 	fi
 

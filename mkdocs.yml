@@ -24,6 +24,7 @@ nav:
   - Sweeps and the report: sweeps.md
   - GPU and clusters: gpu.md
   - Predict and robustness: predict.md
+  - Export to the robot: deploy.md
   - Architecture: architecture.md
   - Benchmarks: benchmarks.md
   - Measurements log: measurements.md

@@ -75,6 +75,25 @@ def test_a_rows_scores_read_only_its_lift_up_to_it():
         assert torch.allclose(alone, y[5:9], atol=TOL)
 
 
+@pytest.mark.parametrize("hidden,layers", [(8, 2), (0, 1)])
+def test_a_step_at_a_time_gives_the_whole_lifts_scores(hidden, layers):
+    """What a live robot runs (``step``, one sample of each lift per call, the state carried)
+    gives each row the scores the whole batch of lifts gives it."""
+    net = _net(hidden, layers)
+    if hidden:
+        net = _trained_like(net)
+    x = {"a": torch.randn(8, 5), "b": torch.randn(8, 3)}
+    lift = torch.tensor([0] * 4 + [1] * 4)
+    with torch.no_grad():
+        whole = net(x, lift)
+        state, steps = net.initial_state(2), []
+        for t in range(4):  # the two lifts side by side: rows t and 4 + t
+            scores, state = net.step({k: v[[t, 4 + t]] for k, v in x.items()}, state)
+            steps.append(scores)
+    got = torch.stack(steps, 1).reshape(8, -1)
+    assert torch.allclose(got, whole, atol=TOL)
+
+
 def test_an_untrained_correction_leaves_the_accumulated_evidence():
     net = _net()
     x = {"a": torch.randn(6, 5), "b": torch.randn(6, 3)}

@@ -37,6 +37,7 @@ class TemporalFusionNet(nn.Module):
         """``frame``: the frame encoder's keywords (``SensorFusionNet``'s: dims, images and
         its hyperparameters)."""
         super().__init__()
+        self.num_classes = num_classes
         self.frame = SensorFusionNet(num_classes=num_classes, **frame)
         if hidden < 0 or (hidden and layers < 1):
             raise ValueError(
@@ -64,15 +65,47 @@ class TemporalFusionNet(nn.Module):
         """Each row's scores (``forward``) and its own evidence: the frame encoder's class
         logits (N, C), from that row alone."""
         own = self.frame(batch)
+        if lift is None:  # one lift, no padding: the path an exported model traces
+            return self._scores(own.log_softmax(-1)[None])[0], own
         lengths = lift_lengths(lift, len(own))
         evidence = pad_sequence(own.log_softmax(-1).split(lengths), batch_first=True)
         steps = torch.arange(1, evidence.shape[1] + 1, device=own.device)
         valid = steps[None, :] <= torch.tensor(lengths, device=own.device)[:, None]
+        return self._scores(evidence)[valid], own
+
+    def step(
+        self, batch: dict[str, torch.Tensor], state: tuple[torch.Tensor, ...]
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """One more sample of each of B lifts (``batch``: B rows): its scores, the same as
+        ``forward``'s at that row of the lift, and the state after it. ``state``: from
+        ``initial_state``, then what the last step returned: the evidence summed so far
+        (B, C), the samples so far (B, 1), and the GRU's hidden state (layers, B, hidden)
+        where there is a GRU. What a live robot runs, one sample at a time."""
+        evidence = self.frame(batch).log_softmax(-1)
+        total, count = state[0] + evidence, state[1] + 1
+        scores = total / count
+        if self.gru is None:
+            return scores, (total, count)
+        out, hidden = self.gru(evidence[:, None, :], state[2])
+        return scores + self.correction(out[:, 0]), (total, count, hidden)
+
+    def initial_state(self, lifts: int) -> tuple[torch.Tensor, ...]:
+        """The state before a lift's first sample (``step``), for ``lifts`` lifts at once."""
+        like = next(self.parameters())
+        zeros = lambda *shape: torch.zeros(*shape, dtype=like.dtype, device=like.device)  # noqa: E731
+        state = (zeros(lifts, self.num_classes), zeros(lifts, 1))
+        if self.gru is None:
+            return state
+        return (*state, zeros(self.gru.num_layers, lifts, self.gru.hidden_size))
+
+    def _scores(self, evidence: torch.Tensor) -> torch.Tensor:
+        """The scores (B, T, C) of padded lifts' evidence (B, T, C): each step's reads the
+        steps up to it (padding at a lift's end cannot reach its earlier steps)."""
+        steps = torch.arange(1, evidence.shape[1] + 1, device=evidence.device)
         scores = evidence.cumsum(1) / steps[None, :, None].to(evidence.dtype)
         if self.gru is not None:
-            # padding at a lift's end cannot reach its earlier steps (one direction)
             scores = scores + self.correction(self.gru(evidence)[0])
-        return scores[valid], own
+        return scores
 
 
 def build_temporal_fusion(**kwargs) -> TemporalFusionNet:

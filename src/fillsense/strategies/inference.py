@@ -39,11 +39,13 @@ class Evaluation:
 
 
 def batch_length(batch: Batch, senses: list[str]) -> int:
+    # shape[0], not len(): under torch.export a symbolic batch size stays symbolic (an
+    # exported path takes any number of rows)
     for m in senses:
         if m in batch:
-            return len(batch[m])
+            return batch[m].shape[0]
     if "label" in batch:
-        return len(batch["label"])
+        return batch["label"].shape[0]
     raise ValueError(f"a batch with none of the senses {senses} and no labels: nothing to size")
 
 
@@ -249,3 +251,15 @@ class TemporalInference(SensorFusionInference):
     def outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Each row's scores (its verdict so far) and its own evidence, both logits (N, C)."""
         return self.net.outputs(self.inputs(batch), batch.get(LIFT_KEY))
+
+    def step(
+        self, batch: Batch, state: tuple[torch.Tensor, ...]
+    ) -> tuple[Evaluation, tuple[torch.Tensor, ...]]:
+        """One more sample of each of B lifts (``batch``, without ``LIFT_KEY``): the
+        evaluation of its row, the same as ``evaluate``'s over its lift so far, and the state
+        after it (``state``: ``initial_state``, then the last step's)."""
+        logits, state = self.net.step(self.inputs(batch), state)
+        return scored(logits), state
+
+    def initial_state(self, lifts: int) -> tuple[torch.Tensor, ...]:
+        return self.net.initial_state(lifts)

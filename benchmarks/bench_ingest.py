@@ -5,6 +5,7 @@
 - frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
   JPEG-decodes the same frames (bytes already in memory);
 - speed-up with 2 processes;
+- a second ingestion of the unchanged dataset (the cache reused) against the first;
 - peak RSS of an ingestion process for a dataset and one with 4x longer bags (flat is good).
 """
 
@@ -75,7 +76,9 @@ def _warm(dataset: Path) -> None:
                 pass
 
 
-def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
+def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, Path]:
+    """Seconds of a first ingestion and of a second one of the unchanged dataset (the cache
+    reused: the files' digests remembered, nothing decoded), and the cache."""
     from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -83,9 +86,14 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, Path]:
         t0 = time.perf_counter()
         cache = ingest(s, progress=False)
         dt = time.perf_counter() - t0
+        s = ingest_settings(parse_data_config(_cfg(dataset, Path(tmp), workers)))
+        t0 = time.perf_counter()
+        again = ingest(s, progress=False)
+        dt_again = time.perf_counter() - t0
+        assert again == cache, (again, cache)  # the same key: the cache was reused
         keep = Path(tempfile.mkdtemp()) / "cache"
         cache.rename(keep)
-    return dt, keep
+    return dt, dt_again, keep
 
 
 def _peak_rss_mb(dataset: Path) -> float:
@@ -119,13 +127,13 @@ def main() -> None:
     hd = _simulate(work / "tiny_1080p", "scale.image_width=1920", "scale.image_height=1080")
     for name, ds in ((f"{dataset.name}", dataset), ("tiny at 1920x1080", hd)):
         _warm(ds)
-        t1, cache = _ingest_time(ds, 1)
+        t1, t_again, cache = _ingest_time(ds, 1)
         frames = _used_frames(cache, ds, topic)
         t0 = time.perf_counter()
         for buf in frames:
             cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
         t_decode = time.perf_counter() - t0
-        t2, _ = _ingest_time(ds, 2)
+        t2, _, _ = _ingest_time(ds, 2)
         rows.append(
             {
                 "dataset": name,
@@ -135,6 +143,9 @@ def main() -> None:
                 "ratio_vs_decode": t_decode / t1,
                 "ingest_fps_2proc": len(frames) / t2,
                 "speedup_2proc": t1 / t2,
+                "reingest_unchanged_s": t_again,
+                "first_ingest_s": t1,
+                "reingest_ratio": t_again / t1,
             }
         )
 
@@ -167,6 +178,11 @@ def main() -> None:
             f"{'used frames/s, 2 procs vs 1, ' + r['dataset']:<52}"
             f"{r['ingest_fps_2proc']:>10.0f}{r['ingest_fps_1proc']:>10.0f}"
             f"{r['speedup_2proc']:>8.2f}"
+        )
+        print(
+            f"{'s, re-ingest unchanged vs first ingest, ' + r['dataset']:<52}"
+            f"{r['reingest_unchanged_s']:>10.2f}{r['first_ingest_s']:>10.2f}"
+            f"{r['reingest_ratio']:>8.3f}"
         )
     print(
         f"{f'peak RSS MB, bags {sizes[1]:.1f} MB vs {sizes[0]:.1f} MB':<52}"

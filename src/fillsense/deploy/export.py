@@ -105,7 +105,9 @@ def _serialised(path: torch.nn.Module, example: tuple, fmt: str, names) -> bytes
     # user's to act on
     logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     with torch.no_grad(), warnings.catch_warnings():
+        # and the tracer's notes on nn.GRU's shape checks, which it keeps as constants
         warnings.simplefilter("ignore", (UserWarning, FutureWarning, DeprecationWarning))
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         if fmt == "onnx":
             program = torch.onnx.export(
                 path,

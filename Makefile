@@ -67,6 +67,7 @@ bench: setup
 	$(PY) benchmarks/bench_ingest.py --dataset $(BENCH)/simulated/demo
 	$(PY) benchmarks/bench_train.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_sweep.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
+	$(PY) benchmarks/bench_export.py --sweep outputs/bench/demo/outputs/sweeps/demo
 
 # The paper's experiment at the paper's size (scale=paper: ~35 GiB of recordings, simulated once
 # into data/simulated/paper): stage times, the CNN's images/s against a bare loop, GPU use. Made

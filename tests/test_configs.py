@@ -141,7 +141,7 @@ def test_every_app_has_a_console_script_and_a_module_entry_point():
 
     apps_dir = Path(fillsense.apps.__file__).parent
     apps = sorted(p.stem for p in apps_dir.glob("*.py") if p.stem != "__init__")
-    assert len(apps) == 9, apps
+    assert len(apps) == 10, apps
     pyproject = tomllib.loads((apps_dir.parents[2] / "pyproject.toml").read_text())
     scripts = pyproject["project"]["scripts"]
     assert scripts == {

@@ -133,3 +133,104 @@ def test_the_export_command_and_its_errors(runs, tmp_path, capsys):
         exported({})
     with pytest.raises(ExportError, match="no model.json"):
         ExportedModel(tmp_path)
+
+
+def _stream(classifier, bag: Path, recording: str) -> list:
+    from fillsense.bags.reader import Bag
+
+    classifier.reset(recording)
+    out = []
+    messages = Bag(bag).messages(
+        classifier.topics,
+        time_base=classifier.settings.time_base,
+        lazy=list(classifier.engine.cameras),
+    )
+    for topic, t, _, msg in messages:
+        out += classifier.feed(topic, t, msg)
+    return out + classifier.finish()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [k[0] for k in KINDS])
+def test_the_stream_gives_what_causal_ingestion_and_the_torch_path_give(runs, name, tiny_dataset):
+    """The live classifier, fed a validation recording message by message and deciding each
+    sample as early as it can, gives the samples that ingestion under the causal rules gives
+    with the whole recording known (``data.causal``), and the torch path's scores on them."""
+    from fillsense.deploy.stream import LiftClassifier
+    from fillsense.ingest.recording import ingest_recording
+
+    trained = load_run(runs[name])
+    rec = json.loads((runs[name] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    clf = LiftClassifier.from_run(trained, boxes=tiny_dataset / "annotations.json")
+    verdicts = _stream(clf, bag, rec)
+    offline, stats = ingest_recording(bag, rec, None, clf.boxes, clf.settings)
+    assert [v.stamp_ns for v in verdicts] == offline["lead_ns"].tolist()
+    assert stats["dropped"] == dict(clf.dropped)
+    batch = to_batch({m: offline[m] for m in trained.modalities}, trained.norm, _images(trained))
+    with torch.no_grad():
+        want = trained.module.evaluate(batch).scores.numpy()  # a sequential kind: the lift
+    got = np.stack([v.scores for v in verdicts])
+    np.testing.assert_allclose(got, want, rtol=0, atol=TOLERANCE)
+    assert [v.samples for v in verdicts] == list(range(1, len(verdicts) + 1))
+    last = verdicts[-1]
+    assert last.rule == ("own" if name == "temporal" else "majority")
+    assert (
+        last.log_prob == trained.class_names[int(np.log(np.maximum(want, 1e-12)).sum(0).argmax())]
+    )
+
+
+@pytest.mark.slow
+def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tmp_path):
+    from fillsense.deploy.stream import LiftClassifier
+
+    rec = json.loads((runs["sensor_fusion"] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    boxes = tiny_dataset / "annotations.json"
+    export_run(load_run(runs["sensor_fusion"]), "onnx", tmp_path / "onnx")
+    from_export = _stream(LiftClassifier.from_export(tmp_path / "onnx", boxes), bag, rec)
+    from_run = _stream(LiftClassifier.from_run(runs["sensor_fusion"], boxes), bag, rec)
+    assert [v.stamp_ns for v in from_export] == [v.stamp_ns for v in from_run]
+    np.testing.assert_allclose(
+        np.stack([v.scores for v in from_export]),
+        np.stack([v.scores for v in from_run]),
+        rtol=0,
+        atol=TOLERANCE,
+    )
+    out = tmp_path / "timeline.csv"
+    proc = run_cli(
+        "fillsense.stream",
+        str(tmp_path / "onnx"),
+        str(bag),
+        "--annotations",
+        str(boxes),
+        "--output",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "final: " in proc.stdout
+    rows = out.read_text().splitlines()
+    assert len(rows) == 1 + len(from_run) and rows[0].startswith("stamp_ns,samples,verdict")
+    with pytest.raises(ExportError, match="fixed_box"):
+        LiftClassifier.from_run(runs["sensor_fusion"])  # a camera with no box
+
+
+def test_the_causal_rules_are_an_option_with_their_own_cache_key(tiny_dataset, tmp_path):
+    from conftest import data_config
+    from fillsense.ingest import DataConfigError, ingest_settings, parse_data_config
+    from fillsense.ingest.cache import cache_key
+
+    offline = data_config(tiny_dataset, tmp_path, [])
+    causal = data_config(tiny_dataset, tmp_path, ["data.causal=true"])
+    s_off, s_on = (ingest_settings(parse_data_config(c)) for c in (offline, causal))
+    # the offline rules keep the keys of caches built before the option existed
+    assert "causal" not in s_off.fingerprint() and s_on.fingerprint()["causal"] is True
+    assert cache_key(s_off) != cache_key(s_on)
+    older = {k: v for k, v in offline.items() if k != "causal"}  # a run's config from before
+    assert parse_data_config(older).causal is False
+    with pytest.raises(DataConfigError, match="window_ms"):
+        ingest_settings(
+            parse_data_config(
+                data_config(tiny_dataset, tmp_path, ["data.causal=true", "data.sync.window_ms=10"])
+            )
+        )

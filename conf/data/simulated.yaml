@@ -72,6 +72,14 @@ split:
   folds: null
   fold: 0
 seed: ${oc.select:seed,0}
+# false: the offline rules above, which may look ahead in a recording (the held phase's zero
+# from its first and last baseline_s, a centred moving mean, partners matched closest-first
+# over the whole recording, boxes interpolated up to box_tolerance_ms ahead). true: the rules
+# a live robot applies one message at a time (fillsense.stream): the zero from the first
+# baseline_s alone, a trailing mean, a contact held once it has lasted min_duration_s, each
+# lead sample in time order takes the nearest free partner within slop_ms, only a frame's own
+# box (or fixed_box); sync.window_ms must be 0 (docs/deploy.md)
+causal: false
 
 ingest_workers: 2
 on_bad_recording: fail     # a recording that cannot be read (corrupt, cut before its first chunk):

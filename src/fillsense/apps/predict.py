@@ -44,6 +44,9 @@ class FixedBox:
     def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
         return self.box
 
+    def own(self, recording: str, stamp_ns: int) -> tuple[float, ...]:
+        return self.box
+
     def frame_size(self, recording: str) -> tuple[int, int]:
         return self.size
 

@@ -166,11 +166,10 @@ def sidecar(
             "sample's sense is treated as missing, as in training and robustness"
         ),
         "sequential": sequential,
-        "data": {
-            k: data.get(k)
-            for k in ("modalities", "class_names", "streams", "time_base", "held", "sync")
-        }
-        | {"preprocess": data.get("preprocess")},
+        # the whole data config: its streams (topics, fields), time base, held-phase rule,
+        # sync, preprocess (crop margin, size, inversion, fixed box) and causal switch, what
+        # fillsense.stream parses to apply the same ingestion live
+        "data": {k: v for k, v in data.items() if k != "_target_"},
     }
     if sequential:
         state = [s for s in STATE_NAMES if s in inputs]

@@ -87,6 +87,20 @@ class Boxes:
     def recordings(self) -> set[str]:
         return set(self._by)
 
+    def own(self, recording: str, stamp_ns: int, tolerance_ns: float = 1000.0):
+        """The box drawn on this very frame (the causal rules' box: nothing interpolated
+        towards a later annotation), or None. ``tolerance_ns``: a file's stamps may have
+        passed through a float on the way (256 ns apart near today's epoch)."""
+        if recording not in self._by:
+            return None
+        stamps, boxes = self._by[recording]
+        i = int(np.searchsorted(stamps, stamp_ns))
+        near = [j for j in (i - 1, i) if 0 <= j < len(stamps)]
+        best = min(near, key=lambda j: abs(int(stamps[j]) - stamp_ns), default=None)
+        if best is None or abs(int(stamps[best]) - stamp_ns) > tolerance_ns:
+            return None
+        return tuple(boxes[best])
+
     def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
         """The box at ``stamp_ns``: exact, or linear between the annotated frames around it
         when both lie within ``tolerance_ns``; None otherwise."""

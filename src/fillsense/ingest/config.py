@@ -7,7 +7,13 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from fillsense.ingest.data_config import DataConfig, HeldConfig, ImageStream, VectorStream
+from fillsense.ingest.data_config import (
+    DataConfig,
+    DataConfigError,
+    HeldConfig,
+    ImageStream,
+    VectorStream,
+)
 from fillsense.ingest.fields import Source
 from fillsense.rundir.keys import INGEST_ONLY_KEYS
 
@@ -31,6 +37,7 @@ class IngestSettings:
     box_tolerance_ms: float
     workers: int
     on_bad_recording: str  # fail | skip; the cache key names what was skipped
+    causal: bool = False  # the live rules (ingest/causal.py), not the offline ones
 
     def fingerprint(self) -> dict[str, Any]:
         """Everything that changes what ingestion produces (not where, not how fast: the
@@ -38,6 +45,8 @@ class IngestSettings:
         d = asdict(self)
         for k in INGEST_ONLY_KEYS:
             d.pop(k)
+        if not d["causal"]:  # the offline rules keep the cache keys they had before it
+            d.pop("causal")
         # which COCO file holds the boxes changes nothing: their content keys each shard
         d["images"] = {
             m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()
@@ -61,6 +70,11 @@ def ingest_settings(cfg: DataConfig) -> IngestSettings:
             min_duration_s=0.0,
             smooth_s=0.0,
         )
+    if cfg.causal and cfg.sync.window_ms > 0:
+        raise DataConfigError(
+            f"data.causal=true needs data.sync.window_ms=0 (got {cfg.sync.window_ms:g}): a "
+            "partner averaged over +- a window reads messages after the sample"
+        )
     images = {m: cfg.streams[m] for m in cfg.images}
     lead = cfg.sync.lead or next(iter(images), "")  # the (first) camera leads by default
     return IngestSettings(
@@ -83,4 +97,5 @@ def ingest_settings(cfg: DataConfig) -> IngestSettings:
         box_tolerance_ms=pre.box_tolerance_ms,
         workers=cfg.ingest_workers,
         on_bad_recording=cfg.on_bad_recording,
+        causal=cfg.causal,
     )

@@ -9,7 +9,7 @@ predict all read this object; ``parse_data_config`` is the one way to get it.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -122,6 +122,9 @@ class DataConfig:
     device_cache: str  # auto | on | off (data/device_cache.py)
     device_cache_fraction: float
     device_cache_accelerator: str
+    # the rules a live robot can apply one message at a time (fillsense.stream); the
+    # default, the offline rules, may look ahead in the recording (ingest/causal.py)
+    causal: bool = False
 
     def sense_type(self, sense: str) -> str:
         """The sense's type: ``image`` or ``vector`` (``SENSE_TYPES``)."""
@@ -153,6 +156,9 @@ def _section(cfg: Any, where: str, cls) -> dict[str, Any]:
     names = [f.name for f in fields(cls)]
     if unknown := sorted(set(cfg) - set(names)):
         raise DataConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
+    # a key added later has a default: the config of a run trained before it still parses
+    later = {f.name: f.default for f in fields(cls) if f.default is not MISSING}
+    cfg = {**later, **cfg}
     if missing := [n for n in names if n not in cfg]:
         raise DataConfigError(
             f"{where}: missing key(s) {missing}: every key is required (see "
@@ -379,4 +385,5 @@ def parse_data_config(data: dict[str, Any]) -> DataConfig:
         device_cache=device_cache_mode(c["device_cache"]),
         device_cache_fraction=_fraction(c["device_cache_fraction"], "data.device_cache_fraction"),
         device_cache_accelerator=_accelerator(c["device_cache_accelerator"]),
+        causal=_flag(c["causal"], "data.causal"),
     )

@@ -87,6 +87,8 @@ def ingest_recording(
     """Arrays {"lead_ns", <sense>, "stamp_<sense>"} and stats; ``boxes``: each image
     sense's container boxes."""
     bag = Bag(bag_path)
+    if s.causal:
+        return _causal_recording(bag, recording, held_row, boxes, s)
     dropped: Counter = Counter()
     warnings: list[str] = []
     read = _read(bag, s, dropped)
@@ -116,6 +118,49 @@ def ingest_recording(
     }
     if bag.truncated:
         stats["truncated"] = bag.truncated  # per file: valid prefix, lost tail
+    return out, stats
+
+
+def _causal_recording(
+    bag: Bag, recording: str, held_row, boxes, s: IngestSettings
+) -> tuple[dict, dict]:
+    """The recording under the causal rules (``ingest/causal.py``): its messages in the bag's
+    order through the engine a live stream uses."""
+    from fillsense.ingest.causal import CausalError, CausalIngest
+
+    try:
+        engine = CausalIngest(s, boxes or {}, recording, held_row, live=False)
+        bag.check_topics(engine.topics)
+        samples = []
+        for topic, t, _, msg in bag.messages(
+            engine.topics, time_base=s.time_base, lazy=list(engine.cameras)
+        ):
+            samples += engine.push(topic, t, msg)
+        samples += engine.finish()
+    except CausalError as e:
+        raise IngestError(f"{bag.path}: {e}") from None
+    dropped = engine.dropped
+    if not samples:
+        raise IngestError(
+            f"{recording}: no sample left under the causal rules (dropped: {_fmt(dropped)}); "
+            "check data.held thresholds, data.sync.slop_ms and the boxes"
+        )
+    out: dict[str, np.ndarray] = {"lead_ns": np.array([x.lead_ns for x in samples], np.int64)}
+    for m in s.modalities:
+        out[m] = np.stack([x.values[m] for x in samples])
+        out[f"stamp_{m}"] = np.array([x.stamps[m] for x in samples], np.int64)
+    warnings = []
+    for line in bag.damage():
+        log.warning("%s: %s", recording, line)
+        warnings.append(line)
+    stats = {
+        "lead": len(engine.streams[engine.lead].t),
+        "kept": len(samples),
+        "dropped": {k: v for k, v in dropped.items() if v},
+        "warnings": warnings,
+    }
+    if bag.truncated:
+        stats["truncated"] = bag.truncated
     return out, stats
 
 

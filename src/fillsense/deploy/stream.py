@@ -1,0 +1,196 @@
+"""A live verdict per lift: ``LiftClassifier`` takes one decoded message at a time (topic,
+stamp, message), applies the run's ingestion under the causal rules (``ingest/causal.py``,
+the same engine as ``data.causal=true`` ingestion), classifies each new sample, and gives the
+running verdict on the lift: the report's per-lift rule (the majority of the samples so far,
+a tie undecided; a sequential kind's own verdict), and the class of the summed
+log-probabilities."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from fillsense.deploy.export import SIDECAR, ExportedModel, ExportError, exportable
+from fillsense.ingest import ingest_settings, parse_data_config
+from fillsense.ingest.annotations import Boxes
+from fillsense.ingest.causal import CausalIngest, Sample
+from fillsense.ingest.config import IngestSettings
+
+PROB_FLOOR = 1e-12  # the report's: a probability of 0 still counts as a very unlikely class
+
+
+@dataclass
+class Verdict:
+    """The running verdict after one more sample of the lift."""
+
+    stamp_ns: int  # the new sample's (its lead sense's stamp)
+    samples: int  # samples of this lift so far
+    label: str | None  # the verdict by ``rule`` (None: undecided, a tied majority)
+    probability: float  # that class's mean probability over the samples (own: its own)
+    rule: str  # "majority" or "own" (a sequential kind's), as the report's per-lift figure
+    log_prob: str  # the class of the summed log-probabilities so far
+    sample_label: str | None  # the new sample's own prediction (None: undecided)
+    scores: np.ndarray  # the new sample's scores (C,)
+    held: bool = True
+
+
+class _TorchModel:
+    """A trained run's path (``deploy.paths``) with ``ExportedModel``'s interface."""
+
+    def __init__(self, run) -> None:
+        self.path, _, _, self.sequential = exportable(run)
+        self.senses = list(run.modalities)
+
+    def _values(self, senses: dict, present: dict | None) -> list[torch.Tensor]:
+        n = len(senses[self.senses[0]])
+        values = [torch.from_numpy(np.ascontiguousarray(senses[m])) for m in self.senses]
+        for m in self.senses:
+            p = None if present is None else present.get(m)
+            values.append(torch.ones(n, dtype=torch.bool) if p is None else torch.as_tensor(p))
+        return values
+
+    def __call__(self, senses: dict, present: dict | None = None):
+        with torch.no_grad():
+            scores, pred = self.path(*self._values(senses, present))
+        return scores.numpy(), pred.numpy()
+
+    def initial_state(self, lifts: int = 1) -> list[np.ndarray]:
+        return [t.numpy() for t in self.path.initial_state(lifts)]
+
+    def step(self, senses: dict, state: list[np.ndarray], present: dict | None = None):
+        with torch.no_grad():
+            out = self.path(*self._values(senses, present), *map(torch.from_numpy, state))
+        scores, pred, *state = (t.numpy() for t in out)
+        return scores, pred, state
+
+
+def _causal(settings: IngestSettings) -> IngestSettings:
+    return replace(settings, causal=True)
+
+
+def _boxes(settings: IngestSettings, data: dict, boxes, frame_size) -> dict[str, Any]:
+    """Each camera's boxes: ``boxes`` (a COCO file, a ``Boxes``, or {sense: either}), else
+    the data config's ``preprocess.fixed_box`` on frames of ``frame_size``."""
+    from fillsense.apps.predict import FixedBox
+
+    if boxes is not None and not isinstance(boxes, dict):
+        boxes = {m: boxes for m in settings.images}
+    boxes = {m: Boxes.load(b) if isinstance(b, str | Path) else b for m, b in (boxes or {}).items()}
+    fixed = (data.get("preprocess") or {}).get("fixed_box")
+    for m in settings.images:
+        if m in boxes:
+            continue
+        if fixed and frame_size:
+            boxes[m] = FixedBox(list(fixed), tuple(frame_size))
+            continue
+        raise ExportError(
+            f"{m} needs the container's box on each frame: pass boxes (a COCO file of the "
+            "frames, or one per camera), or set data.preprocess.fixed_box in the run's data "
+            "config and pass frame_size=(width, height)"
+        )
+    return boxes
+
+
+class LiftClassifier:
+    """``feed(topic, stamp_ns, message)`` -> a ``Verdict`` for each sample that message
+    completes; ``finish()`` at the end of the lift -> the rest; ``reset()`` starts a new lift.
+    ``held``: whether the container is held at the last force message."""
+
+    def __init__(self, model, settings: IngestSettings, boxes: dict, class_names) -> None:
+        self.model, self.settings, self.boxes = model, _causal(settings), boxes
+        self.class_names = list(class_names)
+        self.sequential = bool(model.sequential)
+        self.reset()
+
+    @classmethod
+    def from_run(cls, run, boxes=None, frame_size=None) -> LiftClassifier:
+        """From a trained run (``rundir.load.load_run``) or its directory."""
+        from fillsense.apps.predict import _settings
+        from fillsense.rundir.load import load_run
+
+        if isinstance(run, str | Path):
+            run = load_run(Path(run))
+        settings = _settings(run)
+        data = OmegaConf.to_container(run.cfg.data, resolve=True)
+        return cls(_TorchModel(run), settings, _boxes(settings, data, boxes, frame_size),
+                   run.class_names)  # fmt: skip
+
+    @classmethod
+    def from_export(cls, folder, boxes=None, frame_size=None) -> LiftClassifier:
+        """From an export (``fillsense.export``): needs only its folder and onnxruntime or
+        torch."""
+        model = ExportedModel(Path(folder))
+        data = model.info["data"]
+        settings = ingest_settings(parse_data_config(data))
+        return cls(model, settings, _boxes(settings, data, boxes, frame_size),
+                   model.info["class_names"])  # fmt: skip
+
+    @property
+    def topics(self) -> list[str]:
+        """The topics it reads."""
+        return list(self.engine.topics)
+
+    @property
+    def held(self) -> bool:
+        tracker = self.engine.tracker
+        return True if tracker is None else bool(tracker.on and tracker.on[-1])
+
+    @property
+    def dropped(self) -> Counter:
+        return self.engine.dropped
+
+    def reset(self, recording: str = "live") -> None:
+        self.engine = CausalIngest(self.settings, self.boxes, recording)
+        self.state = self.model.initial_state(1) if self.sequential else None
+        self._logp = np.zeros(len(self.class_names))
+        self._probs = np.zeros(len(self.class_names))
+        self._votes: Counter = Counter()
+        self.samples = 0
+
+    def feed(self, topic: str, stamp_ns: int, message: Any) -> list[Verdict]:
+        return [self._classify(s) for s in self.engine.push(topic, stamp_ns, message)]
+
+    def finish(self) -> list[Verdict]:
+        return [self._classify(s) for s in self.engine.finish()]
+
+    def _classify(self, sample: Sample) -> Verdict:
+        senses = {m: v[None] for m, v in sample.values.items()}
+        if self.sequential:
+            scores, pred, self.state = self.model.step(senses, self.state)
+        else:
+            scores, pred = self.model(senses)
+        scores, pred = scores[0], int(pred[0])
+        self.samples += 1
+        self._probs += scores
+        self._logp += np.log(np.maximum(scores, PROB_FLOOR))
+        if pred >= 0:
+            self._votes[pred] += 1
+        name = lambda c: None if c is None or c < 0 else self.class_names[c]  # noqa: E731
+        if self.sequential:
+            rule, best, probability = "own", int(np.argmax(scores)), float(np.max(scores))
+        else:
+            rule, best = "majority", None
+            ranked = self._votes.most_common(2)
+            if ranked and not (len(ranked) > 1 and ranked[1][1] == ranked[0][1]):
+                best = ranked[0][0]
+            probability = float(self._probs[best] / self.samples) if best is not None else 0.0
+        return Verdict(
+            stamp_ns=sample.lead_ns,
+            samples=self.samples,
+            label=name(best),
+            probability=probability,
+            rule=rule,
+            log_prob=self.class_names[int(np.argmax(self._logp))],
+            sample_label=name(pred),
+            scores=scores,
+            held=self.held,
+        )
+
+
+__all__ = ["LiftClassifier", "Verdict", "SIDECAR"]

@@ -1,0 +1,319 @@
+"""The causal ingestion rules (``data.causal: true``): what a live robot can apply one message
+at a time. ``CausalIngest`` is fed messages in arrival order and gives each sample as soon as
+nothing that arrives later could change it. Ingesting a recording under these rules feeds it
+the bag's messages (``ingest_recording``), and ``fillsense.stream`` feeds it live ones: one
+implementation, so the two give the same samples.
+
+Against the offline rules (``held.py``, ``sync.py``, ``Boxes.lookup``), which may look ahead:
+
+- held phase (``held.method: force``): each channel's zero is the median of the first
+  ``baseline_s`` alone (no drift line to the last one), the moving mean trails (the last
+  ``smooth_s`` of samples, their count from the baseline's median period), and a contact
+  counts once it has lasted ``min_duration_s`` (rather than a contact being dropped whole when
+  shorter). A lead sample is held when the force sample at or before it is a counted contact
+  and the one at or after it is still in contact;
+- synchronisation: lead samples take, in time order, the nearest partner within ``slop_ms``
+  that no earlier sample took (ties to the earlier partner), decided once every partner
+  stream has passed the lead's stamp + slop;
+- boxes: a frame's own box (an annotated frame, or ``preprocess.fixed_box``), never one
+  interpolated towards a later annotation.
+
+A topic's stamps must not go back: a message whose stamp is before its topic's last is
+dropped and counted."""
+
+from __future__ import annotations
+
+from bisect import bisect_left, bisect_right
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fillsense.bags.reader import LazyMessage
+from fillsense.ingest.config import IngestSettings
+from fillsense.ingest.data_config import HeldConfig
+from fillsense.ingest.fields import FieldError, MissingEntries, Source
+from fillsense.ingest.images import ImageError, image_size, preprocess
+
+
+class CausalError(ValueError):
+    """Settings the causal rules cannot follow; says what to set."""
+
+
+class HeldTracker:
+    """The held phase from a force stream, one sample at a time (the module's rule)."""
+
+    def __init__(self, h: HeldConfig) -> None:
+        self.h = h
+        self.t: list[int] = []  # the processed samples' stamps, with their state:
+        self.on: list[bool] = []  # in contact
+        self.counted: list[bool] = []  # in a contact that has lasted min_duration_s
+        self._baseline: list[tuple[int, np.ndarray]] = []
+        self._zero: np.ndarray | None = None
+        self._k = 1
+        self._recent: deque = deque()
+        self._contact = False
+        self._since = 0
+
+    def push(self, t: int, v: np.ndarray) -> None:
+        if self._zero is None:
+            first = self._baseline[0][0] if self._baseline else t
+            if t - first < self.h.baseline_s * 1e9:
+                self._baseline.append((t, v))
+                return
+            self._settle()
+        self._process(t, v)
+
+    def finish(self) -> None:
+        if self._zero is None and self._baseline:
+            self._settle()
+
+    def _settle(self) -> None:
+        stamps = np.array([t for t, _ in self._baseline], np.int64)
+        self._zero = np.median(np.stack([v for _, v in self._baseline]), axis=0)
+        if len(stamps) > 1 and self.h.smooth_s > 0:
+            period = float(np.median(np.diff(stamps))) / 1e9
+            self._k = max(1, int(round(self.h.smooth_s / max(period, 1e-9))))
+        pending, self._baseline = self._baseline, []
+        for t, v in pending:
+            self._process(t, v)
+
+    def _process(self, t: int, v: np.ndarray) -> None:
+        self._recent.append(v - self._zero)
+        if len(self._recent) > self._k:
+            self._recent.popleft()
+        magnitude = float(np.linalg.norm(np.mean(np.stack(self._recent), axis=0)))
+        if not self._contact and magnitude > self.h.on_threshold:
+            self._contact, self._since = True, t
+        elif self._contact and magnitude < self.h.off_threshold:
+            self._contact = False
+        self.t.append(t)
+        self.on.append(self._contact)
+        self.counted.append(self._contact and t - self._since >= self.h.min_duration_s * 1e9)
+
+    def decided(self, stamp: int) -> bool:
+        """Whether ``held(stamp)`` can no longer change (a processed sample at or after it)."""
+        return bool(self.t) and self.t[-1] >= stamp
+
+    def held(self, stamp: int) -> bool:
+        before = bisect_right(self.t, stamp) - 1
+        after = bisect_left(self.t, stamp)
+        if before < 0 or after >= len(self.t):
+            return False
+        return self.counted[before] and self.on[after]
+
+
+@dataclass
+class _Partner:
+    """One partner stream's samples so far (a vector source's, or a camera's used frames)."""
+
+    t: list[int] = field(default_factory=list)
+    items: list[Any] = field(default_factory=list)
+    used: set = field(default_factory=set)
+    done: bool = False
+
+    def passed(self, stamp: int, slop: float) -> bool:
+        return self.done or (bool(self.t) and self.t[-1] > stamp + slop)
+
+    def nearest_free(self, stamp: int, slop: float) -> int | None:
+        best, gap = None, None
+        for j in range(bisect_left(self.t, stamp - slop), bisect_right(self.t, stamp + slop)):
+            d = abs(self.t[j] - stamp)
+            if j not in self.used and (gap is None or d < gap):
+                best, gap = j, d
+        return best
+
+
+@dataclass
+class Sample:
+    """One synchronised sample: each sense's cache value, and each sense's stamp."""
+
+    lead_ns: int
+    values: dict[str, np.ndarray]
+    stamps: dict[str, int]
+
+
+def _box(boxes, recording: str, stamp: int):
+    return boxes.own(recording, stamp) if boxes is not None else None
+
+
+class CausalIngest:
+    """``push(topic, stamp, message)`` -> the samples that message completes; ``finish()``
+    at the end of a recording -> the rest. ``dropped``: counts by reason, as ingestion's.
+    ``boxes``: each image sense's boxes (``Boxes`` or predict's ``FixedBox``); ``held_row``:
+    the manifest row where ``held.method`` is manifest."""
+
+    def __init__(
+        self,
+        s: IngestSettings,
+        boxes: dict[str, Any],
+        recording: str,
+        held_row: dict[str, Any] | None = None,
+        live: bool = True,
+    ) -> None:
+        """``live``: decide each sample as soon as it can be decided (a stream); False: only
+        at ``finish``, with the whole recording known (ingestion, which shows that deciding
+        early changed nothing)."""
+        if not s.lead:
+            raise CausalError(
+                "the causal rules need a lead sense (data.sync.lead, or a camera): the "
+                "lowest-rate one is known only at a recording's end"
+            )
+        if s.window_ms > 0:
+            raise CausalError("the causal rules need data.sync.window_ms=0")
+        self.s, self.boxes, self.recording, self.live = s, boxes, recording, live
+        self.slop = s.slop_ms * 1e6
+        self.dropped: Counter = Counter()
+        self.sources: dict[str, list[tuple[str, int, Source]]] = {}  # topic -> (sense, k, src)
+        for m, srcs in s.sources.items():
+            for k, src in enumerate(srcs):
+                self.sources.setdefault(src.topic, []).append((m, k, src))
+        self.cameras: dict[str, list[str]] = {}  # topic -> its image senses
+        for m, c in s.images.items():
+            self.cameras.setdefault(c.topic, []).append(m)
+        self.topics = list(self.sources) + [c for c in self.cameras if c not in self.sources]
+        self._frames = {m: 0 for m in s.images}  # camera messages seen, per image sense
+        self._last: dict[str, int] = {}
+        # every stream a sample draws on: ("image", sense) or (sense, source index)
+        self.streams: dict[tuple, _Partner] = {("image", m): _Partner() for m in s.images}
+        for m, srcs in s.sources.items():
+            for k in range(len(srcs)):
+                self.streams[(m, k)] = _Partner()
+        self.lead = ("image", s.lead) if s.lead in s.images else (s.lead, 0)
+        self._leads: deque = deque()  # lead stream positions not yet decided
+        self.tracker: HeldTracker | None = None
+        self._window: tuple[int, int] | None = None
+        h = s.held
+        if h.method == "force":
+            self.tracker = HeldTracker(h)
+            self._force = (h.modality, 0)
+        elif h.method == "manifest":
+            try:
+                self._window = (int(held_row["held_start_ns"]), int(held_row["held_end_ns"]))
+            except (KeyError, TypeError, ValueError):
+                raise CausalError(
+                    f"{recording}: data.held.method=manifest needs held_start_ns and "
+                    "held_end_ns in its manifest.csv row"
+                ) from None
+
+    # ------------------------------------------------------------------ input
+
+    def push(self, topic: str, stamp: int, msg: Any) -> list[Sample]:
+        stamp = int(stamp)
+        if stamp < self._last.get(topic, stamp):
+            self.dropped[f"stamp went back ({topic})"] += 1
+            return []
+        self._last[topic] = stamp
+        for m in self.cameras.get(topic, ()):
+            n = self._frames[m]
+            self._frames[m] += 1
+            if n % self.s.images[m].every_nth == 0:
+                self._append(("image", m), stamp, msg)
+        for m, k, src in self.sources.get(topic, ()):
+            try:
+                vec = src.extract(msg)
+            except MissingEntries:
+                self.dropped[f"missing entries ({topic})"] += 1
+                continue
+            except FieldError as e:
+                raise CausalError(f"{self.recording}: {e} (fix the field path)") from None
+            if not np.all(np.isfinite(vec)):
+                self.dropped[f"non-finite values ({topic})"] += 1
+                continue
+            self._append((m, k), stamp, vec)
+            if self.tracker is not None and (m, k) == self._force:
+                self.tracker.push(stamp, vec)
+        return self._decide() if self.live else []
+
+    def finish(self) -> list[Sample]:
+        for p in self.streams.values():
+            p.done = True
+        if self.tracker is not None:
+            self.tracker.finish()
+        return self._decide(final=True)
+
+    def _append(self, key: tuple, stamp: int, item: Any) -> None:
+        p = self.streams[key]
+        p.t.append(stamp)
+        p.items.append(item)
+        if key == self.lead:
+            self._leads.append(len(p.t) - 1)
+
+    # ------------------------------------------------------------------ decisions
+
+    def _held(self, stamp: int, final: bool) -> bool | None:
+        """Whether the lead sample at ``stamp`` is held; None: not known yet."""
+        if self.tracker is not None:
+            if not (final or self.tracker.decided(stamp)):
+                return None
+            return self.tracker.held(stamp)
+        if self._window is not None:
+            return self._window[0] <= stamp <= self._window[1]
+        return True
+
+    def _decide(self, final: bool = False) -> list[Sample]:
+        out = []
+        lead = self.streams[self.lead]
+        partners = {k: p for k, p in self.streams.items() if k != self.lead}
+        while self._leads:
+            i = self._leads[0]
+            stamp = lead.t[i]
+            held = self._held(stamp, final)
+            if held is None or not all(p.passed(stamp, self.slop) for p in partners.values()):
+                break
+            self._leads.popleft()
+            if not held:
+                self.dropped["not held"] += 1
+                continue
+            chosen = {k: p.nearest_free(stamp, self.slop) for k, p in partners.items()}
+            if missing := [k for k, j in chosen.items() if j is None]:
+                self.dropped[f"no {self._topic(missing[0])} within {self.s.slop_ms:g} ms"] += 1
+                continue
+            for k, j in chosen.items():
+                partners[k].used.add(j)
+            chosen[self.lead] = i
+            sample = self._sample(stamp, chosen)
+            if sample is not None:
+                out.append(sample)
+        return out
+
+    def _topic(self, key: tuple) -> str:
+        m, k = key
+        return self.s.images[k].topic if m == "image" else self.s.sources[m][k].topic
+
+    def _sample(self, stamp: int, chosen: dict[tuple, int]) -> Sample | None:
+        values, stamps = {}, {}
+        for m in self.s.images:
+            p = self.streams[("image", m)]
+            t, msg = p.t[chosen[("image", m)]], p.items[chosen[("image", m)]]
+            boxes = self.boxes.get(m)
+            box = _box(boxes, self.recording, t)
+            if box is None:
+                self.dropped["no box"] += 1
+                return None
+            try:
+                msg = msg.decode() if isinstance(msg, LazyMessage) else msg
+                size = image_size(msg) or boxes.frame_size(self.recording)
+                values[m] = preprocess(
+                    msg,
+                    box,
+                    size,
+                    out_size=self.s.image_size,
+                    margin=self.s.margin,
+                    invert=self.s.invert,
+                )
+            except ImageError:
+                self.dropped["undecodable image"] += 1
+                return None
+            stamps[m] = t
+        for m, srcs in self.s.sources.items():
+            parts = []
+            for k in range(len(srcs)):
+                p = self.streams[(m, k)]
+                j = chosen[(m, k)]
+                parts.append(p.items[j])
+                if k == 0:
+                    stamps[m] = p.t[j]
+            values[m] = np.concatenate(parts).astype(np.float32)
+        return Sample(stamp, values, stamps)

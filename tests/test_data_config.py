@@ -62,10 +62,18 @@ def test_the_shipped_config_parses_into_typed_sections(shipped):
         cfg.seed = 3  # frozen
 
 
+# keys added after runs were trained: a default, so that an older run's config still parses
+LATER_KEYS = {("causal",): False}
+
+
 def test_every_key_is_required_and_named(shipped):
     paths = _keys(shipped)
     assert len(paths) > 30
     for path in paths:
+        if tuple(path) in LATER_KEYS:
+            parsed = parse_data_config(_without(shipped, path))
+            assert getattr(parsed, path[-1]) == LATER_KEYS[tuple(path)]
+            continue
         where = "data" + "".join(f".{k}" for k in path[:-1])
         with pytest.raises(DataConfigError, match=rf"{where}: missing key\(s\) \['{path[-1]}'\]"):
             parse_data_config(_without(shipped, path))

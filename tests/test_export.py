@@ -234,3 +234,75 @@ def test_the_causal_rules_are_an_option_with_their_own_cache_key(tiny_dataset, t
                 data_config(tiny_dataset, tmp_path, ["data.causal=true", "data.sync.window_ms=10"])
             )
         )
+
+
+def _stand_in_ros(monkeypatch, bag: Path, published: list) -> None:
+    """rclpy, std_msgs and rosidl_runtime_py as far as examples/ros2_node.py uses them: spin
+    delivers the bag's messages, in the bag's order, to the node's subscriptions."""
+    import sys
+    import types
+
+    from fillsense.bags.reader import Bag
+
+    subscriptions: dict = {}
+
+    class Node:
+        def __init__(self, name):
+            self.name = name
+
+        def create_publisher(self, kind, topic, depth):
+            return types.SimpleNamespace(publish=lambda msg: published.append(msg.data))
+
+        def create_subscription(self, kind, topic, callback, depth):
+            subscriptions[topic] = callback
+
+        def destroy_node(self):
+            pass
+
+    def spin(node):
+        for topic, _, _, msg in Bag(bag).messages(list(subscriptions)):
+            subscriptions[topic](msg)
+
+    rclpy = types.ModuleType("rclpy")
+    rclpy.init, rclpy.spin, rclpy.shutdown = (lambda: None), spin, (lambda: None)
+    node_module = types.ModuleType("rclpy.node")
+    node_module.Node = Node
+    std_msgs, std_msg = types.ModuleType("std_msgs"), types.ModuleType("std_msgs.msg")
+    std_msg.String = lambda data: types.SimpleNamespace(data=data)
+    rosidl, utilities = types.ModuleType("rosidl_runtime_py"), types.ModuleType("utilities")
+    utilities.get_message = lambda name: name
+    for name, module in {
+        "rclpy": rclpy,
+        "rclpy.node": node_module,
+        "std_msgs": std_msgs,
+        "std_msgs.msg": std_msg,
+        "rosidl_runtime_py": rosidl,
+        "rosidl_runtime_py.utilities": utilities,
+    }.items():
+        monkeypatch.setitem(sys.modules, name, module)
+
+
+@pytest.mark.slow
+def test_the_ros2_node_publishes_the_streams_verdicts(runs, tiny_dataset, tmp_path, monkeypatch):
+    import runpy
+
+    from fillsense.deploy.stream import LiftClassifier
+
+    rec = json.loads((runs["mid_cross_fit"] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    boxes = tiny_dataset / "annotations.json"
+    export_run(load_run(runs["mid_cross_fit"]), "torchscript", tmp_path / "ts")
+    published: list = []
+    _stand_in_ros(monkeypatch, bag, published)
+    node = runpy.run_path(str(Path(__file__).parents[1] / "examples" / "ros2_node.py"))
+    clf = LiftClassifier.from_export(tmp_path / "ts", boxes)
+    types = [f"--type={t}=pkg/msg/T" for t in clf.topics]
+    node["main"]([str(tmp_path / "ts"), *types, "--annotations", str(boxes), "--recording", rec])
+    want = _stream(clf, bag, rec)
+    got = [json.loads(p) for p in published]
+    assert [g["stamp_ns"] for g in got] == [v.stamp_ns for v in want]
+    assert [g["verdict"] for g in got] == [v.label for v in want]
+    assert (
+        len((Path(__file__).parents[1] / "examples" / "ros2_node.py").read_text().splitlines())
+        <= 90
+    )

@@ -68,6 +68,7 @@ bench: setup
 	$(PY) benchmarks/bench_train.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_sweep.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_export.py --sweep outputs/bench/demo/outputs/sweeps/demo
+	$(PY) benchmarks/bench_stream.py --dataset $(BENCH)/simulated/demo --work outputs/bench/stream
 
 # The paper's experiment at the paper's size (scale=paper: ~35 GiB of recordings, simulated once
 # into data/simulated/paper): stage times, the CNN's images/s against a bare loop, GPU use. Made

@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 from fillsense.bags.reader import Bag, BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
 from fillsense.ingest import DataConfigError, IngestError, ingest_settings, parse_data_config
-from fillsense.ingest.annotations import AnnotationError, Boxes
+from fillsense.ingest.annotations import AnnotationError, Boxes, FixedBox
 from fillsense.ingest.images import decode
 from fillsense.ingest.recording import ingest_recording
 from fillsense.rundir.load import RunError, TrainedRun, load_run
@@ -35,23 +35,7 @@ class PredictError(ValueError):
     pass
 
 
-class FixedBox:
-    """The container stands at a known spot: one box for every frame."""
-
-    def __init__(self, box: list[float], size: tuple[int, int]) -> None:
-        self.box, self.size = tuple(float(v) for v in box), size
-
-    def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
-        return self.box
-
-    def own(self, recording: str, stamp_ns: int) -> tuple[float, ...]:
-        return self.box
-
-    def frame_size(self, recording: str) -> tuple[int, int]:
-        return self.size
-
-
-def _settings(run: TrainedRun):
+def ingest_settings_of(run: TrainedRun):
     raw = OmegaConf.to_container(run.cfg.data, resolve=True)
     try:
         data = parse_data_config(raw)
@@ -117,7 +101,7 @@ def predict(
     run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
 ) -> list[dict[str, Any]]:
     """``annotations``: one COCO file for every camera, or {image sense: file}."""
-    settings = _settings(run)
+    settings = ingest_settings_of(run)
     boxes = _boxes(run, settings, recordings, annotations)
     names = run.class_names
     out = []

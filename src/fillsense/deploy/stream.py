@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 
 from fillsense.deploy.export import SIDECAR, ExportedModel, ExportError, exportable
 from fillsense.ingest import ingest_settings, parse_data_config
-from fillsense.ingest.annotations import Boxes
+from fillsense.ingest.annotations import Boxes, FixedBox
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
 
@@ -77,8 +77,6 @@ def _causal(settings: IngestSettings) -> IngestSettings:
 def _boxes(settings: IngestSettings, data: dict, boxes, frame_size) -> dict[str, Any]:
     """Each camera's boxes: ``boxes`` (a COCO file, a ``Boxes``, or {sense: either}), else
     the data config's ``preprocess.fixed_box`` on frames of ``frame_size``."""
-    from fillsense.apps.predict import FixedBox
-
     if boxes is not None and not isinstance(boxes, dict):
         boxes = {m: boxes for m in settings.images}
     boxes = {m: Boxes.load(b) if isinstance(b, str | Path) else b for m, b in (boxes or {}).items()}
@@ -111,12 +109,12 @@ class LiftClassifier:
     @classmethod
     def from_run(cls, run, boxes=None, frame_size=None) -> LiftClassifier:
         """From a trained run (``rundir.load.load_run``) or its directory."""
-        from fillsense.apps.predict import _settings
+        from fillsense.apps.predict import ingest_settings_of
         from fillsense.rundir.load import load_run
 
         if isinstance(run, str | Path):
             run = load_run(Path(run))
-        settings = _settings(run)
+        settings = ingest_settings_of(run)
         data = OmegaConf.to_container(run.cfg.data, resolve=True)
         return cls(_TorchModel(run), settings, _boxes(settings, data, boxes, frame_size),
                    run.class_names)  # fmt: skip

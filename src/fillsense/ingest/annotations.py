@@ -117,3 +117,19 @@ class Boxes:
             return None
         w = (stamp_ns - t0) / (t1 - t0)
         return tuple((1 - w) * boxes[i - 1] + w * boxes[i])
+
+
+class FixedBox:
+    """The container stands at a known spot: one box for every frame."""
+
+    def __init__(self, box: list[float], size: tuple[int, int]) -> None:
+        self.box, self.size = tuple(float(v) for v in box), size
+
+    def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
+        return self.box
+
+    def own(self, recording: str, stamp_ns: int) -> tuple[float, ...]:
+        return self.box
+
+    def frame_size(self, recording: str) -> tuple[int, int]:
+        return self.size

@@ -141,7 +141,7 @@ def _box(boxes, recording: str, stamp: int):
 class CausalIngest:
     """``push(topic, stamp, message)`` -> the samples that message completes; ``finish()``
     at the end of a recording -> the rest. ``dropped``: counts by reason, as ingestion's.
-    ``boxes``: each image sense's boxes (``Boxes`` or predict's ``FixedBox``); ``held_row``:
+    ``boxes``: each image sense's boxes (``Boxes`` or ``FixedBox``); ``held_row``:
     the manifest row where ``held.method`` is manifest."""
 
     def __init__(

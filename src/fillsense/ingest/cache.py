@@ -12,7 +12,7 @@ import logging
 import os
 import shutil
 import time
-from concurrent.futures import as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,18 +61,34 @@ class FileDigests:
         self.changed = False
 
     def digest(self, file: Path) -> str:
-        st = file.stat()
-        # ctime too: a rewrite that restores the modification time still changes it
-        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
-        where = str(file.resolve())
-        entry = self.known.get(where)
-        if entry is not None and entry[:-1] == stamp:
-            return entry[-1]
-        with open(file, "rb") as f:
-            digest = hashlib.file_digest(f, "sha256").hexdigest()
-        self.known[where] = [*stamp, digest]
+        if (known := self._remembered(file)) is not None:
+            return known
+        digest = _sha256(file)
+        self.known[str(file.resolve())] = [*self._stamp(file), digest]
         self.changed = True
         return digest
+
+    def prefetch(self, files: list[Path], threads: int) -> None:
+        """Hash, ``threads`` at a time, the files whose digest is not remembered (hashlib
+        releases the GIL while it hashes, so threads run in parallel; the digests are those
+        ``digest`` computes one by one)."""
+        if threads < 2:
+            return
+        todo = [f for f in files if self._remembered(f) is None]
+        with ThreadPoolExecutor(threads) as pool:
+            for file, digest in zip(todo, pool.map(_sha256, todo), strict=True):
+                self.known[str(file.resolve())] = [*self._stamp(file), digest]
+                self.changed = True
+
+    @staticmethod
+    def _stamp(file: Path) -> list[int]:
+        st = file.stat()
+        # ctime too: a rewrite that restores the modification time still changes it
+        return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+    def _remembered(self, file: Path) -> str | None:
+        entry = self.known.get(str(file.resolve()))
+        return entry[-1] if entry is not None and entry[:-1] == self._stamp(file) else None
 
     def save(self) -> None:
         if self.changed:
@@ -81,10 +97,18 @@ class FileDigests:
             self.changed = False
 
 
+def _sha256(file: Path) -> str:
+    with open(file, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _files(path: Path) -> list[Path]:
+    return [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+
+
 def _file_key(path: Path, digests: FileDigests) -> list:
     """The recording's files by name, size and content digest (no path, no time)."""
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return [[p.name, p.stat().st_size, digests.digest(p)] for p in files]
+    return [[p.name, p.stat().st_size, digests.digest(p)] for p in _files(path)]
 
 
 def read_manifest(dataset: Path, class_names: tuple[str, ...]) -> dict[str, dict[str, str]]:
@@ -151,6 +175,7 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
             raise IngestError(str(e)) from None
     settings_key = json_digest([CACHE_FORMAT, s.fingerprint()])
     digests = FileDigests(s.cache_dir / "shards")  # beside the per-recording shards
+    digests.prefetch([f for path in recordings.values() for f in _files(path)], s.workers)
     jobs = []
     for rec, path in recordings.items():
         row = manifest[rec]
@@ -295,8 +320,11 @@ def _run(
         # loky's pool, not multiprocessing's: it starts from any process, a sweep job's
         # isolated child included (a loky worker, whose start method "loky" a spawned
         # multiprocessing child cannot set, so every such pool broke there)
+        # the largest recordings first, so that the workers finish together (no long one
+        # left alone at the end); the results are assembled in the recordings' order
+        largest = sorted(todo, key=lambda j: -sum(f.stat().st_size for f in _files(j.path)))
         with ProcessPoolExecutor(workers) as pool:
-            futures = {pool.submit(_build_shard, j, boxes, s): j for j in todo}
+            futures = {pool.submit(_build_shard, j, boxes, s): j for j in largest}
             for fut in as_completed(futures):
                 try:
                     _report(futures[fut], fut.result())

@@ -67,6 +67,7 @@ bench: setup
 	$(PY) benchmarks/bench_ingest.py --dataset $(BENCH)/simulated/demo
 	$(PY) benchmarks/bench_train.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_sweep.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
+	$(PY) benchmarks/bench_recipe.py --dataset $(BENCH)/simulated/demo --cache $(BENCH)/cache
 	$(PY) benchmarks/bench_export.py --sweep outputs/bench/demo/outputs/sweeps/demo
 	$(PY) benchmarks/bench_stream.py --dataset $(BENCH)/simulated/demo --work outputs/bench/stream
 

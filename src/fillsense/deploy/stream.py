@@ -16,13 +16,13 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from fillsense.deploy.export import SIDECAR, ExportedModel, ExportError, exportable
+from fillsense.deploy.export import ExportedModel, ExportError, exportable
 from fillsense.ingest import ingest_settings, parse_data_config
 from fillsense.ingest.annotations import Boxes, FixedBox
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
 
-PROB_FLOOR = 1e-12  # the report's: a probability of 0 still counts as a very unlikely class
+PROB_FLOOR = 1e-12  # apps/report.py's: a probability of 0 still counts as a very unlikely class
 
 
 @dataclass
@@ -191,4 +191,4 @@ class LiftClassifier:
         )
 
 
-__all__ = ["LiftClassifier", "Verdict", "SIDECAR"]
+__all__ = ["LiftClassifier", "Verdict"]

@@ -94,7 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)
         return 2
     if not verdicts:
-        print(f"fillsense.stream: no sample (dropped: {dict(clf.dropped)})", file=sys.stderr)
+        print(
+            f"fillsense.stream: {args.bag}: no sample (dropped: {dict(clf.dropped)}); "
+            "'no box': pass --annotations listing this bag's frames (its name), or set "
+            "data.preprocess.fixed_box with --frame-size; 'not held': check data.held",
+            file=sys.stderr,
+        )
         return 2
     last = verdicts[-1]
     print(f"final: {last.label or 'undecided'} ({last.rule}, {last.samples} samples); "

@@ -211,6 +211,15 @@ def export_run(run: TrainedRun, fmt: str, out: Path) -> Path:
     return out / SIDECAR
 
 
+def presence(senses: list[str], n: int, present: dict | None) -> dict[str, np.ndarray]:
+    """Each sense's presence mask of ``n`` samples: ``present``'s where it gives one, else
+    all True (every sensor works)."""
+    given = present or {}
+    return {
+        m: np.ones(n, bool) if given.get(m) is None else np.asarray(given[m], bool) for m in senses
+    }
+
+
 class ExportedModel:
     """An export read back: ``__call__`` for a frame kind, ``step`` for a sequential one;
     numpy arrays in (each sense's cache values, optional presence masks) and out."""
@@ -257,12 +266,9 @@ class ExportedModel:
                 f"the export reads {self.senses}; missing {missing} (pass it, with "
                 f"present[{missing[0]!r}] False where the sensor failed)"
             )
-        n = len(senses[self.senses[0]])
         feeds = {m: np.asarray(senses[m], self.dtypes[m]) for m in self.senses}
-        for m in self.senses:
-            p = None if present is None else present.get(m)
-            feeds[present_name(m)] = np.ones(n, bool) if p is None else np.asarray(p, bool)
-        return feeds
+        masks = presence(self.senses, len(senses[self.senses[0]]), present)
+        return feeds | {present_name(m): masks[m] for m in self.senses}
 
     def __call__(self, senses: dict[str, np.ndarray], present: dict | None = None):
         """(scores (N, C), pred (N,)) of N samples."""

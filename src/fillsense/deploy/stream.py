@@ -16,13 +16,12 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from fillsense.deploy.export import ExportedModel, ExportError, exportable
+from fillsense.apps.report import PROB_FLOOR  # the report's per-lift log-probability rule
+from fillsense.deploy.export import ExportedModel, ExportError, exportable, presence
 from fillsense.ingest import ingest_settings, parse_data_config
 from fillsense.ingest.annotations import Boxes, FixedBox
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
-
-PROB_FLOOR = 1e-12  # apps/report.py's: a probability of 0 still counts as a very unlikely class
 
 
 @dataclass
@@ -48,12 +47,9 @@ class _TorchModel:
         self.senses = list(run.modalities)
 
     def _values(self, senses: dict, present: dict | None) -> list[torch.Tensor]:
-        n = len(senses[self.senses[0]])
-        values = [torch.from_numpy(np.ascontiguousarray(senses[m])) for m in self.senses]
-        for m in self.senses:
-            p = None if present is None else present.get(m)
-            values.append(torch.ones(n, dtype=torch.bool) if p is None else torch.as_tensor(p))
-        return values
+        masks = presence(self.senses, len(senses[self.senses[0]]), present)
+        arrays = [senses[m] for m in self.senses] + [masks[m] for m in self.senses]
+        return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
 
     def __call__(self, senses: dict, present: dict | None = None):
         with torch.no_grad():
@@ -88,9 +84,9 @@ def _boxes(settings: IngestSettings, data: dict, boxes, frame_size) -> dict[str,
             boxes[m] = FixedBox(list(fixed), tuple(frame_size))
             continue
         raise ExportError(
-            f"{m} needs the container's box on each frame: pass boxes (a COCO file of the "
-            "frames, or one per camera), or set data.preprocess.fixed_box in the run's data "
-            "config and pass frame_size=(width, height)"
+            f"{m} needs the container's box on each frame: pass boxes (--annotations: a COCO "
+            "file of the frames, or one per camera), or set data.preprocess.fixed_box in the "
+            "run's data config and pass the camera's frame_size (--frame-size W H)"
         )
     return boxes
 

@@ -107,18 +107,23 @@ def ingest_recording(
             "data.sync.slop_ms and the annotations"
         )
     out = _samples(aligned, arrays, images, frames, s)
+    return out, _stats(bag, recording, total, len(aligned.lead), dropped, warnings)
+
+
+def _stats(bag: Bag, recording: str, lead: int, kept: int, dropped: Counter, warnings: list):
+    """A recording's ingestion stats, with the bag's damage logged and listed."""
     for line in bag.damage():
         log.warning("%s: %s", recording, line)
         warnings.append(line)
     stats = {
-        "lead": total,
-        "kept": len(aligned.lead),
+        "lead": lead,
+        "kept": kept,
         "dropped": {k: v for k, v in dropped.items() if v},
         "warnings": warnings,
     }
     if bag.truncated:
         stats["truncated"] = bag.truncated  # per file: valid prefix, lost tail
-    return out, stats
+    return stats
 
 
 def _causal_recording(
@@ -149,19 +154,9 @@ def _causal_recording(
     for m in s.modalities:
         out[m] = np.stack([x.values[m] for x in samples])
         out[f"stamp_{m}"] = np.array([x.stamps[m] for x in samples], np.int64)
-    warnings = []
-    for line in bag.damage():
-        log.warning("%s: %s", recording, line)
-        warnings.append(line)
-    stats = {
-        "lead": len(engine.streams[engine.lead].t),
-        "kept": len(samples),
-        "dropped": {k: v for k, v in dropped.items() if v},
-        "warnings": warnings,
-    }
-    if bag.truncated:
-        stats["truncated"] = bag.truncated
-    return out, stats
+    return out, _stats(
+        bag, recording, len(engine.streams[engine.lead].t), len(samples), dropped, []
+    )
 
 
 def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:

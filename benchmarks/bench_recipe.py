@@ -7,8 +7,9 @@ the same process: the wall time of training each unimodal net and a cross-fit mi
 Seed 0, lifts held out, the default data config at its 64 px, 2-fold cross-fit stacking
 (make demo's). Each recipe gets its own empty model store, and the strategies run in this
 order: vision, tactile, proprio, then mid fusion. So mid fusion's time is its own fold nets
-and fusion net, with the full-split unimodal nets already stored, as in a sweep. The ratio
-is the default recipe's time over the paper recipe's.
+(none under the default recipe: it stacks its selection's out-of-fold probabilities) and
+fusion net, with the full-split unimodal nets already stored, as in a sweep. The ratio is
+the default recipe's time over the paper recipe's.
 """
 
 from __future__ import annotations

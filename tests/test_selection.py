@@ -516,11 +516,26 @@ def test_report_calibration_section_and_reliability_diagram(tmp_path):
     assert len(written) == 2 and all((tmp_path / w).stat().st_size > 5000 for w in written)
 
 
+SELECTED_MID_FUSION = [
+    "unimodal=selected",
+    "data.split.method=sample",
+    "modalities=[tactile,proprio]",
+    "stacking.folds=2",
+    "strategy.epochs=2",
+    "unimodal.tactile.epochs=6",
+    "unimodal.proprio.epochs=6",
+    "unimodal.tactile.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
+    "{net:{hidden:[12]}}]",
+    "unimodal.proprio.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
+    "{net:{hidden:[12]}}]",
+]
+
+
 @pytest.mark.slow
 def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache_cfg, tmp_path):
-    """Under a selecting recipe the cross-fit fold nets are not selected again on their own
-    folds: they train for the epochs the net of the whole training split kept, with its
-    temperature."""
+    """Where cross-fit mid fusion is evaluated through its fold nets (``fold_mean``), the fold
+    nets are not selected again on their own folds: they train for the epochs the net of the
+    whole training split kept, with its temperature."""
     import json
 
     store = tmp_path / "store"
@@ -528,19 +543,7 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
         tiny_cache_cfg,
         store,
         "mid_fusion",
-        [
-            "unimodal=selected",
-            "data.split.method=sample",
-            "modalities=[tactile,proprio]",
-            "stacking.folds=2",
-            "strategy.epochs=2",
-            "unimodal.tactile.epochs=6",
-            "unimodal.proprio.epochs=6",
-            "unimodal.tactile.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
-            "{net:{hidden:[12]}}]",
-            "unimodal.proprio.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.01}},"
-            "{net:{hidden:[12]}}]",
-        ],
+        [*SELECTED_MID_FUSION, "stacking.evaluate_with=fold_mean"],
     )
     run(cfg, tmp_path / "run")
     infos = {p.stem: json.loads(p.read_text()) for p in store.glob("*.json")}
@@ -567,6 +570,75 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
         (name,) = [n for n in curves if n.endswith(key[:8])]
         assert len(curves[name]["train/loss"]) == chosen["epochs"]
         assert not any(t.startswith("inner/") for t in curves[name])
+
+
+@pytest.mark.slow
+def test_cross_fit_stacks_the_selections_own_out_of_fold_probabilities(
+    tiny_cache_cfg, tmp_path, monkeypatch
+):
+    """Under a selecting recipe, cross-fit mid fusion trains no fold net: its features are the
+    selection's folds' probabilities at the kept epoch count, with the kept temperature, each
+    row's from the fold that held it out (stored with the net, so a later run reads them)."""
+    import fillsense.strategies.stacking as stacking
+    import fillsense.strategies.unimodal as unimodal
+
+    folds, features = {}, []
+    real_fold = unimodal.UnimodalTraining._fit_fold
+
+    def spy_fold(self, new_net, candidates, name, f, fit_rows, inner, k):
+        fits, nets = real_fold(self, new_net, candidates, name, f, fit_rows, inner, k)
+        folds.setdefault(self.sense, []).append((fit_rows, inner, fits))
+        return fits, nets
+
+    real_set = stacking.FeatureSet.__init__
+
+    def spy_set(self, feats, labels):
+        features.append(feats.clone())
+        real_set(self, feats, labels)
+
+    monkeypatch.setattr(unimodal.UnimodalTraining, "_fit_fold", spy_fold)
+    monkeypatch.setattr(stacking.FeatureSet, "__init__", spy_set)
+    store = tmp_path / "store"
+    cfg = train_config(tiny_cache_cfg, store, "mid_fusion", SELECTED_MID_FUSION)
+    run(cfg, tmp_path / "run")
+    infos = {p.stem: json.loads(p.read_text()) for p in store.glob("*.json")}
+    assert all(i["fold"] is None for i in infos.values())  # no fold net trained
+    train = np.asarray(json.loads((tmp_path / "run" / "split.json").read_text())["train"])
+    position = {int(r): i for i, r in enumerate(train)}
+    (feats,) = features
+    n = feats.shape[1] // 2  # two senses
+    for j, sense in enumerate(["proprio", "tactile"]):  # the fusion's senses, sorted
+        (key,) = [k for k, i in infos.items() if i["modality"] == sense]
+        chosen = infos[key]["selected"]
+        oof = torch.load(store / f"{key}.oof.pt", weights_only=True)
+        rows = oof["rows"].numpy()
+        # every training row once, each from the fold that held it out and never trained on it
+        assert sorted(rows.tolist()) == sorted(train.tolist())
+        assert len(folds[sense]) == chosen["folds"] == 3
+        assert rows.tolist() == np.concatenate([inner for _, inner, _ in folds[sense]]).tolist()
+        assert all(not set(fit) & set(inner) for fit, inner, _ in folds[sense])
+        # the chosen capacity's logits at the kept epoch count, over the kept temperature
+        # (the same computation as the selection's, run again: equal to float rounding)
+        epochs, t = chosen["epochs"], chosen["temperature"]
+        logits = torch.cat(
+            [
+                fits[chosen["capacity"]].logits[
+                    min(epochs, len(fits[chosen["capacity"]].logits)) - 1
+                ]
+                for _, _, fits in folds[sense]
+            ]
+        )
+        torch.testing.assert_close(oof["probs"], (logits / t).softmax(-1), rtol=0, atol=1e-6)
+        at = torch.as_tensor([position[int(r)] for r in rows])
+        assert torch.equal(feats[at, j * n : (j + 1) * n], oof["probs"])
+    # a second run of another seed-sharing strategy reads them from the store: nothing trains
+    features.clear()
+    again = train_config(
+        tiny_cache_cfg, store, "mid_fusion", [*SELECTED_MID_FUSION, "strategy.epochs=1"]
+    )
+    run(again, tmp_path / "again")
+    assert torch.equal(features[0], feats)
+    assert len(list(store.glob("*.json"))) == 2
 
 
 @pytest.mark.slow

@@ -276,6 +276,20 @@ def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
     batch = {m: torch.zeros(5, 3, 16, 16) for m in ("scene", "overview")}
     batch |= {m: torch.zeros(5, 6) for m in ("wrist", "joints")}
     assert net(batch).shape == (5, 3)
+    # an arm of its own per vector sense: each reads only its sense
+    dims["joints"] = (9,)
+    keywords = dict(
+        images=["scene", "overview"], num_classes=3, conv_blocks=2, channels=4, conv_dense=100
+    )
+    keywords |= dict(arm=[100, 100, 100, 100], join=100, head=[100, 100, 100])
+    own = build_sensor_fusion(dims=dims, dense_arms="per_sense", **keywords)
+    assert own.dense is None and list(own.arms) == ["joints", "wrist"]
+    assert [own.arms[m][0].in_features for m in own.arms] == [9, 6]
+    assert own.head[0][0].in_features == 4 * 100  # two conv arms, two dense arms
+    batch["joints"] = torch.zeros(5, 9)
+    assert own(batch).shape == (5, 3)
+    with pytest.raises(ValueError, match="dense_arms must be 'joint' or 'per_sense'"):
+        build_sensor_fusion(dims=dims, dense_arms="both", **keywords)
 
 
 def test_the_ablation_sweeps_every_subset_of_the_datas_senses(arm):

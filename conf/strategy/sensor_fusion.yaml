@@ -13,6 +13,7 @@ net:
   channels: 16
   conv_dense: 100
   arm: [100, 100, 100, 100]
+  dense_arms: joint       # the paper's one arm over the vector senses; per_sense: one each
   join: 100
   head: [100, 100, 100]
 epochs: 10

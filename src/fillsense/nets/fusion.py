@@ -11,9 +11,12 @@ from fillsense.nets.mlp import dense_stack
 
 class SensorFusionNet(nn.Module):
     """Early fusion: a convolutional arm for each image sense (``images``, in sorted order)
-    and one dense arm over the vector senses (concatenated in sorted order), joined and
-    classified. Arms follow the inputs: without an image sense there is no conv arm. The
-    hyperparameters have no defaults here: conf/strategy/sensor_fusion.yaml gives them."""
+    and dense arms over the vector senses, joined and classified. ``dense_arms``: ``joint``,
+    the paper's one arm over the vector senses concatenated in sorted order, or
+    ``per_sense``, an arm of its own for each (a wide sense then cannot crowd a narrow one
+    out of the arm's first layer). Arms follow the inputs: without an image sense there is no
+    conv arm. The hyperparameters have no defaults here (conf/strategy/sensor_fusion.yaml
+    gives them), but ``dense_arms``: runs from before it had the joint arm."""
 
     def __init__(
         self,
@@ -27,6 +30,7 @@ class SensorFusionNet(nn.Module):
         arm: Sequence[int],
         join: int,
         head: Sequence[int],
+        dense_arms: str = "joint",
     ) -> None:
         super().__init__()
         self.dims = {m: tuple(d) for m, d in dims.items()}
@@ -42,10 +46,18 @@ class SensorFusionNet(nn.Module):
             )
             self.conv[m] = nn.Sequential(convs, nn.Linear(flat, conv_dense), nn.ReLU())
             width += conv_dense
-        self.dense = None
-        if self.dense_inputs:
+        if dense_arms not in ("joint", "per_sense"):
+            raise ValueError(f"dense_arms must be 'joint' or 'per_sense', got {dense_arms!r}")
+        self.dense_arms = dense_arms
+        self.dense = None  # the joint arm
+        self.arms = nn.ModuleDict()  # or one per vector sense
+        if self.dense_inputs and dense_arms == "joint":
             self.dense, out = dense_stack(sum(dims[m][0] for m in self.dense_inputs), arm)
             width += out
+        elif self.dense_inputs:
+            for m in self.dense_inputs:
+                self.arms[m], out = dense_stack(dims[m][0], arm)
+                width += out
         join_stack, out = dense_stack(width, [join, *head])
         self.head = nn.Sequential(join_stack, nn.Linear(out, num_classes))
 
@@ -56,6 +68,7 @@ class SensorFusionNet(nn.Module):
         parts = [arm(batch[m]) for m, arm in self.conv.items()]
         if self.dense is not None:
             parts.append(self.dense(torch.cat([batch[m] for m in self.dense_inputs], dim=1)))
+        parts += [arm(batch[m]) for m, arm in self.arms.items()]
         return self.head[0](torch.cat(parts, dim=1))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -4,9 +4,11 @@ the experiment-wide ``stacking`` group (conf/stacking/): in-sample (the paper) o
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
@@ -17,6 +19,8 @@ from fillsense.strategies.unimodal import TrainedNets, predict_probs
 METHODS = ("in_sample", "cross_fit")
 EVALUATE_WITH = ("full", "fold_mean")
 KNOB = "stacking.folds"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -92,7 +96,11 @@ class FoldMean(nn.Module):
 
 def stacking_features(stacking: Stacking, nets: TrainedNets, senses: list[str]) -> torch.Tensor:
     """The fusion net's training inputs: the unimodal outputs on the training rows, in-sample
-    or out-of-fold (the fold nets stay in ``nets`` for ``fold_mean``)."""
+    or out-of-fold. Out of fold, a sense whose net was selected on k folds gives its
+    selection's own out-of-fold probabilities (its folds, dealt once by the split's rule;
+    ``stacking.folds`` is then not used for it, and no fold net is trained again); any other
+    sense, and every sense under ``evaluate_with: fold_mean`` (which evaluates through the
+    fold nets), gives those of ``stacking.folds`` fold nets (kept in ``nets``)."""
     dm = nets.dm
     rows = dm.train_rows
     if stacking.method == "in_sample":
@@ -100,11 +108,18 @@ def stacking_features(stacking: Stacking, nets: TrainedNets, senses: list[str]) 
     k = stacking.folds
     feats = torch.zeros(len(rows), len(senses) * dm.num_classes)
     position = {int(r): i for i, r in enumerate(rows)}
-    folds = nets.folds(k, KNOB)
+
+    def at(some: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor([position[int(r)] for r in some])
+
     for j, m in enumerate(senses):
-        for held_out, net in zip(folds, nets.fold_nets(m, k, KNOB), strict=True):
-            at = torch.as_tensor([position[int(r)] for r in held_out])
-            feats[at, j * dm.num_classes : (j + 1) * dm.num_classes] = predict_probs(
-                net, m, dm, held_out
-            )
+        cols = slice(j * dm.num_classes, (j + 1) * dm.num_classes)
+        shared = nets.out_of_fold(m) if stacking.evaluate_with == "full" else None
+        if shared is not None:
+            held_out, probs = shared
+            feats[at(held_out), cols] = probs
+            log.info("cross-fit features of %s: its selection's out-of-fold probabilities", m)
+            continue
+        for held_out, net in zip(nets.folds(k, KNOB), nets.fold_nets(m, k, KNOB), strict=True):
+            feats[at(held_out), cols] = predict_probs(net, m, dm, held_out)
     return feats

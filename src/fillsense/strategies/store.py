@@ -23,8 +23,9 @@ log = logging.getLogger(__name__)
 # of the stored format keeps the weights' shapes (so an old net would load without an error).
 # 2: the json beside a net holds what its training selected; 3: a selected net's temperature is
 # fitted on the inner logits at the kept net's epoch count (k-fold selection); 4: selection
-# chooses the net's capacity too (``selected["net"]``), and falls back on data too small for it
-STORE_FORMAT = 4
+# chooses the net's capacity too (``selected["net"]``), and falls back on data too small for it;
+# 5: a net selected on k folds keeps its folds' out-of-fold probabilities (``<key>.oof.pt``)
+STORE_FORMAT = 5
 
 
 def store_key(material: dict[str, Any]) -> str:
@@ -56,6 +57,16 @@ class ModelStore:
     def path(self, key: str) -> Path:
         return self.root / f"{key}.pt"
 
+    def out_of_fold_path(self, key: str) -> Path:
+        return self.root / f"{key}.oof.pt"
+
+    def out_of_fold(self, key: str) -> dict[str, torch.Tensor] | None:
+        """The stored net ``key``'s selection folds' out-of-fold probabilities (``rows``: the
+        cache rows, ``probs``: their class probabilities), or None where its training kept
+        none."""
+        path = self.out_of_fold_path(key)
+        return torch.load(path, weights_only=True) if path.exists() else None
+
     def selected(self, key: str) -> dict[str, Any] | None:
         """What the training of the stored net ``key`` selected (its epochs, temperature), or
         None where it selected nothing (a fixed-epoch recipe)."""
@@ -67,12 +78,13 @@ class ModelStore:
         key: str,
         material: dict[str, Any],
         build: Callable[[dict[str, Any] | None], nn.Module],
-        train: Callable[[], tuple[nn.Module, dict[str, Any] | None]],
+        train: Callable[[], tuple[nn.Module, dict[str, Any] | None, dict | None]],
     ) -> nn.Module:
         """The stored net ``key``, built by ``build(selected)`` (what its training selected,
-        the net's capacity among it, decides its shape) and loaded; or ``train()``'s net and
-        what it selected, stored. A second process asking for the same key waits on the lock
-        and then reuses."""
+        the net's capacity among it, decides its shape) and loaded; or ``train()``'s net, what
+        it selected and its selection's out-of-fold probabilities (or None), stored. A second
+        process asking for the same key waits on the lock and then reuses. The weights are
+        written last: a key whose ``.pt`` exists is complete."""
         path = self.path(key)
         with file_lock(self.root / f"{key}.lock"):
             if path.exists():
@@ -80,8 +92,13 @@ class ModelStore:
                 self.reused.append(key)
             else:
                 log.info("training unimodal net %s (%s)", key, material.get("modality"))
-                trained, selected = train()
+                trained, selected, out_of_fold = train()
                 state = trained.state_dict()
+                if out_of_fold is not None:
+                    oof = self.out_of_fold_path(key)
+                    oof_tmp = oof.with_name(f".{oof.name}.{os.getpid()}.tmp")
+                    torch.save(out_of_fold, oof_tmp)
+                    os.replace(oof_tmp, oof)
                 tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
                 torch.save(state, tmp)
                 info = {**material, "selected": selected}

@@ -135,6 +135,7 @@ class UnimodalTraining:
         self.sense_type = dm.config.sense_type(sense)
         self.ucfg = unimodal_recipe(cfg.unimodal, sense, self.sense_type)
         self.where = f"unimodal.{recipe_key(cfg.unimodal, sense, self.sense_type)}"
+        self.whole_key: str | None = None  # the store key of the whole training split's net
 
     # -- the store key
     def material(self, rows: np.ndarray, fold: tuple[int, int] | None) -> dict:
@@ -229,7 +230,7 @@ class UnimodalTraining:
         def new_net(net_cfg: dict | None) -> nn.Module:
             return seeded(seed, bool(cfg.get("channels_last")), lambda: self.skeleton(net_cfg))
 
-        def train() -> tuple[nn.Module, dict | None]:
+        def train() -> tuple[nn.Module, dict | None, dict | None]:
             if fixed is None:
                 return self._train(rows, new_net, name, seed, material.get("selection_plan"))
             # a net trained as another was selected: its net, epochs and temperature
@@ -242,12 +243,32 @@ class UnimodalTraining:
             self._fit_epochs(recipe, rows, base_net(net), fixed["epochs"], name)
             if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
                 net.temperature.fill_(float(fixed["temperature"]))
-            return net, None
+            return net, None, None
 
         net = store.get_or_train(key, material, build, train)
         if fold is None:
+            self.whole_key = key
             store.nets[sense] = net_config(self.ucfg, (store.selected(key) or {}).get("net"))
         return net
+
+    def out_of_fold(self) -> tuple[np.ndarray, torch.Tensor] | None:
+        """The whole training split's net's selection, out of fold: every training row and
+        its class probabilities from the fold that held it out (the chosen capacity at the
+        kept epoch count, with the kept temperature); None where the net was not selected on
+        k > 1 folds (fixed epochs, one inner set, the fallback)."""
+        if self.whole_key is None:
+            self.net(self.dm.train_rows)
+        found = self.store.out_of_fold(self.whole_key)
+        if found is None:
+            return None
+        rows = found["rows"].numpy()
+        if not np.array_equal(np.sort(rows), np.sort(self.dm.train_rows)):
+            raise StrategyError(
+                f"the stored {self.sense} net {self.whole_key}'s out-of-fold rows are not this "
+                f"run's training rows ({self.store.out_of_fold_path(self.whole_key)}); remove "
+                f"it from {self.store.root} to train it again"
+            )
+        return rows, found["probs"]
 
     def skeleton(self, net_cfg: dict | None = None) -> nn.Module:
         return unimodal_skeleton(
@@ -262,7 +283,7 @@ class UnimodalTraining:
         if sel is None:
             net = new_net(None)
             self._fit_epochs(ucfg, rows, base_net(net), int(ucfg.epochs), name)
-            return net, None
+            return net, None, None
         plan = plan or {"folds": int(sel.get("folds", 1))}
         if "fallback" in plan:
             recipe = fallback_recipe(self.cfg, self.sense, self.sense_type)
@@ -270,7 +291,7 @@ class UnimodalTraining:
             net = new_net(chosen)  # the temperature stays 1
             self._fit_epochs(recipe, rows, base_net(net), int(recipe.epochs), name)
             summary = {"fallback": "paper", "epochs": int(recipe.epochs), "temperature": 1.0}
-            return net, {**summary, "net": chosen}
+            return net, {**summary, "net": chosen}, None
         k = int(plan["folds"])
         splitter = self.dm.splitter
         try:
@@ -293,7 +314,10 @@ class UnimodalTraining:
         ]
         best = _best_capacity(scores, str(sel.monitor))
         kept = [fold[0][best] for fold in folds]
-        return self._keep(rows, new_net, name, candidates, kept, folds[-1][1][best], scores, best)
+        inner_rows = [inner for _, inner in splits]
+        return self._keep(
+            rows, new_net, name, candidates, kept, inner_rows, folds[-1][1][best], scores, best
+        )
 
     def _fit_fold(self, new_net, candidates: list[dict], name: str, f: int, fit_rows, inner, k):
         """Every capacity fitted on fold ``f``'s fit rows side by side, each stopped early on
@@ -331,10 +355,13 @@ class UnimodalTraining:
         )
         return selection.fits, nets
 
-    def _keep(self, rows, new_net, name, candidates, kept, fold_net, scores, best: int):
+    def _keep(self, rows, new_net, name, candidates, kept, inner_rows, fold_net, scores, best):
         """The chosen capacity's net: its temperature from its folds' inner logits, and
         (``refit``) trained again from its initial weights on all ``rows``; without refit
-        (one inner set) the fold's net at its best epoch."""
+        (one inner set) the fold's net at its best epoch. With k > 1 folds, also the folds'
+        out-of-fold probabilities at the kept epoch count (``out_of_fold``): every row of
+        ``rows`` predicted by the fold net that never saw it (cross-fit stacking's
+        features)."""
         sel, k = self.ucfg.selection, len(kept)
         best_epochs = [fit.best_epoch for fit in kept]
         epochs_run = [fit.epochs_run for fit in kept]
@@ -345,7 +372,14 @@ class UnimodalTraining:
         # each fold's at that many epochs (or its last, where it stopped sooner), not at its own
         # best epoch; a net trained longer is more confident, and the refit trains for the mean.
         logits = torch.cat([fit.logits[min(epochs, len(fit.logits)) - 1] for fit in kept])
+        at = np.concatenate(inner_rows)
+        if len(at) != len(labels) or not torch.equal(labels, torch.from_numpy(self.dm.labels[at])):
+            raise StrategyError(
+                f"{name}: the inner logits are not in the order of the inner rows (the loader "
+                "reordered them); the selection cannot say which row each belongs to"
+            )
         before = calibration(logits.softmax(-1), labels)
+        t = 1.0
         summary: dict = (
             {"best_epoch": best_epochs[0], "epochs_run": epochs_run[0]}
             if k == 1
@@ -384,7 +418,14 @@ class UnimodalTraining:
         kept = {"epochs": epochs, "net": chosen["net"]}
         if chosen["optimizer"]:
             kept["optimizer"] = chosen["optimizer"]
-        return net, {**summary, **kept}
+        # Each fold at the kept epoch count (the folds' mean), not at its own best epoch: a
+        # fold's best epoch was chosen on the very rows it would then predict.
+        out_of_fold = (
+            {"rows": torch.from_numpy(at).long(), "probs": (logits / t).softmax(-1).float()}
+            if k > 1
+            else None
+        )
+        return net, {**summary, **kept}, out_of_fold
 
     def _fit_epochs(self, recipe: DictConfig, rows, base: nn.Module, epochs: int, name: str):
         """``epochs`` of the recipe's training of ``base`` on ``rows``, on its learning-rate
@@ -457,12 +498,23 @@ class TrainedNets:
         self._nets: dict[str, nn.Module] = {}
         self._fold_nets: dict[tuple[str, int], list[nn.Module]] = {}
         self._folds: dict[int, list[np.ndarray]] = {}
+        self._trainings: dict[str, UnimodalTraining] = {}
+
+    def training(self, sense: str) -> UnimodalTraining:
+        if sense not in self._trainings:
+            self._trainings[sense] = UnimodalTraining(self.cfg, self.dm, self.store, sense)
+        return self._trainings[sense]
 
     def net(self, sense: str) -> nn.Module:
         if sense not in self._nets:
-            training = UnimodalTraining(self.cfg, self.dm, self.store, sense)
-            self._nets[sense] = training.net(self.dm.train_rows)
+            self._nets[sense] = self.training(sense).net(self.dm.train_rows)
         return self._nets[sense]
+
+    def out_of_fold(self, sense: str) -> tuple[np.ndarray, torch.Tensor] | None:
+        """The training rows' out-of-fold probabilities that the sense's net's own selection
+        gave (``UnimodalTraining.out_of_fold``), or None."""
+        self.net(sense)
+        return self.training(sense).out_of_fold()
 
     def folds(self, k: int, knob: str) -> list[np.ndarray]:
         """The k folds of the training split (held-out rows of each), dealt once."""
@@ -476,7 +528,7 @@ class TrainedNets:
 
     def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
         if (sense, k) not in self._fold_nets:
-            training = UnimodalTraining(self.cfg, self.dm, self.store, sense)
+            training = self.training(sense)
             rows = self.dm.train_rows
             self._fold_nets[sense, k] = [
                 training.net(np.setdiff1d(rows, held), fold=(f, k))

@@ -594,3 +594,43 @@ def test_sqlite3_bags_give_the_same_cache_as_mcap_bags(tiny_dataset: Path, tmp_p
     assert inspect_bag(bag.path)["ok"]
     with pytest.raises(BagReadError, match=r"\.db3: a sqlite3 bag is read as its folder"):
         Bag(bag.files[0])
+
+
+def test_sources_pick_entries_by_name_and_by_key_in_any_order():
+    """A source reads the selected names or keys wherever a message puts them, message by
+    message (the names' positions are remembered per names list, never assumed)."""
+    from types import SimpleNamespace as NS
+
+    from fillsense.ingest.fields import FieldError, MissingEntries, Source
+
+    joints = Source.from_config(
+        {"topic": "/j", "names": ["b", "a"], "fields": ["position", "effort"]}, "s"
+    )
+    first = NS(name=["a", "b", "c"], position=[1.0, 2.0, 3.0], effort=[4.0, 5.0, 6.0])
+    turned = NS(name=["c", "b", "a"], position=[3.0, 2.0, 1.0], effort=[6.0, 5.0, 4.0])
+    for msg in (first, turned, first):
+        assert joints.extract(msg).tolist() == [2.0, 1.0, 5.0, 4.0]
+    with pytest.raises(MissingEntries):
+        joints.extract(NS(name=["a", "c"], position=[1.0, 3.0], effort=[4.0, 6.0]))
+    with pytest.raises(MissingEntries):  # JointState may leave effort empty
+        joints.extract(NS(name=["a", "b"], position=[1.0, 2.0], effort=[]))
+    torque = Source.from_config({"topic": "/j", "names": ["a"], "fields": ["torque"]}, "s")
+    with pytest.raises(FieldError, match=r"topic /j: no field 'torque'"):
+        torque.extract(first)
+
+    fingers = Source.from_config(
+        {"topic": "/t", "array": "data", "key": "id", "keys": [2, 0], "fields": ["fx", "fz"]}, "s"
+    )
+    entries = [NS(id=i, fx=10 * i, fz=10 * i + 1) for i in range(3)]
+    assert fingers.extract(NS(data=entries)).tolist() == [20.0, 21.0, 0.0, 1.0]
+    assert fingers.extract(NS(data=entries[::-1])).tolist() == [20.0, 21.0, 0.0, 1.0]
+    with pytest.raises(MissingEntries):
+        fingers.extract(NS(data=entries[:2]))
+    bad = Source.from_config(
+        {"topic": "/t", "array": "data", "key": "id", "keys": [0], "fields": ["fq"]}, "s"
+    )
+    with pytest.raises(FieldError, match=r"topic /t: no field 'fq'"):
+        bad.extract(NS(data=entries))
+    plain = Source.from_config({"topic": "/w", "fields": ["wrench.force.x", "data"]}, "s")
+    msg = NS(wrench=NS(force=NS(x=1.5)), data=[2.0, 3.0])
+    assert plain.extract(msg).tolist() == [1.5, 2.0, 3.0]

@@ -218,7 +218,7 @@ class CausalIngest:
                 continue
             except FieldError as e:
                 raise CausalError(f"{self.recording}: {e} (fix the field path)") from None
-            if not np.all(np.isfinite(vec)):
+            if not np.isfinite(vec).all():
                 self.dropped[f"non-finite values ({topic})"] += 1
                 continue
             self._append((m, k), stamp, vec)

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -108,28 +110,62 @@ class Source:
         except (TypeError, ValueError) as e:
             raise FieldError(f"topic {self.topic}: field values are not numeric ({e})") from None
 
-    def _by_name(self, msg: Any) -> np.ndarray:
-        names = list(get_path(msg, self.name_field))
-        index = {n: i for i, n in enumerate(names)}
+    # A message's fields are read tens of thousands of times per dataset: each path is
+    # compiled once (attrgetter reads a dotted path in C); a path that does not fit is read
+    # again by get_path, for its error.
+    @cached_property
+    def _getters(self) -> dict[str, Any]:
+        paths = [self.name_field, *self.fields, *([self.array, self.key] if self.array else [])]
+        return {path: attrgetter(path) for path in paths}
+
+    @cached_property
+    def _name_indices(self) -> dict[tuple[str, ...], np.ndarray | None]:
+        return {}  # the message's names -> the positions of self.names (None: one is absent)
+
+    def _get(self, obj: Any, path: str) -> Any:
         try:
-            idx = [index[n] for n in self.names]
-        except KeyError:
-            raise MissingEntries() from None
+            return self._getters[path](obj)
+        except AttributeError:
+            return get_path(obj, path)  # raises the FieldError that names the field
+
+    def _by_name(self, msg: Any) -> np.ndarray:
+        names = tuple(self._get(msg, self.name_field))
+        idx = self._name_indices.get(names, False)
+        if idx is False:
+            index = {n: i for i, n in enumerate(names)}
+            idx = (
+                np.array([index[n] for n in self.names], np.intp)
+                if all(n in index for n in self.names)
+                else None
+            )
+            if len(self._name_indices) > 64:  # drivers publish the same names every time
+                self._name_indices.clear()
+            self._name_indices[names] = idx
+        if idx is None:
+            raise MissingEntries()
         out = []
         for f in self.fields:
-            values = get_path(msg, f)
+            values = self._get(msg, f)
             if len(values) != len(names):
                 raise MissingEntries()  # JointState may leave velocity/effort empty
             out.append(np.asarray(values, dtype=np.float64)[idx])
         return np.concatenate(out)
 
     def _by_key(self, msg: Any) -> np.ndarray:
-        entries = {get_path(e, self.key): e for e in get_path(msg, self.array)}
+        key = self._getters[self.key]
+        try:
+            entries = {key(e): e for e in self._get(msg, self.array)}
+        except AttributeError:
+            entries = {get_path(e, self.key): e for e in self._get(msg, self.array)}
         try:
             chosen = [entries[k] for k in self.keys]
         except KeyError:
             raise MissingEntries() from None
-        return np.array([float(get_path(e, f)) for e in chosen for f in self.fields])
+        getters = [self._getters[f] for f in self.fields]
+        try:
+            return np.array([float(g(e)) for e in chosen for g in getters])
+        except AttributeError:
+            return np.array([float(get_path(e, f)) for e in chosen for f in self.fields])
 
     def missing_in(self, msg: Any) -> list[str]:
         """Which selected names/keys/fields a sample message lacks (for inspection)."""

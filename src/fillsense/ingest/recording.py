@@ -192,7 +192,7 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
                 raise IngestError(
                     f"{bag.path}: {e} (fix the field path in the data config)"
                 ) from None
-            if not np.all(np.isfinite(vec)):
+            if not np.isfinite(vec).all():
                 dropped[f"non-finite values ({topic})"] += 1
                 continue
             if st.values and len(vec) != len(st.values[0]):

@@ -15,6 +15,7 @@ net:
   channels: 16
   conv_dense: 100
   arm: [100, 100, 100, 100]
+  dense_arms: joint         # the frame encoder's vector arms: joint (one) or per_sense
   join: 100
   head: [100, 100, 100]
   hidden: 16                # the GRU over the evidence; 0: the accumulated evidence alone

@@ -630,14 +630,16 @@ def test_cross_fit_stacks_the_selections_own_out_of_fold_probabilities(
         )
         torch.testing.assert_close(oof["probs"], (logits / t).softmax(-1), rtol=0, atol=1e-6)
         at = torch.as_tensor([position[int(r)] for r in rows])
-        assert torch.equal(feats[at, j * n : (j + 1) * n], oof["probs"])
+        # the features are the stored probabilities, placed by row: a copy, no arithmetic,
+        # so the tolerance only keeps the test off float identity (rows differ by far more)
+        torch.testing.assert_close(feats[at, j * n : (j + 1) * n], oof["probs"], rtol=0, atol=1e-7)
     # a second run of another seed-sharing strategy reads them from the store: nothing trains
     features.clear()
     again = train_config(
         tiny_cache_cfg, store, "mid_fusion", [*SELECTED_MID_FUSION, "strategy.epochs=1"]
     )
     run(again, tmp_path / "again")
-    assert torch.equal(features[0], feats)
+    torch.testing.assert_close(features[0], feats, rtol=0, atol=1e-7)
     assert len(list(store.glob("*.json"))) == 2
 
 

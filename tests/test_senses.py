@@ -288,7 +288,7 @@ def test_two_cameras_are_two_image_senses_with_a_conv_arm_each(arm):
     assert own.head[0][0].in_features == 4 * 100  # two conv arms, two dense arms
     batch["joints"] = torch.zeros(5, 9)
     assert own(batch).shape == (5, 3)
-    with pytest.raises(ValueError, match="dense_arms must be 'joint' or 'per_sense'"):
+    with pytest.raises(ValueError, match=r"dense_arms must be one of \('joint', 'per_sense'\)"):
         build_sensor_fusion(dims=dims, dense_arms="both", **keywords)
 
 

@@ -242,6 +242,15 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
     ):
         with pytest.raises(StrategyError, match=rf"{key} must be a positive integer"):
             run(train_config(tiny_cache_cfg, tmp_path, strategy, [bad]), tmp_path / "r")
+    for strategy in ("sensor_fusion", "temporal"):
+        with pytest.raises(StrategyError, match=r"strategy.net.dense_arms must be one of"):
+            cfg = train_config(
+                tiny_cache_cfg,
+                tmp_path,
+                strategy,
+                ["strategy.net.dense_arms=both", "data.split.method=recording"],
+            )
+            run(cfg, tmp_path / "r")
     proc = run_cli("fillsense.train", "strategy=majority", f"hydra.run.dir={tmp_path / 'x'}")
     assert proc.returncode != 0 and "strategy/majority" in proc.stderr
     assert "soft_vote" in proc.stderr

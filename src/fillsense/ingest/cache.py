@@ -40,6 +40,7 @@ class RecordingJob:
     label: str
     row: dict[str, str]
     shard: Path
+    size: int = 0  # bytes in its files: the pool takes the largest first
 
 
 class FileDigests:
@@ -63,10 +64,7 @@ class FileDigests:
     def digest(self, file: Path) -> str:
         if (known := self._remembered(file)) is not None:
             return known
-        digest = _sha256(file)
-        self.known[str(file.resolve())] = [*self._stamp(file), digest]
-        self.changed = True
-        return digest
+        return self._remember(file, _sha256(file))
 
     def prefetch(self, files: list[Path], threads: int) -> None:
         """Hash, ``threads`` at a time, the files whose digest is not remembered (hashlib
@@ -77,14 +75,18 @@ class FileDigests:
         todo = [f for f in files if self._remembered(f) is None]
         with ThreadPoolExecutor(threads) as pool:
             for file, digest in zip(todo, pool.map(_sha256, todo), strict=True):
-                self.known[str(file.resolve())] = [*self._stamp(file), digest]
-                self.changed = True
+                self._remember(file, digest)
 
     @staticmethod
     def _stamp(file: Path) -> list[int]:
         st = file.stat()
         # ctime too: a rewrite that restores the modification time still changes it
         return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+    def _remember(self, file: Path, digest: str) -> str:
+        self.known[str(file.resolve())] = [*self._stamp(file), digest]
+        self.changed = True
+        return digest
 
     def _remembered(self, file: Path) -> str | None:
         entry = self.known.get(str(file.resolve()))
@@ -181,11 +183,9 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
         row = manifest[rec]
         files = _file_key(path, digests)
         key = json_digest([settings_key, rec, row, files, _boxes_key(boxes, rec)])
-        jobs.append(
-            RecordingJob(
-                rec, path, row["label"], row, s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
-            )
-        )
+        shard = s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
+        size = sum(size for _, size, _ in files)
+        jobs.append(RecordingJob(rec, path, row["label"], row, shard, size))
     digests.save()
     return jobs, boxes
 
@@ -322,7 +322,7 @@ def _run(
         # multiprocessing child cannot set, so every such pool broke there)
         # the largest recordings first, so that the workers finish together (no long one
         # left alone at the end); the results are assembled in the recordings' order
-        largest = sorted(todo, key=lambda j: -sum(f.stat().st_size for f in _files(j.path)))
+        largest = sorted(todo, key=lambda j: -j.size)
         with ProcessPoolExecutor(workers) as pool:
             futures = {pool.submit(_build_shard, j, boxes, s): j for j in largest}
             for fut in as_completed(futures):

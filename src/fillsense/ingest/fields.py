@@ -152,20 +152,19 @@ class Source:
         return np.concatenate(out)
 
     def _by_key(self, msg: Any) -> np.ndarray:
-        key = self._getters[self.key]
+        key, getters = self._getters[self.key], [self._getters[f] for f in self.fields]
         try:
             entries = {key(e): e for e in self._get(msg, self.array)}
-        except AttributeError:
-            entries = {get_path(e, self.key): e for e in self._get(msg, self.array)}
-        try:
-            chosen = [entries[k] for k in self.keys]
-        except KeyError:
-            raise MissingEntries() from None
-        getters = [self._getters[f] for f in self.fields]
-        try:
+            try:
+                chosen = [entries[k] for k in self.keys]
+            except KeyError:
+                raise MissingEntries() from None
             return np.array([float(g(e)) for e in chosen for g in getters])
-        except AttributeError:
-            return np.array([float(get_path(e, f)) for e in chosen for f in self.fields])
+        except AttributeError:  # an entry lacks the key or a field: get_path names it
+            for e in self._get(msg, self.array):
+                for path in (self.key, *self.fields):
+                    get_path(e, path)
+            raise
 
     def missing_in(self, msg: Any) -> list[str]:
         """Which selected names/keys/fields a sample message lacks (for inspection)."""

@@ -8,6 +8,8 @@ from torch import nn
 from fillsense.nets.cnn import conv_blocks_for, conv_stack
 from fillsense.nets.mlp import dense_stack
 
+DENSE_ARMS = ("joint", "per_sense")  # how the vector senses enter (SensorFusionNet)
+
 
 class SensorFusionNet(nn.Module):
     """Early fusion: a convolutional arm for each image sense (``images``, in sorted order)
@@ -46,10 +48,10 @@ class SensorFusionNet(nn.Module):
             )
             self.conv[m] = nn.Sequential(convs, nn.Linear(flat, conv_dense), nn.ReLU())
             width += conv_dense
-        if dense_arms not in ("joint", "per_sense"):
-            raise ValueError(f"dense_arms must be 'joint' or 'per_sense', got {dense_arms!r}")
+        if dense_arms not in DENSE_ARMS:
+            raise ValueError(f"dense_arms must be one of {DENSE_ARMS}, got {dense_arms!r}")
         self.dense_arms = dense_arms
-        self.dense = None  # the joint arm
+        self.dense = None  # the joint arm (the name the paper's weights were stored under)
         self.arms = nn.ModuleDict()  # or one per vector sense
         if self.dense_inputs and dense_arms == "joint":
             self.dense, out = dense_stack(sum(dims[m][0] for m in self.dense_inputs), arm)

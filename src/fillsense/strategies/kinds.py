@@ -29,6 +29,7 @@ from fillsense.data import FillDataModule, identity_collate
 from fillsense.data.datamodule import batch_sampler
 from fillsense.data.splits import splitter_class
 from fillsense.nets import use_channels_last
+from fillsense.nets.fusion import DENSE_ARMS
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
     Inference,
@@ -478,6 +479,16 @@ class SensorFusion(TrainedFusion):
 
     def own_net(self, model):
         return model.net
+
+    def check(self, modalities, available, cfg=None) -> None:
+        super().check(modalities, available, cfg)
+        arms = self.net.get("dense_arms", DENSE_ARMS[0])  # runs from before it: the joint arm
+        if arms not in DENSE_ARMS:
+            raise StrategyError(
+                f"strategy {self.name}: strategy.net.dense_arms must be one of {DENSE_ARMS} "
+                f"(joint: the paper's one arm over the vector senses; per_sense: one each), "
+                f"got {arms!r}"
+            )
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         return lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))

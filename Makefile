@@ -27,11 +27,11 @@ setup:
 	fi
 
 test: setup
-	$(PY) -m pytest -q -n 2 --dist loadfile --durations=10
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder --durations=10
 
 # The tests not marked slow (no training of the tiny dataset's nets): a check while editing.
 test-fast: setup
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
 
 # The main job on the embedded default: simulate the recordings (if absent), ingest, the demo
 # experiment (7 strategies x 3 seeds, two jobs at a time), the report. Re-running resumes.

@@ -208,16 +208,26 @@ def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None)
 
 
 # The files that take longest (make test prints the 10 slowest tests), first: pytest-xdist
-# hands whole files to its workers in collection order (--dist loadfile), so the long ones
-# start early and the short ones fill in around them instead of leaving one worker a tail.
+# hands whole files to its workers in collection order (--dist loadfile with
+# --no-loadscope-reorder; by default it reorders them by their number of tests, which put
+# the few long sweep and known-answer tests last), so the long ones start early and the
+# short ones fill in around them instead of leaving one worker a tail.
+# By each file's summed durations in a full run (2026-12-21), except that the known-answer
+# file comes second: it builds its own data, while the first worker simulates the tiny
+# dataset that most of the others wait for.
 LONGEST_FIRST = (
-    "test_known_answer.py",
     "test_sweep.py",
-    "test_signal.py",
-    "test_reliability.py",
+    "test_known_answer.py",
+    "test_export.py",
     "test_results.py",
+    "test_strategies.py",
     "test_robustness.py",
+    "test_simulate.py",
+    "test_selection.py",
+    "test_reliability.py",
     "test_temporal.py",
+    "test_configs.py",
+    "test_senses.py",
 )
 
 

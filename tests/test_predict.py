@@ -8,25 +8,22 @@ from pathlib import Path
 
 import pytest
 
-from conftest import FIXTURES, run_cli, train_config
+import knownanswer
+from conftest import FIXTURES, known_answer_config, run_cli, train_config
 from fillsense.apps.predict import PredictError, format_table, predict
 from fillsense.apps.train import run
+from fillsense.data import build_datamodule
 from fillsense.rundir.load import RunError, TrainedRun, load_run, pick_run
+
+# The paper's recipe, a few epochs: a lift's verdict sums ~100 frames, so modest nets suffice.
+PAPER_RECIPE_QUICK = ["unimodal=paper", "unimodal.tactile.epochs=2", "unimodal.proprio.epochs=2"]
 
 
 @pytest.fixture(scope="module")
 def trained(tiny_cache_cfg, tmp_path_factory) -> Path:
     """soft_vote over all three senses, recording split: whole lifts are held out."""
     d = tmp_path_factory.mktemp("predict")
-    run(
-        train_config(
-            tiny_cache_cfg,
-            d / "store",
-            "soft_vote",
-            ["unimodal.vision.epochs=15", "unimodal.tactile.epochs=15"],
-        ),
-        d / "run",
-    )
+    run(train_config(tiny_cache_cfg, d / "store", "soft_vote"), d / "run")
     return d / "run"
 
 
@@ -58,23 +55,36 @@ def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, 
 
 
 @pytest.mark.slow
-def test_an_easy_case_is_recognised(trained: Path, tiny_dataset: Path):
-    """The spam box is the easy case: the only box, and the only container grasped from above.
-    Its held-out lifts are recognised as spam (with one training lift per class, the fill is
-    a coin toss at this size)."""
-    split = json.loads((trained / "split.json").read_text())
-    with open(tiny_dataset / "manifest.csv") as f:
-        labels = {r["recording"]: r["label"] for r in csv.DictReader(f)}
-    spam = [r for r in split["val_recordings"] if labels[r].startswith("spam")]
-    results = predict(
-        load_run(trained),
-        [tiny_dataset / "recordings" / r for r in spam],
-        tiny_dataset / "annotations.json",
+def test_held_out_lifts_get_the_verdict_the_data_allows(known_answer, tmp_path):
+    """On recordings whose answer is known (tests/knownanswer.py: frames i.i.d. given the class,
+    so a lift's Bayes verdict sums its frames' log-likelihoods and is right on nearly every
+    lift), predict reads the held-out lifts' bags afresh and its verdicts are as good as the
+    data allows. The tiny simulated dataset cannot say this: trained on one lift per class its
+    verdicts are a draw that changes with the CPU's kernels."""
+    cfg = known_answer_config(
+        known_answer,
+        "soft_vote",
+        ["~logger", "data.split.method=recording", "seed=0", *PAPER_RECIPE_QUICK],
     )
-    assert len(results) == 2
-    for r in results:
-        assert r["verdict"]["mean_probability"]["class"].startswith("spam_")
-        assert r["verdict"]["majority"]["class"].startswith("spam_")
+    frames = run(cfg, tmp_path / "run")["accuracy"]  # about 80 % of frames right
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    with open(known_answer["dataset"] / "manifest.csv") as f:
+        labels = {r["recording"]: r["label"] for r in csv.DictReader(f)}
+    held_out = split["val_recordings"]
+    data = known_answer["data"]
+    dm = build_datamodule({**data, "seed": 0, "split": {**data["split"], "method": "recording"}})
+    dm.setup("fit")
+    bayes = knownanswer.lift_bayes_accuracy(dm, ["proprio", "tactile"])
+    results = predict(
+        load_run(tmp_path / "run"), [known_answer["dataset"] / "recordings" / r for r in held_out]
+    )
+    assert [r["recording"] for r in results] == held_out
+    right = [r["verdict"]["mean_probability"]["class"] == labels[r["recording"]] for r in results]
+    majority = [r["verdict"]["majority"]["class"] == labels[r["recording"]] for r in results]
+    print("known answer, per lift: bayes", bayes, "frames", frames, right, majority)
+    assert bayes >= 0.95  # the data allows it
+    # 9 held-out lifts of ~100 frames each, most frames right: one wrong verdict is slack
+    assert right.count(False) <= 1 and majority.count(False) <= 1, (right, majority, bayes)
 
 
 @pytest.mark.slow

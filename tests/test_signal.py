@@ -30,6 +30,7 @@ def touch_and_joints(tmp_path_factory) -> dict:
         "scale.image_width=96",
         "scale.image_height=64",
         "scale.move_s=[1.0,1.5]",  # shorter moves: the lifts differ as much, in fewer frames
+        "timing.camera_hz=3",  # the test reads no image: the camera at a tenth of its rate
         f"out_dir={root / 'ds'}",
         "workers=2",
         f"hydra.run.dir={root / 'logs'}",

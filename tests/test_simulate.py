@@ -257,6 +257,7 @@ def test_shear_and_arm_effort_grow_with_fill(sim_cfg: dict, tmp_path: Path, seed
     quiet = json.loads(json.dumps(sim_cfg))
     quiet["tactile"]["noise_sd_counts"] = 0.0
     quiet["proprio"]["effort_noise_sd"] = 0.0
+    quiet["timing"]["camera_hz"] = 3  # it reads no image: the camera at a tenth of its rate
     settings, _ = settings_from_config(quiet)
     sig = {
         fill: _episode_signals(

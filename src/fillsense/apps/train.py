@@ -367,7 +367,7 @@ def main(cfg: DictConfig) -> float | None:
     run_dir = Path(hc.runtime.output_dir)
     sweeping = hc.mode == RunMode.MULTIRUN
     verbose = bool(hc.verbose)  # hydra.verbose=true (or a logger's name): details on the console
-    quiet_console(verbose)
+    quiet_console(verbose, lightning=False)
     started = time.perf_counter()
     if (run_dir / files.METRICS).exists():
         previous = files.read_metrics(run_dir)
@@ -396,6 +396,10 @@ def main(cfg: DictConfig) -> float | None:
     if isolate and starts_own_processes(cfg.trainer):
         log.info("the trainer starts its own DDP processes: the job runs in the launcher's process")
         isolate = False
+    if not isolate:
+        # Lightning takes seconds to import: only a process that trains loads it (a job kept
+        # as done does not, nor a launcher's worker whose jobs train in an isolated child)
+        quiet_console(verbose)
     if isolate:
         logging_cfg = OmegaConf.to_container(hc.job_logging, resolve=True)
         metrics, status = attempt_isolated(cfg, run_dir, logging_cfg, verbose)

@@ -14,14 +14,16 @@ from fillsense.apps.train import run
 from fillsense.nets import build_mlp, build_sensor_fusion
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
+    LIFT_KEY,
     MidFusionInference,
     SensorFusionInference,
     VoteInference,
     drop_senses,
     keep_mask,
+    paired,
     present_key,
 )
-from fillsense.strategies.modules import MidFusionModule
+from fillsense.strategies.modules import Classifier, MidFusionModule
 from fillsense.strategies.voting import VOTE_RULES
 
 # Two paths to the same numbers (other batch shapes): float32 sums in another order.
@@ -109,20 +111,66 @@ def test_mid_fusion_training_drops_whole_blocks_to_uniform():
     module = MidFusionModule(model, optimizer=None, step_rows=4, sense_dropout=0.5)
     torch.manual_seed(0)
     features = torch.rand(400, 6)
-    module.train_logits({"features": features, "label": torch.zeros(400, dtype=torch.long)})
+    batch = {"features": features, "label": torch.zeros(400, dtype=torch.long)}
+    module.train_logits(module.with_dropout(batch))
     blocks, orig = seen[0].view(400, 2, 3), features.view(400, 2, 3)
     dropped = (blocks - 1 / 3).abs().amax(-1) < 1e-7
     assert torch.allclose(blocks[~dropped], orig[~dropped], atol=TOL)
     assert not dropped.all(1).any() and 0.3 < dropped.float().mean() < 0.6
 
 
-def test_a_bad_sense_dropout_is_named(tiny_cache_cfg, tmp_path):
-    cfg = train_config(
-        tiny_cache_cfg, tmp_path / "s", "sensor_fusion", ["strategy.sense_dropout=1.0"]
-    )
-    with pytest.raises(
-        StrategyError, match=r"strategy.sense_dropout must be a probability in \[0, 1\)"
-    ):
+def test_a_paired_batch_holds_the_whole_rows_then_their_dropped_copy():
+    torch.manual_seed(0)
+    lift = torch.tensor([0, 0, 0, 3, 3, 5])  # three lifts, each one run of rows
+    batch = {"a": torch.arange(6.0), "b": -torch.arange(6.0), "label": lift % 2, LIFT_KEY: lift}
+    batch[present_key("b")] = torch.tensor([True, True, True, True, False, True])
+    dropped = drop_senses(batch, ["a", "b"], 0.5)
+    both = paired(batch, dropped)
+    assert set(both) == set(dropped)
+    for k in ("a", "b", "label"):
+        assert torch.equal(both[k], torch.cat([batch[k], batch[k]])), k
+    # the whole half keeps every sense it had; the copy has the dropout's masks
+    assert torch.equal(both[present_key("a")][:6], torch.ones(6, dtype=torch.bool))
+    assert torch.equal(both[present_key("b")][:6], batch[present_key("b")])
+    for m in ("a", "b"):
+        assert torch.equal(both[present_key(m)][6:], dropped[present_key(m)])
+    # the copy's lifts are lifts of their own, each still one run of rows
+    assert both[LIFT_KEY].tolist() == [0, 0, 0, 3, 3, 5, 6, 6, 6, 9, 9, 11]
+
+
+def test_a_paired_loss_is_the_mean_of_the_whole_and_the_dropped_batch():
+    model = _sensor_fusion()
+    module = Classifier(model, sense_dropout=0.5, sense_dropout_mode="paired")
+    module.on_train_epoch_start()
+    torch.manual_seed(3)
+    batch = {
+        "proprio": torch.randn(50, 6),
+        "tactile": torch.randn(50, 4),
+        "label": torch.randint(0, 3, (50,)),
+    }
+    torch.manual_seed(0)
+    loss = module.train_loss(batch)
+    torch.manual_seed(0)  # the same masks
+    dropped = drop_senses(batch, model.senses, 0.5)
+    assert not all(dropped[present_key(m)].all() for m in model.senses)
+    whole = nn.functional.cross_entropy(model.logits(batch), batch["label"])
+    alone = nn.functional.cross_entropy(model.logits(dropped), batch["label"])
+    # one forward over both halves against two: other batch shapes, TOL
+    torch.testing.assert_close(loss, (whole + alone) / 2, rtol=0, atol=TOL)
+    with pytest.raises(ValueError, match="sense_dropout_mode must be one of"):
+        Classifier(model, sense_dropout=0.5, sense_dropout_mode="both")
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("strategy.sense_dropout=1.0", r"strategy.sense_dropout must be a probability in \[0, 1\)"),
+        ("strategy.sense_dropout_mode=both", r"strategy.sense_dropout_mode must be one of"),
+    ],
+)
+def test_a_bad_sense_dropout_is_named(tiny_cache_cfg, tmp_path, override, message):
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "sensor_fusion", [override])
+    with pytest.raises(StrategyError, match=message):
         run(cfg, tmp_path / "r")
 
 
@@ -131,15 +179,20 @@ def test_sensor_fusion_trains_with_sense_dropout(tiny_cache_cfg, tmp_path):
     """The same seed with and without dropout: other training (the masks reach the net),
     both runs finish and say their setting."""
     acc = {}
-    for p in (0.0, 0.5):
+    for p, mode in ((0.0, "replace"), (0.5, "replace"), (0.5, "paired")):
         cfg = train_config(
             tiny_cache_cfg,
             tmp_path / "store",
             "sensor_fusion",
-            ["modalities=[tactile,proprio]", f"strategy.sense_dropout={p}"],
+            [
+                "modalities=[tactile,proprio]",
+                f"strategy.sense_dropout={p}",
+                f"strategy.sense_dropout_mode={mode}",
+            ],
         )
-        run(cfg, tmp_path / str(p))
-        m = json.loads((tmp_path / str(p) / "metrics.json").read_text())
+        run(cfg, tmp_path / f"{p}{mode}")
+        m = json.loads((tmp_path / f"{p}{mode}" / "metrics.json").read_text())
         assert m["config"]["strategy.sense_dropout"] == p
-        acc[p] = (tmp_path / str(p) / "predictions.csv").read_text()
-    assert acc[0.0] != acc[0.5]
+        assert m["config"]["strategy.sense_dropout_mode"] == mode
+        acc[p, mode] = (tmp_path / f"{p}{mode}" / "predictions.csv").read_text()
+    assert len(set(acc.values())) == 3

@@ -12,6 +12,7 @@ epochs: 10
 batch_size: 5
 batches_per_read: 16       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
 sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)
+sense_dropout_mode: replace   # the sample seen dropped; paired: whole and dropped in the same step
 # The old names of stacking.method, stacking.folds and stacking.evaluate_with: aliases, so that
 # strategy.stacking=in_sample keeps working (read as stacking.method=in_sample, with a warning).
 stacking: null

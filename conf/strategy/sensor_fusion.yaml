@@ -20,3 +20,4 @@ epochs: 10
 batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
 sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)
+sense_dropout_mode: replace   # the sample seen dropped; paired: whole and dropped in the same step

@@ -23,3 +23,4 @@ net:
 epochs: 40
 batch_size: 7               # whole lifts per optimizer step, interleaved by class (7: one of each)
 sense_dropout: 0.0          # per training lift, each sense dropped with this probability (>= 1 kept)
+sense_dropout_mode: replace   # the lift seen dropped; paired: whole and dropped in the same step

@@ -49,7 +49,10 @@ RENAMED_KEYS: dict[str, tuple[str, ...]] = {
 # Config keys added since older runs wrote their metrics.json, with the value that the older
 # runs ran under (what their config would have said): a run without the key is read with it,
 # so that it pools with new runs of the same setting.
-ADDED_KEYS: dict[str, Any] = {"strategy.sense_dropout": 0.0}
+ADDED_KEYS: dict[str, Any] = {
+    "strategy.sense_dropout": 0.0,
+    "strategy.sense_dropout_mode": "replace",
+}
 
 
 # --- the scan -------------------------------------------------------------------------------

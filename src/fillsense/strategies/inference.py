@@ -107,6 +107,27 @@ def drop_senses(batch: Batch, senses: list[str], p: float) -> Batch:
     return out
 
 
+# How a training sample meets sense dropout (strategy.sense_dropout_mode): replaced by its
+# dropped copy, or seen beside it (modules.Classifier).
+SENSE_DROPOUT_MODES = ("replace", "paired")
+
+
+def paired(batch: Batch, dropped: Batch) -> Batch:
+    """``batch`` and its ``dropped`` copy as one batch of twice the rows (the whole batch
+    first). A presence mask that only the copy holds is all present in the whole half; in a
+    batch of lifts the copy's lifts get ids of their own, each still one run of rows."""
+    n = len(batch["label"])
+    out = {}
+    for key, copy in dropped.items():
+        whole = batch.get(key)
+        if whole is None:  # a mask the dropout added
+            whole = torch.ones_like(copy)
+        elif key == LIFT_KEY:
+            copy = copy + (whole.max() + 1 if n else 0)
+        out[key] = torch.cat([whole, copy])
+    return out
+
+
 def _any_tensor(batch: Batch) -> torch.Tensor:
     return next(iter(batch.values()))
 

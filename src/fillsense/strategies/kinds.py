@@ -15,7 +15,7 @@ import logging
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import lightning as L
 import torch
@@ -32,6 +32,7 @@ from fillsense.nets import use_channels_last
 from fillsense.nets.fusion import DENSE_ARMS
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
+    SENSE_DROPOUT_MODES,
     Inference,
     MidFusionInference,
     SensorFusionInference,
@@ -367,7 +368,8 @@ class TrainedFusion(Strategy):
     """A fusion with a net of its own (``net``), trained for ``epochs`` with ``optimizer``
     on ``batch_size`` rows per step, ``batches_per_read`` batches per loader read (stepped
     one by one: conf/unimodal/paper.yaml); ``sense_dropout``: the probability that a training
-    sample loses each sense (at least one kept; 0: never)."""
+    sample loses each sense (at least one kept; 0: never); ``sense_dropout_mode``: the sample
+    replaced by its dropped copy, or paired with it (modules.Classifier)."""
 
     trains = True
 
@@ -382,11 +384,12 @@ class TrainedFusion(Strategy):
         batch_size: int,
         batches_per_read: int,
         sense_dropout: float = 0.0,
+        sense_dropout_mode: str = "replace",
     ) -> None:
         super().__init__(name=name, modalities=modalities)
         self.net, self.optimizer = net, optimizer
         self._epochs, self.batch_size, self.batches_per_read = epochs, batch_size, batches_per_read
-        self.sense_dropout = sense_dropout
+        self.sense_dropout, self.sense_dropout_mode = sense_dropout, sense_dropout_mode
 
     @property
     def epochs(self) -> int:
@@ -403,13 +406,26 @@ class TrainedFusion(Strategy):
                 f"strategy.sense_dropout must be a probability in [0, 1), got {p!r} "
                 "(0: no sense dropout)"
             )
+        if self.sense_dropout_mode not in SENSE_DROPOUT_MODES:
+            raise StrategyError(
+                f"strategy.sense_dropout_mode must be one of {SENSE_DROPOUT_MODES} (replace: a "
+                "sample is seen with its senses dropped; paired: whole and dropped), got "
+                f"{self.sense_dropout_mode!r}"
+            )
+
+    def dropout(self) -> dict[str, Any]:
+        """The module's sense-dropout keywords."""
+        return {
+            "sense_dropout": float(self.sense_dropout),
+            "sense_dropout_mode": str(self.sense_dropout_mode),
+        }
 
     def module(self, model: Inference) -> Classifier:
         return Classifier(
             model,
             optimizer=instantiate(self.optimizer),
             step_rows=int(self.batch_size),
-            sense_dropout=float(self.sense_dropout),
+            **self.dropout(),
         )
 
     def train_batch(self, world_size: int) -> int:
@@ -435,7 +451,7 @@ class MidFusion(TrainedFusion):
             model,
             optimizer=instantiate(self.optimizer),
             step_rows=int(self.batch_size),
-            sense_dropout=float(self.sense_dropout),
+            **self.dropout(),
         )
 
     def own_net(self, model):
@@ -524,6 +540,7 @@ class Temporal(SensorFusion):
         epochs: int,
         batch_size: int,
         sense_dropout: float = 0.0,
+        sense_dropout_mode: str = "replace",
     ) -> None:
         # a step is one batch of lifts: its rows are never cut into steps (batches_per_read 1)
         super().__init__(
@@ -535,6 +552,7 @@ class Temporal(SensorFusion):
             batch_size=batch_size,
             batches_per_read=1,
             sense_dropout=sense_dropout,
+            sense_dropout_mode=sense_dropout_mode,
         )
 
     def check(self, modalities, available, cfg=None) -> None:
@@ -555,9 +573,7 @@ class Temporal(SensorFusion):
             )
 
     def module(self, model: Inference) -> Classifier:
-        return TemporalModule(
-            model, optimizer=instantiate(self.optimizer), sense_dropout=float(self.sense_dropout)
-        )
+        return TemporalModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         return lambda: dm.loader(dm.train_rows, True, int(self.batch_size), lifts=True)

@@ -12,6 +12,7 @@ import torch
 from torch.nn import functional as F
 
 from fillsense.strategies.inference import (
+    SENSE_DROPOUT_MODES,
     Batch,
     Evaluation,
     Inference,
@@ -20,6 +21,7 @@ from fillsense.strategies.inference import (
     drop_senses,
     keep_mask,
     missing_probs,
+    paired,
 )
 
 
@@ -41,7 +43,10 @@ class Classifier(L.LightningModule):
     of a torch scheduler over the optimizer) is stepped here once per epoch.
     ``sense_dropout``: each training sample drops each of the model's senses with this
     probability (at least one kept), through the missing-sense path evaluation uses, so that
-    a fusion learns to answer without a failed sensor."""
+    a fusion learns to answer without a failed sensor. ``sense_dropout_mode``: ``replace``,
+    the sample is seen with its senses dropped; ``paired``, it is seen both whole and dropped
+    in the same step (the loss their mean), so that learning to do without a sense takes
+    nothing from the steps with every sense."""
 
     def __init__(
         self,
@@ -51,13 +56,20 @@ class Classifier(L.LightningModule):
         step_rows: int | None = None,
         lr_schedule: Callable | None = None,
         sense_dropout: float = 0.0,
+        sense_dropout_mode: str = "replace",
     ) -> None:
         super().__init__()
+        if sense_dropout_mode not in SENSE_DROPOUT_MODES:
+            raise ValueError(
+                f"sense_dropout_mode must be one of {SENSE_DROPOUT_MODES}, "
+                f"got {sense_dropout_mode!r}"
+            )
         self.model = model  # None: a module of its own kind (search.CandidatesModule)
         self.optimizer_factory = optimizer
         self.lr_schedule_factory = lr_schedule
         self.step_rows = step_rows
         self.sense_dropout = float(sense_dropout)
+        self.sense_dropout_mode = sense_dropout_mode
         self.automatic_optimization = False
 
     def evaluate(self, batch: Batch) -> Evaluation:
@@ -67,13 +79,19 @@ class Classifier(L.LightningModule):
         return self.model(batch)
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
-        return self.model.logits(self.with_dropout(batch))
+        """The logits of a training batch as ``with_dropout`` made it."""
+        return self.model.logits(batch)
 
     def with_dropout(self, batch: Batch) -> Batch:
-        """A training batch with its senses dropped per sample (``sense_dropout``)."""
-        if self.sense_dropout:
-            batch = drop_senses(batch, self.model.senses, self.sense_dropout)
-        return batch
+        """A training batch with its senses dropped per sample (``sense_dropout``); paired,
+        the batch whole and then dropped, its rows twice."""
+        if not self.sense_dropout:
+            return batch
+        dropped = self.dropped(batch)
+        return paired(batch, dropped) if self.sense_dropout_mode == "paired" else dropped
+
+    def dropped(self, batch: Batch) -> Batch:
+        return drop_senses(batch, self.model.senses, self.sense_dropout)
 
     def training_step(self, batch: Batch, batch_idx: int) -> None:
         opt = self.optimizers()
@@ -97,6 +115,7 @@ class Classifier(L.LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": self.lr_schedule_factory(optimizer)}
 
     def train_loss(self, batch: Batch) -> torch.Tensor:
+        batch = self.with_dropout(batch)
         return self._train_loss(self.train_logits(batch), batch["label"])
 
     def _train_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -132,7 +151,8 @@ class TemporalModule(Classifier):
     model: TemporalInference
 
     def train_loss(self, batch: Batch) -> torch.Tensor:
-        scores, evidence = self.model.outputs(self.with_dropout(batch))
+        batch = self.with_dropout(batch)
+        scores, evidence = self.model.outputs(batch)
         labels = batch["label"]
         loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
         return self._recorded(loss, len(labels))
@@ -146,11 +166,13 @@ class MidFusionModule(Classifier):
     model: MidFusionInference
 
     def train_logits(self, batch: Batch) -> torch.Tensor:
+        return self.model.fusion(batch["features"])
+
+    def dropped(self, batch: Batch) -> Batch:
+        # a dropped sense's block of probabilities is what a missing sense gives
         features = batch["features"]
-        if self.sense_dropout:
-            # a dropped sense's block of probabilities is what a missing sense gives
-            n, k, c = len(features), len(self.model.senses), self.model.num_classes
-            keep = keep_mask(n, k, self.sense_dropout, features.device)
-            missing = missing_probs(n, c, features)[:, None, :]
-            features = torch.where(keep[..., None], features.view(n, k, c), missing).view(n, k * c)
-        return self.model.fusion(features)
+        n, k, c = len(features), len(self.model.senses), self.model.num_classes
+        keep = keep_mask(n, k, self.sense_dropout, features.device)
+        missing = missing_probs(n, c, features)[:, None, :]
+        features = torch.where(keep[..., None], features.view(n, k, c), missing).view(n, k * c)
+        return {**batch, "features": features}

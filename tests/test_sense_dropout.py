@@ -127,7 +127,7 @@ def test_a_paired_batch_holds_the_whole_rows_then_their_dropped_copy():
     dropped = drop_senses(batch, ["a", "b"], 0.5)
     both = paired(batch, dropped)
     assert set(both) == set(dropped)
-    for k in ("a", "b", "label"):
+    for k in ("a", "b", "label"):  # copies, no arithmetic: equal exactly
         assert torch.equal(both[k], torch.cat([batch[k], batch[k]])), k
     # the whole half keeps every sense it had; the copy has the dropout's masks
     assert torch.equal(both[present_key("a")][:6], torch.ones(6, dtype=torch.bool))

@@ -98,6 +98,17 @@ def lift_bayes_accuracy(dm, senses: list[str]) -> float:
     return float(np.mean(right))
 
 
+def lifts_held_out_bayes_accuracy(data: dict, seed: int, senses: list[str]) -> float:
+    """``lift_bayes_accuracy`` on the validation lifts of ``data`` (a data config) split by
+    recording with ``seed``: the split a lifts-held-out run of that seed makes."""
+    from fillsense.data import build_datamodule
+
+    split = {**data["split"], "method": "recording"}
+    dm = build_datamodule({**data, "seed": seed, "split": split})
+    dm.setup("fit")
+    return lift_bayes_accuracy(dm, senses)
+
+
 def population_bayes_accuracy(senses: list[str], n: int = 200_000, seed: int = 1) -> float:
     """Monte Carlo accuracy of the Bayes rule under the generating distribution."""
     rng = np.random.default_rng(seed)

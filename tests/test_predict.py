@@ -12,7 +12,6 @@ import knownanswer
 from conftest import FIXTURES, known_answer_config, run_cli, train_config
 from fillsense.apps.predict import PredictError, format_table, predict
 from fillsense.apps.train import run
-from fillsense.data import build_datamodule
 from fillsense.rundir.load import RunError, TrainedRun, load_run, pick_run
 
 # The paper's recipe, a few epochs: a lift's verdict sums ~100 frames, so modest nets suffice.
@@ -71,10 +70,9 @@ def test_held_out_lifts_get_the_verdict_the_data_allows(known_answer, tmp_path):
     with open(known_answer["dataset"] / "manifest.csv") as f:
         labels = {r["recording"]: r["label"] for r in csv.DictReader(f)}
     held_out = split["val_recordings"]
-    data = known_answer["data"]
-    dm = build_datamodule({**data, "seed": 0, "split": {**data["split"], "method": "recording"}})
-    dm.setup("fit")
-    bayes = knownanswer.lift_bayes_accuracy(dm, ["proprio", "tactile"])
+    bayes = knownanswer.lifts_held_out_bayes_accuracy(
+        known_answer["data"], 0, ["proprio", "tactile"]
+    )
     results = predict(
         load_run(tmp_path / "run"), [known_answer["dataset"] / "recordings" / r for r in held_out]
     )

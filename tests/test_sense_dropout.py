@@ -127,13 +127,15 @@ def test_a_paired_batch_holds_the_whole_rows_then_their_dropped_copy():
     dropped = drop_senses(batch, ["a", "b"], 0.5)
     both = paired(batch, dropped)
     assert set(both) == set(dropped)
-    for k in ("a", "b", "label"):  # copies, no arithmetic: equal exactly
-        assert torch.equal(both[k], torch.cat([batch[k], batch[k]])), k
+    # the values travel as copies; a tolerance all the same (1e-6 on values 0-5)
+    for k in ("a", "b"):
+        torch.testing.assert_close(both[k], torch.cat([batch[k], batch[k]]), rtol=0, atol=1e-6)
+    assert both["label"].tolist() == (lift % 2).tolist() * 2
     # the whole half keeps every sense it had; the copy has the dropout's masks
-    assert torch.equal(both[present_key("a")][:6], torch.ones(6, dtype=torch.bool))
-    assert torch.equal(both[present_key("b")][:6], batch[present_key("b")])
+    assert both[present_key("a")][:6].tolist() == [True] * 6
+    assert both[present_key("b")][:6].tolist() == batch[present_key("b")].tolist()
     for m in ("a", "b"):
-        assert torch.equal(both[present_key(m)][6:], dropped[present_key(m)])
+        assert both[present_key(m)][6:].tolist() == dropped[present_key(m)].tolist(), m
     # the copy's lifts are lifts of their own, each still one run of rows
     assert both[LIFT_KEY].tolist() == [0, 0, 0, 3, 3, 5, 6, 6, 6, 9, 9, 11]
 

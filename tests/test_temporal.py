@@ -229,11 +229,7 @@ def test_the_temporal_strategy_reaches_the_per_lift_bayes_accuracy(known_answer,
     right, bayes, data = [], [], known_answer["data"]
     for seed in range(3):
         split = ["data.split.method=recording", f"seed={seed}"]
-        dm = build_datamodule(
-            {**data, "seed": seed, "split": {**data["split"], "method": "recording"}}
-        )
-        dm.setup("fit")
-        bayes.append(knownanswer.lift_bayes_accuracy(dm, ["proprio", "tactile"]))
+        bayes.append(knownanswer.lifts_held_out_bayes_accuracy(data, seed, ["proprio", "tactile"]))
         cfg = known_answer_config(known_answer, "temporal", ["~logger", *split, *QUICK])
         m = run(cfg, tmp_path / str(seed))
         assert m["sequential"] is True and m["lifts_held_out"] is True

@@ -99,6 +99,16 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
 
 @pytest.mark.slow
 def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_path: Path):
+    # The kill is planted (tests/faults.py: SIGKILL of its own process at the start of epoch
+    # 5 while the armed file exists), not timed from outside: on a fast CPU a run of tiny
+    # epochs outran a kill sent 0.3 s after its first checkpoint. Every run has the same
+    # callback, so the same config; only the armed file differs.
+    armed = tmp_path / "kill.armed"
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]),
+    }
+
     def cmd(run_dir: Path) -> list[str]:
         return [
             sys.executable,
@@ -111,31 +121,27 @@ def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_p
             f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
             f"store_dir={tmp_path / 'store'}",
             f"hydra.run.dir={run_dir}",
+            f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
+            "run:'${strategy.name}',target:sensor_fusion,epoch:5}",
         ]
 
-    whole = subprocess.run(cmd(tmp_path / "whole"), cwd=REPO, capture_output=True, text=True)
+    def train(run_dir: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(cmd(run_dir), cwd=REPO, capture_output=True, text=True, env=env)
+
+    whole = train(tmp_path / "whole")
     assert whole.returncode == 0, whole.stderr[-2000:]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        cmd(killed),
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    armed.touch()
+    proc = train(killed)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    armed.unlink()
     last = killed / "checkpoints" / "last.ckpt"
-    deadline = time.time() + 120
-    while time.time() < deadline and not last.exists():
-        time.sleep(0.02)
-    time.sleep(0.3)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
     assert not (killed / "metrics.json").exists(), "finished before the kill"
     import torch
 
     epoch_at_kill = torch.load(last, weights_only=True)["epoch"]
     assert epoch_at_kill < 11
-    again = subprocess.run(cmd(killed), cwd=REPO, capture_output=True, text=True)
+    again = train(killed)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log
     a = __import__("json").loads((tmp_path / "whole" / "metrics.json").read_text())

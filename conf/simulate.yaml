@@ -90,7 +90,10 @@ timing:
   joints_hz: 40
   clock_jitter_ms: 0.3
   latency_ms: {image: [45.0, 8.0], tactile: [6.0, 2.0], joints: [4.0, 1.5]}   # mean, sd
-annotate: {every_nth: 10, margin_s: 1.0}   # COCO boxes for every 10th frame near the held phase
+# COCO boxes for every 10th frame near the held phase. box_jitter: an annotator's error, the
+# box's centre and each side off by this sd as a share of its size (a person's boxes of one
+# container vary from frame to frame); 0: the rendered box (docs/simulator.md).
+annotate: {every_nth: 10, margin_s: 1.0, box_jitter: 0.0}
 
 episode:
   approach_s: [0.8, 1.4]

@@ -223,6 +223,36 @@ def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
         assert checked > 5
 
 
+def test_an_annotator_s_jitter_moves_the_boxes_and_nothing_else(sim_cfg: dict, tmp_path: Path):
+    """``annotate.box_jitter``: each box is the rendered one off by the annotator's error (its
+    own random stream), inside the image; the bag is byte for byte the one without it."""
+    settings, _ = settings_from_config(sim_cfg)
+    spec = EpisodeSpec("r", "bottle_half", "bottle", "half", 7, 10**18, "bottle_0l5")
+    exact = write_recording(spec, settings, tmp_path / "exact")
+    jitter = 0.08
+    drawn = write_recording(
+        spec, replace(settings, annotate_box_jitter=jitter), tmp_path / "jittered"
+    )
+    assert [f["frame_index"] for f in exact["frames"]] == [
+        f["frame_index"] for f in drawn["frames"]
+    ]
+    bag = "r/r_0.mcap"
+    assert (tmp_path / "exact" / bag).read_bytes() == (tmp_path / "jittered" / bag).read_bytes()
+    width, height = drawn["image_size"]
+    shifts = []
+    for a, b in zip(exact["frames"], drawn["frames"], strict=True):
+        (x, y, w, h), (u, v, s, t) = a["bbox"], b["bbox"]
+        assert u >= 0 and v >= 0 and u + s <= width + 1e-6 and v + t <= height + 1e-6
+        inside = [min(x, u, y, v), width - max(x + w, u + s), height - max(y + h, v + t)]
+        if min(inside) > 0:  # neither box clipped by the image's edge
+            shifts.append([(u + s / 2 - x - w / 2) / w, np.log(s / w)])
+    shifts = np.array(shifts)
+    assert len(shifts) > 10 and np.abs(shifts).max() > 0  # the boxes moved
+    # each draw's sd is 0.08: over these frames within a factor of 2 (and no wild box)
+    assert shifts.std(0).min() > 0.04 and shifts.std(0).max() < 0.16
+    assert np.abs(shifts).max() < 6 * jitter
+
+
 # --------------------------------------------------------------------------- physics
 
 
@@ -543,6 +573,7 @@ def test_a_camera_setting_left_out_is_named(sim_cfg: dict):
         ({"image_format": "bmp"}, "image_format must be one of"),
         ({"tactile": {"noise_sd": 1.0}}, r"tactile: unknown setting\(s\) \['noise_sd'\]"),
         ({"camera": {"fov": 90}}, r"camera: unknown setting\(s\) \['fov'\]"),
+        ({"annotate": {"box_jitter": -0.1}}, r"annotate.box_jitter must be a number in \[0, 0.5\)"),
     ],
 )
 def test_bad_settings_fail_naming_the_key(sim_cfg: dict, tmp_path: Path, override, message):

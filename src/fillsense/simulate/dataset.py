@@ -121,6 +121,12 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     every = cfg["annotate"]["every_nth"]
     if not isinstance(every, int) or every < 1:
         raise SimConfigError(f"annotate.every_nth must be an integer >= 1, got {every!r}")
+    jitter = cfg["annotate"].get("box_jitter", 0.0)
+    if isinstance(jitter, bool) or not isinstance(jitter, int | float) or not 0 <= jitter < 0.5:
+        raise SimConfigError(
+            f"annotate.box_jitter must be a number in [0, 0.5) (an annotator's error, sd as a "
+            f"share of the box's size; 0: the rendered box), got {jitter!r}"
+        )
     vision = dict(cfg["vision"])
     vision["renderer"] = _knobs(RendererKnobs, vision["renderer"], "vision.renderer")
     settings = SimSettings(
@@ -133,6 +139,7 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
         bag=dict(cfg["bag"]),
         annotate_every_nth=every,
         annotate_margin_s=float(cfg["annotate"]["margin_s"]),
+        annotate_box_jitter=float(jitter),
         episode=_knobs(EpisodeKnobs, cfg["episode"], "episode"),
         grip=_knobs(GripKnobs, cfg["grip"], "grip"),
         tactile=_knobs(TactileKnobs, cfg["tactile"], "tactile"),

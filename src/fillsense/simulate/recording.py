@@ -61,6 +61,7 @@ class SimSettings:
     bag: dict
     annotate_every_nth: int
     annotate_margin_s: float
+    annotate_box_jitter: float  # an annotator's error, sd as a share of the box's size
     episode: EpisodeKnobs
     grip: GripKnobs
     tactile: TactileKnobs
@@ -233,6 +234,23 @@ def _image_message(img_bgr: np.ndarray, fmt: str, quality: int, header: dict) ->
     return {"header": header, "format": name, "data": buf.tobytes()}
 
 
+def _annotated_box(box, jitter: float, rng: np.random.Generator, shape) -> tuple:
+    """The box a human annotator draws around the rendered one: its centre off by normal
+    noise of ``jitter`` times its width and height, each side scaled by a log-normal of the
+    same sd, clipped to the image. A person's boxes of one container vary from frame to
+    frame; exact boxes make every crop of a lift the same picture."""
+    if jitter <= 0:
+        return box
+    x, y, w, h = box
+    dx, dy, sw, sh = rng.normal(0.0, jitter, 4)
+    cx, cy = x + w * (0.5 + dx), y + h * (0.5 + dy)
+    w, h = w * np.exp(sw), h * np.exp(sh)
+    height, width = shape[:2]
+    x0, y0 = max(0.0, cx - w / 2), max(0.0, cy - h / 2)
+    x1, y1 = min(float(width), cx + w / 2), min(float(height), cy + h / 2)
+    return (x0, y0, max(1.0, x1 - x0), max(1.0, y1 - y0))
+
+
 def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> dict:
     """Simulate ``spec`` and write ``recordings_dir/<recording>/``. Returns the manifest row,
     the annotated frames and per-topic message counts."""
@@ -245,6 +263,8 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
     ids = s.tactile.sensor_ids
     held0, held1 = ep.motion.held
     margin = s.annotate_margin_s
+    # the annotator's hand: a stream of its own, so that no other draw of the episode moves
+    annotator = np.random.default_rng([spec.seed, 4])
 
     topics = s.topics
     events = [
@@ -284,7 +304,12 @@ def write_recording(spec: EpisodeSpec, s: SimSettings, recordings_dir: Path) -> 
                         {
                             "frame_index": annotated[i],
                             "stamp_ns": stamp,
-                            "bbox": [round(float(x), 2) for x in out.bbox],
+                            "bbox": [
+                                round(float(x), 2)
+                                for x in _annotated_box(
+                                    out.bbox, s.annotate_box_jitter, annotator, out.image.shape
+                                )
+                            ],
                         }
                     )
             elif name == "tactile":

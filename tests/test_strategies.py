@@ -309,6 +309,87 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
         torch.testing.assert_close(four[k], one[k], rtol=0, atol=1e-5)
 
 
+def test_mid_fusion_runs_its_frozen_nets_over_the_validation_rows_once():
+    """Each validation epoch of mid fusion evaluates the fusion net on the unimodal nets'
+    probabilities of the first epoch: the frozen nets run once per validation batch, and
+    every epoch's evaluation is the one a fresh pass gives (the same computation)."""
+    import functools
+
+    import lightning as L
+    from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
+
+    from fillsense.data import identity_collate
+    from fillsense.nets import build_mlp
+    from fillsense.strategies.inference import MidFusionInference
+    from fillsense.strategies.modules import MidFusionModule
+    from fillsense.strategies.stacking import FeatureSet
+
+    g = torch.Generator().manual_seed(0)
+    n, senses = 40, {"a": 4, "b": 6}
+    raw = [
+        {"a": torch.rand(4, generator=g), "b": torch.rand(6, generator=g), "label": i % 3}
+        for i in range(n)
+    ]
+
+    class Rows(torch.utils.data.Dataset):
+        def __len__(self):
+            return n
+
+        def __getitems__(self, idx):
+            return {
+                "a": torch.stack([raw[i]["a"] for i in idx]),
+                "b": torch.stack([raw[i]["b"] for i in idx]),
+                "label": torch.tensor([raw[i]["label"] for i in idx]),
+                "index": torch.tensor(idx),
+            }
+
+    L.seed_everything(0, verbose=False)
+    nets = {m: build_mlp(in_dim=d, num_classes=3, hidden=[5]) for m, d in senses.items()}
+    calls = {m: 0 for m in nets}
+    for m, net in nets.items():
+        net.register_forward_hook(lambda *_, m=m: calls.__setitem__(m, calls[m] + 1))
+    model = MidFusionInference(nets, build_mlp(in_dim=6, num_classes=3, hidden=[8]), 3)
+    evaluations = []
+
+    class Record(L.Callback):
+        def on_validation_batch_end(self, trainer, module, outputs, batch, batch_idx, *_):
+            with torch.no_grad():
+                evaluations.append((outputs.evaluation, module.model.evaluate(batch)))
+
+    module = MidFusionModule(
+        model, optimizer=functools.partial(torch.optim.Adam, lr=0.01), step_rows=8
+    )
+    features = FeatureSet(torch.rand(n, 6, generator=g), torch.randint(0, 3, (n,), generator=g))
+    train = DataLoader(
+        features,
+        batch_sampler=BatchSampler(SequentialSampler(features), 8, drop_last=False),
+        collate_fn=identity_collate,
+    )
+    val = DataLoader(
+        Rows(),
+        batch_sampler=BatchSampler(SequentialSampler(range(n)), 16, drop_last=False),
+        collate_fn=identity_collate,
+    )
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_epochs=3,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=[Record()],
+    )
+    trainer.fit(module, train_dataloaders=train, val_dataloaders=val)
+    # 3 validation batches a pass; the hooks also count each fresh pass of the callback
+    assert len(evaluations) == 3 * 3
+    assert calls == {"a": 3 + 3 * 3, "b": 3 + 3 * 3}
+    for held, fresh in evaluations:  # the same nets on the same rows: exactly the same
+        assert torch.equal(held.scores, fresh.scores)
+        for m in senses:
+            assert torch.equal(held.sense_probs[m], fresh.sense_probs[m])
+
+
 @pytest.mark.slow
 def test_fusion_defaults_follow_a_two_sense_dataset(tiny_cache_cfg, tmp_path):
     """Data with touch and joints only: soft_vote (default: every sense of the data) fuses

@@ -222,8 +222,12 @@ class MidFusionInference(Inference):
     def in_dim(senses: list[str], num_classes: int) -> int:
         return len(senses) * num_classes
 
-    def features(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        per = sense_probs(self.nets, batch)
+    def features(
+        self, batch: Batch, per: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The fusion net's input and each present sense's probabilities (``per``: those
+        already computed for this batch, ``sense_probs``)."""
+        per = sense_probs(self.nets, batch) if per is None else per
         n = batch_length(batch, self.senses)
         blocks = []
         for m in self.senses:
@@ -231,8 +235,8 @@ class MidFusionInference(Inference):
             blocks.append(where_present(per[m], batch, m, uniform) if m in per else uniform)
         return torch.cat(blocks, dim=1), per
 
-    def evaluate(self, batch: Batch) -> Evaluation:
-        feats, per = self.features(batch)
+    def evaluate(self, batch: Batch, per: dict[str, torch.Tensor] | None = None) -> Evaluation:
+        feats, per = self.features(batch, per)
         return scored(self.fusion(feats), per)
 
 

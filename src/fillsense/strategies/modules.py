@@ -22,6 +22,7 @@ from fillsense.strategies.inference import (
     keep_mask,
     missing_probs,
     paired,
+    sense_probs,
 )
 
 
@@ -165,8 +166,24 @@ class MidFusionModule(Classifier):
 
     model: MidFusionInference
 
+    def __init__(self, model: MidFusionInference, **kwargs) -> None:
+        super().__init__(model, **kwargs)
+        # each validation batch's unimodal probabilities, with its rows: (index, per sense)
+        self._sense_probs: dict[tuple[int, int], tuple[torch.Tensor, dict]] = {}
+
     def train_logits(self, batch: Batch) -> torch.Tensor:
         return self.model.fusion(batch["features"])
+
+    def validation_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> Validated:
+        # The unimodal nets are frozen, so their probabilities of a validation batch are the
+        # same every epoch: each batch's are computed in the first epoch only (the CNN's
+        # forward over the validation rows was most of a mid fusion run's validation).
+        key = (dataloader_idx, batch_idx)
+        held = self._sense_probs.get(key)
+        if held is None or not torch.equal(held[0], batch["index"]):
+            held = (batch["index"], sense_probs(self.model.nets, batch))
+            self._sense_probs[key] = held
+        return Validated(self.model.evaluate(batch, held[1]), batch["label"], batch["index"])
 
     def dropped(self, batch: Batch) -> Batch:
         # a dropped sense's block of probabilities is what a missing sense gives

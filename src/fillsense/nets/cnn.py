@@ -16,7 +16,13 @@ def conv_stack(
 ) -> tuple[nn.Sequential, int]:
     layers: list[nn.Module] = []
     for _ in range(blocks):
-        layers += [nn.Conv2d(in_channels, channels, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2)]
+        # In place: a conv's backward does not read its output, and the ReLU's reads its own;
+        # the same values with one image-sized tensor less to write each block.
+        layers += [
+            nn.Conv2d(in_channels, channels, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(2),
+        ]
         in_channels = channels
     side = image_size // 2**blocks
     return nn.Sequential(*layers, nn.Flatten()), channels * side * side

@@ -256,6 +256,20 @@ def test_wrong_input_says_what_to_do(tiny_cache_cfg, tmp_path):
     assert "soft_vote" in proc.stderr
 
 
+def _bare_trainer(**kwargs):
+    """A CPU Trainer that writes nothing: no logger, checkpoint, progress bar or summary."""
+    import lightning as L
+
+    return L.Trainer(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        **kwargs,
+    )
+
+
 def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
     """Reading 4 batches at once and stepping through them is the same training as one
     batch per Lightning step: the same weights after two epochs (the last read is short)."""
@@ -286,14 +300,7 @@ def test_batches_per_read_gives_the_same_updates_as_one_batch_per_step():
             batch_sampler=BatchSampler(EpochShuffle(len(ds), 3), 5 * per_read, drop_last=False),
             collate_fn=identity_collate,
         )
-        trainer = L.Trainer(
-            accelerator="cpu",
-            max_epochs=2,
-            logger=False,
-            enable_checkpointing=False,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-        )
+        trainer = _bare_trainer(max_epochs=2)
         trainer.fit(module, train_dataloaders=loader)
         assert trainer.global_step == 2 * 41  # optimizer steps, whatever the reads
         return {k: v.clone() for k, v in module.model.fusion.state_dict().items()}
@@ -370,16 +377,7 @@ def test_mid_fusion_runs_its_frozen_nets_over_the_validation_rows_once():
         batch_sampler=BatchSampler(SequentialSampler(range(n)), 16, drop_last=False),
         collate_fn=identity_collate,
     )
-    trainer = L.Trainer(
-        accelerator="cpu",
-        max_epochs=3,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        callbacks=[Record()],
-    )
+    trainer = _bare_trainer(max_epochs=3, num_sanity_val_steps=0, callbacks=[Record()])
     trainer.fit(module, train_dataloaders=train, val_dataloaders=val)
     # 3 validation batches a pass; the hooks also count each fresh pass of the callback
     assert len(evaluations) == 3 * 3

@@ -382,10 +382,14 @@ def test_mid_fusion_runs_its_frozen_nets_over_the_validation_rows_once():
     # 3 validation batches a pass; the hooks also count each fresh pass of the callback
     assert len(evaluations) == 3 * 3
     assert calls == {"a": 3 + 3 * 3, "b": 3 + 3 * 3}
-    for held, fresh in evaluations:  # the same nets on the same rows: exactly the same
-        assert torch.equal(held.scores, fresh.scores)
+    # The held probabilities were computed in Lightning's validation loop (inference mode),
+    # the fresh ones under no_grad, so another CPU may take another kernel path: compared
+    # to float32 rounding (atol 1e-6), not bit for bit. Another batch's probabilities (a
+    # stale or misplaced entry) differ by up to 0.05 here (0.01 on average).
+    for held, fresh in evaluations:
+        torch.testing.assert_close(held.scores, fresh.scores, rtol=0, atol=1e-6)
         for m in senses:
-            assert torch.equal(held.sense_probs[m], fresh.sense_probs[m])
+            torch.testing.assert_close(held.sense_probs[m], fresh.sense_probs[m], rtol=0, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -79,10 +79,9 @@ def test_held_out_lifts_get_the_verdict_the_data_allows(known_answer, tmp_path):
     assert [r["recording"] for r in results] == held_out
     right = [r["verdict"]["mean_probability"]["class"] == labels[r["recording"]] for r in results]
     majority = [r["verdict"]["majority"]["class"] == labels[r["recording"]] for r in results]
-    print("known answer, per lift: bayes", bayes, "frames", frames, right, majority)
-    assert bayes >= 0.95  # the data allows it
+    assert bayes >= 0.95, bayes  # the data allows it
     # 9 held-out lifts of ~100 frames each, most frames right: one wrong verdict is slack
-    assert right.count(False) <= 1 and majority.count(False) <= 1, (right, majority, bayes)
+    assert right.count(False) <= 1 and majority.count(False) <= 1, (right, majority, frames)
 
 
 @pytest.mark.slow

@@ -93,7 +93,7 @@ timing:
 # COCO boxes for every 10th frame near the held phase. box_jitter: an annotator's error, the
 # box's centre and each side off by this sd as a share of its size (a person's boxes of one
 # container vary from frame to frame); 0: the rendered box (docs/simulator.md).
-annotate: {every_nth: 10, margin_s: 1.0, box_jitter: 0.0}
+annotate: {every_nth: 10, margin_s: 1.0, box_jitter: 0.08}
 
 episode:
   approach_s: [0.8, 1.4]
@@ -171,8 +171,9 @@ proprio:
 vision:
   light_gain: [0.9, 1.1]             # per episode: one lab, its lamps and the daylight
   light_tint_sd: 0.02
-  flicker: 0.2                        # frame to frame
-  water_line_visibility: [0.5, 1.0]   # per-episode lighting of the water line and tint (scales
+  flicker: 0.5                        # frame to frame: the exposure hunting as the arm moves
+                                      #   through the view (gain x 1 +- this, at 0.7 Hz)
+  water_line_visibility: [0.6, 1.0]   # per-episode lighting of the water line and tint (scales
                                       # the renderer's water_tint_alpha and line contrast)
   visibility_swing: 0.4               # how much it changes as the bottle moves
   hold_tilt_rad: 0.06
@@ -180,8 +181,8 @@ vision:
   # (normal force / containers.*.stiffness) at the hold's median force.
   renderer:
     bottle_alpha: 0.15
-    water_tint_alpha: 0.35           # how much water shows through the bottle
-    water_line_contrast: 0.6
+    water_tint_alpha: 0.6            # how much water shows through the bottle
+    water_line_contrast: 0.9
     specular: 0.5
     noise_sigma: 12.0
     n_clutter: 3

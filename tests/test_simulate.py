@@ -188,21 +188,20 @@ def test_coco_boxes_lie_in_the_image_and_name_real_frames(tiny_dataset: Path):
     assert len(inside) >= 0.9 * (int(held["held_end_ns"]) - int(held["held_start_ns"])) / 1e9 * 3
 
 
-def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
-    """Re-render annotated frames with the container mask: the box covers every pixel."""
+def test_boxes_cover_the_rendered_container(sim_cfg: dict, tmp_path: Path):
+    """Re-render annotated frames with the container mask: without an annotator's error
+    (``annotate.box_jitter=0``) the box covers every pixel of the container."""
     settings, classes = settings_from_config(sim_cfg)
+    settings = replace(settings, annotate_box_jitter=0.0)
     specs = episode_specs(
         classes,
         sim_cfg["scale"]["episodes_per_class"],
         sim_cfg["seed"],
         instances_of(settings.containers),
     )
-    coco = json.loads((tiny_dataset / "annotations.json").read_text())
-    boxes = {
-        (im["recording"], im["stamp_ns"]): a["bbox"]
-        for im, a in zip(coco["images"], coco["annotations"], strict=True)
-    }
-    for spec in specs[:4]:
+    for spec in {s.container: s for s in reversed(specs)}.values():  # one of each kind
+        written = write_recording(spec, settings, tmp_path / spec.recording)
+        boxes = {f["stamp_ns"]: f["bbox"] for f in written["frames"]}
         ep = Episode(spec, settings)
         renderer = SceneRenderer(
             camera=FisheyeCamera(**settings.camera),
@@ -211,7 +210,7 @@ def test_boxes_cover_the_rendered_container(sim_cfg: dict, tiny_dataset: Path):
         )
         checked = 0
         for i, t in enumerate(ep.stamps["image"]):
-            key = (spec.recording, int(ep.stamp_ns["image"][i]))
+            key = int(ep.stamp_ns["image"][i])
             if key not in boxes:
                 continue
             out = renderer.render(ep.look, ep.frame_state(float(t)), with_mask=True)
@@ -228,8 +227,8 @@ def test_an_annotator_s_jitter_moves_the_boxes_and_nothing_else(sim_cfg: dict, t
     own random stream), inside the image; the bag is byte for byte the one without it."""
     settings, _ = settings_from_config(sim_cfg)
     spec = EpisodeSpec("r", "bottle_half", "bottle", "half", 7, 10**18, "bottle_0l5")
-    exact = write_recording(spec, settings, tmp_path / "exact")
-    jitter = 0.08
+    exact = write_recording(spec, replace(settings, annotate_box_jitter=0.0), tmp_path / "exact")
+    jitter = 0.12  # another than the default's
     drawn = write_recording(
         spec, replace(settings, annotate_box_jitter=jitter), tmp_path / "jittered"
     )
@@ -248,8 +247,8 @@ def test_an_annotator_s_jitter_moves_the_boxes_and_nothing_else(sim_cfg: dict, t
             shifts.append([(u + s / 2 - x - w / 2) / w, np.log(s / w)])
     shifts = np.array(shifts)
     assert len(shifts) > 10 and np.abs(shifts).max() > 0  # the boxes moved
-    # each draw's sd is 0.08: over these frames within a factor of 2 (and no wild box)
-    assert shifts.std(0).min() > 0.04 and shifts.std(0).max() < 0.16
+    # each draw's sd is the jitter: over these frames within a factor of 2 (and no wild box)
+    assert shifts.std(0).min() > jitter / 2 and shifts.std(0).max() < 2 * jitter
     assert np.abs(shifts).max() < 6 * jitter
 
 

@@ -2,12 +2,13 @@
 # Containers it has never seen: every strategy with whole container instances held out, by
 # 3-fold cross-validation over the instances (each fold holds out one instance of every
 # container kind and trains on the others; each instance held out once) x 3 seeds, under the
-# demo's recipe (the paper's nets and epochs, 64 px, 2-fold cross-fit stacking), so that its
+# demo's recipe (the paper's nets and epochs, the CNN's doubled: unimodal=paper_demo; 64 px,
+# 2-fold cross-fit stacking), so that its
 # runs pool with make demo's two protocols into one headline:
 #   python -m fillsense.report outputs/sweeps/unseen --with outputs/sweeps/demo
 # (make unseen runs both and that report). The default recipe: add unimodal=selected.
 defaults:
-  - override /unimodal: paper
+  - override /unimodal: paper_demo
   - override /hydra/launcher: joblib
 
 experiment_name: unseen

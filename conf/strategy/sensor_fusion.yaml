@@ -16,7 +16,10 @@ net:
   dense_arms: joint       # the paper's one arm over the vector senses; per_sense: one each
   join: 100
   head: [100, 100, 100]
-epochs: 10
+# The paper gives none. 10, its CNN's, stop the conv arm while it is still learning on the
+# default simulated data (lifts held out, seeds 0-2: 60.4 % at 10 epochs, 71.6 at 20;
+# docs/measurements.md, 2026-12-21), as the sense-dropout recipes found with an arm per sense.
+epochs: 20
 batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
 sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)

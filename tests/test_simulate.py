@@ -573,6 +573,7 @@ def test_a_camera_setting_left_out_is_named(sim_cfg: dict):
         ({"tactile": {"noise_sd": 1.0}}, r"tactile: unknown setting\(s\) \['noise_sd'\]"),
         ({"camera": {"fov": 90}}, r"camera: unknown setting\(s\) \['fov'\]"),
         ({"annotate": {"box_jitter": -0.1}}, r"annotate.box_jitter must be a number in \[0, 0.5\)"),
+        ({"vision": {"flicker": 1.2}}, r"vision.flicker must be a number in \[0, 1.0\)"),
     ],
 )
 def test_bad_settings_fail_naming_the_key(sim_cfg: dict, tmp_path: Path, override, message):

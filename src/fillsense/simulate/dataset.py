@@ -65,6 +65,13 @@ def _knobs(cls, cfg: dict, key: str):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
 
 
+def _number_below(value, key: str, high: float, meaning: str) -> float:
+    """``value`` as a float in [0, ``high``), or a SimConfigError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < high:
+        raise SimConfigError(f"{key} must be a number in [0, {high}) ({meaning}), got {value!r}")
+    return float(value)
+
+
 def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     """Validate the composed config (a plain dict) and build what the workers need."""
     scale = cfg["scale"]
@@ -121,13 +128,15 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
     every = cfg["annotate"]["every_nth"]
     if not isinstance(every, int) or every < 1:
         raise SimConfigError(f"annotate.every_nth must be an integer >= 1, got {every!r}")
-    jitter = cfg["annotate"].get("box_jitter", 0.0)
-    if isinstance(jitter, bool) or not isinstance(jitter, int | float) or not 0 <= jitter < 0.5:
-        raise SimConfigError(
-            f"annotate.box_jitter must be a number in [0, 0.5) (an annotator's error, sd as a "
-            f"share of the box's size; 0: the rendered box), got {jitter!r}"
-        )
+    jitter = _number_below(
+        cfg["annotate"].get("box_jitter", 0.0),
+        "annotate.box_jitter",
+        0.5,
+        "an annotator's error, sd as a share of the box's size; 0: the rendered box",
+    )
     vision = dict(cfg["vision"])
+    # the light's gain swings by 1 +- flicker: at 1 or more a frame goes black or negative
+    _number_below(vision["flicker"], "vision.flicker", 1.0, "the light's gain swings by 1 +- this")
     vision["renderer"] = _knobs(RendererKnobs, vision["renderer"], "vision.renderer")
     settings = SimSettings(
         containers=containers,
@@ -139,7 +148,7 @@ def settings_from_config(cfg: dict) -> tuple[SimSettings, list[ClassSpec]]:
         bag=dict(cfg["bag"]),
         annotate_every_nth=every,
         annotate_margin_s=float(cfg["annotate"]["margin_s"]),
-        annotate_box_jitter=float(jitter),
+        annotate_box_jitter=jitter,
         episode=_knobs(EpisodeKnobs, cfg["episode"], "episode"),
         grip=_knobs(GripKnobs, cfg["grip"], "grip"),
         tactile=_knobs(TactileKnobs, cfg["tactile"], "tactile"),

@@ -45,7 +45,7 @@ class FrameState:
     grasp: str  # "side" | "top"
     grasp_height: float  # m above the container base where the fingers touch
     gripping: bool  # fingers in contact: the dent shows
-    light_gain: float  # global brightness, ~0.6..1.4
+    light_gain: float  # global brightness: the episode's (0.9..1.1) x 1 +- flicker (0.5)
     light_tint: tuple[float, float, float]  # per-channel BGR gain, ~0.9..1.1
     water_line_visibility: float  # 0..1: how much the water line and tint show
 

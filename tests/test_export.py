@@ -38,7 +38,9 @@ KINDS = [
     ("mid_fold_mean", "mid_fusion", ["stacking.evaluate_with=fold_mean"]),
     ("sensor_fusion", "sensor_fusion", []),
     ("temporal", "temporal", []),
+    ("temporal_mid", "temporal_mid", []),
 ]
+SEQUENTIAL = ("temporal", "temporal_mid")
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +113,7 @@ def test_onnx_and_torchscript_give_the_torch_path(runs, name, tmp_path):
         assert [s["name"] for s in meta["senses"]] == trained.modalities
         assert meta["run"]["key"] and meta["run"]["strategy"] == trained.info["strategy"]
         assert meta["data"]["held"]["method"] and meta["data"]["preprocess"]["image_size"]
-        assert meta["sequential"] == (name == "temporal")
+        assert meta["sequential"] == (name in SEQUENTIAL)
         _compare(trained, values, lifts, ExportedModel(tmp_path / fmt))
 
 
@@ -174,7 +176,7 @@ def test_the_stream_gives_what_causal_ingestion_and_the_torch_path_give(runs, na
     np.testing.assert_allclose(got, want, rtol=0, atol=TOLERANCE)
     assert [v.samples for v in verdicts] == list(range(1, len(verdicts) + 1))
     last = verdicts[-1]
-    assert last.rule == ("own" if name == "temporal" else "majority")
+    assert last.rule == ("own" if name in SEQUENTIAL else "majority")
     assert (
         last.log_prob == trained.class_names[int(np.log(np.maximum(want, 1e-12)).sum(0).argmax())]
     )

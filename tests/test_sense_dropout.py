@@ -23,7 +23,7 @@ from fillsense.strategies.inference import (
     paired,
     present_key,
 )
-from fillsense.strategies.modules import Classifier, MidFusionModule
+from fillsense.strategies.modules import Classifier, MidFusionModule, SensorFusionModule
 from fillsense.strategies.voting import VOTE_RULES
 
 # Two paths to the same numbers (other batch shapes): float32 sums in another order.
@@ -40,7 +40,7 @@ def test_a_keep_mask_keeps_each_sense_at_its_rate_and_at_least_one():
     assert keep_mask(50, 3, 0.0).all()
 
 
-def _sensor_fusion() -> SensorFusionInference:
+def _sensor_fusion(**net) -> SensorFusionInference:
     torch.manual_seed(0)
     net = build_sensor_fusion(
         dims={"proprio": (6,), "tactile": (4,)},
@@ -52,6 +52,7 @@ def _sensor_fusion() -> SensorFusionInference:
         arm=[8],
         join=8,
         head=[8],
+        **net,
     )
     return SensorFusionInference(net, ["proprio", "tactile"], {"proprio": (6,), "tactile": (4,)})
 
@@ -163,11 +164,69 @@ def test_a_paired_loss_is_the_mean_of_the_whole_and_the_dropped_batch():
         Classifier(model, sense_dropout=0.5, sense_dropout_mode="both")
 
 
+def test_sense_heads_leave_the_nets_weights_and_output_as_they_were():
+    without = _sensor_fusion(dense_arms="per_sense")
+    with_heads = _sensor_fusion(dense_arms="per_sense", sense_heads=True)
+    own = with_heads.net.state_dict()
+    assert sorted(own) == sorted(
+        [
+            *without.net.state_dict(),
+            *(f"sense_heads.{m}.{p}" for m in ("proprio", "tactile") for p in ("weight", "bias")),
+        ]
+    )
+    for k, v in without.net.state_dict().items():  # the same draws, in the same order
+        assert torch.equal(own[k], v), k
+    torch.manual_seed(4)
+    batch = {"proprio": torch.randn(9, 6), "tactile": torch.randn(9, 4)}
+    logits, per_sense = with_heads.sense_logits(batch)
+    assert torch.equal(logits, without.logits(batch))  # the same computation
+    assert sorted(per_sense) == ["proprio", "tactile"]
+    assert all(z.shape == (9, 3) for z in per_sense.values())
+    with pytest.raises(ValueError, match="sense heads need an arm per sense"):
+        _sensor_fusion(sense_heads=True)  # the joint arm: the two senses share it
+
+
+def test_the_sense_heads_loss_counts_each_sense_where_it_is_present():
+    model = _sensor_fusion(dense_arms="per_sense", sense_heads=True)
+    module = SensorFusionModule(model, sense_loss=0.4, sense_dropout=0.5)
+    module.on_train_epoch_start()
+    torch.manual_seed(3)
+    batch = {
+        "proprio": torch.randn(40, 6),
+        "tactile": torch.randn(40, 4),
+        "label": torch.randint(0, 3, (40,)),
+    }
+    torch.manual_seed(0)
+    loss = module.train_loss(batch)
+    torch.manual_seed(0)  # the same masks
+    dropped = drop_senses(batch, model.senses, 0.5)
+    logits, per_sense = model.sense_logits(dropped)
+    own = []
+    for m in ("proprio", "tactile"):
+        rows = dropped[present_key(m)]
+        assert 0 < rows.sum() < 40
+        own.append(nn.functional.cross_entropy(per_sense[m][rows], batch["label"][rows]))
+    expected = nn.functional.cross_entropy(logits, batch["label"]) + 0.4 * torch.stack(own).mean()
+    # a masked sum over the rows against a mean over the selected ones: TOL
+    torch.testing.assert_close(loss, expected, rtol=0, atol=TOL)
+    # without the weight the loss is the fused output's alone, as Classifier's
+    plain = SensorFusionModule(model, sense_loss=0.0)
+    plain.on_train_epoch_start()
+    torch.testing.assert_close(
+        plain.train_loss(batch),
+        nn.functional.cross_entropy(model.logits(batch), batch["label"]),
+        rtol=0,
+        atol=0,
+    )
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
         ("strategy.sense_dropout=1.0", r"strategy.sense_dropout must be a probability in \[0, 1\)"),
         ("strategy.sense_dropout_mode=both", r"strategy.sense_dropout_mode must be one of"),
+        ("strategy.sense_loss=-1", r"strategy.sense_loss must be a number >= 0"),
+        ("strategy.sense_loss=0.3", r"set strategy.net.dense_arms=per_sense"),
     ],
 )
 def test_a_bad_sense_dropout_is_named(tiny_cache_cfg, tmp_path, override, message):
@@ -178,23 +237,37 @@ def test_a_bad_sense_dropout_is_named(tiny_cache_cfg, tmp_path, override, messag
 
 @pytest.mark.slow
 def test_sensor_fusion_trains_with_sense_dropout(tiny_cache_cfg, tmp_path):
-    """The same seed with and without dropout: other training (the masks reach the net),
-    both runs finish and say their setting."""
+    """The same seed with and without dropout, and the robot's preset (strategy=robust_fusion:
+    per-sense arms, paired dropout, sense heads): other training (the masks and the heads'
+    loss reach the net), every run finishes and says its setting."""
     acc = {}
-    for p, mode in ((0.0, "replace"), (0.5, "replace"), (0.5, "paired")):
-        cfg = train_config(
-            tiny_cache_cfg,
-            tmp_path / "store",
-            "sensor_fusion",
-            [
-                "modalities=[tactile,proprio]",
+    settings = [
+        ("sensor_fusion", 0.0, "replace", 0.0),
+        ("sensor_fusion", 0.5, "replace", 0.0),
+        ("sensor_fusion", 0.5, "paired", 0.0),
+        ("robust_fusion", 0.3, "paired", 0.1),  # its own settings
+    ]
+    for strategy, p, mode, w in settings:
+        own = (
+            []
+            if strategy == "robust_fusion"
+            else [
                 f"strategy.sense_dropout={p}",
                 f"strategy.sense_dropout_mode={mode}",
-            ],
+            ]
         )
-        run(cfg, tmp_path / f"{p}{mode}")
-        m = json.loads((tmp_path / f"{p}{mode}" / "metrics.json").read_text())
+        cfg = train_config(
+            tiny_cache_cfg, tmp_path / "store", strategy, ["modalities=[tactile,proprio]", *own]
+        )
+        out = tmp_path / f"{strategy}{p}{mode}"
+        run(cfg, out)
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["strategy"] == strategy
         assert m["config"]["strategy.sense_dropout"] == p
         assert m["config"]["strategy.sense_dropout_mode"] == mode
-        acc[p, mode] = (tmp_path / f"{p}{mode}" / "predictions.csv").read_text()
-    assert len(set(acc.values())) == 3
+        assert m["config"]["strategy.sense_loss"] == w
+        assert m["config"]["strategy.net.dense_arms"] == (
+            "per_sense" if strategy == "robust_fusion" else "joint"
+        )
+        acc[strategy, p, mode] = (out / "predictions.csv").read_text()
+    assert len(set(acc.values())) == 4

@@ -174,6 +174,25 @@ def test_the_loader_of_lifts_serves_each_lift_whole_in_time_order(tiny_cache_cfg
     assert not np.array_equal(seen[0], seen[1])  # another shuffle of the lifts per epoch
 
 
+def test_the_shuffled_loader_of_lifts_deals_them_interleaved_by_class(tiny_cache_cfg):
+    # split=sample: its training rows hold both lifts of each class (a recording split holds
+    # one, and any order would pass); drawn at random, one of each class in the first
+    # batch is 2^7 / C(14, 7) = 3.7 % likely per epoch
+    split = {**tiny_cache_cfg["split"], "method": "sample"}
+    dm = build_datamodule({**tiny_cache_cfg, "split": split})
+    dm.setup("fit")
+    rows = dm.train_rows
+    classes = len(np.unique(dm.labels[rows]))
+    assert classes >= 3 and len(dm.lifts(rows)) == 2 * classes
+    for epoch in (0, 1):
+        loader = dm.loader(rows, shuffle=True, batch_size=classes, lifts=True)
+        loader.batch_sampler.sampler.set_epoch(epoch)
+        first = next(iter(loader))
+        per_lift = [int(first["label"][first[LIFT_KEY] == i][0]) for i in first[LIFT_KEY].unique()]
+        # the first round holds one lift of every class (StratifiedShuffle)
+        assert sorted(per_lift) == sorted(np.unique(dm.labels[rows]).tolist())
+
+
 def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
     from fillsense.data.datamodule import StratifiedShuffle
 
@@ -193,6 +212,12 @@ def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
     assert epochs[0] == epochs[2] and epochs[0] != epochs[1]  # by (seed, epoch) only
 
 
+QUICK_NETS = ["unimodal=paper", "unimodal.tactile.epochs=3", "unimodal.proprio.epochs=3"]
+# The two sequential kinds: over the sensor fusion net, and over mid fusion's.
+SEQUENTIAL = ["temporal", "temporal_mid"]
+
+
+@pytest.mark.parametrize("strategy", SEQUENTIAL)
 @pytest.mark.parametrize(
     ("override", "message"),
     [
@@ -202,9 +227,9 @@ def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
     ],
 )
 def test_the_temporal_strategy_refuses_what_splits_a_lift(
-    tiny_cache_cfg, tmp_path, override, message
+    tiny_cache_cfg, tmp_path, strategy, override, message
 ):
-    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "temporal", [override])
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", strategy, [override])
     with pytest.raises(StrategyError, match=message):
         run(cfg, tmp_path / "r")
 
@@ -223,25 +248,32 @@ def _per_lift(run_dir) -> dict[str, bool]:
 
 
 @pytest.mark.slow
-def test_the_temporal_strategy_reaches_the_per_lift_bayes_accuracy(known_answer, tmp_path):
+@pytest.mark.parametrize("strategy", SEQUENTIAL)
+def test_the_temporal_strategy_reaches_the_per_lift_bayes_accuracy(
+    known_answer, tmp_path, strategy
+):
     """Frames drawn i.i.d. given the class: the per-lift Bayes accuracy is near 100 %, and the
     temporal model's own verdicts, pooled over the validation lifts of seeds 0-2, reach 95 %."""
     right, bayes, data = [], [], known_answer["data"]
+    # temporal mid fusion stacks unimodal nets: the paper's fixed epochs, in-sample (the
+    # default recipe's selection on these long lifts is minutes of the suite per seed)
+    own = [] if strategy == "temporal" else [*QUICK_NETS, "stacking=in_sample"]
     for seed in range(3):
         split = ["data.split.method=recording", f"seed={seed}"]
         bayes.append(knownanswer.lifts_held_out_bayes_accuracy(data, seed, ["proprio", "tactile"]))
-        cfg = known_answer_config(known_answer, "temporal", ["~logger", *split, *QUICK])
+        cfg = known_answer_config(known_answer, strategy, ["~logger", *split, *QUICK, *own])
         m = run(cfg, tmp_path / str(seed))
         assert m["sequential"] is True and m["lifts_held_out"] is True
         right += _per_lift(tmp_path / str(seed)).values()
-    print("known answer, per lift: bayes", bayes, "temporal", np.mean(right), len(right))
+    print("known answer, per lift: bayes", bayes, strategy, np.mean(right), len(right))
     assert min(bayes) >= 0.95  # the data allows it
     assert np.mean(right) >= 0.95, (np.mean(right), len(right))
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("strategy", SEQUENTIAL)
 def test_a_temporal_run_is_predicted_reported_and_corrupted_like_the_rest(
-    tiny_cache_cfg, tiny_dataset, tmp_path
+    tiny_cache_cfg, tiny_dataset, tmp_path, strategy
 ):
     from fillsense.apps.predict import predict
     from fillsense.apps.report import report
@@ -249,18 +281,18 @@ def test_a_temporal_run_is_predicted_reported_and_corrupted_like_the_rest(
     from fillsense.rundir.load import load_run
 
     sweep = tmp_path / "sweep"
-    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "temporal", ["data.split.method=recording"])
-    m = run(cfg, sweep / "temporal")
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", strategy, ["data.split.method=recording"])
+    m = run(cfg, sweep / strategy)
     assert m["sequential"] is True
-    loaded = load_run(sweep / "temporal")
-    split = json.loads((sweep / "temporal" / "split.json").read_text())
+    loaded = load_run(sweep / strategy)
+    split = json.loads((sweep / strategy / "split.json").read_text())
     bag = next(
         p for p in (tiny_dataset / "recordings").iterdir() if p.name == split["val_recordings"][0]
     )
     (result,) = predict(loaded, [bag], tiny_dataset / "annotations.json")
     own = result["verdict"]["own"]
     # the verdict of a recording predicted alone is its last sample's, as in validation
-    with open(sweep / "temporal" / "predictions.csv", newline="") as f:
+    with open(sweep / strategy / "predictions.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["recording"] == result["recording"]]
     last = max(rows, key=lambda r: int(r["stamp_ns"]))
     assert own["class"] == last["pred"]

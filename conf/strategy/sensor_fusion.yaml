@@ -24,3 +24,4 @@ batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)
 sense_dropout: 0.0          # per training sample, each sense dropped with this probability (>= 1 kept)
 sense_dropout_mode: replace   # the sample seen dropped; paired: whole and dropped in the same step
+sense_loss: 0.0             # > 0: a head on each sense's arm, its loss weighted so (needs per_sense arms)

@@ -138,9 +138,8 @@ class LiftBatches(Sampler[list[int]]):
     class), when shuffled: in the order of ``StratifiedShuffle``, so a batch of as many lifts
     as classes holds one of each. The rows of a lift are correlated and hold one class: a
     batch of a few random lifts misses classes, and each step pulls the net towards those it
-    holds (batches of 8 random lifts trained a frame encoder 2.3 points below one trained on
-    class-interleaved batches, docs/measurements.md). Lightning sets the epoch through
-    ``.sampler``, as it does for a DataLoader's batch sampler."""
+    holds. Lightning sets the epoch through ``.sampler``, as it does for a DataLoader's batch
+    sampler."""
 
     def __init__(
         self,
@@ -344,8 +343,22 @@ class FillDataModule(L.LightningDataModule):
         self, rows: np.ndarray, modalities: list[str] | None = None, lifts: bool = False
     ) -> CachedSamples:
         arrays = {m: a for m, a in self.arrays.items() if modalities is None or m in modalities}
-        lift = np.unique(self.recordings, return_inverse=True)[1] if lifts else None
+        lift = self.lift_ids() if lifts else None
         return CachedSamples(arrays, self.labels, rows, self.norm, self.config.images, lift)
+
+    def lift_ids(self) -> np.ndarray:
+        """Each cache row's lift id (``LIFT_KEY``): its recording's place among them."""
+        return np.unique(self.recordings, return_inverse=True)[1]
+
+    def lift_batches(self, rows: np.ndarray, shuffle: bool, lifts_per_batch: int) -> LiftBatches:
+        """Batches of the positions in ``rows`` (of a dataset over them) of ``lifts_per_batch``
+        whole lifts each, in time order; shuffled, interleaved by class."""
+        rows = np.asarray(rows)
+        sorter = np.argsort(rows)
+        lifts = self.lifts(rows)
+        per_lift = [sorter[np.searchsorted(rows, lift, sorter=sorter)] for lift in lifts]
+        classes = self.labels[[int(lift[0]) for lift in lifts]]  # a lift holds one class
+        return LiftBatches(per_lift, shuffle, lifts_per_batch, self.seed, classes)
 
     def lifts(self, rows: np.ndarray) -> list[np.ndarray]:
         """``rows`` dealt into lifts: each lift's cache rows in time order, the lifts in the
@@ -373,15 +386,10 @@ class FillDataModule(L.LightningDataModule):
         if lifts:
             if batch_size is None:
                 raise ValueError("a loader of whole lifts needs batch_size: lifts per batch")
-            rows = np.asarray(rows)
-            sorter = np.argsort(rows)
-            per_lift = [
-                sorter[np.searchsorted(rows, lift, sorter=sorter)] for lift in self.lifts(rows)
-            ]
             return DataLoader(
                 self.dataset(rows, modalities, lifts=True),
                 num_workers=self.num_workers,
-                batch_sampler=LiftBatches(per_lift, shuffle, batch_size, self.seed),
+                batch_sampler=self.lift_batches(rows, shuffle, batch_size),
                 collate_fn=identity_collate,
                 pin_memory=self.pin_memory,
                 persistent_workers=self.num_workers > 0,

@@ -5,6 +5,11 @@ from torch import nn
 from torch.nn.utils.rnn import pad_sequence
 
 from fillsense.nets.fusion import SensorFusionNet
+from fillsense.nets.mlp import build_mlp
+
+# A batch of samples as the frame encoder takes it: the senses by name (the sensor fusion
+# net) or one tensor (mid fusion's net, on the unimodal probabilities).
+Frames = dict[str, torch.Tensor] | torch.Tensor
 
 
 def lift_lengths(lift: torch.Tensor | None, n: int) -> list[int]:
@@ -21,24 +26,21 @@ def lift_lengths(lift: torch.Tensor | None, n: int) -> list[int]:
     return counts.tolist()
 
 
-class TemporalFusionNet(nn.Module):
-    """A lift as a sequence. Each sample's senses go through a frame encoder (the sensor
-    fusion net: an arm per sense, joined), whose class log-probabilities are that sample's
-    own evidence. The scores after sample t read samples 1..t of its lift only (causal, so
-    a prefix's scores are the verdict an online robot has at that time): the running mean of
-    the evidence, plus a GRU's correction (``hidden`` units, ``layers`` deep; 0 units: none)
-    that reads the evidence in time order, for what unfolds over the lift (the load building
-    up, slosh, the grip settling). The GRU reads the evidence, not the frame's features: a
-    few numbers per step leave it little room to memorise the training lifts. Its output
-    layer starts at zero: untrained, it leaves the accumulated evidence (the report's
-    log_prob rule) and learns only what improves on it."""
+class TemporalNet(nn.Module):
+    """A lift as a sequence over a frame encoder (``frame``: a sample's input to its class
+    logits, that sample's own evidence). The scores after sample t read samples 1..t of its
+    lift only (causal, so a prefix's scores are the verdict an online robot has at that
+    time): the running mean of the evidence, plus a GRU's correction (``hidden`` units,
+    ``layers`` deep; 0 units: none) that reads the evidence in time order, for what unfolds
+    over the lift (the load building up, slosh, the grip settling). The GRU reads the
+    evidence, not the frame's features: a few numbers per step leave it little room to
+    memorise the training lifts. Its output layer starts at zero: untrained, it leaves the
+    accumulated evidence (the report's log_prob rule) and learns only what improves on it."""
 
-    def __init__(self, *, num_classes: int, hidden: int, layers: int, **frame) -> None:
-        """``frame``: the frame encoder's keywords (``SensorFusionNet``'s: dims, images and
-        its hyperparameters)."""
+    def __init__(self, frame: nn.Module, *, num_classes: int, hidden: int, layers: int) -> None:
         super().__init__()
         self.num_classes = num_classes
-        self.frame = SensorFusionNet(num_classes=num_classes, **frame)
+        self.frame = frame
         if hidden < 0 or (hidden and layers < 1):
             raise ValueError(
                 f"the temporal net's GRU: strategy.net.hidden must be >= 0 (0: no GRU) and "
@@ -52,15 +54,13 @@ class TemporalFusionNet(nn.Module):
             nn.init.zeros_(self.correction.weight)
             nn.init.zeros_(self.correction.bias)
 
-    def forward(
-        self, batch: dict[str, torch.Tensor], lift: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def forward(self, batch: Frames, lift: torch.Tensor | None = None) -> torch.Tensor:
         """Class scores (N, C) of each row, from its lift's rows up to it; ``lift`` (N,): each
         row's lift id (a batch's lifts are runs of rows in time order; None: one lift)."""
         return self.outputs(batch, lift)[0]
 
     def outputs(
-        self, batch: dict[str, torch.Tensor], lift: torch.Tensor | None = None
+        self, batch: Frames, lift: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Each row's scores (``forward``) and its own evidence: the frame encoder's class
         logits (N, C), from that row alone."""
@@ -74,7 +74,7 @@ class TemporalFusionNet(nn.Module):
         return self._scores(evidence)[valid], own
 
     def step(
-        self, batch: dict[str, torch.Tensor], state: tuple[torch.Tensor, ...]
+        self, batch: Frames, state: tuple[torch.Tensor, ...]
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
         """One more sample of each of B lifts (``batch``: B rows): its scores, the same as
         ``forward``'s at that row of the lift, and the state after it. ``state``: from
@@ -108,7 +108,32 @@ class TemporalFusionNet(nn.Module):
         return scores
 
 
+class TemporalFusionNet(TemporalNet):
+    """The temporal strategy's net: its frame encoder is the sensor fusion net (an arm per
+    sense over the raw senses, joined)."""
+
+    def __init__(self, *, num_classes: int, hidden: int, layers: int, **frame) -> None:
+        """``frame``: the frame encoder's keywords (``SensorFusionNet``'s: dims, images and
+        its hyperparameters)."""
+        # the frame encoder first: the initial weights follow the order of creation
+        encoder = SensorFusionNet(num_classes=num_classes, **frame)
+        super().__init__(encoder, num_classes=num_classes, hidden=hidden, layers=layers)
+
+
 def build_temporal_fusion(**kwargs) -> TemporalFusionNet:
     """``TemporalFusionNet(**kwargs)``: every keyword of it, its hyperparameters without
     defaults."""
     return TemporalFusionNet(**kwargs)
+
+
+def build_temporal_stacking(
+    *, in_dim: int, num_classes: int, frame: list[int], hidden: int, layers: int
+) -> TemporalNet:
+    """The temporal mid fusion's net: its frame encoder is mid fusion's net (dense layers
+    ``frame`` on the unimodal nets' concatenated probabilities, ``in_dim`` of them)."""
+    return TemporalNet(
+        build_mlp(in_dim=in_dim, num_classes=num_classes, hidden=frame),
+        num_classes=num_classes,
+        hidden=hidden,
+        layers=layers,
+    )

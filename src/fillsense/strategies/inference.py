@@ -240,6 +240,38 @@ class MidFusionInference(Inference):
         return scored(self.fusion(feats), per)
 
 
+class TemporalMidInference(MidFusionInference):
+    """Mid fusion over a lift's samples in time order: ``fusion`` is a temporal net
+    (``nets.TemporalNet``) whose frame encoder reads the unimodal nets' probabilities of each
+    sample. As ``TemporalInference``: each row's scores read its lift's rows up to it, so a
+    lift's last row holds the verdict on the whole lift; a batch without ``LIFT_KEY`` is one
+    lift."""
+
+    def logits(self, batch: Batch) -> torch.Tensor:
+        return self.outputs(batch)[0]
+
+    def outputs(
+        self, batch: Batch, per: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each row's scores (its verdict so far) and its own evidence, both logits (N, C)."""
+        return self.fusion.outputs(self.features(batch, per)[0], batch.get(LIFT_KEY))
+
+    def evaluate(self, batch: Batch, per: dict[str, torch.Tensor] | None = None) -> Evaluation:
+        feats, per = self.features(batch, per)
+        return scored(self.fusion(feats, batch.get(LIFT_KEY)), per)
+
+    def step(
+        self, batch: Batch, state: tuple[torch.Tensor, ...]
+    ) -> tuple[Evaluation, tuple[torch.Tensor, ...]]:
+        """One more sample of each of B lifts (``TemporalInference.step``)."""
+        feats, per = self.features(batch)
+        logits, state = self.fusion.step(feats, state)
+        return scored(logits, per), state
+
+    def initial_state(self, lifts: int) -> tuple[torch.Tensor, ...]:
+        return self.fusion.initial_state(lifts)
+
+
 class SensorFusionInference(Inference):
     """One net over the raw senses. ``shapes``: one sample's shape of each sense (an image's
     channels first), what a missing sense is fed in."""
@@ -260,6 +292,10 @@ class SensorFusionInference(Inference):
 
     def logits(self, batch: Batch) -> torch.Tensor:
         return self.net(self.inputs(batch))
+
+    def sense_logits(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The logits and each sense head's (``SensorFusionNet.outputs``)."""
+        return self.net.outputs(self.inputs(batch))
 
     def evaluate(self, batch: Batch) -> Evaluation:
         return scored(self.logits(batch))

@@ -37,10 +37,17 @@ from fillsense.strategies.inference import (
     MidFusionInference,
     SensorFusionInference,
     TemporalInference,
+    TemporalMidInference,
     UnimodalInference,
     VoteInference,
 )
-from fillsense.strategies.modules import Classifier, MidFusionModule, TemporalModule
+from fillsense.strategies.modules import (
+    Classifier,
+    MidFusionModule,
+    SensorFusionModule,
+    TemporalMidModule,
+    TemporalModule,
+)
 from fillsense.strategies.recipes import (
     check_batching,
     check_selection,
@@ -486,9 +493,47 @@ class MidFusion(TrainedFusion):
 
 
 class SensorFusion(TrainedFusion):
-    """One net over the raw senses, trained end to end; it uses no unimodal net."""
+    """One net over the raw senses, trained end to end; it uses no unimodal net.
+    ``sense_loss``: the weight of its sense heads' loss (modules.SensorFusionModule; 0: the
+    net has none)."""
 
     path: ClassVar[type[SensorFusionInference]] = SensorFusionInference  # its inference path
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        modalities: list[str],
+        net: DictConfig,
+        optimizer: DictConfig,
+        epochs: int,
+        batch_size: int,
+        batches_per_read: int,
+        sense_dropout: float = 0.0,
+        sense_dropout_mode: str = "replace",
+        sense_loss: float = 0.0,
+    ) -> None:
+        super().__init__(
+            name=name,
+            modalities=modalities,
+            net=net,
+            optimizer=optimizer,
+            epochs=epochs,
+            batch_size=batch_size,
+            batches_per_read=batches_per_read,
+            sense_dropout=sense_dropout,
+            sense_dropout_mode=sense_dropout_mode,
+        )
+        self.sense_loss = sense_loss
+
+    def module(self, model: Inference) -> Classifier:
+        return SensorFusionModule(
+            model,
+            optimizer=instantiate(self.optimizer),
+            step_rows=int(self.batch_size),
+            sense_loss=float(self.sense_loss),
+            **self.dropout(),
+        )
 
     def unimodal_nets(self, modalities: list[str]) -> list[str]:
         return []
@@ -505,6 +550,20 @@ class SensorFusion(TrainedFusion):
                 f"(joint: the paper's one arm over the vector senses; per_sense: one each), "
                 f"got {arms!r}"
             )
+        w = self.sense_loss
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not w >= 0:
+            raise StrategyError(
+                f"strategy {self.name}: strategy.sense_loss must be a number >= 0 (the weight "
+                f"of the sense heads' loss; 0: no sense heads), got {w!r}"
+            )
+        streams = cfg.data.get("streams", {}) if cfg is not None else {}
+        vectors = [m for m in modalities if streams.get(m, {}).get("type") != "image"]
+        if w and arms == "joint" and len(vectors) > 1:
+            raise StrategyError(
+                f"strategy {self.name}: strategy.sense_loss needs a head on each sense's own "
+                f"arm, but with strategy.net.dense_arms=joint the senses {sorted(vectors)} "
+                "share one; set strategy.net.dense_arms=per_sense"
+            )
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         return lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
@@ -515,20 +574,19 @@ class SensorFusion(TrainedFusion):
             dims={m: tuple(spec.dims[m]) for m in spec.senses},
             images=[m for m in spec.senses if spec.types[m] == "image"],
             num_classes=spec.num_classes,
+            **({"sense_heads": True} if self.sense_loss else {}),
         )
         shapes = {m: sample_shape(spec.types[m], spec.dims[m]) for m in spec.senses}
         return self.path(net, spec.senses, shapes)
 
 
-class Temporal(SensorFusion):
-    """A lift as a sequence (``nets.TemporalFusionNet``, whose frame encoder is the sensor
-    fusion net): trained on batches of ``batch_size`` whole lifts, its scores after each
-    sample read the lift up to it, so the last sample's are its verdict on the lift and any
-    earlier one's the verdict so far. It needs a split that keeps lifts whole (recording or
-    group)."""
+class WholeLifts:
+    """What a sequential kind adds to a trained fusion: batches of ``batch_size`` whole lifts
+    (one step each: its rows are never cut into steps, so ``batches_per_read`` is 1), a check
+    of its GRU's settings and of a split that keeps lifts whole, and evaluation on lifts.
+    Mixed in before the kind it makes sequential."""
 
     sequential = True
-    path = TemporalInference
 
     def __init__(
         self,
@@ -542,7 +600,6 @@ class Temporal(SensorFusion):
         sense_dropout: float = 0.0,
         sense_dropout_mode: str = "replace",
     ) -> None:
-        # a step is one batch of lifts: its rows are never cut into steps (batches_per_read 1)
         super().__init__(
             name=name,
             modalities=modalities,
@@ -572,11 +629,50 @@ class Temporal(SensorFusion):
                 "validation; use data.split.method=recording (or group, with data.split.group)"
             )
 
+    def eval_loader(self, dm, rows, batch_size=None):
+        return dm.loader(rows, shuffle=False, batch_size=int(self.batch_size), lifts=True)
+
+
+class Temporal(WholeLifts, SensorFusion):
+    """A lift as a sequence (``nets.TemporalFusionNet``, whose frame encoder is the sensor
+    fusion net): trained on batches of ``batch_size`` whole lifts, its scores after each
+    sample read the lift up to it, so the last sample's are its verdict on the lift and any
+    earlier one's the verdict so far. It needs a split that keeps lifts whole (recording or
+    group)."""
+
+    path = TemporalInference
+
     def module(self, model: Inference) -> Classifier:
         return TemporalModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         return lambda: dm.loader(dm.train_rows, True, int(self.batch_size), lifts=True)
 
-    def eval_loader(self, dm, rows, batch_size=None):
-        return dm.loader(rows, shuffle=False, batch_size=int(self.batch_size), lifts=True)
+
+class TemporalMidFusion(WholeLifts, MidFusion):
+    """Mid fusion over a lift as a sequence (``nets.build_temporal_stacking``): each sample's
+    unimodal probabilities through mid fusion's net give its own evidence, accumulated over
+    the lift so far with a GRU's correction, as the temporal strategy accumulates its sensor
+    fusion net's. Trained on batches of ``batch_size`` whole lifts of the stacking features
+    (conf/stacking/, as mid fusion); needs a split that keeps lifts whole."""
+
+    def module(self, model: Inference) -> Classifier:
+        return TemporalMidModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
+
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        rows = dm.train_rows
+        ds = FeatureSet(
+            stacking_features(Stacking.of(cfg), nets, sorted(senses)),
+            torch.from_numpy(dm.labels[rows]),
+            torch.from_numpy(dm.lift_ids()[rows]),
+        )
+
+        def loader() -> DataLoader:
+            batches = dm.lift_batches(rows, True, int(self.batch_size))
+            return DataLoader(ds, batch_sampler=batches, collate_fn=identity_collate)
+
+        return loader
+
+    def inference(self, cfg, spec, nets, dm):
+        mid = super().inference(cfg, spec, nets, dm)
+        return TemporalMidInference(dict(mid.nets.items()), mid.fusion, spec.num_classes)

@@ -12,16 +12,19 @@ import torch
 from torch.nn import functional as F
 
 from fillsense.strategies.inference import (
+    LIFT_KEY,
     SENSE_DROPOUT_MODES,
     Batch,
     Evaluation,
     Inference,
     MidFusionInference,
     TemporalInference,
+    TemporalMidInference,
     drop_senses,
     keep_mask,
     missing_probs,
     paired,
+    present_key,
     sense_probs,
 )
 
@@ -141,6 +144,35 @@ class Classifier(L.LightningModule):
             schedule.step()  # manual optimization: Lightning leaves it to the module
 
 
+class SensorFusionModule(Classifier):
+    """``sense_loss``: the weight, against the fused output's, of the mean over senses of each
+    sense head's loss (``SensorFusionNet(sense_heads=True)``: a classifier on each arm's
+    output alone), over the rows where that sense is present. 0: the fused output's alone.
+    An arm trained only through the join learns what the other senses lack, which is not
+    enough when they are the ones that fail."""
+
+    def __init__(self, model: Inference, *, sense_loss: float = 0.0, **kwargs) -> None:
+        super().__init__(model, **kwargs)
+        self.sense_loss = float(sense_loss)
+
+    def train_loss(self, batch: Batch) -> torch.Tensor:
+        if not self.sense_loss:
+            return super().train_loss(batch)
+        batch = self.with_dropout(batch)
+        labels = batch["label"]
+        logits, per_sense = self.model.sense_logits(batch)
+        own = []
+        for m, sense_logits in per_sense.items():
+            loss = F.cross_entropy(sense_logits, labels, reduction="none")
+            present = batch.get(present_key(m))
+            if present is None:
+                own.append(loss.mean())
+            else:
+                own.append((loss * present).sum() / present.sum().clamp(min=1))
+        loss = F.cross_entropy(logits, labels) + self.sense_loss * torch.stack(own).mean()
+        return self._recorded(loss, len(labels))
+
+
 class TemporalModule(Classifier):
     """A temporal path (``TemporalInference``) is trained on batches of whole lifts, on two
     targets at every sample: its verdict so far, and that sample's own evidence (the frame
@@ -186,10 +218,33 @@ class MidFusionModule(Classifier):
         return Validated(self.model.evaluate(batch, held[1]), batch["label"], batch["index"])
 
     def dropped(self, batch: Batch) -> Batch:
-        # a dropped sense's block of probabilities is what a missing sense gives
+        # a dropped sense's block of probabilities is what a missing sense gives; in a batch
+        # of lifts, for the whole lift (as drop_senses)
         features = batch["features"]
         n, k, c = len(features), len(self.model.senses), self.model.num_classes
-        keep = keep_mask(n, k, self.sense_dropout, features.device)
+        lift = batch.get(LIFT_KEY)
+        if lift is None:
+            keep = keep_mask(n, k, self.sense_dropout, features.device)
+        else:
+            _, of_row = torch.unique(lift, return_inverse=True)
+            keep = keep_mask(int(of_row.max()) + 1, k, self.sense_dropout, features.device)
+            keep = keep[of_row]
         missing = missing_probs(n, c, features)[:, None, :]
         features = torch.where(keep[..., None], features.view(n, k, c), missing).view(n, k * c)
         return {**batch, "features": features}
+
+
+class TemporalMidModule(MidFusionModule):
+    """Temporal mid fusion trains on batches of whole lifts of features (``{"features",
+    "label", LIFT_KEY}``: the unimodal nets' outputs, as mid fusion's) on the temporal
+    strategy's two targets at every sample: its verdict so far and its own evidence
+    (``TemporalModule``)."""
+
+    model: TemporalMidInference
+
+    def train_loss(self, batch: Batch) -> torch.Tensor:
+        batch = self.with_dropout(batch)
+        scores, evidence = self.model.fusion.outputs(batch["features"], batch[LIFT_KEY])
+        labels = batch["label"]
+        loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
+        return self._recorded(loss, len(labels))

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from fillsense.strategies.errors import StrategyError
+from fillsense.strategies.inference import LIFT_KEY
 from fillsense.strategies.unimodal import TrainedNets, predict_probs
 
 METHODS = ("in_sample", "cross_fit")
@@ -69,15 +70,23 @@ class Stacking:
 
 
 class FeatureSet(torch.utils.data.Dataset):
-    def __init__(self, features: torch.Tensor, labels: torch.Tensor) -> None:
-        self.features, self.labels = features, labels
+    """Stacking features with their labels; ``lift``: each row's lift id, given to a batch
+    as ``LIFT_KEY`` (temporal mid fusion's batches of whole lifts)."""
+
+    def __init__(
+        self, features: torch.Tensor, labels: torch.Tensor, lift: torch.Tensor | None = None
+    ) -> None:
+        self.features, self.labels, self.lift = features, labels, lift
 
     def __len__(self) -> int:
         return len(self.labels)
 
     def __getitems__(self, idx: list[int]) -> dict[str, torch.Tensor]:
         i = torch.as_tensor(idx)
-        return {"features": self.features[i], "label": self.labels[i]}
+        batch = {"features": self.features[i], "label": self.labels[i]}
+        if self.lift is not None:
+            batch[LIFT_KEY] = self.lift[i]
+        return batch
 
 
 class FoldMean(nn.Module):

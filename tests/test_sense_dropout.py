@@ -120,6 +120,19 @@ def test_mid_fusion_training_drops_whole_blocks_to_uniform():
     assert not dropped.all(1).any() and 0.3 < dropped.float().mean() < 0.6
 
 
+def test_mid_fusion_features_of_whole_lifts_drop_a_sense_for_the_whole_lift():
+    # temporal mid fusion's batches: the features of whole lifts, each with its lift id
+    module = MidFusionModule(_mid_fusion(), optimizer=None, sense_dropout=0.5)
+    torch.manual_seed(0)
+    lift = torch.repeat_interleave(torch.arange(100), 4)
+    features = torch.rand(400, 6)
+    batch = {"features": features, "label": torch.zeros(400, dtype=torch.long), LIFT_KEY: lift}
+    out = module.dropped(batch)
+    dropped = ((out["features"].view(400, 2, 3) - 1 / 3).abs().amax(-1) < 1e-7).view(100, 4, 2)
+    assert (dropped == dropped[:, :1]).all()  # one mask per lift
+    assert not dropped[:, 0].all(1).any() and 0.3 < dropped.float().mean() < 0.6
+
+
 def test_a_paired_batch_holds_the_whole_rows_then_their_dropped_copy():
     torch.manual_seed(0)
     lift = torch.tensor([0, 0, 0, 3, 3, 5])  # three lifts, each one run of rows

@@ -89,17 +89,22 @@ def keep_mask(n: int, k: int, p: float, device: torch.device | str = "cpu") -> t
     return keep
 
 
-def drop_senses(batch: Batch, senses: list[str], p: float) -> Batch:
-    """``batch`` with each sample's senses dropped with probability ``p`` (at least one kept):
-    their presence masks, combined with any the batch holds. In a batch of lifts
-    (``LIFT_KEY``) the sample is the lift: a failed sensor stays failed for the whole lift."""
+def sample_keep_mask(batch: Batch, n: int, k: int, p: float) -> torch.Tensor:
+    """(n, k) bool: ``keep_mask`` for the n rows of ``batch``, drawn per row, or in a batch of
+    lifts (``LIFT_KEY``) per lift: there the sample is the lift, and a failed sensor stays
+    failed for the whole lift."""
     device = _any_tensor(batch).device
     lift = batch.get(LIFT_KEY)
     if lift is None:
-        keep = keep_mask(batch_length(batch, senses), len(senses), p, device)
-    else:
-        _, of_row = torch.unique(lift, return_inverse=True)
-        keep = keep_mask(int(of_row.max()) + 1, len(senses), p, device)[of_row]
+        return keep_mask(n, k, p, device)
+    _, of_row = torch.unique(lift, return_inverse=True)
+    return keep_mask(int(of_row.max()) + 1, k, p, device)[of_row]
+
+
+def drop_senses(batch: Batch, senses: list[str], p: float) -> Batch:
+    """``batch`` with each sample's senses dropped with probability ``p`` (at least one kept,
+    ``sample_keep_mask``): their presence masks, combined with any the batch holds."""
+    keep = sample_keep_mask(batch, batch_length(batch, senses), len(senses), p)
     out = dict(batch)
     for j, m in enumerate(senses):
         old = batch.get(present_key(m))

@@ -21,10 +21,10 @@ from fillsense.strategies.inference import (
     TemporalInference,
     TemporalMidInference,
     drop_senses,
-    keep_mask,
     missing_probs,
     paired,
     present_key,
+    sample_keep_mask,
     sense_probs,
 )
 
@@ -222,13 +222,7 @@ class MidFusionModule(Classifier):
         # of lifts, for the whole lift (as drop_senses)
         features = batch["features"]
         n, k, c = len(features), len(self.model.senses), self.model.num_classes
-        lift = batch.get(LIFT_KEY)
-        if lift is None:
-            keep = keep_mask(n, k, self.sense_dropout, features.device)
-        else:
-            _, of_row = torch.unique(lift, return_inverse=True)
-            keep = keep_mask(int(of_row.max()) + 1, k, self.sense_dropout, features.device)
-            keep = keep[of_row]
+        keep = sample_keep_mask(batch, n, k, self.sense_dropout)
         missing = missing_probs(n, c, features)[:, None, :]
         features = torch.where(keep[..., None], features.view(n, k, c), missing).view(n, k * c)
         return {**batch, "features": features}

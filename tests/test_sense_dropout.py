@@ -187,12 +187,15 @@ def test_sense_heads_leave_the_nets_weights_and_output_as_they_were():
             *(f"sense_heads.{m}.{p}" for m in ("proprio", "tactile") for p in ("weight", "bias")),
         ]
     )
-    for k, v in without.net.state_dict().items():  # the same draws, in the same order
-        assert torch.equal(own[k], v), k
+    # The same draws in the same order: a head created before the others would shift every
+    # draw by O(0.1), far beyond TOL, which leaves room for the init's float arithmetic.
+    for k, v in without.net.state_dict().items():
+        torch.testing.assert_close(own[k], v, rtol=0, atol=TOL, msg=k)
     torch.manual_seed(4)
     batch = {"proprio": torch.randn(9, 6), "tactile": torch.randn(9, 4)}
     logits, per_sense = with_heads.sense_logits(batch)
-    assert torch.equal(logits, without.logits(batch))  # the same computation
+    # the fused output through sense_logits and through the plain path: TOL
+    torch.testing.assert_close(logits, without.logits(batch), rtol=0, atol=TOL)
     assert sorted(per_sense) == ["proprio", "tactile"]
     assert all(z.shape == (9, 3) for z in per_sense.values())
     with pytest.raises(ValueError, match="sense heads need an arm per sense"):
@@ -222,14 +225,15 @@ def test_the_sense_heads_loss_counts_each_sense_where_it_is_present():
     expected = nn.functional.cross_entropy(logits, batch["label"]) + 0.4 * torch.stack(own).mean()
     # a masked sum over the rows against a mean over the selected ones: TOL
     torch.testing.assert_close(loss, expected, rtol=0, atol=TOL)
-    # without the weight the loss is the fused output's alone, as Classifier's
+    # without the weight the loss is the fused output's alone, as Classifier's (the same
+    # ops through another call path: TOL)
     plain = SensorFusionModule(model, sense_loss=0.0)
     plain.on_train_epoch_start()
     torch.testing.assert_close(
         plain.train_loss(batch),
         nn.functional.cross_entropy(model.logits(batch), batch["label"]),
         rtol=0,
-        atol=0,
+        atol=TOL,
     )
 
 

@@ -99,6 +99,27 @@ def with_aliases(cfg: DictConfig) -> DictConfig:
     return cfg
 
 
+def settings_of(cls: type) -> list[str]:
+    """The keywords a strategy class takes: its ``__init__``'s and, where that passes
+    ``**kwargs`` on, its bases' in turn (a kind that adds a setting names only that one)."""
+    names: list[str] = []
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        params = list(inspect.signature(init).parameters.values())
+        names += [
+            p.name
+            for p in params
+            if p.name != "self"
+            and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
+            and p.name not in names
+        ]
+        if not any(p.kind == p.VAR_KEYWORD for p in params):
+            break
+    return names
+
+
 def strategy_of(node: DictConfig) -> Strategy:
     """The strategy that a strategy config names (``_target_``), built from its keys, each
     of which the class must take."""
@@ -116,7 +137,7 @@ def strategy_of(node: DictConfig) -> Strategy:
         raise StrategyError(
             f"strategy {name}: {node._target_} is not a fillsense.strategies.kinds.Strategy"
         )
-    takes = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+    takes = settings_of(cls)
     aliases = [k for k in ALIASES if k in node and node[k] is None]  # unset (with_aliases)
     if unknown := sorted(set(node) - set(takes) - {"_target_", *aliases}):
         moved = [k for k in unknown if k in ALIASES]
@@ -448,6 +469,8 @@ class MidFusion(TrainedFusion):
     in-sample, the paper's, or cross-fit over folds; evaluated through the whole split's
     nets or the mean of the fold nets)."""
 
+    path: ClassVar[type[MidFusionInference]] = MidFusionInference  # its inference path
+
     def check(self, modalities, available, cfg=None) -> None:
         super().check(modalities, available, cfg)
         if cfg is not None:
@@ -489,7 +512,7 @@ class MidFusion(TrainedFusion):
             in_dim=MidFusionInference.in_dim(spec.senses, spec.num_classes),
             num_classes=spec.num_classes,
         )
-        return MidFusionInference(unimodal, fusion, spec.num_classes)
+        return self.path(unimodal, fusion, spec.num_classes)
 
 
 class SensorFusion(TrainedFusion):
@@ -499,31 +522,8 @@ class SensorFusion(TrainedFusion):
 
     path: ClassVar[type[SensorFusionInference]] = SensorFusionInference  # its inference path
 
-    def __init__(
-        self,
-        *,
-        name: str,
-        modalities: list[str],
-        net: DictConfig,
-        optimizer: DictConfig,
-        epochs: int,
-        batch_size: int,
-        batches_per_read: int,
-        sense_dropout: float = 0.0,
-        sense_dropout_mode: str = "replace",
-        sense_loss: float = 0.0,
-    ) -> None:
-        super().__init__(
-            name=name,
-            modalities=modalities,
-            net=net,
-            optimizer=optimizer,
-            epochs=epochs,
-            batch_size=batch_size,
-            batches_per_read=batches_per_read,
-            sense_dropout=sense_dropout,
-            sense_dropout_mode=sense_dropout_mode,
-        )
+    def __init__(self, *, sense_loss: float = 0.0, **kwargs) -> None:
+        super().__init__(**kwargs)
         self.sense_loss = sense_loss
 
     def module(self, model: Inference) -> Classifier:
@@ -656,6 +656,8 @@ class TemporalMidFusion(WholeLifts, MidFusion):
     fusion net's. Trained on batches of ``batch_size`` whole lifts of the stacking features
     (conf/stacking/, as mid fusion); needs a split that keeps lifts whole."""
 
+    path = TemporalMidInference
+
     def module(self, model: Inference) -> Classifier:
         return TemporalMidModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
 
@@ -672,7 +674,3 @@ class TemporalMidFusion(WholeLifts, MidFusion):
             return DataLoader(ds, batch_sampler=batches, collate_fn=identity_collate)
 
         return loader
-
-    def inference(self, cfg, spec, nets, dm):
-        mid = super().inference(cfg, spec, nets, dm)
-        return TemporalMidInference(dict(mid.nets.items()), mid.fusion, spec.num_classes)

@@ -57,8 +57,11 @@ def _train(dataset: Path, work: Path, size: int, strategy: str) -> Path:
         "++stacking.folds=2",
         "data.split.method=recording",
     ]
-    if strategy_of(compose_config("train", overrides).strategy).trains:
+    own = compose_config("train", overrides).strategy
+    if strategy_of(own).trains:
         overrides.append("strategy.epochs=1")
+    if own.get("frame_epochs"):  # a sequential kind's frame epochs before its lift epochs
+        overrides.append("strategy.frame_epochs=0")
     run_dir = work / f"{strategy}_{size}"
     if not (run_dir / "metrics.json").exists():
         run(compose_config("train", overrides), run_dir)

@@ -151,6 +151,8 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
     own = fillsense_config.compose_config("train", overrides + extra).strategy
     if strategy_of(own).trains:
         overrides += [o for o in TINY_TRAINING if o.startswith("strategy.")]
+    if own.get("frame_epochs"):  # a sequential kind's frame epochs before its lift epochs
+        overrides.append("strategy.frame_epochs=1")
     overrides.append("++stacking.folds=2")  # cross-fit stacking's fold nets: two
     return fillsense_config.compose_config("train", overrides + extra)
 

@@ -24,14 +24,14 @@ from fillsense.strategies.inference import LIFT_KEY, drop_senses, present_key
 # Float sums over other batch shapes (one lift alone vs. three in a padded batch) take other
 # kernels' summation orders: float32 rounding, ~1e-7 relative per op over a few dozen ops.
 TOL = 1e-5
-# The known-answer lifts are long (120 samples) and their evidence simple: 25 of the
-# default 40 epochs reach the per-lift Bayes accuracy (at 20: all 27 lifts; at 10: 24 of 27).
-# Validated once, at the end: a validation per epoch cost 60 % of the test's time.
-QUICK = [
-    "strategy.epochs=25",
-    "trainer.num_sanity_val_steps=0",
-    "++trainer.check_val_every_n_epoch=25",
-]
+# The known-answer lifts are long (120 samples) and their evidence simple: fewer epochs
+# than the defaults reach the per-lift Bayes accuracy. Validated once, at the end: a
+# validation per epoch cost 60 % of the test's time.
+QUICK = {
+    "temporal": ["strategy.frame_epochs=5", "strategy.epochs=5"],
+    "temporal_mid": ["strategy.epochs=25"],
+}
+ONE_VALIDATION = ["trainer.num_sanity_val_steps=0", "++trainer.check_val_every_n_epoch=1000"]
 
 
 def _net(hidden: int = 8, layers: int = 1):
@@ -193,6 +193,30 @@ def test_the_shuffled_loader_of_lifts_deals_them_interleaved_by_class(tiny_cache
         assert sorted(per_lift) == sorted(np.unique(dm.labels[rows]).tolist())
 
 
+def test_the_frame_epochs_deal_a_frame_strategys_batches_then_whole_lifts(tiny_cache_cfg):
+    split = {**tiny_cache_cfg["split"], "method": "recording"}
+    dm = build_datamodule({**tiny_cache_cfg, "split": split})
+    dm.setup("fit")
+    rows = dm.train_rows
+    phased = dm.loader(rows, shuffle=True, batch_size=2, lifts=True, frames_first=(2, 5))
+    frames = dm.loader(rows, shuffle=True, batch_size=5)  # a frame strategy's training loader
+    for epoch in (0, 1, 2, 0):
+        phased.batch_sampler.sampler.set_epoch(epoch)  # as Lightning sets it
+        frames.batch_sampler.sampler.set_epoch(epoch)
+        got = [b["index"].numpy() for b in phased]
+        assert sorted(np.concatenate(got).tolist()) == sorted(rows.tolist())  # every row once
+        if epoch < 2:  # the frame strategy's batches, in its order
+            want = [b["index"].numpy() for b in frames]
+            assert len(got) == len(want) and len(phased) == len(want)
+            assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+        else:  # then whole lifts, two a batch, as without frame epochs
+            lifts = dm.loader(rows, shuffle=True, batch_size=2, lifts=True)
+            lifts.batch_sampler.sampler.set_epoch(epoch)
+            want = [b["index"].numpy() for b in lifts]
+            assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+            assert len(phased) == len(want) < len(frames)
+
+
 def test_training_batches_of_lifts_hold_one_lift_of_each_class_in_turn():
     from fillsense.data.datamodule import StratifiedShuffle
 
@@ -224,6 +248,8 @@ SEQUENTIAL = ["temporal", "temporal_mid"]
         ("data.split.method=sample", "deals the samples of one lift to both training"),
         ("strategy.sense_dropout=1.0", "must be a probability in"),
         ("strategy.net.hidden=-1", "strategy.net.hidden must be an integer >= 0"),
+        ("strategy.frame_epochs=-1", "strategy.frame_epochs must be an integer >= 0"),
+        ("strategy.frame_batch_size=0", "strategy.frame_batch_size must be an integer >= 1"),
     ],
 )
 def test_the_temporal_strategy_refuses_what_splits_a_lift(
@@ -232,6 +258,44 @@ def test_the_temporal_strategy_refuses_what_splits_a_lift(
     cfg = train_config(tiny_cache_cfg, tmp_path / "s", strategy, [override])
     with pytest.raises(StrategyError, match=message):
         run(cfg, tmp_path / "r")
+
+
+def test_a_temporal_net_trained_on_frames_alone_gives_the_frame_nets_summed_verdict(
+    tiny_cache_cfg, tmp_path
+):
+    """With every epoch a frame epoch, the temporal strategy's frame encoder is trained as
+    the sensor fusion net is (the same initial weights, batches and loss), and its untrained
+    GRU correction leaves the accumulated evidence: its verdict on each lift is the sensor
+    fusion run's summed log-probabilities. The two runs step the same ops through other
+    modules, so the probabilities are compared within a tolerance: float32 rounding (~1e-7)
+    grown over a few dozen Adam steps stays far under 1e-3, while a net trained otherwise
+    (another order, another loss) differs by O(0.1)."""
+    lifts = ["data.split.method=recording", "~logger"]
+    arms = ["strategy.net.dense_arms=per_sense"]  # the temporal strategy's frame encoder
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "sensor_fusion", [*lifts, *arms])
+    sf = run(cfg, tmp_path / "f")
+    frames_only = ["strategy.frame_epochs=2", "strategy.epochs=0"]
+    cfg = train_config(tiny_cache_cfg, tmp_path / "s", "temporal", [*lifts, *frames_only])
+    temporal = run(cfg, tmp_path / "t")
+    classes = sf["class_names"]
+
+    def rows_of(run_dir):
+        with open(run_dir / "predictions.csv", newline="") as f:
+            by_lift = defaultdict(list)
+            for r in csv.DictReader(f):
+                by_lift[r["recording"]].append(r)
+        return {k: sorted(v, key=lambda r: int(r["stamp_ns"])) for k, v in by_lift.items()}
+
+    frame, seq = rows_of(tmp_path / "f"), rows_of(tmp_path / "t")
+    assert sorted(frame) == sorted(seq) and len(seq) >= 2
+    for rec, rs in frame.items():
+        log_probs = np.log([[float(r[f"prob_{c}"]) for c in classes] for r in rs]).mean(0)
+        summed = np.exp(log_probs - log_probs.max())
+        summed /= summed.sum()
+        last = seq[rec][-1]
+        own = np.array([float(last[f"prob_{c}"]) for c in classes])
+        np.testing.assert_allclose(own, summed, atol=1e-3, err_msg=rec)
+    assert temporal["sequential"] is True
 
 
 def _per_lift(run_dir) -> dict[str, bool]:
@@ -261,7 +325,9 @@ def test_the_temporal_strategy_reaches_the_per_lift_bayes_accuracy(
     for seed in range(3):
         split = ["data.split.method=recording", f"seed={seed}"]
         bayes.append(knownanswer.lifts_held_out_bayes_accuracy(data, seed, ["proprio", "tactile"]))
-        cfg = known_answer_config(known_answer, strategy, ["~logger", *split, *QUICK, *own])
+        cfg = known_answer_config(
+            known_answer, strategy, ["~logger", *split, *QUICK[strategy], *ONE_VALIDATION, *own]
+        )
         m = run(cfg, tmp_path / str(seed))
         assert m["sequential"] is True and m["lifts_held_out"] is True
         right += _per_lift(tmp_path / str(seed)).values()

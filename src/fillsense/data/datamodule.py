@@ -165,6 +165,35 @@ class LiftBatches(Sampler[list[int]]):
         return len(self.batches)
 
 
+class FramesThenLifts(Sampler[list[int]]):
+    """``frames``' batches (of samples, shuffled as a frame strategy's) in the first
+    ``frame_epochs`` epochs, then ``lifts``' (``LiftBatches``): a sequence model whose frame
+    encoder is first trained as a frame strategy's net, on batches of many lifts' samples,
+    before its steps see a few whole lifts at a time. The epoch comes from Lightning's
+    ``set_epoch`` (through ``.sampler``), so a resumed run is in the same phase as an
+    uninterrupted one."""
+
+    def __init__(self, frames: BatchSampler, lifts: LiftBatches, frame_epochs: int) -> None:
+        self.frames, self.lifts, self.frame_epochs = frames, lifts, frame_epochs
+        self.sampler = self  # Lightning sets the epoch here
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        for inner in (self.frames.sampler, self.lifts.sampler):
+            if callable(getattr(inner, "set_epoch", None)):
+                inner.set_epoch(epoch)
+
+    def _phase(self) -> Sampler[list[int]]:
+        return self.frames if self.epoch < self.frame_epochs else self.lifts
+
+    def __iter__(self):
+        return iter(self._phase())
+
+    def __len__(self) -> int:
+        return len(self._phase())
+
+
 class CachedSamples(torch.utils.data.Dataset):
     """Rows of the cache; fetched a batch at a time (``__getitems__``), which keeps the
     per-step overhead of tiny MLP batches low. ``lift``: each cache row's lift id, given to
@@ -350,15 +379,28 @@ class FillDataModule(L.LightningDataModule):
         """Each cache row's lift id (``LIFT_KEY``): its recording's place among them."""
         return np.unique(self.recordings, return_inverse=True)[1]
 
-    def lift_batches(self, rows: np.ndarray, shuffle: bool, lifts_per_batch: int) -> LiftBatches:
+    def lift_batches(
+        self,
+        rows: np.ndarray,
+        shuffle: bool,
+        lifts_per_batch: int,
+        frames_first: tuple[int, int] | None = None,
+    ) -> LiftBatches | FramesThenLifts:
         """Batches of the positions in ``rows`` (of a dataset over them) of ``lifts_per_batch``
-        whole lifts each, in time order; shuffled, interleaved by class."""
+        whole lifts each, in time order; shuffled, interleaved by class. ``frames_first``
+        (epochs, batch size): in those first epochs, shuffled batches of that many samples
+        instead, as a frame strategy's loader deals them (``FramesThenLifts``)."""
         rows = np.asarray(rows)
         sorter = np.argsort(rows)
         lifts = self.lifts(rows)
         per_lift = [sorter[np.searchsorted(rows, lift, sorter=sorter)] for lift in lifts]
         classes = self.labels[[int(lift[0]) for lift in lifts]]  # a lift holds one class
-        return LiftBatches(per_lift, shuffle, lifts_per_batch, self.seed, classes)
+        batches = LiftBatches(per_lift, shuffle, lifts_per_batch, self.seed, classes)
+        if not frames_first or not frames_first[0]:
+            return batches
+        epochs, batch_size = frames_first
+        frames = batch_sampler(range(len(rows)), shuffle, batch_size, self.seed)
+        return FramesThenLifts(frames, batches, epochs)
 
     def lifts(self, rows: np.ndarray) -> list[np.ndarray]:
         """``rows`` dealt into lifts: each lift's cache rows in time order, the lifts in the
@@ -375,6 +417,7 @@ class FillDataModule(L.LightningDataModule):
         batch_size: int | None = None,
         modalities: list[str] | None = None,
         lifts: bool = False,
+        frames_first: tuple[int, int] | None = None,
     ):
         """Batches of the given cache rows (folds, subsets, prediction), with only the given
         modalities read (default: all loaded ones); under DDP, this rank's share of them
@@ -382,14 +425,15 @@ class FillDataModule(L.LightningDataModule):
         With the device cache, the same batches drawn on the training device. ``lifts``:
         batches of ``batch_size`` whole lifts (shuffled: interleaved by class,
         ``LiftBatches``), each in time order with its ``LIFT_KEY``
-        (from the host: the device cache's batches are of a fixed number of rows)."""
+        (from the host: the device cache's batches are of a fixed number of rows);
+        ``frames_first``: batches of samples in the first epochs (``lift_batches``)."""
         if lifts:
             if batch_size is None:
                 raise ValueError("a loader of whole lifts needs batch_size: lifts per batch")
             return DataLoader(
                 self.dataset(rows, modalities, lifts=True),
                 num_workers=self.num_workers,
-                batch_sampler=self.lift_batches(rows, shuffle, batch_size),
+                batch_sampler=self.lift_batches(rows, shuffle, batch_size, frames_first),
                 collate_fn=identity_collate,
                 pin_memory=self.pin_memory,
                 persistent_workers=self.num_workers > 0,

@@ -584,7 +584,10 @@ class WholeLifts:
     """What a sequential kind adds to a trained fusion: batches of ``batch_size`` whole lifts
     (one step each: its rows are never cut into steps, so ``batches_per_read`` is 1), a check
     of its GRU's settings and of a split that keeps lifts whole, and evaluation on lifts.
-    Mixed in before the kind it makes sequential."""
+    ``frame_epochs``: epochs before those ``epochs`` in which only the frame encoder trains,
+    on its own evidence, on shuffled batches of ``frame_batch_size`` samples (a frame
+    strategy's training; the sequence's steps see few lifts each, and their rows are
+    correlated). Mixed in before the kind it makes sequential."""
 
     sequential = True
 
@@ -599,6 +602,8 @@ class WholeLifts:
         batch_size: int,
         sense_dropout: float = 0.0,
         sense_dropout_mode: str = "replace",
+        frame_epochs: int = 0,
+        frame_batch_size: int = 32,
     ) -> None:
         super().__init__(
             name=name,
@@ -611,6 +616,15 @@ class WholeLifts:
             sense_dropout=sense_dropout,
             sense_dropout_mode=sense_dropout_mode,
         )
+        self.frame_epochs, self.frame_batch_size = frame_epochs, frame_batch_size
+
+    @property
+    def epochs(self) -> int:
+        return int(self.frame_epochs) + int(self._epochs)
+
+    def frames_first(self) -> tuple[int, int]:
+        """The lift loader's ``frames_first``: the frame epochs and their batch size."""
+        return int(self.frame_epochs), int(self.frame_batch_size)
 
     def check(self, modalities, available, cfg=None) -> None:
         super().check(modalities, available, cfg)
@@ -622,6 +636,14 @@ class WholeLifts:
                 f"strategy {self.name}: strategy.net.hidden must be an integer >= 0 (0: no GRU) "
                 f"and strategy.net.layers >= 1, got hidden={hidden!r}, layers={layers!r}"
             )
+        for key in ("frame_epochs", "frame_batch_size"):
+            value = getattr(self, key)
+            least = 0 if key == "frame_epochs" else 1
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise StrategyError(
+                    f"strategy {self.name}: strategy.{key} must be an integer >= {least}, "
+                    f"got {value!r}"
+                )
         if cfg is not None and not splitter_class(cfg.data.split.method).keeps_lifts_whole:
             raise StrategyError(
                 f"strategy {self.name} reads whole lifts, but data.split.method="
@@ -643,10 +665,16 @@ class Temporal(WholeLifts, SensorFusion):
     path = TemporalInference
 
     def module(self, model: Inference) -> Classifier:
-        return TemporalModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
+        return TemporalModule(
+            model,
+            optimizer=instantiate(self.optimizer),
+            frame_epochs=int(self.frame_epochs),
+            **self.dropout(),
+        )
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
-        return lambda: dm.loader(dm.train_rows, True, int(self.batch_size), lifts=True)
+        batch, first = int(self.batch_size), self.frames_first()
+        return lambda: dm.loader(dm.train_rows, True, batch, lifts=True, frames_first=first)
 
 
 class TemporalMidFusion(WholeLifts, MidFusion):
@@ -659,7 +687,12 @@ class TemporalMidFusion(WholeLifts, MidFusion):
     path = TemporalMidInference
 
     def module(self, model: Inference) -> Classifier:
-        return TemporalMidModule(model, optimizer=instantiate(self.optimizer), **self.dropout())
+        return TemporalMidModule(
+            model,
+            optimizer=instantiate(self.optimizer),
+            frame_epochs=int(self.frame_epochs),
+            **self.dropout(),
+        )
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         rows = dm.train_rows
@@ -670,7 +703,7 @@ class TemporalMidFusion(WholeLifts, MidFusion):
         )
 
         def loader() -> DataLoader:
-            batches = dm.lift_batches(rows, True, int(self.batch_size))
+            batches = dm.lift_batches(rows, True, int(self.batch_size), self.frames_first())
             return DataLoader(ds, batch_sampler=batches, collate_fn=identity_collate)
 
         return loader

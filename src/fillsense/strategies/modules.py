@@ -173,22 +173,41 @@ class SensorFusionModule(Classifier):
         return self._recorded(loss, len(labels))
 
 
-class TemporalModule(Classifier):
-    """A temporal path (``TemporalInference``) is trained on batches of whole lifts, on two
-    targets at every sample: its verdict so far, and that sample's own evidence (the frame
-    encoder's logits) alone. The verdict's gradient reaches a sample's evidence only through
-    the running mean over the lift; the second term trains each sample's evidence as a sensor
-    fusion net is trained (rows of whole lifts are correlated, and without it the evidence
-    of a lift's frames can be wrong one by one while their mean is right)."""
+class WholeLiftLoss:
+    """The sequential kinds' loss, on batches of whole lifts: two targets at every sample, its
+    verdict so far and that sample's own evidence (the frame encoder's logits) alone. The
+    verdict's gradient reaches a sample's evidence only through the running mean over the
+    lift; the second term trains each sample's evidence as a frame strategy's net is trained
+    (rows of whole lifts are correlated, and without it the evidence of a lift's frames can
+    be wrong one by one while their mean is right). In the first ``frame_epochs`` epochs the
+    batches are of shuffled samples (``FillDataModule.lift_batches``' ``frames_first``) and
+    the evidence is the only target. Mixed in before the module kind."""
 
-    model: TemporalInference
+    def __init__(self, model: Inference, *, frame_epochs: int = 0, **kwargs) -> None:
+        super().__init__(model, **kwargs)
+        self.frame_epochs = int(frame_epochs)
 
     def train_loss(self, batch: Batch) -> torch.Tensor:
         batch = self.with_dropout(batch)
-        scores, evidence = self.model.outputs(batch)
         labels = batch["label"]
-        loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
+        if self.current_epoch < self.frame_epochs:
+            loss = F.cross_entropy(self.frame_logits(batch), labels)
+        else:
+            scores, evidence = self.lift_outputs(batch)
+            loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
         return self._recorded(loss, len(labels))
+
+
+class TemporalModule(WholeLiftLoss, Classifier):
+    """A temporal path (``TemporalInference``) trained on whole lifts (``WholeLiftLoss``)."""
+
+    model: TemporalInference
+
+    def lift_outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.outputs(batch)
+
+    def frame_logits(self, batch: Batch) -> torch.Tensor:
+        return self.model.net.frame(self.model.inputs(batch))
 
 
 class MidFusionModule(Classifier):
@@ -228,17 +247,15 @@ class MidFusionModule(Classifier):
         return {**batch, "features": features}
 
 
-class TemporalMidModule(MidFusionModule):
+class TemporalMidModule(WholeLiftLoss, MidFusionModule):
     """Temporal mid fusion trains on batches of whole lifts of features (``{"features",
-    "label", LIFT_KEY}``: the unimodal nets' outputs, as mid fusion's) on the temporal
-    strategy's two targets at every sample: its verdict so far and its own evidence
-    (``TemporalModule``)."""
+    "label", LIFT_KEY}``: the unimodal nets' outputs, as mid fusion's), as the temporal
+    strategy does (``WholeLiftLoss``)."""
 
     model: TemporalMidInference
 
-    def train_loss(self, batch: Batch) -> torch.Tensor:
-        batch = self.with_dropout(batch)
-        scores, evidence = self.model.fusion.outputs(batch["features"], batch[LIFT_KEY])
-        labels = batch["label"]
-        loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
-        return self._recorded(loss, len(labels))
+    def lift_outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.fusion.outputs(batch["features"], batch[LIFT_KEY])
+
+    def frame_logits(self, batch: Batch) -> torch.Tensor:
+        return self.model.fusion.frame(batch["features"])

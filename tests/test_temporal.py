@@ -18,8 +18,16 @@ from conftest import known_answer_config, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.nets import build_temporal_fusion
+from fillsense.rundir.files import FINAL_CHECKPOINT
 from fillsense.strategies.errors import StrategyError
-from fillsense.strategies.inference import LIFT_KEY, drop_senses, present_key
+from fillsense.strategies.inference import (
+    LIFT_KEY,
+    SensorFusionInference,
+    TemporalInference,
+    drop_senses,
+    present_key,
+)
+from fillsense.strategies.modules import SensorFusionModule, TemporalModule
 
 # Float sums over other batch shapes (one lift alone vs. three in a padded batch) take other
 # kernels' summation orders: float32 rounding, ~1e-7 relative per op over a few dozen ops.
@@ -34,10 +42,12 @@ QUICK = {
 ONE_VALIDATION = ["trainer.num_sanity_val_steps=0", "++trainer.check_val_every_n_epoch=1000"]
 
 
-def _net(hidden: int = 8, layers: int = 1):
+def _net(hidden: int = 8, layers: int = 1, **frame):
+    """A small temporal net over two vector senses (``frame``: more of the frame encoder's
+    keywords)."""
     torch.manual_seed(0)
     return build_temporal_fusion(
-        dims={"a": (5,), "b": (3,)},
+        dims=SHAPES,
         num_classes=4,
         conv_blocks=None,
         channels=4,
@@ -47,7 +57,11 @@ def _net(hidden: int = 8, layers: int = 1):
         head=[16],
         hidden=hidden,
         layers=layers,
+        **frame,
     ).eval()
+
+
+SHAPES = {"a": (5,), "b": (3,)}
 
 
 def _trained_like(net):
@@ -296,6 +310,93 @@ def test_a_temporal_net_trained_on_frames_alone_gives_the_frame_nets_summed_verd
         own = np.array([float(last[f"prob_{c}"]) for c in classes])
         np.testing.assert_allclose(own, summed, atol=1e-3, err_msg=rec)
     assert temporal["sequential"] is True
+
+
+def _per_sense_path(sense_heads: bool = False) -> TemporalInference:
+    """A temporal path over ``_net`` with an arm per sense, in training mode."""
+    net = _net(dense_arms="per_sense", sense_heads=sense_heads).train()
+    return TemporalInference(net, ["a", "b"], SHAPES)
+
+
+def test_the_temporal_loss_is_sensor_fusions_in_frame_epochs_plus_the_verdicts_after():
+    """With sense heads (``strategy.sense_loss``): in a frame epoch the temporal module's loss
+    is the sensor fusion module's on the same frame encoder (its evidence and its heads); in
+    a lift epoch the verdicts' cross-entropy is added. Other call paths to the same ops:
+    TOL."""
+    model = _per_sense_path(sense_heads=True)
+    net, shapes = model.net, model.shapes
+    temporal = TemporalModule(model, frame_epochs=1, sense_loss=0.4)
+    frames = SensorFusionModule(
+        SensorFusionInference(net.frame, ["a", "b"], shapes), sense_loss=0.4
+    )
+    for module in (temporal, frames):
+        module.on_train_epoch_start()
+    batch = {
+        "a": torch.randn(12, 5),
+        "b": torch.randn(12, 3),
+        present_key("b"): torch.arange(12) % 3 > 0,  # sense b of some samples failed
+        "label": torch.randint(0, 4, (12,)),
+        LIFT_KEY: torch.tensor([0] * 5 + [1] * 7),
+    }
+    frame_loss = frames.train_loss(batch)
+    torch.testing.assert_close(temporal.train_loss(batch), frame_loss, rtol=0, atol=TOL)
+    temporal.frame_epochs = 0  # epoch 0 is now a lift epoch
+    scores, _ = model.outputs(batch)
+    verdicts = torch.nn.functional.cross_entropy(scores, batch["label"])
+    torch.testing.assert_close(temporal.train_loss(batch), verdicts + frame_loss, rtol=0, atol=TOL)
+
+
+def test_lift_sense_dropout_false_drops_senses_in_the_frame_epochs_only():
+    model = _per_sense_path()
+    batch = {  # large inputs: an untrained net's logits far from uniform
+        "a": 30 * torch.randn(40, 5),
+        "b": 30 * torch.randn(40, 3),
+        "label": torch.randint(0, 4, (40,)),
+        LIFT_KEY: torch.arange(40) // 4,  # 10 lifts of 4 samples
+    }
+
+    def loss(frame_epochs: int, of=batch, **dropout) -> torch.Tensor:
+        module = TemporalModule(model, frame_epochs=frame_epochs, **dropout)
+        module.on_train_epoch_start()
+        torch.manual_seed(1)  # the same masks
+        return module.train_loss(of)
+
+    torch.manual_seed(1)
+    dropped = drop_senses(batch, ["a", "b"], 0.5)
+    assert not all(dropped[present_key(m)].all() for m in ("a", "b"))
+    for frame_epochs in (0, 1):  # a lift epoch (epoch 0 >= 0 frame epochs), a frame epoch
+        whole, masked = loss(frame_epochs), loss(frame_epochs, of=dropped)
+        assert abs(float(whole - masked)) > 100 * TOL  # the test can tell them apart
+        frames_only = loss(frame_epochs, sense_dropout=0.5, lift_sense_dropout=False)
+        always = loss(frame_epochs, sense_dropout=0.5)  # lift_sense_dropout: true
+        torch.testing.assert_close(always, masked, rtol=0, atol=TOL)
+        expected = masked if frame_epochs else whole
+        torch.testing.assert_close(frames_only, expected, rtol=0, atol=TOL)
+
+
+def test_the_robust_temporal_preset_trains_with_its_settings(tiny_cache_cfg, tmp_path):
+    """strategy=robust_temporal: robust_fusion's frame training (paired dropout, sense heads)
+    in the frame epochs, whole senses in the lift epochs; its run says so, and its checkpoint
+    holds the frame encoder's heads."""
+    cfg = train_config(
+        tiny_cache_cfg, tmp_path / "s", "robust_temporal", ["data.split.method=recording"]
+    )
+    m = run(cfg, tmp_path / "r")
+    assert m["strategy"] == "robust_temporal" and m["sequential"] is True
+    settings = {k: m["config"][f"strategy.{k}"] for k in ("sense_dropout", "sense_loss")}
+    assert settings == {"sense_dropout": 0.3, "sense_loss": 0.1}
+    assert m["config"]["strategy.lift_sense_dropout"] is False
+    state = torch.load(tmp_path / "r" / FINAL_CHECKPOINT, weights_only=True)
+    assert any(".sense_heads." in k for k in state)
+
+
+def test_temporal_sense_heads_need_an_arm_per_sense(tiny_cache_cfg, tmp_path):
+    arms = ["strategy.net.dense_arms=joint", "strategy.sense_loss=0.1"]
+    cfg = train_config(
+        tiny_cache_cfg, tmp_path / "s", "temporal", ["data.split.method=recording", *arms]
+    )
+    with pytest.raises(StrategyError, match=r"set strategy.net.dense_arms=per_sense"):
+        run(cfg, tmp_path / "r")
 
 
 def _per_lift(run_dir) -> dict[str, bool]:

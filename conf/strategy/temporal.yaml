@@ -27,5 +27,7 @@ epochs: 10                  # on whole lifts, after the frame epochs
 batch_size: 7               # whole lifts per optimizer step, interleaved by class (7: one of each)
 sense_dropout: 0.0          # per training lift, each sense dropped with this probability (>= 1 kept)
 sense_dropout_mode: replace   # the lift seen dropped; paired: whole and dropped in the same step
+lift_sense_dropout: true    # false: only the frame epochs drop senses
+sense_loss: 0.0             # > 0: a head on each sense's arm of the frame encoder, its loss weighted so
 frame_epochs: 20            # first, the frame encoder alone, on shuffled samples (sensor fusion's 20 epochs)
 frame_batch_size: 32        # samples per step in those epochs (sensor fusion's batches)

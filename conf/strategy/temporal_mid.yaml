@@ -19,6 +19,7 @@ epochs: 20
 batch_size: 7               # whole lifts per optimizer step, interleaved by class (7: one of each)
 sense_dropout: 0.0          # per training lift, each sense dropped with this probability (>= 1 kept)
 sense_dropout_mode: replace   # the lift seen dropped; paired: whole and dropped in the same step
+lift_sense_dropout: true    # false: only the frame epochs drop senses
 # > 0: first that many epochs of the frame encoder alone, on shuffled samples of frame_batch_size;
 # not here: after mid fusion's 10 such epochs, lift epochs took 1-4 points per lift (2026-12-21)
 frame_epochs: 0

@@ -65,13 +65,18 @@ class TemporalNet(nn.Module):
         """Each row's scores (``forward``) and its own evidence: the frame encoder's class
         logits (N, C), from that row alone."""
         own = self.frame(batch)
+        return self.sequence(own, lift), own
+
+    def sequence(self, own: torch.Tensor, lift: torch.Tensor | None = None) -> torch.Tensor:
+        """Each row's scores (``forward``) from the rows' own evidence ``own`` (N, C), the
+        frame encoder's logits."""
         if lift is None:  # one lift, no padding: the path an exported model traces
-            return self._scores(own.log_softmax(-1)[None])[0], own
+            return self._scores(own.log_softmax(-1)[None])[0]
         lengths = lift_lengths(lift, len(own))
         evidence = pad_sequence(own.log_softmax(-1).split(lengths), batch_first=True)
         steps = torch.arange(1, evidence.shape[1] + 1, device=own.device)
         valid = steps[None, :] <= torch.tensor(lengths, device=own.device)[:, None]
-        return self._scores(evidence)[valid], own
+        return self._scores(evidence)[valid]
 
     def step(
         self, batch: Frames, state: tuple[torch.Tensor, ...]

@@ -587,7 +587,8 @@ class WholeLifts:
     ``frame_epochs``: epochs before those ``epochs`` in which only the frame encoder trains,
     on its own evidence, on shuffled batches of ``frame_batch_size`` samples (a frame
     strategy's training; the sequence's steps see few lifts each, and their rows are
-    correlated). Mixed in before the kind it makes sequential."""
+    correlated). ``lift_sense_dropout``: whether the lift epochs drop senses too (else only
+    the frame epochs do). Mixed in before the kind it makes sequential."""
 
     sequential = True
 
@@ -604,6 +605,7 @@ class WholeLifts:
         sense_dropout_mode: str = "replace",
         frame_epochs: int = 0,
         frame_batch_size: int = 32,
+        lift_sense_dropout: bool = True,
     ) -> None:
         super().__init__(
             name=name,
@@ -617,10 +619,14 @@ class WholeLifts:
             sense_dropout_mode=sense_dropout_mode,
         )
         self.frame_epochs, self.frame_batch_size = frame_epochs, frame_batch_size
+        self.lift_sense_dropout = lift_sense_dropout
 
     @property
     def epochs(self) -> int:
         return int(self.frame_epochs) + int(self._epochs)
+
+    def dropout(self) -> dict[str, Any]:
+        return {**super().dropout(), "lift_sense_dropout": bool(self.lift_sense_dropout)}
 
     def frames_first(self) -> tuple[int, int]:
         """The lift loader's ``frames_first``: the frame epochs and their batch size."""
@@ -635,6 +641,11 @@ class WholeLifts:
             raise StrategyError(
                 f"strategy {self.name}: strategy.net.hidden must be an integer >= 0 (0: no GRU) "
                 f"and strategy.net.layers >= 1, got hidden={hidden!r}, layers={layers!r}"
+            )
+        if not isinstance(self.lift_sense_dropout, bool):
+            raise StrategyError(
+                f"strategy {self.name}: strategy.lift_sense_dropout must be true or false, "
+                f"got {self.lift_sense_dropout!r}"
             )
         for key in ("frame_epochs", "frame_batch_size"):
             value = getattr(self, key)
@@ -664,11 +675,16 @@ class Temporal(WholeLifts, SensorFusion):
 
     path = TemporalInference
 
+    def __init__(self, *, sense_loss: float = 0.0, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.sense_loss = sense_loss
+
     def module(self, model: Inference) -> Classifier:
         return TemporalModule(
             model,
             optimizer=instantiate(self.optimizer),
             frame_epochs=int(self.frame_epochs),
+            sense_loss=float(self.sense_loss),
             **self.dropout(),
         )
 

@@ -161,16 +161,25 @@ class SensorFusionModule(Classifier):
         batch = self.with_dropout(batch)
         labels = batch["label"]
         logits, per_sense = self.model.sense_logits(batch)
-        own = []
-        for m, sense_logits in per_sense.items():
-            loss = F.cross_entropy(sense_logits, labels, reduction="none")
-            present = batch.get(present_key(m))
-            if present is None:
-                own.append(loss.mean())
-            else:
-                own.append((loss * present).sum() / present.sum().clamp(min=1))
-        loss = F.cross_entropy(logits, labels) + self.sense_loss * torch.stack(own).mean()
+        loss = F.cross_entropy(logits, labels)
+        loss = loss + self.sense_loss * sense_heads_loss(per_sense, labels, batch)
         return self._recorded(loss, len(labels))
+
+
+def sense_heads_loss(
+    per_sense: dict[str, torch.Tensor], labels: torch.Tensor, batch: Batch
+) -> torch.Tensor:
+    """The mean over senses of each sense head's cross-entropy, over the rows where that
+    sense is present (``batch``'s presence masks; none: every row)."""
+    own = []
+    for m, sense_logits in per_sense.items():
+        loss = F.cross_entropy(sense_logits, labels, reduction="none")
+        present = batch.get(present_key(m))
+        if present is None:
+            own.append(loss.mean())
+        else:
+            own.append((loss * present).sum() / present.sum().clamp(min=1))
+    return torch.stack(own).mean()
 
 
 class WholeLiftLoss:
@@ -181,20 +190,35 @@ class WholeLiftLoss:
     (rows of whole lifts are correlated, and without it the evidence of a lift's frames can
     be wrong one by one while their mean is right). In the first ``frame_epochs`` epochs the
     batches are of shuffled samples (``FillDataModule.lift_batches``' ``frames_first``) and
-    the evidence is the only target. Mixed in before the module kind."""
+    the evidence is the only target. ``sense_loss``: the weight of the frame encoder's sense
+    heads' loss (``SensorFusionModule``), in every epoch. ``lift_sense_dropout``: whether
+    the lift epochs drop senses too (else only the frame epochs do). Mixed in before the
+    module kind."""
 
-    def __init__(self, model: Inference, *, frame_epochs: int = 0, **kwargs) -> None:
+    def __init__(
+        self,
+        model: Inference,
+        *,
+        frame_epochs: int = 0,
+        sense_loss: float = 0.0,
+        lift_sense_dropout: bool = True,
+        **kwargs,
+    ) -> None:
         super().__init__(model, **kwargs)
-        self.frame_epochs = int(frame_epochs)
+        self.frame_epochs, self.sense_loss = int(frame_epochs), float(sense_loss)
+        self.lift_sense_dropout = bool(lift_sense_dropout)
 
     def train_loss(self, batch: Batch) -> torch.Tensor:
-        batch = self.with_dropout(batch)
+        lifts = self.current_epoch >= self.frame_epochs
+        if self.lift_sense_dropout or not lifts:
+            batch = self.with_dropout(batch)
         labels = batch["label"]
-        if self.current_epoch < self.frame_epochs:
-            loss = F.cross_entropy(self.frame_logits(batch), labels)
-        else:
-            scores, evidence = self.lift_outputs(batch)
-            loss = F.cross_entropy(scores, labels) + F.cross_entropy(evidence, labels)
+        evidence, heads = self.evidence(batch)
+        loss = F.cross_entropy(evidence, labels)
+        if lifts:
+            loss = F.cross_entropy(self.verdicts(evidence, batch), labels) + loss
+        if self.sense_loss:
+            loss = loss + self.sense_loss * sense_heads_loss(heads, labels, batch)
         return self._recorded(loss, len(labels))
 
 
@@ -203,11 +227,16 @@ class TemporalModule(WholeLiftLoss, Classifier):
 
     model: TemporalInference
 
-    def lift_outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.outputs(batch)
+    def evidence(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Each row's own evidence (the frame encoder's logits) and, with sense heads, each
+        head's logits."""
+        inputs = self.model.inputs(batch)
+        if self.sense_loss:
+            return self.model.net.frame.outputs(inputs)
+        return self.model.net.frame(inputs), {}
 
-    def frame_logits(self, batch: Batch) -> torch.Tensor:
-        return self.model.net.frame(self.model.inputs(batch))
+    def verdicts(self, evidence: torch.Tensor, batch: Batch) -> torch.Tensor:
+        return self.model.net.sequence(evidence, batch.get(LIFT_KEY))
 
 
 class MidFusionModule(Classifier):
@@ -254,8 +283,8 @@ class TemporalMidModule(WholeLiftLoss, MidFusionModule):
 
     model: TemporalMidInference
 
-    def lift_outputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.fusion.outputs(batch["features"], batch[LIFT_KEY])
+    def evidence(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.model.fusion.frame(batch["features"]), {}
 
-    def frame_logits(self, batch: Batch) -> torch.Tensor:
-        return self.model.fusion.frame(batch["features"])
+    def verdicts(self, evidence: torch.Tensor, batch: Batch) -> torch.Tensor:
+        return self.model.fusion.sequence(evidence, batch[LIFT_KEY])

@@ -154,20 +154,26 @@ def test_a_paired_batch_holds_the_whole_rows_then_their_dropped_copy():
     assert both[LIFT_KEY].tolist() == [0, 0, 0, 3, 3, 5, 6, 6, 6, 9, 9, 11]
 
 
-def test_a_paired_loss_is_the_mean_of_the_whole_and_the_dropped_batch():
-    model = _sensor_fusion()
-    module = Classifier(model, sense_dropout=0.5, sense_dropout_mode="paired")
+def _loss_and_its_masks(module: Classifier, n: int) -> tuple[torch.Tensor, dict, dict]:
+    """A batch of n samples, ``module``'s training loss on it, and the batch with the sense
+    masks that loss drew (dropout 0.5, the same seed)."""
     module.on_train_epoch_start()
     torch.manual_seed(3)
     batch = {
-        "proprio": torch.randn(50, 6),
-        "tactile": torch.randn(50, 4),
-        "label": torch.randint(0, 3, (50,)),
+        "proprio": torch.randn(n, 6),
+        "tactile": torch.randn(n, 4),
+        "label": torch.randint(0, 3, (n,)),
     }
     torch.manual_seed(0)
     loss = module.train_loss(batch)
     torch.manual_seed(0)  # the same masks
-    dropped = drop_senses(batch, model.senses, 0.5)
+    return loss, batch, drop_senses(batch, module.model.senses, 0.5)
+
+
+def test_a_paired_loss_is_the_mean_of_the_whole_and_the_dropped_batch():
+    model = _sensor_fusion()
+    module = Classifier(model, sense_dropout=0.5, sense_dropout_mode="paired")
+    loss, batch, dropped = _loss_and_its_masks(module, 50)
     assert not all(dropped[present_key(m)].all() for m in model.senses)
     whole = nn.functional.cross_entropy(model.logits(batch), batch["label"])
     alone = nn.functional.cross_entropy(model.logits(dropped), batch["label"])
@@ -205,17 +211,7 @@ def test_sense_heads_leave_the_nets_weights_and_output_as_they_were():
 def test_the_sense_heads_loss_counts_each_sense_where_it_is_present():
     model = _sensor_fusion(dense_arms="per_sense", sense_heads=True)
     module = SensorFusionModule(model, sense_loss=0.4, sense_dropout=0.5)
-    module.on_train_epoch_start()
-    torch.manual_seed(3)
-    batch = {
-        "proprio": torch.randn(40, 6),
-        "tactile": torch.randn(40, 4),
-        "label": torch.randint(0, 3, (40,)),
-    }
-    torch.manual_seed(0)
-    loss = module.train_loss(batch)
-    torch.manual_seed(0)  # the same masks
-    dropped = drop_senses(batch, model.senses, 0.5)
+    loss, batch, dropped = _loss_and_its_masks(module, 40)
     logits, per_sense = model.sense_logits(dropped)
     own = []
     for m in ("proprio", "tactile"):

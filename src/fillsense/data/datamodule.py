@@ -427,6 +427,8 @@ class FillDataModule(L.LightningDataModule):
         ``LiftBatches``), each in time order with its ``LIFT_KEY``
         (from the host: the device cache's batches are of a fixed number of rows);
         ``frames_first``: batches of samples in the first epochs (``lift_batches``)."""
+        if frames_first and not lifts:
+            raise ValueError("frames_first deals samples before whole lifts: it needs lifts=True")
         if lifts:
             if batch_size is None:
                 raise ValueError("a loader of whole lifts needs batch_size: lifts per batch")

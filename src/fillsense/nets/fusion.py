@@ -88,7 +88,10 @@ class SensorFusionNet(nn.Module):
 
     def embed(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The joined features (N, ``width``) that the output layer reads."""
-        return self.head[0](torch.cat(list(self.arm_outputs(batch).values()), dim=1))
+        return self._join(self.arm_outputs(batch))
+
+    def _join(self, parts: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.head[0](torch.cat(list(parts.values()), dim=1))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.head[1](self.embed(batch))
@@ -100,7 +103,7 @@ class SensorFusionNet(nn.Module):
         trained beside the fused output, they make each arm answer on its own, so the join
         is not left leaning on one sense when another fails (modules.SensorFusionModule)."""
         parts = self.arm_outputs(batch)
-        logits = self.head[1](self.head[0](torch.cat(list(parts.values()), dim=1)))
+        logits = self.head[1](self._join(parts))
         return logits, {m: head(parts[m]) for m, head in self.sense_heads.items()}
 
 

@@ -441,19 +441,21 @@ class TrainedFusion(Strategy):
                 f"{self.sense_dropout_mode!r}"
             )
 
-    def dropout(self) -> dict[str, Any]:
-        """The module's sense-dropout keywords."""
+    # the LightningModule that trains it, built with ``module_settings``
+    module_class: ClassVar[type[Classifier]] = Classifier
+
+    def module_settings(self) -> dict[str, Any]:
+        """The module's keywords besides the model and its optimizer: rows per step and the
+        sense dropout; a kind adds its own."""
         return {
+            "step_rows": int(self.batch_size),
             "sense_dropout": float(self.sense_dropout),
             "sense_dropout_mode": str(self.sense_dropout_mode),
         }
 
     def module(self, model: Inference) -> Classifier:
-        return Classifier(
-            model,
-            optimizer=instantiate(self.optimizer),
-            step_rows=int(self.batch_size),
-            **self.dropout(),
+        return self.module_class(
+            model, optimizer=instantiate(self.optimizer), **self.module_settings()
         )
 
     def train_batch(self, world_size: int) -> int:
@@ -470,19 +472,12 @@ class MidFusion(TrainedFusion):
     nets or the mean of the fold nets)."""
 
     path: ClassVar[type[MidFusionInference]] = MidFusionInference  # its inference path
+    module_class = MidFusionModule
 
     def check(self, modalities, available, cfg=None) -> None:
         super().check(modalities, available, cfg)
         if cfg is not None:
             Stacking.of(cfg)
-
-    def module(self, model: Inference) -> Classifier:
-        return MidFusionModule(
-            model,
-            optimizer=instantiate(self.optimizer),
-            step_rows=int(self.batch_size),
-            **self.dropout(),
-        )
 
     def own_net(self, model):
         return model.fusion
@@ -521,19 +516,14 @@ class SensorFusion(TrainedFusion):
     net has none)."""
 
     path: ClassVar[type[SensorFusionInference]] = SensorFusionInference  # its inference path
+    module_class = SensorFusionModule
 
     def __init__(self, *, sense_loss: float = 0.0, **kwargs) -> None:
         super().__init__(**kwargs)
         self.sense_loss = sense_loss
 
-    def module(self, model: Inference) -> Classifier:
-        return SensorFusionModule(
-            model,
-            optimizer=instantiate(self.optimizer),
-            step_rows=int(self.batch_size),
-            sense_loss=float(self.sense_loss),
-            **self.dropout(),
-        )
+    def module_settings(self) -> dict[str, Any]:
+        return {**super().module_settings(), "sense_loss": float(self.sense_loss)}
 
     def unimodal_nets(self, modalities: list[str]) -> list[str]:
         return []
@@ -625,8 +615,13 @@ class WholeLifts:
     def epochs(self) -> int:
         return int(self.frame_epochs) + int(self._epochs)
 
-    def dropout(self) -> dict[str, Any]:
-        return {**super().dropout(), "lift_sense_dropout": bool(self.lift_sense_dropout)}
+    def module_settings(self) -> dict[str, Any]:
+        return {
+            **super().module_settings(),
+            "step_rows": None,  # a step is one batch of whole lifts, never cut
+            "frame_epochs": int(self.frame_epochs),
+            "lift_sense_dropout": bool(self.lift_sense_dropout),
+        }
 
     def frames_first(self) -> tuple[int, int]:
         """The lift loader's ``frames_first``: the frame epochs and their batch size."""
@@ -674,19 +669,13 @@ class Temporal(WholeLifts, SensorFusion):
     group)."""
 
     path = TemporalInference
+    module_class = TemporalModule
 
     def __init__(self, *, sense_loss: float = 0.0, **kwargs) -> None:
+        # WholeLifts names its settings (it pins batches_per_read), so sensor fusion's one
+        # setting of its own comes in here
         super().__init__(**kwargs)
         self.sense_loss = sense_loss
-
-    def module(self, model: Inference) -> Classifier:
-        return TemporalModule(
-            model,
-            optimizer=instantiate(self.optimizer),
-            frame_epochs=int(self.frame_epochs),
-            sense_loss=float(self.sense_loss),
-            **self.dropout(),
-        )
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         batch, first = int(self.batch_size), self.frames_first()
@@ -701,14 +690,7 @@ class TemporalMidFusion(WholeLifts, MidFusion):
     (conf/stacking/, as mid fusion); needs a split that keeps lifts whole."""
 
     path = TemporalMidInference
-
-    def module(self, model: Inference) -> Classifier:
-        return TemporalMidModule(
-            model,
-            optimizer=instantiate(self.optimizer),
-            frame_epochs=int(self.frame_epochs),
-            **self.dropout(),
-        )
+    module_class = TemporalMidModule
 
     def train_loader(self, cfg, dm, nets, senses, world_size):
         rows = dm.train_rows

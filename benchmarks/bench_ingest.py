@@ -5,6 +5,8 @@
 - frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
   JPEG-decodes the same frames (bytes already in memory);
 - speed-up with 2 processes;
+- both again with the files' digests remembered (every shard rebuilt, as after a change of a
+  preprocessing option): the first ingestion's SHA-256 of every byte left out;
 - a second ingestion of the unchanged dataset (the cache reused) against the first;
 - peak RSS of an ingestion process for a dataset and one with 4x longer bags (flat is good).
 """
@@ -76,9 +78,11 @@ def _warm(dataset: Path) -> None:
                 pass
 
 
-def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, Path]:
-    """Seconds of a first ingestion and of a second one of the unchanged dataset (the cache
-    reused: the files' digests remembered, nothing decoded), and the cache."""
+def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path]:
+    """Seconds of a first ingestion (the files hashed, every shard built), of a second one of
+    the unchanged dataset (the cache reused: the files' digests remembered, nothing decoded)
+    and of one with the digests remembered and every shard built again (as after a change of
+    a preprocessing option), and the cache."""
     from fillsense.ingest import ingest, ingest_settings, parse_data_config
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,7 +97,14 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, Path]:
         assert again == cache, (again, cache)  # the same key: the cache was reused
         keep = Path(tempfile.mkdtemp()) / "cache"
         cache.rename(keep)
-    return dt, dt_again, keep
+        for shard in (Path(tmp) / "shards").glob("*.npz"):
+            shard.unlink()  # file_digests.json stays
+        s = ingest_settings(parse_data_config(_cfg(dataset, Path(tmp), workers)))
+        t0 = time.perf_counter()
+        rebuilt = ingest(s, progress=False)
+        dt_known = time.perf_counter() - t0
+        assert rebuilt.name == cache.name, (rebuilt, cache)  # the same key, built again
+    return dt, dt_again, dt_known, keep
 
 
 def _peak_rss_mb(dataset: Path) -> float:
@@ -127,13 +138,13 @@ def main() -> None:
     hd = _simulate(work / "tiny_1080p", "scale.image_width=1920", "scale.image_height=1080")
     for name, ds in ((f"{dataset.name}", dataset), ("tiny at 1920x1080", hd)):
         _warm(ds)
-        t1, t_again, cache = _ingest_time(ds, 1)
+        t1, t_again, t1_known, cache = _ingest_time(ds, 1)
         frames = _used_frames(cache, ds, topic)
         t0 = time.perf_counter()
         for buf in frames:
             cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
         t_decode = time.perf_counter() - t0
-        t2, _, _ = _ingest_time(ds, 2)
+        t2, _, t2_known, _ = _ingest_time(ds, 2)
         rows.append(
             {
                 "dataset": name,
@@ -143,6 +154,11 @@ def main() -> None:
                 "ratio_vs_decode": t_decode / t1,
                 "ingest_fps_2proc": len(frames) / t2,
                 "speedup_2proc": t1 / t2,
+                # the digests remembered: decoding without the first ingestion's SHA-256
+                "ingest_fps_1proc_known": len(frames) / t1_known,
+                "ratio_vs_decode_known": t_decode / t1_known,
+                "ingest_fps_2proc_known": len(frames) / t2_known,
+                "speedup_2proc_known": t1_known / t2_known,
                 "reingest_unchanged_s": t_again,
                 "first_ingest_s": t1,
                 "reingest_ratio": t_again / t1,
@@ -178,6 +194,16 @@ def main() -> None:
             f"{'used frames/s, 2 procs vs 1, ' + r['dataset']:<52}"
             f"{r['ingest_fps_2proc']:>10.0f}{r['ingest_fps_1proc']:>10.0f}"
             f"{r['speedup_2proc']:>8.2f}"
+        )
+        print(
+            f"{'same, the digests known, ' + r['dataset']:<52}"
+            f"{r['ingest_fps_1proc_known']:>10.0f}{r['decode_loop_fps']:>10.0f}"
+            f"{r['ratio_vs_decode_known']:>8.2f}"
+        )
+        print(
+            f"{'2 procs vs 1, the digests known, ' + r['dataset']:<52}"
+            f"{r['ingest_fps_2proc_known']:>10.0f}{r['ingest_fps_1proc_known']:>10.0f}"
+            f"{r['speedup_2proc_known']:>8.2f}"
         )
         print(
             f"{'s, re-ingest unchanged vs first ingest, ' + r['dataset']:<52}"

@@ -114,3 +114,227 @@ def test_fast_decoder_only_for_the_exact_schema():
     assert fast_decoder("sensor_msgs/msg/JointState", commented) is not None
     assert fast_decoder("sensor_msgs/msg/JointState", text + "uint8 extra\n") is None
     assert fast_decoder("std_msgs/msg/String", "string data\n") is None
+
+
+TOPICS = [
+    "/right/AllSensors",
+    "/right/open_manipulator_p/joint_states",
+    "/head_camera/color/image_raw/compressed",
+]
+
+
+def _rewritten(src: Path, dst: Path, **writer) -> Path:
+    """The file's messages written again by mcap's writer with other options (the topics
+    one after another, so that some chunks hold one topic only)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f:
+        items = list(make_reader(f).iter_messages(log_time_order=False))
+    items.sort(key=lambda item: item[1].topic)  # stable: each topic in its order
+    with open(dst, "wb") as f:
+        w = Writer(f, **writer)
+        w.start(profile="ros2")
+        schemas, channels = {}, {}
+        for schema, channel, msg in items:
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id]
+                )
+            w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+    return dst
+
+
+def _expected(bag: Bag, topics: list[str], time_base: str, every: int):
+    """Per topic, what ``Bag.rows`` must give, from mcap's own reader (``Bag.messages``)."""
+    out = {t: ([], [], {}) for t in topics}
+    for topic, t, log_time, msg in bag.messages(topics, time_base, lazy=topics):
+        stamps, logs, data = out[topic]
+        if topic != topics[-1] or len(stamps) % every == 0:
+            data[len(stamps)] = msg._data
+        stamps.append(t)
+        logs.append(log_time)
+    return out
+
+
+@pytest.mark.parametrize(
+    "variant",
+    ["as simulated", "lz4", "uncompressed", "no message index", "small chunks", "no chunks"],
+)
+def test_rows_are_what_mcaps_reader_gives(tiny_dataset: Path, tmp_path: Path, variant: str):
+    """``Bag.rows`` reads summarized files chunk by chunk (``bags/chunks.py``): through the
+    message index, by walking the records where a chunk has none, skipping the chunks that
+    hold none of the wanted topics; the rest through mcap's reader. Each way gives the
+    stamps, log times and bytes that mcap's reader gives, a camera's kept frames only."""
+    from mcap.writer import CompressionType, IndexType
+
+    rec = sorted((tiny_dataset / "recordings").iterdir())[0]
+    src = rec / f"{rec.name}_0.mcap"
+    options = {
+        "as simulated": None,
+        "lz4": {"compression": CompressionType.LZ4},
+        "uncompressed": {"compression": CompressionType.NONE},
+        "no message index": {"index_types": IndexType.ALL & ~IndexType.MESSAGE},
+        "small chunks": {"chunk_size": 4096},
+        "no chunks": {"use_chunking": False},
+    }[variant]
+    path = src if options is None else _rewritten(src, tmp_path / "bag.mcap", **options)
+    bag = Bag(path)
+    walked = bag._walkable_summaries() is not None
+    assert walked == (variant != "no chunks")
+    for time_base in ("header", "log"):
+        rows = bag.rows(TOPICS, time_base, keep={TOPICS[-1]: lambda pos: pos % 7 == 0})
+        for topic, (stamps, logs, data) in _expected(bag, TOPICS, time_base, 7).items():
+            got = rows[topic]
+            assert got.stamps.tolist() == stamps and got.log_times.tolist() == logs, topic
+            if topic == TOPICS[-1]:
+                assert {p: m._data for p, m in got.kept.items()} == data
+                assert not got.segments
+            else:
+                raws = [r for seg in got.segments for r in seg.raws]
+                assert raws == [data[p] for p in range(len(stamps))]
+                assert [seg.first for seg in got.segments] == [0]
+
+
+def test_rows_of_real_rosbag2_bags():
+    """rosbag2's own files (a split bag, messages without a header) read by rows as by
+    mcap's reader."""
+    for name, topic in (("wbag", "AAA"), ("talker", "/topic"), ("cdr_test", "/test_topic")):
+        bag = Bag(ROSBAG2 / name)
+        rows = bag.rows([topic], "log")[topic]
+        expected = [(log, m._data) for _, _, log, m in bag.messages([topic], "log", lazy=[topic])]
+        assert rows.log_times.tolist() == [log for log, _ in expected]
+        assert [r for seg in rows.segments for r in seg.raws] == [d for _, d in expected]
+    with pytest.raises(BagReadError, match="no header.stamp; use time_base: log"):
+        Bag(ROSBAG2 / "talker").rows(["/topic"])
+    with pytest.raises(BagReadError, match=r"/array_topic is serialized as 'wrong_format'"):
+        Bag(ROSBAG2 / "wrong_rmw_test").rows(["/array_topic"])
+
+
+def _joint_state_raws(rng) -> list[bytes]:
+    from fillsense.bags.fastcdr import _encode_joint_state
+
+    def msg(names, n_vel=None, value=None):
+        k = len(names)
+        values = rng.normal(size=(3, k))
+        if value is not None:
+            values[0, 0] = value
+        return _encode_joint_state(
+            {
+                "header": {
+                    "stamp": {"sec": int(rng.integers(0, 2**31)), "nanosec": 7},
+                    "frame_id": "",
+                },
+                "name": names,
+                "position": values[0].tolist(),
+                "velocity": values[1, : k if n_vel is None else n_vel].tolist(),
+                "effort": values[2].tolist(),
+            }
+        )
+
+    steady = ["j1", "j2", "j3"]
+    raws = [msg(steady) for _ in range(20)]
+    raws[3] = msg(steady, value=float("nan"))
+    raws[5] = msg(["j3", "j1", "j2"])  # another order: the same length, another layout
+    raws[8] = msg(steady, n_vel=0)  # no velocities: shorter
+    raws[9] = msg([*steady, "j4"])  # one joint more: longer
+    raws[12] = msg(["j1", "j2"])  # a joint missing
+    raws[13] = raws[13][:-3] + b"\x00\x00\x01"  # a changed value byte: still the layout
+    return raws
+
+
+def _all_sensors_raws(rng) -> list[bytes]:
+    from fillsense.bags.fastcdr import _encode_all_sensors
+
+    def msg(ids, present=True):
+        return _encode_all_sensors(
+            {
+                "header": {
+                    "stamp": {"sec": 5, "nanosec": int(rng.integers(0, 10**9))},
+                    "frame_id": "h",
+                },
+                "length": len(ids),
+                "data": [
+                    {
+                        "id": i,
+                        **{f: int(rng.integers(-(2**40), 2**40)) for f in ("fx", "fy", "fz")},
+                        **{f: float(rng.normal()) for f in ("abs", "yaw", "pitch")},
+                        "is_present": present,
+                        "is_3d": True,
+                    }
+                    for i in ids
+                ],
+            }
+        )
+
+    raws = [msg([0, 1, 2]) for _ in range(15)]
+    raws[2] = msg([0, 1, 2], present=False)  # a flag that changes: a value, not the layout
+    raws[6] = msg([2, 0, 1])  # the sensors in another order
+    raws[10] = msg([0, 2])  # a sensor missing
+    return raws
+
+
+@pytest.mark.parametrize(
+    "kind, source",
+    [
+        ("joints", {"names": ["j3", "j1"], "fields": ["position", "velocity", "effort"]}),
+        ("joints", {"names": ["j2"], "fields": ["effort"]}),
+        ("joints", {"fields": ["position"]}),
+        ("joints", {"fields": ["header.stamp.sec", "header.stamp.nanosec"]}),
+        ("sensors", {"array": "data", "key": "id", "keys": [2, 0], "fields": ["fx", "fy", "fz"]}),
+        (
+            "sensors",
+            {"array": "data", "key": "id", "keys": [1], "fields": ["abs", "is_present", "id"]},
+        ),
+        ("sensors", {"fields": ["length", "header.stamp.nanosec"]}),
+    ],
+)
+def test_messages_read_at_once_give_the_vectors_read_one_by_one(kind: str, source: dict):
+    """The fast types' messages that share a layout are read as one array
+    (``fastcdr.columns_decoder``, ``Source.extract_rows``): every message, in a group or left
+    to the one-by-one decoder, gives exactly the vector (or the MissingEntries) that
+    decoding it alone gives."""
+    import numpy as np
+
+    from fillsense.bags.fastcdr import _all_sensors, _joint_state, columns_decoder
+    from fillsense.ingest.fields import MissingEntries, Source
+
+    rng = np.random.default_rng(0)
+    decode = _joint_state if kind == "joints" else _all_sensors
+    raws = _joint_state_raws(rng) if kind == "joints" else _all_sensors_raws(rng)
+    src = Source.from_config({"topic": "/t", **source}, "test")
+    groups, rest = columns_decoder(decode)(raws)
+    seen = sorted([int(i) for at, _ in groups for i in at] + [int(i) for i in rest])
+    assert seen == list(range(len(raws)))  # each message once
+    assert sum(len(at) for at, _ in groups) >= len(raws) // 2  # the steady ones at once
+    one_by_one = {}
+    for i, raw in enumerate(raws):
+        try:
+            one_by_one[i] = src.extract(decode(raw))
+        except MissingEntries:
+            one_by_one[i] = None
+    for at, cols in groups:
+        try:
+            many = src.extract_rows(cols, len(at))
+        except MissingEntries:
+            assert all(one_by_one[int(i)] is None for i in at)
+            continue
+        assert many.dtype == np.float64 and many.shape[0] == len(at)
+        for row, i in zip(many, at, strict=True):
+            # the same bytes read into the same float64s: NaN where one by one gives NaN
+            np.testing.assert_array_equal(row, one_by_one[int(i)])
+
+
+def test_a_message_that_does_not_decode_names_its_file():
+    """A message left to the one-by-one decoder that is damaged is a corrupt bag, named."""
+    from fillsense.bags.fastcdr import _joint_state, columns_decoder
+    from fillsense.bags.reader import Segment
+
+    raws = [b"\x00\x01\x00\x00" + b"\xff" * 9]  # CDR, but its names' count runs past the end
+    groups, rest = columns_decoder(_joint_state)(raws)
+    assert not groups and list(rest) == [0]
+    with pytest.raises(BagReadError, match=r"bag_0\.mcap: corrupt or truncated MCAP"):
+        Segment(_joint_state, 0, raws, Path("bag_0.mcap")).message(0)

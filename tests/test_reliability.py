@@ -56,9 +56,9 @@ def test_killed_ingestion_leaves_no_cache_and_the_rerun_matches(
 
 
 def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
-    """Truncated and bit-flipped copies of a simulated bag: the reader raises BagReadError
-    (naming the file), reads the valid prefix of a cut file and says so (``Bag.truncated``),
-    or reads what is intact; nothing else escapes and nothing hangs."""
+    """Truncated and bit-flipped copies of a simulated bag: the reader, by messages and by
+    rows, raises BagReadError (naming the file), reads the valid prefix of a cut file and says
+    so (``Bag.truncated``), or reads what is intact; nothing else escapes and nothing hangs."""
     rec = sorted((tiny_dataset / "recordings").iterdir())[0]
     data = (rec / f"{rec.name}_0.mcap").read_bytes()
     rng = np.random.default_rng(0)
@@ -85,6 +85,8 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
                 if topic in bag.topics:
                     for _ in bag.messages([topic], time_base="log"):
                         pass
+                    # and chunk by chunk, as ingestion reads (bags/chunks.py)
+                    bag.rows([topic], time_base="log", keep={topics[-1]: lambda p: p % 10 == 0})
             result = "prefix" if bag.truncated else "read"
         except BagReadError as e:
             assert path.name in str(e)

@@ -9,6 +9,7 @@ import re
 import struct
 from collections.abc import Callable
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
@@ -133,6 +134,126 @@ _FAST: dict[str, tuple[frozenset[str], Callable[[bytes], SimpleNamespace]]] = {
     "sensor_msgs/msg/JointState": (_sections(MSGDEFS["sensor_msgs/msg/JointState"]), _joint_state),
     "sensor_pkg/msg/AllSensors": (_sections(MSGDEFS["sensor_pkg/msg/AllSensors"]), _all_sensors),
 }
+
+
+# Many messages at once. A sensor driver publishes the same layout in every message (the same
+# frame id, joint names, sensor ids and array lengths): messages of one length whose bytes
+# outside their values and stamps equal the first one's are read as one array, the values
+# sliced out at the first one's offsets. A message that differs is left to the decoder above.
+
+# the fields every such message shares, and where each value lies: name -> (offset, dtype,
+# count), count None for a single value, else the length of an array
+Layout = tuple[dict[str, Any], dict[str, tuple[int, str, int | None]]]
+
+
+def _joint_state_layout(data: bytes) -> Layout:
+    b = _Buf(data)
+    b.pos = 12
+    shared = {"frame_id": b.string(), "name": [b.string() for _ in range(b.u32())]}
+    arrays = {}
+    for key in ("position", "velocity", "effort"):
+        n = b.u32()
+        if n:
+            b.align(8)
+        arrays[key] = (b.pos, "<f8", n)
+        b.pos += 8 * n
+    return shared, arrays
+
+
+def _joint_state_message(shared: dict, cols: dict, header: SimpleNamespace) -> SimpleNamespace:
+    return SimpleNamespace(header=header, name=shared["name"], **cols)
+
+
+def _all_sensors_layout(data: bytes) -> Layout:
+    b = _Buf(data)
+    b.pos = 12
+    frame_id = b.string()
+    (length,) = struct.unpack_from("<b", data, b.pos)
+    b.pos += 1
+    ids, arrays = [], {}
+    for i in range(b.u32()):
+        (sid,) = struct.unpack_from("<b", data, b.pos)
+        ids.append(sid)
+        b.pos += 1
+        b.align(8)
+        for name, dtype in zip(_SENSOR_FIELDS, "qqqddd", strict=True):
+            arrays[f"{i}.{name}"] = (b.pos, "<" + dtype, None)
+            b.pos += 8
+        for name in ("is_present", "is_3d"):
+            arrays[f"{i}.{name}"] = (b.pos, "?", None)
+            b.pos += 1
+    return {"frame_id": frame_id, "length": length, "ids": ids}, arrays
+
+
+def _all_sensors_message(shared: dict, cols: dict, header: SimpleNamespace) -> SimpleNamespace:
+    sensors = []
+    for i, sid in enumerate(shared["ids"]):
+        own = {name: cols[f"{i}.{name}"] for name in (*_SENSOR_FIELDS, "is_present", "is_3d")}
+        sensors.append(SimpleNamespace(id=sid, **own))
+    return SimpleNamespace(header=header, length=shared["length"], data=sensors)
+
+
+_SENSOR_FIELDS = ("fx", "fy", "fz", "abs", "yaw", "pitch")
+
+
+def _column(rows: np.ndarray, offset: int, dtype: str, count: int | None) -> np.ndarray:
+    """Each row's value (n,) or array (n, count) at ``offset``."""
+    block = np.ascontiguousarray(rows[:, offset : offset + _size(dtype, count)])
+    if dtype == "?":
+        return block[:, 0] != 0  # struct's "?": any non-zero byte is True
+    values = block.view(dtype)
+    return values[:, 0] if count is None else values
+
+
+def _size(dtype: str, count: int | None) -> int:
+    return np.dtype(dtype).itemsize * (1 if count is None else count)
+
+
+def _columns_of(layout: Callable[[bytes], Layout], message: Callable):
+    def columns(raws: list[bytes]) -> tuple[list[tuple[np.ndarray, SimpleNamespace]], np.ndarray]:
+        """``[(positions, message of columns)]`` for the messages that share a layout, and
+        the positions of those left to decode one by one."""
+        lengths = np.fromiter(map(len, raws), np.int64, len(raws))
+        groups, rest = [], []
+        for length in np.unique(lengths):
+            at = np.flatnonzero(lengths == length)
+            try:
+                shared, arrays = layout(raws[at[0]])
+            except (struct.error, ValueError, IndexError, UnicodeDecodeError):
+                rest.append(at)  # the one-by-one decoder says what is wrong with it
+                continue
+            rows = np.frombuffer(b"".join([raws[i] for i in at]), np.uint8).reshape(len(at), -1)
+            fixed = np.ones(int(length), bool)
+            fixed[4:12] = False  # the stamp
+            for offset, dtype, count in arrays.values():
+                fixed[offset : offset + _size(dtype, count)] = False
+            same = (rows[:, fixed] == rows[0, fixed]).all(axis=1)
+            rest.append(at[~same])
+            rows, at = rows[same], at[same]
+            stamp = rows[:, 4:12].copy()
+            header = SimpleNamespace(
+                stamp=SimpleNamespace(
+                    sec=stamp[:, :4].copy().view("<i4")[:, 0],
+                    nanosec=stamp[:, 4:].copy().view("<u4")[:, 0],
+                ),
+                frame_id=shared["frame_id"],
+            )
+            cols = {k: _column(rows, *where) for k, where in arrays.items()}
+            groups.append((at, message(shared, cols, header)))
+        return groups, np.sort(np.concatenate(rest)) if rest else np.zeros(0, np.int64)
+
+    return columns
+
+
+_COLUMNS = {
+    _joint_state: _columns_of(_joint_state_layout, _joint_state_message),
+    _all_sensors: _columns_of(_all_sensors_layout, _all_sensors_message),
+}
+
+
+def columns_decoder(decode: Callable) -> Callable | None:
+    """The many-at-once reader of a fast decoder's type (None for any other decoder)."""
+    return _COLUMNS.get(decode)
 
 
 def fast_decoder(name: str, schema_text: str) -> Callable[[bytes], SimpleNamespace] | None:

@@ -6,17 +6,19 @@ from __future__ import annotations
 import re
 import struct
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory, McapROS2DecodeError
 from zstandard import ZstdError
 
+from fillsense.bags import chunks
 from fillsense.bags.fastcdr import fast_decoder, has_leading_header, peek_stamp
 
 TIME_BASES = ("header", "log")
@@ -270,13 +272,8 @@ class Bag:
             try:
                 for schema, channel, msg in records:
                     counts[channel.topic] += 1
-                    if channel.message_encoding != "cdr":
-                        raise BagReadError(
-                            f"{path}: topic {channel.topic} is encoded as "
-                            f"{channel.message_encoding!r}; fillsense decodes cdr only"
-                        )
                     if channel.id not in decoders:
-                        decoders[channel.id] = self._decoder(schema, path, channel.topic)
+                        decoders[channel.id] = self._decoder(schema, path, channel)
                     decode, leading_header = decoders[channel.id]
                     if channel.topic in lazy:
                         message: Any = LazyMessage(msg.data, decode)
@@ -286,17 +283,11 @@ class Bag:
                         decoded = message.decode()
                     else:
                         message = decoded = decode(msg.data)
-                    if time_base == "log":
-                        t = msg.log_time
-                    else:
-                        try:
-                            stamp = decoded.header.stamp
-                        except AttributeError:
-                            raise BagReadError(
-                                f"{path}: topic {channel.topic} has no header.stamp; use "
-                                "time_base: log for it"
-                            ) from None
-                        t = stamp.sec * 1_000_000_000 + stamp.nanosec
+                    t = (
+                        msg.log_time
+                        if time_base == "log"
+                        else _header_time(decoded, path, channel.topic)
+                    )
                     yield channel.topic, t, msg.log_time, message
             except BagReadError:
                 raise
@@ -312,6 +303,78 @@ class Bag:
             for t in self.truncated.values():
                 if lost:
                     t["lost_messages"] = lost
+
+    def rows(
+        self,
+        topics: Iterable[str],
+        time_base: str = "header",
+        keep: Mapping[str, Callable[[int], bool]] | None = None,
+    ) -> dict[str, TopicRows]:
+        """Every message of ``topics``, not decoded, per topic (:class:`TopicRows`); of a topic
+        in ``keep``, only the bytes of the messages whose position in the topic the rule keeps.
+        Summarized MCAP files are read chunk by chunk (``fillsense.bags.chunks``), the rest
+        through :meth:`messages`; both give the same rows."""
+        if time_base not in TIME_BASES:
+            raise BagReadError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
+        topics, keep = list(topics), dict(keep or {})
+        self.check_topics(topics)
+        out = {t: TopicRows() for t in topics}
+        summaries = self._walkable_summaries()
+        if summaries is None:
+            for topic, t, log_time, msg in self.messages(topics, time_base, lazy=topics):
+                out[topic].add(t, log_time, msg._data, msg._decode, keep.get(topic), self.path)
+            for rows in out.values():
+                rows.finish()
+            return out
+        for path, summary in zip(self.files, summaries, strict=True):
+            wanted = {cid: ch for cid, ch in summary.channels.items() if ch.topic in out}
+            decoders: dict[int, tuple[Callable, bool]] = {}
+            try:
+                for part in chunks.messages(path, summary, set(wanted)):
+                    channel = wanted[part.channel]
+                    if part.channel not in decoders:
+                        schema = summary.schemas.get(channel.schema_id)
+                        decoders[part.channel] = self._decoder(schema, path, channel)
+                    decode, leading_header = decoders[part.channel]
+                    if time_base == "log":
+                        stamps = part.log_times.astype(np.int64)
+                    elif leading_header:
+                        stamps = part.header_stamps()
+                    else:
+                        stamps = np.array(
+                            [
+                                _header_time(decode(part.data(i)), path, channel.topic)
+                                for i in range(len(part.starts))
+                            ],
+                            np.int64,
+                        )
+                    out[channel.topic].add_chunk(
+                        part, stamps, decode, keep.get(channel.topic), path
+                    )
+            except BagReadError:
+                raise
+            except _DECODE_ERRORS as e:
+                raise self._corrupt(path, e) from None
+        for rows in out.values():
+            rows.finish()
+        return out
+
+    def _walkable_summaries(self) -> list | None:
+        """Each file's summary where every file's messages lie in chunks that
+        ``fillsense.bags.chunks`` reads, one channel per topic; else None."""
+        if self.storage != "mcap":
+            return None
+        summaries = []
+        for path in self.files:
+            with self._open(path) as f:
+                summary = self._summary(make_reader(f))
+            if not chunks.walkable(summary):
+                return None
+            topics = [ch.topic for ch in summary.channels.values()]
+            if len(set(topics)) < len(topics):  # their messages interleave by offset
+                return None
+            summaries.append(summary)
+        return summaries
 
     def _sources(self, topics: list[str]) -> Iterator[tuple[Path, Iterator[tuple]]]:
         """``(path, records)``: ``(schema, channel, message)`` of ``topics``, in the order
@@ -388,7 +451,14 @@ class Bag:
             ) from None
 
     @staticmethod
-    def _decoder(schema, path: Path, topic: str) -> tuple[Callable, bool]:
+    def _decoder(schema, path: Path, channel) -> tuple[Callable, bool]:
+        """The channel's decoder, and whether its messages start with a header."""
+        topic = channel.topic
+        if channel.message_encoding != "cdr":
+            raise BagReadError(
+                f"{path}: topic {topic} is encoded as "
+                f"{channel.message_encoding!r}; fillsense decodes cdr only"
+            )
         if schema is None or schema.encoding != "ros2msg":
             raise BagReadError(
                 f"{path}: topic {topic} has no ros2msg schema "
@@ -399,6 +469,76 @@ class Bag:
         if decode is None:
             decode = DecoderFactory().decoder_for("cdr", schema)
         return decode, has_leading_header(text)
+
+
+def _header_time(decoded: Any, path: Path, topic: str) -> int:
+    try:
+        stamp = decoded.header.stamp
+    except AttributeError:
+        raise BagReadError(
+            f"{path}: topic {topic} has no header.stamp; use time_base: log for it"
+        ) from None
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+@dataclass
+class Segment:
+    """Consecutive messages of one topic that one decoder reads (one file's schema)."""
+
+    decode: Callable
+    first: int  # the position of its first message in the topic
+    raws: list[bytes]
+    path: Path | None = None  # the file, named when a message does not decode
+
+    def message(self, i: int) -> Any:
+        """Message i decoded; a damaged one raises BagReadError naming the file."""
+        try:
+            return self.decode(self.raws[i])
+        except _DECODE_ERRORS as e:
+            raise Bag._corrupt(self.path, e) from None
+
+
+@dataclass
+class TopicRows:
+    """One topic's messages in the bag's order, not decoded: each one's stamp (in the time
+    base asked for) and log time, and its CDR bytes; of a topic read with a ``keep`` rule,
+    only the kept messages' bytes, as :class:`LazyMessage`."""
+
+    stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    log_times: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    segments: list[Segment] = field(default_factory=list)
+    kept: dict[int, LazyMessage] = field(default_factory=dict)
+    _parts: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
+    _count: int = 0
+
+    def add(self, t: int, log_time: int, data: bytes, decode: Callable, keep, path) -> None:
+        """One message, as :meth:`Bag.messages` yields it."""
+        self._parts.append((np.array([t], np.int64), np.array([log_time], np.int64)))
+        self._take(decode, keep, 1, lambda _: bytes(data), path)
+
+    def add_chunk(
+        self, part: chunks.ChunkMessages, stamps: np.ndarray, decode, keep, path: Path
+    ) -> None:
+        """A chunk's messages of the topic."""
+        self._parts.append((stamps, part.log_times.astype(np.int64)))
+        self._take(decode, keep, len(stamps), part.data, path)
+
+    def _take(self, decode: Callable, keep, n: int, data: Callable[[int], bytes], path) -> None:
+        first, self._count = self._count, self._count + n
+        if keep is not None:
+            for i in range(n):
+                if keep(first + i):
+                    self.kept[first + i] = LazyMessage(data(i), decode)
+            return
+        if not self.segments or self.segments[-1].decode is not decode:
+            self.segments.append(Segment(decode, first, [], path))
+        self.segments[-1].raws.extend(data(i) for i in range(n))
+
+    def finish(self) -> None:
+        if self._parts:
+            self.stamps = np.concatenate([t for t, _ in self._parts])
+            self.log_times = np.concatenate([lt for _, lt in self._parts])
+        self._parts = []
 
 
 class LazyMessage:

@@ -110,6 +110,23 @@ class Source:
         except (TypeError, ValueError) as e:
             raise FieldError(f"topic {self.topic}: field values are not numeric ({e})") from None
 
+    def extract_rows(self, cols: Any, n: int) -> np.ndarray:
+        """The (n, d) float64 vectors of n messages read at once: ``cols`` is a message whose
+        values have a leading axis of n and whose names, keys and counts the n messages
+        share (``fastcdr.columns_decoder``). Row for row what ``extract`` gives; raises
+        MissingEntries (for all n) or FieldError."""
+        try:
+            if self.names is not None:
+                return self._by_name(cols, n)
+            if self.array is not None:
+                return self._by_key(cols, n)
+            parts = [_rows(get_path(cols, f), n) for f in self.fields]
+            return np.concatenate(parts, axis=1)
+        except FieldError as e:
+            raise FieldError(f"topic {self.topic}: {e}") from None
+        except (TypeError, ValueError) as e:
+            raise FieldError(f"topic {self.topic}: field values are not numeric ({e})") from None
+
     # A message's fields are read tens of thousands of times per dataset: each path is
     # compiled once (attrgetter reads a dotted path in C); a path that does not fit is read
     # again by get_path, for its error.
@@ -128,7 +145,7 @@ class Source:
         except AttributeError:
             return get_path(obj, path)  # raises the FieldError that names the field
 
-    def _by_name(self, msg: Any) -> np.ndarray:
+    def _by_name(self, msg: Any, rows: int | None = None) -> np.ndarray:
         names = tuple(self._get(msg, self.name_field))
         idx = self._name_indices.get(names, False)
         if idx is False:
@@ -146,12 +163,20 @@ class Source:
         out = []
         for f in self.fields:
             values = self._get(msg, f)
+            if rows is not None:  # (rows, entries) arrays, else a field they share
+                values = np.asarray(values, dtype=np.float64)
+                if values.ndim != 2:
+                    raise TypeError(f"{f} is not an array")
+                if values.shape[1] != len(names):
+                    raise MissingEntries()
+                out.append(values[:, idx])
+                continue
             if len(values) != len(names):
                 raise MissingEntries()  # JointState may leave velocity/effort empty
             out.append(np.asarray(values, dtype=np.float64)[idx])
-        return np.concatenate(out)
+        return np.concatenate(out, axis=-1)
 
-    def _by_key(self, msg: Any) -> np.ndarray:
+    def _by_key(self, msg: Any, rows: int | None = None) -> np.ndarray:
         key, getters = self._getters[self.key], [self._getters[f] for f in self.fields]
         try:
             entries = {key(e): e for e in self._get(msg, self.array)}
@@ -159,6 +184,8 @@ class Source:
                 chosen = [entries[k] for k in self.keys]
             except KeyError:
                 raise MissingEntries() from None
+            if rows is not None:
+                return np.stack([_rows(g(e), rows)[:, 0] for e in chosen for g in getters], 1)
             return np.array([float(g(e)) for e in chosen for g in getters])
         except AttributeError:  # an entry lacks the key or a field: get_path names it
             for e in self._get(msg, self.array):
@@ -183,6 +210,13 @@ class Source:
             return [f"field {f!r}" for f in self.fields if not _has(msg, f)]
         except FieldError as e:
             return [str(e)]
+
+
+def _rows(value: Any, n: int) -> np.ndarray:
+    """A field of n messages read at once as (n, k) float64: a value they share (a sensor's
+    id) repeated for each."""
+    a = np.asarray(value, dtype=np.float64)
+    return np.broadcast_to(a, (n, 1)) if a.ndim == 0 else a.reshape(n, -1)
 
 
 def _has(msg: Any, path: str) -> bool:

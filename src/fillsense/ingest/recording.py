@@ -7,13 +7,15 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fillsense.bags.fastcdr import columns_decoder
 from fillsense.bags.frames import every_nth_frame
-from fillsense.bags.reader import Bag
+from fillsense.bags.reader import Bag, TopicRows
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.fields import FieldError, MissingEntries, Source
@@ -35,13 +37,11 @@ class SourceSamples:
     """One source's vectors as they are read, with their stamps."""
 
     source: Source
-    t: list[int] = field(default_factory=list)
-    values: list[np.ndarray] = field(default_factory=list)
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    values: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        t = np.asarray(self.t, np.int64)
-        v = np.vstack(self.values) if self.values else np.zeros((0, 0))
-        return t, v
+        return self.t, self.values
 
 
 @dataclass
@@ -170,39 +170,83 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
     cameras: dict[str, list[str]] = {}  # camera topic -> the image senses it gives
     for m, c in s.images.items():
         cameras.setdefault(c.topic, []).append(m)
-    camera = list(cameras)
-    topics = list(by_topic) + [c for c in camera if c not in by_topic]
-    bag.check_topics(topics)
-    read = Read(samples, {m: [] for m in s.images}, {m: {} for m in s.images})
-    for topic, t, _, msg in bag.messages(topics, time_base=s.time_base, lazy=camera):
-        if topic in cameras:
-            for m in cameras[topic]:
-                stamps = read.frame_stamps[m]
-                if len(stamps) % s.images[m].every_nth == 0:
-                    read.frames_on_the_way[m][len(stamps)] = (t, msg)
-                stamps.append(t)
-            continue
-        for st in by_topic[topic]:
-            try:
-                vec = st.source.extract(msg)
-            except MissingEntries:
-                dropped[f"missing entries ({topic})"] += 1
-                continue
-            except FieldError as e:
-                raise IngestError(
-                    f"{bag.path}: {e} (fix the field path in the data config)"
-                ) from None
-            if not np.isfinite(vec).all():
-                dropped[f"non-finite values ({topic})"] += 1
-                continue
-            if st.values and len(vec) != len(st.values[0]):
-                raise IngestError(
-                    f"{bag.path}: topic {topic} gives vectors of {len(vec)} and "
-                    f"{len(st.values[0])} values; select fixed names/keys"
-                )
-            st.t.append(t)
-            st.values.append(vec)
+    topics = list(by_topic) + [c for c in cameras if c not in by_topic]
+    # a camera's frames of the every-n-th rule are kept on the way, its other messages skipped
+    keep = {
+        topic: partial(_any_nth, tuple(s.images[m].every_nth for m in senses))
+        for topic, senses in cameras.items()
+    }
+    rows = bag.rows(topics, time_base=s.time_base, keep=keep)
+    read = Read(samples, {}, {})
+    for topic, senses in cameras.items():
+        for m in senses:
+            n = s.images[m].every_nth
+            read.frame_stamps[m] = rows[topic].stamps
+            read.frames_on_the_way[m] = {
+                pos: (int(rows[topic].stamps[pos]), msg)
+                for pos, msg in rows[topic].kept.items()
+                if pos % n == 0
+            }
+    for topic, sources in by_topic.items():
+        for st in sources:
+            st.t, st.values = _vectors(st.source, rows[topic], bag.path, dropped)
     return read
+
+
+def _any_nth(every: tuple[int, ...], pos: int) -> bool:
+    return any(pos % n == 0 for n in every)
+
+
+def _vectors(
+    src: Source, rows: TopicRows, path: Path, dropped: Counter
+) -> tuple[np.ndarray, np.ndarray]:
+    """A source's (stamps, vectors) from its topic's messages, in the bag's order: those that
+    share a layout read at once, the others one by one; as the one-by-one path drops, counts
+    and refuses them."""
+    topic = src.topic
+    found: list[tuple[np.ndarray, np.ndarray]] = []  # (positions in the topic, vectors)
+    missing = 0
+    try:
+        for seg in rows.segments:
+            many = columns_decoder(seg.decode)
+            groups, one_by_one = many(seg.raws) if many else ([], range(len(seg.raws)))
+            for at, cols in groups:
+                try:
+                    found.append((seg.first + at, src.extract_rows(cols, len(at))))
+                except MissingEntries:
+                    missing += len(at)
+            for i in one_by_one:
+                try:
+                    vec = src.extract(seg.message(i))
+                except MissingEntries:
+                    missing += 1
+                    continue
+                found.append((np.array([seg.first + i]), vec[None]))
+    except FieldError as e:
+        raise IngestError(f"{path}: {e} (fix the field path in the data config)") from None
+    if missing:
+        dropped[f"missing entries ({topic})"] += missing
+    finite = []
+    for at, v in found:
+        ok = np.isfinite(v).all(axis=1)
+        if n_bad := int((~ok).sum()):
+            dropped[f"non-finite values ({topic})"] += n_bad
+        if ok.any():
+            finite.append((at[ok], v[ok]))
+    if not finite:
+        return np.zeros(0, np.int64), np.zeros((0, 0))
+    finite.sort(key=lambda a: int(a[0][0]))
+    widths = [v.shape[1] for _, v in finite]
+    if len(set(widths)) > 1:
+        other = next(w for w in widths if w != widths[0])
+        raise IngestError(
+            f"{path}: topic {topic} gives vectors of {other} and {widths[0]} values; "
+            "select fixed names/keys"
+        )
+    at = np.concatenate([a for a, _ in finite])
+    values = np.concatenate([v for _, v in finite])
+    order = np.argsort(at, kind="stable")
+    return np.asarray(rows.stamps, np.int64)[at[order]], values[order]
 
 
 def _camera_frames(

@@ -3,7 +3,7 @@
     python benchmarks/bench_ingest.py [--dataset DIR] [--out results.json]
 
 - frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
-  JPEG-decodes the same frames (bytes already in memory);
+  JPEG-decodes the same frames (bytes already in memory), each the best of 3 runs;
 - speed-up with 2 processes;
 - both again with the files' digests remembered (every shard rebuilt, as after a change of a
   preprocessing option): the first ingestion's SHA-256 of every byte left out;
@@ -29,6 +29,9 @@ import numpy as np
 from fillsense.utils.compose import data_config
 
 REPO = Path(__file__).resolve().parents[1]
+# A shared machine's speed moves within minutes: each time is the best of this many runs, the
+# ingestions and the decode loop alternated.
+REPEATS = 3
 
 
 def _cfg(dataset: Path, cache: Path, workers: int) -> dict:
@@ -138,13 +141,19 @@ def main() -> None:
     hd = _simulate(work / "tiny_1080p", "scale.image_width=1920", "scale.image_height=1080")
     for name, ds in ((f"{dataset.name}", dataset), ("tiny at 1920x1080", hd)):
         _warm(ds)
-        t1, t_again, t1_known, cache = _ingest_time(ds, 1)
+        cache = _ingest_time(ds, 1)[-1]
         frames = _used_frames(cache, ds, topic)
-        t0 = time.perf_counter()
-        for buf in frames:
-            cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
-        t_decode = time.perf_counter() - t0
-        t2, _, t2_known, _ = _ingest_time(ds, 2)
+        one, two, decode = [], [], []
+        for _ in range(REPEATS):  # alternated, each figure the best of its repeats
+            one.append(_ingest_time(ds, 1)[:3])
+            two.append(_ingest_time(ds, 2)[:3])
+            t0 = time.perf_counter()
+            for buf in frames:
+                cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+            decode.append(time.perf_counter() - t0)
+        t1, t_again, t1_known = (min(x) for x in zip(*one, strict=True))
+        t2, _, t2_known = (min(x) for x in zip(*two, strict=True))
+        t_decode = min(decode)
         rows.append(
             {
                 "dataset": name,

@@ -11,9 +11,13 @@ import json
 import logging
 import os
 import shutil
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -307,30 +311,52 @@ def _run(
         dynamic_ncols=True,
     )
     bad: dict[str, str] = {}
+
+    def build(job: RecordingJob, result: Callable[[], dict]) -> None:
+        try:
+            _report(job, result())
+        except IngestError as e:
+            bad[job.recording] = str(e)
+        bar.update()
+
     try:
         workers = min(s.workers, len(todo))
         if workers == 1:
             for j in todo:
-                try:
-                    _report(j, _build_shard(j, boxes, s))
-                except IngestError as e:
-                    bad[j.recording] = str(e)
-                bar.update()
+                build(j, partial(_build_shard, j, boxes, s))
             return bad
+        # the largest recordings first, so that the workers finish together (no long one
+        # left alone at the end); the results are assembled in the recordings' order
+        queue = deque(sorted(todo, key=lambda j: -j.size))
+        lock = threading.RLock()  # a future already done runs its callback at once
+        running: list[tuple[RecordingJob, Future]] = []
+        # This process builds shards too, from the start: a worker process needs 0.3-0.5 s
+        # to start and import numpy, OpenCV and mcap, a tenth of a demo-size ingestion.
         # loky's pool, not multiprocessing's: it starts from any process, a sweep job's
         # isolated child included (a loky worker, whose start method "loky" a spawned
         # multiprocessing child cannot set, so every such pool broke there)
-        # the largest recordings first, so that the workers finish together (no long one
-        # left alone at the end); the results are assembled in the recordings' order
-        largest = sorted(todo, key=lambda j: -j.size)
-        with ProcessPoolExecutor(workers) as pool:
-            futures = {pool.submit(_build_shard, j, boxes, s): j for j in largest}
-            for fut in as_completed(futures):
-                try:
-                    _report(futures[fut], fut.result())
-                except IngestError as e:
-                    bad[futures[fut].recording] = str(e)
-                bar.update()
+        with ProcessPoolExecutor(workers - 1) as pool:
+
+            def feed(_: Future | None = None) -> None:  # a worker's next job, as one ends
+                with lock:
+                    if queue:
+                        job = queue.popleft()
+                        fut = pool.submit(_build_shard, job, boxes, s)
+                        running.append((job, fut))
+                        fut.add_done_callback(feed)
+
+            for _ in range(2 * (workers - 1)):  # two each: no worker waits for its next
+                feed()
+            while True:
+                with lock:
+                    job = queue.popleft() if queue else None
+                if job is None:
+                    break
+                build(job, partial(_build_shard, job, boxes, s))
+            with lock:  # the queue is empty: nothing is submitted after this
+                submitted = list(running)
+            for job, fut in submitted:
+                build(job, fut.result)
         return bad
     finally:
         bar.close()

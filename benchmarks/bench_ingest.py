@@ -111,18 +111,20 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path
 
 
 def _peak_rss_mb(dataset: Path) -> float:
+    # VmHWM, the process's own peak: ru_maxrss keeps the peak of the process before exec (here
+    # this benchmark's, after its ingestions), which hid the ingestion's own peak
     code = (
-        "import tempfile, resource;"
+        "import tempfile;"
         "from fillsense.utils.compose import data_config; from fillsense.ingest import ingest, "
         "ingest_settings, parse_data_config; from pathlib import Path;"
         f"d = data_config(Path('{dataset}'), Path(tempfile.mkdtemp()), ['data.ingest_workers=1']);"
         "ingest(ingest_settings(parse_data_config(d)), progress=False);"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print(next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM')))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, check=True, capture_output=True, text=True
     )
-    return int(out.stdout.strip().splitlines()[-1]) / 1024
+    return int(out.stdout.strip().splitlines()[-1]) / 1024  # kB
 
 
 def main() -> None:

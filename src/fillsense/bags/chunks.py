@@ -71,6 +71,7 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
     out = _Buffer()
     failure = None
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+        dropped = 0
         try:
             for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
                 indexed = set(ci.message_index_offsets)
@@ -81,6 +82,13 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
                     yield from _indexed(mm, ci, channels & indexed, records)
                 else:
                     yield from _walked(records, channels, ci.chunk_start_offset)
+                # The pages read so far leave this process (the page cache keeps them): a
+                # file read whole through the map would otherwise count whole in its memory.
+                done = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
+                done -= done % mmap.PAGESIZE
+                if done > dropped and hasattr(mmap, "MADV_DONTNEED"):
+                    mm.madvise(mmap.MADV_DONTNEED, dropped, done - dropped)
+                    dropped = done
         except (ValueError, IndexError, struct.error, zstandard.ZstdError) as e:
             # raised once the map is closed: the traceback's frames hold views into it
             failure = ValueError(f"{type(e).__name__}: {e}")

@@ -16,6 +16,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -231,6 +232,11 @@ def _build_shard(job: RecordingJob, boxes: dict[str, Boxes], s: IngestSettings) 
     return stats
 
 
+def _shard_length(path: Path) -> int:
+    with np.load(path) as z:
+        return len(z["lead_ns"])
+
+
 def _load_shard(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files if k != "stats"}
@@ -379,22 +385,27 @@ def _assemble(
     tmp = s.cache_dir / f".{key}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    files = ExitStack()
     try:
-        shards = [_load_shard(j.shard) for j in jobs]
-        n = sum(len(a["lead_ns"]) for a, _ in shards)
-        dims = {m: shards[0][0][m].shape[1:] for m in s.modalities}
-        out = {
-            m: np.lib.format.open_memmap(
-                tmp / f"{m}.npy",
-                mode="w+",
-                dtype=np.uint8 if s.sense_type(m) == "image" else np.float32,
-                shape=(n, *dims[m]),
+        # the sizes first, then one shard at a time: never every shard in memory at once
+        n = sum(_shard_length(j.shard) for j in jobs)
+        dims = {m: _load_shard(jobs[0].shard)[0][m].shape[1:] for m in s.modalities}
+        dtypes = {m: np.uint8 if s.sense_type(m) == "image" else np.float32 for m in s.modalities}
+        out = {}
+        for m in s.modalities:
+            # numpy writes the .npy header; the arrays are then appended by plain writes, not
+            # through the map, whose written pages would all count in this process's memory
+            header = np.lib.format.open_memmap(
+                tmp / f"{m}.npy", mode="w+", dtype=dtypes[m], shape=(n, *dims[m])
             )
-            for m in s.modalities
-        }
+            offset = header.offset
+            del header
+            out[m] = files.enter_context(open(tmp / f"{m}.npy", "r+b"))  # noqa: SIM115
+            out[m].seek(offset)
         rows, per_rec, pos = [], {}, 0
         label_index = {c: i for i, c in enumerate(s.class_names)}
-        for job, (arrays, stats) in zip(jobs, shards, strict=True):
+        for job in jobs:
+            arrays, stats = _load_shard(job.shard)
             k = len(arrays["lead_ns"])
             for m in s.modalities:
                 if arrays[m].shape[1:] != dims[m]:
@@ -402,7 +413,7 @@ def _assemble(
                         f"{job.recording}: {m} has shape {arrays[m].shape[1:]}, "
                         f"other recordings {dims[m]}"
                     )
-                out[m][pos : pos + k] = arrays[m]
+                out[m].write(np.ascontiguousarray(arrays[m], dtype=dtypes[m]).tobytes())
             for i in range(k):
                 rows.append(
                     [
@@ -416,9 +427,7 @@ def _assemble(
                 )
             per_rec[job.recording] = stats
             pos += k
-        for m in out.values():
-            m.flush()
-        del out
+        files.close()
         with open(tmp / "index.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(
@@ -454,6 +463,7 @@ def _assemble(
                 raise
             shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
+        files.close()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return meta

@@ -55,7 +55,8 @@ class ChunkMessages:
 
 
 def walkable(summary) -> bool:
-    """Whether every message of the file lies in chunks this module can read."""
+    """Whether the file's chunk index lists chunks this module can read (where a file has
+    one, mcap's reader too reads its messages from the listed chunks only)."""
     return (
         summary is not None
         and bool(summary.chunk_indexes)
@@ -65,8 +66,8 @@ def walkable(summary) -> bool:
 
 def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]:
     """Per chunk, in file order, the messages of each of ``channels`` it holds (a channel's
-    messages of one chunk in their order). Raises ValueError or ZstdError on a damaged chunk,
-    as mcap's reader does."""
+    messages of one chunk in their order). Raises ValueError, saying what is damaged, where
+    a chunk or its index does not hold together."""
     # one buffer for every chunk's records: a fresh one per chunk costs a page fault per 4 KiB
     out = _Buffer()
     failure = None

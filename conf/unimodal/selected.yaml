@@ -48,8 +48,12 @@ vector: &vector
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
+  # patience 10: each fold stops 10 epochs after its least inner loss (about 20 epochs, 30 at
+  # patience 20), a quarter less time; every strategy within a paired standard error of
+  # patience 20 or above it, with lifts and with instances held out (patience 5 lost the soft
+  # vote 2.5 +- 1.3 points with instances held out; docs/measurements.md, 2026-12-22)
   selection:
-    {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 20, min_delta: 0.0, refit: true,
+    {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0, refit: true,
      capacity: [{net: {hidden: []}, optimizer: {lr: 0.005}},
                 {net: {hidden: [100]}}, {net: {hidden: [100, 100]}},
                 {net: {hidden: [100, 100, 100]}}, {net: {hidden: [100, 100, 100, 100]}}]}

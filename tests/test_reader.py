@@ -338,3 +338,32 @@ def test_a_message_that_does_not_decode_names_its_file():
     assert not groups and list(rest) == [0]
     with pytest.raises(BagReadError, match=r"bag_0\.mcap: corrupt or truncated MCAP"):
         Segment(_joint_state, 0, raws, Path("bag_0.mcap")).message(0)
+
+
+def test_a_damaged_message_index_is_read_by_the_records(tiny_dataset: Path, tmp_path: Path, caplog):
+    """A chunk whose message index does not match its records is read as mcap's reader reads
+    it, by its records, with a warning naming the file: the same rows."""
+    import struct
+
+    from mcap.reader import make_reader
+
+    rec = sorted((tiny_dataset / "recordings").iterdir())[0]
+    data = bytearray((rec / f"{rec.name}_0.mcap").read_bytes())
+    with open(rec / f"{rec.name}_0.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    ci = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    at = next(iter(ci.message_index_offsets.values()))
+    struct.pack_into("<Q", data, at + 15 + 8, 2**40)  # its first entry's offset, far off
+    path = tmp_path / "bag.mcap"
+    path.write_bytes(bytes(data))
+    bag = Bag(path)
+    with caplog.at_level("WARNING"):
+        rows = bag.rows(TOPICS, "log", keep={TOPICS[-1]: lambda pos: pos % 7 == 0})
+    assert "bag.mcap" in caplog.text and "its records read instead" in caplog.text
+    for topic, (stamps, logs, data_) in _expected(bag, TOPICS, "log", 7).items():
+        assert rows[topic].stamps.tolist() == stamps, topic
+        assert rows[topic].log_times.tolist() == logs, topic
+        if topic == TOPICS[-1]:
+            assert {p: m._data for p, m in rows[topic].kept.items()} == data_
+        else:
+            assert [r for seg in rows[topic].segments for r in seg.raws] == list(data_.values())

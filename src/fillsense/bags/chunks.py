@@ -8,6 +8,7 @@ are read by mcap's reader (``Bag.messages``)."""
 
 from __future__ import annotations
 
+import logging
 import mmap
 import struct
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
+log = logging.getLogger(__name__)
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, compression
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, byte length of its entries
 _RECORD = struct.Struct("<BQH")  # opcode, length, and a message's channel id
@@ -79,10 +81,15 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
                 if indexed and not channels & indexed:
                     continue  # the chunk's index shows none of the wanted channels
                 records = _records(mm, ci, out)
+                parts = None
                 if indexed:
-                    yield from _indexed(mm, ci, channels & indexed, records)
-                else:
-                    yield from _walked(records, channels, ci.chunk_start_offset)
+                    try:
+                        parts = _indexed(mm, ci, channels & indexed, records)
+                    except ValueError as e:  # mcap's reader reads such a chunk by its records
+                        log.warning("%s: %s; its records read instead", path, e)
+                if parts is None:
+                    parts = _walked(records, channels, ci.chunk_start_offset)
+                yield from parts
                 # The pages read so far leave this process (the page cache keeps them): a
                 # file read whole through the map would otherwise count whole in its memory.
                 done = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
@@ -145,10 +152,11 @@ def _records(mm: mmap.mmap, ci, out: _Buffer) -> memoryview:
     return records
 
 
-def _indexed(mm: mmap.mmap, ci, channels: set[int], records: memoryview) -> Iterator[ChunkMessages]:
+def _indexed(mm: mmap.mmap, ci, channels: set[int], records: memoryview) -> list[ChunkMessages]:
     """The channels' messages found by the chunk's message index, checked against the
-    records they point to."""
+    records they point to (ValueError where they do not match)."""
     raw = np.frombuffer(records, np.uint8)
+    found = []
     for channel in sorted(channels):
         at = ci.message_index_offsets[channel]
         opcode, _, indexed_channel, size = _INDEX_HEAD.unpack_from(mm, at)
@@ -159,6 +167,8 @@ def _indexed(mm: mmap.mmap, ci, channels: set[int], records: memoryview) -> Iter
         offsets = np.sort(entries[:, 1].astype(np.int64))
         if len(offsets) == 0:
             continue
+        if (np.diff(offsets) <= 0).any():
+            raise ValueError(f"chunk at offset {ci.chunk_start_offset}: an index entry twice")
         if int(offsets[0]) < 0 or int(offsets[-1]) + _DATA_START > len(raw):
             raise ValueError(
                 f"chunk at offset {ci.chunk_start_offset}: an index entry past its end"
@@ -178,11 +188,13 @@ def _indexed(mm: mmap.mmap, ci, channels: set[int], records: memoryview) -> Iter
                 "its records"
             )
         log_times = head[:, 15:23].copy().view("<u8")[:, 0]
-        yield ChunkMessages(channel, log_times, offsets + _DATA_START, ends, records)
+        found.append(ChunkMessages(channel, log_times, offsets + _DATA_START, ends, records))
+    return found
 
 
-def _walked(records: memoryview, channels: set[int], chunk_at: int) -> Iterator[ChunkMessages]:
-    """The channels' messages of a chunk without a message index, its records walked."""
+def _walked(records: memoryview, channels: set[int], chunk_at: int) -> list[ChunkMessages]:
+    """The channels' messages of a chunk, its records walked (no message index, or one that
+    does not match them)."""
     found: dict[int, tuple[list[int], list[int], list[int]]] = {}
     at, end = 0, len(records)
     unpack = _RECORD.unpack_from
@@ -197,11 +209,13 @@ def _walked(records: memoryview, channels: set[int], chunk_at: int) -> Iterator[
             starts.append(at + _DATA_START)
             ends.append(nxt)
         at = nxt
-    for channel, (times, starts, ends) in found.items():
-        yield ChunkMessages(
+    return [
+        ChunkMessages(
             channel,
             np.array(times, np.uint64),
             np.array(starts, np.int64),
             np.array(ends, np.int64),
             records,
         )
+        for channel, (times, starts, ends) in found.items()
+    ]

@@ -294,8 +294,8 @@ def _all_sensors_raws(rng) -> list[bytes]:
 )
 def test_messages_read_at_once_give_the_vectors_read_one_by_one(kind: str, source: dict):
     """The fast types' messages that share a layout are read as one array
-    (``fastcdr.columns_decoder``, ``Source.extract_rows``): every message, in a group or left
-    to the one-by-one decoder, gives exactly the vector (or the MissingEntries) that
+    (``fastcdr.columns_decoder``, ``Source.extract`` with ``rows``): every message, in a group
+    or left to the one-by-one decoder, gives exactly the vector (or the MissingEntries) that
     decoding it alone gives."""
     import numpy as np
 
@@ -318,7 +318,7 @@ def test_messages_read_at_once_give_the_vectors_read_one_by_one(kind: str, sourc
             one_by_one[i] = None
     for at, cols in groups:
         try:
-            many = src.extract_rows(cols, len(at))
+            many = src.extract(cols, len(at))
         except MissingEntries:
             assert all(one_by_one[int(i)] is None for i in at)
             continue

@@ -27,6 +27,7 @@ _MESSAGE, _CHUNK, _MESSAGE_INDEX = 0x05, 0x06, 0x07
 # a message record: opcode (1), length (8), channel (2), sequence (4), log and publish time (16)
 _DATA_START = 31
 COMPRESSIONS = ("zstd", "lz4", "")
+_DONTNEED = getattr(mmap, "MADV_DONTNEED", None)  # Linux, macOS; not Windows
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,8 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
                 if indexed:
                     try:
                         parts = _indexed(mm, ci, channels & indexed, records)
-                    except ValueError as e:  # mcap's reader reads such a chunk by its records
+                    except (ValueError, IndexError, struct.error) as e:  # as mcap's reader
+                        # reads every chunk: by its records
                         log.warning("%s: %s; its records read instead", path, e)
                 if parts is None:
                     parts = _walked(records, channels, ci.chunk_start_offset)
@@ -94,8 +96,8 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
                 # file read whole through the map would otherwise count whole in its memory.
                 done = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
                 done -= done % mmap.PAGESIZE
-                if done > dropped and hasattr(mmap, "MADV_DONTNEED"):
-                    mm.madvise(mmap.MADV_DONTNEED, dropped, done - dropped)
+                if done > dropped and _DONTNEED is not None:
+                    mm.madvise(_DONTNEED, dropped, done - dropped)
                     dropped = done
         except (ValueError, IndexError, struct.error, zstandard.ZstdError) as e:
             # raised once the map is closed: the traceback's frames hold views into it
@@ -105,8 +107,11 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
 
 
 class _Buffer:
+    """A file's reading state: the chunks' records buffer and one zstd decompressor."""
+
     def __init__(self) -> None:
         self.data = bytearray()
+        self.zstd = zstandard.ZstdDecompressor()
 
     def view(self, size: int) -> memoryview:
         if len(self.data) < size:
@@ -132,7 +137,7 @@ def _records(mm: mmap.mmap, ci, out: _Buffer) -> memoryview:
         try:
             if compression == "zstd":
                 records = out.view(size)
-                with zstandard.ZstdDecompressor().stream_reader(data, read_size=len(data)) as r:
+                with out.zstd.stream_reader(data, read_size=len(data)) as r:
                     n = 0
                     while n < size and (k := r.readinto(records[n:])):
                         n += k

@@ -488,7 +488,7 @@ class Segment:
     decode: Callable
     first: int  # the position of its first message in the topic
     raws: list[bytes]
-    path: Path | None = None  # the file, named when a message does not decode
+    path: Path  # the file, named when a message does not decode
 
     def message(self, i: int) -> Any:
         """Message i decoded; a damaged one raises BagReadError naming the file."""

@@ -351,6 +351,14 @@ def _run(
                         running.append((job, fut))
                         fut.add_done_callback(feed)
 
+            def finished(wait: bool) -> None:  # the workers' shards, reported as they end
+                with lock:
+                    done = [wait or f.done() for _, f in running]  # once: futures move on
+                    ready = [r for r, d in zip(running, done, strict=True) if d]
+                    running[:] = [r for r, d in zip(running, done, strict=True) if not d]
+                for j, f in ready:
+                    build(j, f.result)
+
             for _ in range(2 * (workers - 1)):  # two each: no worker waits for its next
                 feed()
             while True:
@@ -359,10 +367,8 @@ def _run(
                 if job is None:
                     break
                 build(job, partial(_build_shard, job, boxes, s))
-            with lock:  # the queue is empty: nothing is submitted after this
-                submitted = list(running)
-            for job, fut in submitted:
-                build(job, fut.result)
+                finished(wait=False)
+            finished(wait=True)  # the queue is empty: nothing is submitted after this
         return bad
     finally:
         bar.close()

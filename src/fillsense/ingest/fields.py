@@ -96,32 +96,21 @@ class Source:
             else [f"{self.topic}[{i}]" for i in range(width)]
         )
 
-    def extract(self, msg: Any) -> np.ndarray:
-        """float64 vector; raises MissingEntries or FieldError."""
+    def extract(self, msg: Any, rows: int | None = None) -> np.ndarray:
+        """float64 vector; raises MissingEntries or FieldError. With ``rows``, the (rows, d)
+        vectors of that many messages read at once: ``msg`` is then a message whose values
+        have a leading axis of ``rows`` and whose names, keys and counts they share
+        (``fastcdr.columns_decoder``), row for row what each gives alone, and MissingEntries
+        is for all of them."""
         try:
             if self.names is not None:
-                return self._by_name(msg)
+                return self._by_name(msg, rows)
             if self.array is not None:
-                return self._by_key(msg)
+                return self._by_key(msg, rows)
+            if rows is not None:
+                return np.concatenate([_rows(get_path(msg, f), rows) for f in self.fields], 1)
             parts = [np.asarray(get_path(msg, f), dtype=np.float64).ravel() for f in self.fields]
             return np.concatenate(parts)
-        except FieldError as e:
-            raise FieldError(f"topic {self.topic}: {e}") from None
-        except (TypeError, ValueError) as e:
-            raise FieldError(f"topic {self.topic}: field values are not numeric ({e})") from None
-
-    def extract_rows(self, cols: Any, n: int) -> np.ndarray:
-        """The (n, d) float64 vectors of n messages read at once: ``cols`` is a message whose
-        values have a leading axis of n and whose names, keys and counts the n messages
-        share (``fastcdr.columns_decoder``). Row for row what ``extract`` gives; raises
-        MissingEntries (for all n) or FieldError."""
-        try:
-            if self.names is not None:
-                return self._by_name(cols, n)
-            if self.array is not None:
-                return self._by_key(cols, n)
-            parts = [_rows(get_path(cols, f), n) for f in self.fields]
-            return np.concatenate(parts, axis=1)
         except FieldError as e:
             raise FieldError(f"topic {self.topic}: {e}") from None
         except (TypeError, ValueError) as e:
@@ -184,8 +173,11 @@ class Source:
                 chosen = [entries[k] for k in self.keys]
             except KeyError:
                 raise MissingEntries() from None
-            if rows is not None:
-                return np.stack([_rows(g(e), rows)[:, 0] for e in chosen for g in getters], 1)
+            if rows is not None:  # one number per entry and field, as float() takes alone
+                values = [_rows(g(e), rows) for e in chosen for g in getters]
+                if any(v.shape[1] != 1 for v in values):
+                    raise TypeError("an entry's field holds more than one number")
+                return np.concatenate(values, axis=1)
             return np.array([float(g(e)) for e in chosen for g in getters])
         except AttributeError:  # an entry lacks the key or a field: get_path names it
             for e in self._get(msg, self.array):

@@ -51,7 +51,7 @@ class Read:
     never go back)."""
 
     samples: dict[str, list[SourceSamples]]  # vector sense -> one per source
-    frame_stamps: dict[str, list[int]]  # image sense -> its camera's stamps
+    frame_stamps: dict[str, np.ndarray]  # image sense -> its camera's stamps
     # image sense -> bag position -> (stamp, lazy message)
     frames_on_the_way: dict[str, dict[int, tuple[int, Any]]]
 
@@ -212,7 +212,7 @@ def _vectors(
             groups, one_by_one = many(seg.raws) if many else ([], range(len(seg.raws)))
             for at, cols in groups:
                 try:
-                    found.append((seg.first + at, src.extract_rows(cols, len(at))))
+                    found.append((seg.first + at, src.extract(cols, len(at))))
                 except MissingEntries:
                     missing += len(at)
             for i in one_by_one:

@@ -101,7 +101,7 @@ def messages(path: Path, summary, channels: set[int]) -> Iterator[ChunkMessages]
                     dropped = done
         except (ValueError, IndexError, struct.error, zstandard.ZstdError) as e:
             # raised once the map is closed: the traceback's frames hold views into it
-            failure = ValueError(f"{type(e).__name__}: {e}")
+            failure = ValueError(str(e) if type(e) is ValueError else f"{type(e).__name__}: {e}")
     if failure is not None:
         raise failure
 

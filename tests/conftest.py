@@ -157,6 +157,13 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
     return fillsense_config.compose_config("train", overrides + extra)
 
 
+def event_writers() -> set:
+    """The TensorBoard event writers open in this process (each a thread and a file)."""
+    import threading
+
+    return {t for t in threading.enumerate() if type(t).__name__ == "_AsyncWriterThread"}
+
+
 def _known_answer(tmp_path_factory, name: str, containers: bool) -> dict:
     import knownanswer
     from fillsense.ingest import ingest, ingest_settings, parse_data_config

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import train_config
+from conftest import event_writers, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
@@ -96,9 +96,8 @@ def test_the_expected_ece_is_what_a_calibrated_predictor_measures_on_average():
 
 
 def _candidates_fit(nets, epochs: int, patience: int, min_delta: float = 0.0):
-    import lightning as L
 
-    from fillsense.strategies.search import CandidatesModule, InnerSelection
+    from fillsense.strategies.search import CandidatesModule, InnerSelection, fold_loaders
 
     g = torch.Generator().manual_seed(0)
     x, y = torch.randn(64, 4, generator=g), torch.randint(0, 3, (64,), generator=g)
@@ -116,17 +115,26 @@ def _candidates_fit(nets, epochs: int, patience: int, min_delta: float = 0.0):
         step_rows=16,
     )
     selection = InnerSelection(len(nets), "loss", patience, min_delta, [False] * len(nets))
+    trainer = _bare_fit(module, [selection], fold_loaders([batches], [batches]), epochs, 2)
+    return selection.fits, x, y, trainer
+
+
+def _bare_fit(module, callbacks: list, loaders: tuple, epochs: int, sanity_steps: int):
+    """``module`` fitted on ``loaders`` (training, validation) with nothing but
+    ``callbacks``: the trainer."""
+    import lightning as L
+
     trainer = L.Trainer(
         max_epochs=epochs,
-        callbacks=[selection],
+        callbacks=callbacks,
         logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
-        num_sanity_val_steps=2,
+        num_sanity_val_steps=sanity_steps,
     )
-    trainer.fit(module, train_dataloaders=batches, val_dataloaders=batches)
-    return selection.fits, x, y, trainer
+    trainer.fit(module, train_dataloaders=loaders[0], val_dataloaders=loaders[1])
+    return trainer
 
 
 def test_candidates_train_side_by_side_as_each_would_alone():
@@ -138,8 +146,11 @@ def test_candidates_train_side_by_side_as_each_would_alone():
     torch.manual_seed(0)
     nets = [build_mlp(in_dim=4, num_classes=3, hidden=h) for h in ([8], [], [6, 5])]
     alone = [copy.deepcopy(n) for n in nets]
+    initial = [copy.deepcopy(n) for n in nets]
     fits, x, y, _ = _candidates_fit(nets, epochs=4, patience=10)
-    for net, single, fit in zip(nets, alone, fits, strict=True):
+    for net, single, fit, start in zip(nets, alone, fits, initial, strict=True):
+        pairs = zip(net.parameters(), start.parameters(), strict=True)
+        assert all(not torch.equal(a, b) for a, b in pairs)  # trained, each of its weights
         (own,), _, _, _ = _candidates_fit([single], epochs=4, patience=10)
         # the same rows, steps and updates: equal up to float rounding (other kernels may
         # sum a stacked batch's rows in another order), ~1e-7 on weights of ~0.5
@@ -161,6 +172,68 @@ def test_each_candidate_stops_early_and_the_fit_when_all_have():
     fits, _, _, trainer = _candidates_fit(nets, epochs=20, patience=2, min_delta=10.0)
     assert [f.best_epoch for f in fits] == [0, 0] and [f.epochs_run for f in fits] == [3, 3]
     assert trainer.current_epoch == 3  # stopped long before max_epochs
+
+
+def _folds_fit(folds: list[tuple[torch.Tensor, torch.Tensor]], hidden: list, epochs: int):
+    """``hidden``'s candidates fitted on each fold (its rows, each its own inner rows too) in
+    one fit: each fold's CandidateFits and nets, and the optimizer's per-parameter steps."""
+
+    from fillsense.strategies.search import CandidatesModule, InnerSelection, fold_loaders
+
+    def reads(x, y):  # reads of 32 rows, stepped 16 at a time
+        return torch.utils.data.DataLoader(
+            [
+                {"tactile": x[i : i + 32], "label": y[i : i + 32], "index": torch.arange(i, i + 32)}
+                for i in range(0, len(y), 32)
+            ],
+            batch_size=None,
+        )
+
+    nets, selections, n = [], [], len(hidden)
+    for j in range(len(folds)):
+        for h in hidden:
+            torch.manual_seed(len(h))  # a candidate starts alike in every fold
+            nets.append(build_mlp(in_dim=4, num_classes=3, hidden=h))
+        places = list(range(j * n, (j + 1) * n))
+        selections.append(InnerSelection(n, "loss", 2, 0.0, [False] * n, nets=places, fold=j))
+    module = CandidatesModule(
+        nets=nets,
+        modality="tactile",
+        optimizer=functools.partial(torch.optim.AdamW, lr=0.05, weight_decay=0.01),
+        step_rows=16,
+        folds=[j for j in range(len(folds)) for _ in hidden],
+    )
+    loaders = fold_loaders([reads(*f) for f in folds], [reads(*f) for f in folds])
+    opt = _bare_fit(module, selections, loaders, epochs, 0).optimizers[0]
+    steps = [int(opt.state[next(net.parameters())]["step"]) for net in nets]
+    return [(s.fits, nets[j * n : (j + 1) * n]) for j, s in enumerate(selections)], steps
+
+
+def test_the_folds_fitted_at_once_train_as_each_fold_alone():
+    """Every fold's candidates in one fit (``folds_at_once``): each net ends where its fold's
+    fit alone leaves it, though the folds' reads hold other numbers of steps (a fold sits out
+    the steps it has no rows for) and its nets stop at other epochs."""
+    g = torch.Generator().manual_seed(3)
+    folds = [
+        (torch.randn(m, 4, generator=g), torch.randint(0, 3, (m,), generator=g))
+        for m in (96, 56)  # 6 steps an epoch, 4
+    ]
+    hidden = [[8], [], [6, 5]]
+    together, steps = _folds_fit(folds, hidden, epochs=12)
+    per_net = [steps[j * 3 : (j + 1) * 3] for j in range(2)]
+    for j, fold in enumerate(folds):
+        (alone,), steps_alone = _folds_fit([fold], hidden, epochs=12)
+        assert per_net[j] == steps_alone  # no update without rows, none missed
+        for (fit, net), own, own_net in zip(zip(*together[j], strict=True), *alone, strict=True):
+            assert (fit.best_epoch, fit.epochs_run) == (own.best_epoch, own.epochs_run)
+            # the same steps on the same rows; other batch shapes in the stacked loss may
+            # round otherwise (~1e-7 a step, as in test_candidates_train_side_by_side...)
+            torch.testing.assert_close(fit.logits[-1], own.logits[-1], rtol=0, atol=1e-5)
+            for a, b in zip(net.state_dict().values(), own_net.state_dict().values(), strict=True):
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+    # not a trivial case: the folds took other numbers of steps, and some net stopped early
+    assert per_net[0] != per_net[1]
+    assert min(f.epochs_run for fits, _ in together for f in fits) < 12
 
 
 def test_the_lift_wise_expected_ece_is_what_a_calibrated_net_with_lift_errors_measures():
@@ -266,6 +339,7 @@ def test_bad_selection_keys_are_named(tiny_cache_cfg, tmp_path):
         ("unimodal.tactile.selection.folds=0", "unimodal.tactile.selection.folds"),
         ("unimodal.tactile.selection.monitor=f1", "unimodal.tactile.selection.monitor"),
         ("unimodal.tactile.selection.capacity=[3]", "unimodal.tactile.selection.capacity"),
+        ("unimodal.tactile.folds_at_once=2", "unimodal.tactile.folds_at_once must be true"),
         ("~unimodal.tactile.selection", "unimodal.tactile.calibrate needs"),
     ):
         with pytest.raises(StrategyError, match=key):
@@ -372,20 +446,17 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
 @pytest.mark.slow
 def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_path):
     store = tmp_path / "store"
-    cfg = train_config(
-        tiny_cache_cfg,
-        store,
-        "tactile",
-        [
-            "unimodal=selected",
-            "data.split.method=sample",
-            "unimodal.tactile.epochs=5",
-            "unimodal.tactile.selection.patience=2",
-            "unimodal.tactile.selection.folds=3",
-            "unimodal.tactile.selection.capacity=null",
-        ],
-    )
-    metrics = run(cfg, tmp_path / "run")
+    overrides = [
+        "unimodal=selected",
+        "data.split.method=sample",
+        "unimodal.tactile.epochs=5",
+        "unimodal.tactile.selection.patience=2",
+        "unimodal.tactile.selection.folds=3",
+        "unimodal.tactile.selection.capacity=null",
+    ]
+    before = event_writers()
+    metrics = run(train_config(tiny_cache_cfg, store, "tactile", overrides), tmp_path / "run")
+    assert event_writers() <= before  # the folds' and the selection's writers closed
     curves = _scalars(tmp_path / "run")
     (name,) = [n for n in curves if "_" not in n.removeprefix("tactile_")]
     folds = [curves[f"{name}_cv{i}of3"] for i in range(3)]
@@ -399,6 +470,22 @@ def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_p
     selected = json.loads(info.read_text())["selected"]
     assert selected["epochs"] == epochs and selected["folds"] == 3
     assert selected["temperature"] > 0 and metrics["recipe"] == "selected"
+    # the folds one fit after another: the same net under the same key (folds_at_once
+    # changes no weight), selected alike
+    apart = tmp_path / "apart"
+    run(
+        train_config(
+            tiny_cache_cfg, apart, "tactile", [*overrides, "unimodal.tactile.folds_at_once=false"]
+        ),
+        tmp_path / "run_apart",
+    )
+    (other,) = apart.glob("*.json")
+    assert other.name == info.name
+    again = json.loads(other.read_text())["selected"]
+    assert {k: again[k] for k in ("epochs", "best_epoch", "epochs_run")} == {
+        k: selected[k] for k in ("epochs", "best_epoch", "epochs_run")
+    }
+    assert again["temperature"] == pytest.approx(selected["temperature"], rel=1e-4)
     with pytest.raises(StrategyError, match=r"selection.refit=true"):
         run(
             train_config(
@@ -583,12 +670,13 @@ def test_cross_fit_stacks_the_selections_own_out_of_fold_probabilities(
     import fillsense.strategies.unimodal as unimodal
 
     folds, features = {}, []
-    real_fold = unimodal.UnimodalTraining._fit_fold
+    real_folds = unimodal.UnimodalTraining._fit_folds
 
-    def spy_fold(self, new_net, candidates, name, f, fit_rows, inner, k):
-        fits, nets = real_fold(self, new_net, candidates, name, f, fit_rows, inner, k)
-        folds.setdefault(self.sense, []).append((fit_rows, inner, fits))
-        return fits, nets
+    def spy_folds(self, new_net, candidates, name, splits, k):
+        fitted = real_folds(self, new_net, candidates, name, splits, k)
+        for (_, (fit_rows, inner)), (fits, _) in zip(splits, fitted, strict=True):
+            folds.setdefault(self.sense, []).append((fit_rows, inner, fits))
+        return fitted
 
     real_set = stacking.FeatureSet.__init__
 
@@ -596,7 +684,7 @@ def test_cross_fit_stacks_the_selections_own_out_of_fold_probabilities(
         features.append(feats.clone())
         real_set(self, feats, labels)
 
-    monkeypatch.setattr(unimodal.UnimodalTraining, "_fit_fold", spy_fold)
+    monkeypatch.setattr(unimodal.UnimodalTraining, "_fit_folds", spy_folds)
     monkeypatch.setattr(stacking.FeatureSet, "__init__", spy_set)
     store = tmp_path / "store"
     cfg = train_config(tiny_cache_cfg, store, "mid_fusion", SELECTED_MID_FUSION)

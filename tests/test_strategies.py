@@ -12,7 +12,7 @@ import torch
 from hydra.utils import get_class
 from omegaconf import OmegaConf
 
-from conftest import run_cli, train_config
+from conftest import event_writers, run_cli, train_config
 from fillsense.apps.train import run
 from fillsense.rundir.scan import strategy_order
 from fillsense.strategies.errors import StrategyError
@@ -107,6 +107,8 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     # (drawn once: a figure costs as much as an epoch)
     assert len(events.Scalars("val/accuracy")) == (kind.epochs + 1 if kind.trains else 1)
     assert len(events.Images("val/confusion_matrix")) == 1
+    # the run's hparams and their metrics are on disk when run returns (its writer closed)
+    assert events.Scalars("hp/accuracy")[0].value == pytest.approx(metrics["accuracy"])
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state
     if kind.trains:
@@ -119,7 +121,11 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
 @pytest.mark.parametrize("strategy", UNIMODAL)
 def test_unimodal_strategies_end_to_end(tiny_cache_cfg, tmp_path, strategy):
     cfg = train_config(tiny_cache_cfg, tmp_path / "store", strategy)
+    before = event_writers()
     run(cfg, tmp_path / "run")
+    # every TensorBoard writer of the run (its own, its nets') closed: a sweep's worker
+    # process runs job after job, and an open writer is a thread, a file and unwritten events
+    assert event_writers() <= before
     _check_files(tmp_path / "run", strategy, [strategy])
 
 

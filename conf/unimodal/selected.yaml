@@ -32,6 +32,7 @@ image: &image
   epochs: 30             # at most
   batch_size: 32
   batches_per_read: 1
+  folds_at_once: false   # a CNN's step is arithmetic: one fold's activations at a time
   # The CNN keeps the epoch of best inner accuracy over its whole budget (patience = epochs):
   # with lifts held out its inner loss is lowest after 3-5 epochs, while its accuracy on new
   # lifts still rises (frames of a wrong lift grow confident); selected on the loss it was
@@ -48,6 +49,9 @@ vector: &vector
   epochs: 100            # at most
   batch_size: 64
   batches_per_read: 16
+  # the selection's folds in one fit, each fold's nets on its own rows' batches: the same
+  # steps as one fit per fold, the framework's cost per epoch and per step paid once for all
+  folds_at_once: true
   # patience 10: each fold stops 10 epochs after its least inner loss (about 20 epochs, 30 at
   # patience 20), a quarter less time; every strategy within a paired standard error of
   # patience 20 or above it, with lifts and with instances held out (patience 5 lost the soft

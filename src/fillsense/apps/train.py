@@ -274,6 +274,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 },
             },
         )
+        # Lightning closed the logger when validate ended; the hparams opened its writer
+        # again: closed, so they are on disk now and the sweep's process keeps no thread
+        logger.finalize("success")
     log.info(
         "%s %s seed %d: accuracy %.3f on %d validation samples (store: %d trained, %d reused)",
         s.name,

@@ -29,8 +29,9 @@ DATA_PLACE_KEYS = ("dataset_dir", "cache_dir")
 INGEST_ONLY_KEYS = (*DATA_PLACE_KEYS, "workers", "on_bad_recording")
 
 # Of a unimodal recipe (conf/unimodal/, a sense's net): how many batches a loader's read
-# holds changes no weight (the same steps, one by one).
-NET_KEY_IGNORES = ("batches_per_read",)
+# holds, and whether the selection's folds train in one fit or one after another, change no
+# weight (the same steps, one by one).
+NET_KEY_IGNORES = ("batches_per_read", "folds_at_once")
 
 # Of the run-only keys, those that a job's directory name keeps all the same, as it always
 # has: a sweep run again with one of them overridden has directories of its own.

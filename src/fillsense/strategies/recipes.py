@@ -18,6 +18,10 @@ def check_batching(where: str, c: DictConfig) -> None:
         v = c.get(key)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
             raise StrategyError(f"{where}.{key} must be a positive integer, got {v!r}")
+    if not isinstance(c.get("folds_at_once", False), bool):
+        raise StrategyError(
+            f"{where}.folds_at_once must be true or false, got {c.get('folds_at_once')!r}"
+        )
 
 
 def check_selection(where: str, c: DictConfig) -> None:

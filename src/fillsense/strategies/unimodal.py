@@ -34,7 +34,7 @@ from fillsense.strategies.recipes import (
     unimodal_skeleton,
     with_optimizer,
 )
-from fillsense.strategies.search import CandidatesModule, InnerSelection
+from fillsense.strategies.search import CandidatesModule, InnerSelection, fold_loaders
 from fillsense.strategies.store import ModelStore, store_key, versioned
 
 log = logging.getLogger(__name__)
@@ -303,9 +303,13 @@ class UnimodalTraining:
         except DataConfigError as e:
             raise StrategyError(f"{self.where}.selection: {e}") from None
         candidates = capacities(ucfg)
+        numbered = list(enumerate(splits))
+        # folds_at_once: every fold in one fit (the same steps; a small net's step is mostly
+        # framework overhead), else one fit per fold (a CNN's step is arithmetic, and one
+        # fold's activations are held at a time)
+        groups = [numbered] if ucfg.get("folds_at_once") else [[f] for f in numbered]
         folds = [
-            self._fit_fold(new_net, candidates, name, f, fit_rows, inner, k)
-            for f, (fit_rows, inner) in enumerate(splits)
+            fit for group in groups for fit in self._fit_folds(new_net, candidates, name, group, k)
         ]
         # each capacity's mean best inner metric over the folds
         scores = [
@@ -319,41 +323,52 @@ class UnimodalTraining:
             rows, new_net, name, candidates, kept, inner_rows, folds[-1][1][best], scores, best
         )
 
-    def _fit_fold(self, new_net, candidates: list[dict], name: str, f: int, fit_rows, inner, k):
-        """Every capacity fitted on fold ``f``'s fit rows side by side, each stopped early on
-        the inner rows and left at its best epoch (``search``): their CandidateFits and
-        nets."""
+    def _fit_folds(self, new_net, candidates: list[dict], name: str, splits: list, k: int):
+        """Every capacity fitted on each of ``splits`` (``(f, (fit_rows, inner))``: fold f's
+        rows) side by side in one fit, each stopped early on its fold's inner rows and left at
+        its best epoch (``search``): each fold's CandidateFits and nets."""
         sel, n = self.ucfg.selection, len(candidates)
-        nets = [base_net(new_net(c["net"])) for c in candidates]  # the same initial weights
 
-        def logger(c: int):
+        def logger(f: int, c: int):
             tag = name if n == 1 else f"{name}_c{c}"
             return self._logger(tag if k == 1 else f"{tag}_cv{f}of{k}")
 
-        selection = InnerSelection(
-            n,
-            str(sel.monitor),
-            int(sel.patience),
-            float(sel.get("min_delta", 0.0)),
-            [logger(c) for c in range(n)],
-        )
+        nets, selections = [], []
+        for j, (f, _) in enumerate(splits):
+            # the same initial weights in every fold
+            nets += [base_net(new_net(c["net"])) for c in candidates]
+            selections.append(
+                InnerSelection(
+                    n,
+                    str(sel.monitor),
+                    int(sel.patience),
+                    float(sel.get("min_delta", 0.0)),
+                    [logger(f, c) for c in range(n)],
+                    nets=list(range(j * n, (j + 1) * n)),
+                    fold=j,
+                )
+            )
         module = CandidatesModule(
             nets=nets,
             modality=self.sense,
             optimizer=instantiate(self.ucfg.optimizer),
-            group_settings=[c["optimizer"] for c in candidates],
+            folds=[j for j in range(len(splits)) for _ in candidates],
+            group_settings=[c["optimizer"] for _ in splits for c in candidates],
             step_rows=int(self.ucfg.batch_size),
             lr_schedule=_lr_schedule(self.ucfg),
         )
-        trainer = self._trainer(int(self.ucfg.epochs), False, [selection])
-        trainer.fit(
-            module,
-            train_dataloaders=self._train_loader(self.ucfg, fit_rows),
-            val_dataloaders=self.dm.loader(
-                inner, shuffle=False, batch_size=1024, modalities=[self.sense]
-            ),
+        train, val = fold_loaders(
+            [self._train_loader(self.ucfg, fit_rows) for _, (fit_rows, _) in splits],
+            [
+                self.dm.loader(inner, shuffle=False, batch_size=1024, modalities=[self.sense])
+                for _, (_, inner) in splits
+            ],
         )
-        return selection.fits, nets
+        trainer = self._trainer(int(self.ucfg.epochs), False, selections)
+        trainer.fit(module, train_dataloaders=train, val_dataloaders=val)
+        return [
+            (selection.fits, nets[j * n : (j + 1) * n]) for j, selection in enumerate(selections)
+        ]
 
     def _keep(self, rows, new_net, name, candidates, kept, inner_rows, fold_net, scores, best):
         """The chosen capacity's net: its temperature from its folds' inner logits, and
@@ -413,7 +428,7 @@ class UnimodalTraining:
             for key, v in summary.items():
                 for step, value in enumerate(v if isinstance(v, list) else [v]):
                     logger.experiment.add_scalar(f"selection/{key}", value, step)
-            logger.experiment.flush()
+            logger.experiment.close()  # its writer thread and file: a sweep's process runs on
         # the kept net's epochs: the best checkpoint's, or the refit's as many
         kept = {"epochs": epochs, "net": chosen["net"]}
         if chosen["optimizer"]:

@@ -84,6 +84,21 @@ def test_every_experiment_composes_with_every_strategy_it_sweeps(experiment):
         assert strategy_of(cfg.strategy).name == strategy
 
 
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_a_sweep_trains_each_unimodal_net_before_a_fusion_asks_for_it(experiment):
+    """The sweeps loop over strategies outermost, unimodal ones first: with the launcher's
+    jobs in that order, a sense's net is trained by its own job, and a fusion job that
+    needs it finds it in the store instead of waiting on the lock of the job training it
+    (make demo's sweep: 8.6 s less in about 150, 2026-12-22). The order changes no result."""
+    params = _sweep(experiment)
+    assert next(iter(params)) == "strategy", params
+    strategies = params["strategy"].split(",")
+    fuses = [
+        strategy_of(compose_config("train", [f"strategy={s}"]).strategy).fuses for s in strategies
+    ]
+    assert fuses == sorted(fuses), strategies  # no unimodal strategy after a fusion
+
+
 def test_the_strategy_list_lives_once():
     """The experiments sweep the list of conf/train.yaml; the report's order follows it."""
     from fillsense.rundir.scan import strategy_order

@@ -25,6 +25,8 @@ hydra:
     dir: outputs/sweeps/${experiment_name}
   sweeper:
     params:
-      data.split.method: sample,recording
+      # strategy first: every unimodal net is trained by its own job before a fusion asks
+      # for it, so neither job waits on the other's lock (the order changes no result)
       strategy: ${strategies.paper}
+      data.split.method: sample,recording
       seed: range(0,3)

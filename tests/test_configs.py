@@ -87,9 +87,10 @@ def test_every_experiment_composes_with_every_strategy_it_sweeps(experiment):
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_a_sweep_trains_each_unimodal_net_before_a_fusion_asks_for_it(experiment):
     """The sweeps loop over strategies outermost, unimodal ones first: with the launcher's
-    jobs in that order, a sense's net is trained by its own job, and a fusion job that
-    needs it finds it in the store instead of waiting on the lock of the job training it
-    (make demo's sweep: 8.6 s less in about 150, 2026-12-22). The order changes no result."""
+    jobs in that order, a sense's net is trained by its own job, and only the first fusion
+    jobs can find one still training and wait on its lock with a core idle, not those of
+    every protocol's block (make demo's sweep: 8.6 s less in about 150, 2026-12-22). The
+    order changes no result."""
     params = _sweep(experiment)
     assert next(iter(params)) == "strategy", params
     strategies = params["strategy"].split(",")

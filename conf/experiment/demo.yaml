@@ -25,8 +25,10 @@ hydra:
     dir: outputs/sweeps/${experiment_name}
   sweeper:
     params:
-      # strategy first: every unimodal net is trained by its own job before a fusion asks
-      # for it, so neither job waits on the other's lock (the order changes no result)
+      # strategy first: the unimodal jobs of every protocol (fold) and seed run before any
+      # fusion, so only the first fusions can find a net still training and wait on its
+      # lock with a core idle, not those of each protocol's block (the order changes no
+      # result)
       strategy: ${strategies.paper}
       data.split.method: sample,recording
       seed: range(0,3)

@@ -304,9 +304,9 @@ class UnimodalTraining:
             raise StrategyError(f"{self.where}.selection: {e}") from None
         candidates = capacities(ucfg)
         numbered = list(enumerate(splits))
-        # folds_at_once: every fold in one fit (the same steps; a small net's step is mostly
-        # framework overhead), else one fit per fold (a CNN's step is arithmetic, and one
-        # fold's activations are held at a time)
+        # folds_at_once: every fold in one fit (the same steps, the framework's cost per epoch
+        # and per step paid once for all: an eighth of an MLP selection's time), else one fit
+        # per fold (a CNN's step is arithmetic, and one fold's activations are held at a time)
         groups = [numbered] if ucfg.get("folds_at_once") else [[f] for f in numbered]
         folds = [
             fit for group in groups for fit in self._fit_folds(new_net, candidates, name, group, k)

@@ -149,8 +149,10 @@ def test_candidates_train_side_by_side_as_each_would_alone():
     initial = [copy.deepcopy(n) for n in nets]
     fits, x, y, _ = _candidates_fit(nets, epochs=4, patience=10)
     for net, single, fit, start in zip(nets, alone, fits, initial, strict=True):
+        # trained, each of its weight tensors: AdamW moves a weight by about lr (1e-2) a
+        # step, at least 4 steps to its best epoch; 1e-3 is far above any rounding (1e-5)
         pairs = zip(net.parameters(), start.parameters(), strict=True)
-        assert all(not torch.equal(a, b) for a, b in pairs)  # trained, each of its weights
+        assert all(float((a - b).abs().max()) > 1e-3 for a, b in pairs)
         (own,), _, _, _ = _candidates_fit([single], epochs=4, patience=10)
         # the same rows, steps and updates: equal up to float rounding (other kernels may
         # sum a stacked batch's rows in another order), ~1e-7 on weights of ~0.5
@@ -223,6 +225,9 @@ def test_the_folds_fitted_at_once_train_as_each_fold_alone():
     per_net = [steps[j * 3 : (j + 1) * 3] for j in range(2)]
     for j, fold in enumerate(folds):
         (alone,), steps_alone = _folds_fit([fold], hidden, epochs=12)
+        # Counts of steps and epochs, decided by comparing an epoch's inner loss with the
+        # best so far: two paths could decide otherwise only if a loss lay within float
+        # rounding (1e-7) of the best, against per-epoch changes of 1e-3 and more here.
         assert per_net[j] == steps_alone  # no update without rows, none missed
         for (fit, net), own, own_net in zip(zip(*together[j], strict=True), *alone, strict=True):
             assert (fit.best_epoch, fit.epochs_run) == (own.best_epoch, own.epochs_run)

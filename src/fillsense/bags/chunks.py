@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
+from fillsense.bags.fastcdr import stamp_fields
+
 log = logging.getLogger(__name__)
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, compression
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, byte length of its entries
@@ -51,10 +53,8 @@ class ChunkMessages:
         raw = np.frombuffer(self.records, np.uint8)
         if (self.ends - self.starts < 12).any():
             raise ValueError("a message is too short for a header stamp")
-        at = self.starts[:, None] + np.arange(4, 12)
-        stamp = np.ascontiguousarray(raw[at])
-        sec = stamp[:, :4].copy().view("<i4")[:, 0].astype(np.int64)
-        return sec * 1_000_000_000 + stamp[:, 4:].copy().view("<u4")[:, 0]
+        sec, nanosec = stamp_fields(raw[self.starts[:, None] + np.arange(4, 12)])
+        return sec.astype(np.int64) * 1_000_000_000 + nanosec
 
 
 def walkable(summary) -> bool:

@@ -230,13 +230,9 @@ def _columns_of(layout: Callable[[bytes], Layout], message: Callable):
             same = (rows[:, fixed] == rows[0, fixed]).all(axis=1)
             rest.append(at[~same])
             rows, at = rows[same], at[same]
-            stamp = rows[:, 4:12].copy()
+            sec, nanosec = stamp_fields(rows[:, 4:12])
             header = SimpleNamespace(
-                stamp=SimpleNamespace(
-                    sec=stamp[:, :4].copy().view("<i4")[:, 0],
-                    nanosec=stamp[:, 4:].copy().view("<u4")[:, 0],
-                ),
-                frame_id=shared["frame_id"],
+                stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id=shared["frame_id"]
             )
             cols = {k: _column(rows, *where) for k, where in arrays.items()}
             groups.append((at, message(shared, cols, header)))
@@ -279,6 +275,13 @@ def has_leading_header(schema_text: str) -> bool:
 def peek_stamp(data: bytes) -> int:
     sec, nanosec = _STAMP.unpack_from(data, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+def stamp_fields(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``peek_stamp``'s fields of many messages: their header stamps' bytes (n, 8), the 8
+    after the encapsulation, as int32 seconds and uint32 nanoseconds."""
+    block = np.ascontiguousarray(block, np.uint8)
+    return block[:, :4].copy().view("<i4")[:, 0], block[:, 4:].copy().view("<u4")[:, 0]
 
 
 class _Out:

@@ -395,7 +395,9 @@ def _assemble(
     try:
         # the sizes first, then one shard at a time: never every shard in memory at once
         n = sum(_shard_length(j.shard) for j in jobs)
-        dims = {m: _load_shard(jobs[0].shard)[0][m].shape[1:] for m in s.modalities}
+        first, _ = _load_shard(jobs[0].shard)
+        dims = {m: first[m].shape[1:] for m in s.modalities}
+        del first
         dtypes = {m: np.uint8 if s.sense_type(m) == "image" else np.float32 for m in s.modalities}
         out = {}
         for m in s.modalities:
@@ -419,7 +421,7 @@ def _assemble(
                         f"{job.recording}: {m} has shape {arrays[m].shape[1:]}, "
                         f"other recordings {dims[m]}"
                     )
-                out[m].write(np.ascontiguousarray(arrays[m], dtype=dtypes[m]).tobytes())
+                out[m].write(np.ascontiguousarray(arrays[m], dtype=dtypes[m]).data)
             for i in range(k):
                 rows.append(
                     [

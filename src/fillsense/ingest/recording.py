@@ -40,9 +40,6 @@ class SourceSamples:
     t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     values: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.t, self.values
-
 
 @dataclass
 class Read:
@@ -279,7 +276,7 @@ def _source_arrays(
     arrays = {}
     for m, ss in read.samples.items():
         for st in ss:
-            t, v = st.arrays()
+            t, v = st.t, st.values
             if len(t) == 0:
                 raise IngestError(
                     f"{bag_path}: no usable message on {st.source.topic} (dropped: {dict(dropped)})"

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +30,7 @@ from fillsense.ingest.held import force_windows
 from fillsense.ingest.images import reduction_for, square_crop
 from fillsense.ingest.recording import Alignment, ingest_recording
 from fillsense.ingest.sync import match_nearest
+from fillsense.utils import pools
 
 
 def _manifest(ds: Path) -> list[dict]:
@@ -175,6 +181,56 @@ def test_second_run_reuses_and_a_changed_option_rebuilds(tiny_cache_cfg: dict):
     a = np.load(cache / "vision.npy", mmap_mode="r")
     b = np.load(cache2 / "vision.npy", mmap_mode="r")
     assert np.array_equal(a[:5], 255 - b[:5])
+
+
+def _files(cache: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(cache.iterdir())}
+
+
+def test_worker_processes_build_the_cache_that_one_process_builds(
+    tiny_dataset: Path, tmp_path: Path, monkeypatch
+):
+    """Two processes give one process's cache, file for file: forked (Linux), from a process
+    whose OpenCV thread pool has run (a child forked beside a running pool hangs in its
+    first OpenCV call, so this would time out), and spawned by loky (other platforms)."""
+    ds, _ = _subset(tiny_dataset, tmp_path / "ds")
+
+    def settings(name: str, workers: int):
+        cfg = data_config(ds, tmp_path / name, [f"data.ingest_workers={workers}"])
+        return ingest_settings(parse_data_config(cfg))
+
+    one = _files(ingest(settings("one", 1), progress=False))
+    code = textwrap.dedent(
+        f"""
+        import cv2, numpy as np
+        cv2.setNumThreads(4)  # a pool of threads on a machine of any size
+        for _ in range(3):
+            cv2.GaussianBlur(np.zeros((1000, 1500, 3), np.uint8), (9, 9), 0)
+        from fillsense.ingest import ingest, ingest_settings, parse_data_config
+        from fillsense.utils.compose import data_config
+        cfg = data_config({str(ds)!r}, {str(tmp_path / "forked")!r}, ["data.ingest_workers=2"])
+        print(ingest(ingest_settings(parse_data_config(cfg)), progress=False))
+        """
+    )
+    # its own process group: a hung worker is killed with it, not left behind
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("an ingestion with forked workers hung after OpenCV's threads had run")
+    assert proc.returncode == 0, stderr
+    assert _files(Path(stdout.strip().splitlines()[-1])) == one
+
+    monkeypatch.setattr(pools, "forks", lambda: False)  # loky's pool, as on macOS
+    assert _files(ingest(settings("spawned", 2), progress=False)) == one
 
 
 def test_a_failed_ingestion_leaves_no_cache(tiny_dataset: Path, tmp_path: Path):

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from joblib.externals.loky import ProcessPoolExecutor
 from tqdm import tqdm
 
 from fillsense import __version__
@@ -33,6 +32,7 @@ from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording
 from fillsense.utils.atomic import file_lock, write_text
 from fillsense.utils.hashing import json_digest
+from fillsense.utils.pools import process_pool
 
 log = logging.getLogger(__name__)
 CACHE_FORMAT = 1
@@ -336,12 +336,9 @@ def _run(
         queue = deque(sorted(todo, key=lambda j: -j.size))
         lock = threading.RLock()  # a future already done runs its callback at once
         running: list[tuple[RecordingJob, Future]] = []
-        # This process builds shards too, from the start: a worker process needs 0.3-0.5 s
-        # to start and import numpy, OpenCV and mcap, a tenth of a demo-size ingestion.
-        # loky's pool, not multiprocessing's: it starts from any process, a sweep job's
-        # isolated child included (a loky worker, whose start method "loky" a spawned
-        # multiprocessing child cannot set, so every such pool broke there)
-        with ProcessPoolExecutor(workers - 1) as pool:
+        # This process builds shards too, from the start: a worker that is not forked needs
+        # 0.3-0.5 s to start and import numpy, OpenCV and mcap, a tenth of a demo-size ingestion.
+        with process_pool(workers - 1) as pool:
 
             def feed(_: Future | None = None) -> None:  # a worker's next job, as one ends
                 with lock:

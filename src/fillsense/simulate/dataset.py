@@ -5,11 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import multiprocessing as mp
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import fields as dc_fields
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from fillsense.simulate.render import RendererKnobs
 from fillsense.simulate.robot import ArmKnobs
 from fillsense.simulate.tactile import TactileKnobs
 from fillsense.utils.hashing import json_digest
+from fillsense.utils.pools import process_pool
 
 log = logging.getLogger(__name__)
 
@@ -273,8 +273,7 @@ def _run(
                 results.append(write_recording(spec, settings, rec_dir))
                 bar.update()
         else:
-            # spawn: fresh interpreters, no inherited OpenCV thread pools (fork + cv2 can hang)
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            with process_pool(workers) as pool:
                 futures = {pool.submit(write_recording, s, settings, rec_dir): s for s in specs}
                 for fut in as_completed(futures):
                     results.append(fut.result())

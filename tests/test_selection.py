@@ -95,7 +95,14 @@ def test_the_expected_ece_is_what_a_calibrated_predictor_measures_on_average():
     assert 0.05 < expected[300] < 0.09 and expected[1200] < 0.6 * expected[300]
 
 
-def _candidates_fit(nets, epochs: int, patience: int, min_delta: float = 0.0):
+def _candidates_fit(
+    nets,
+    epochs: int,
+    patience: int,
+    min_delta: float = 0.0,
+    settings: list | None = None,
+    lr: float = 0.01,
+):
 
     from fillsense.strategies.search import CandidatesModule, InnerSelection, fold_loaders
 
@@ -111,8 +118,9 @@ def _candidates_fit(nets, epochs: int, patience: int, min_delta: float = 0.0):
     module = CandidatesModule(
         nets=nets,
         modality="tactile",
-        optimizer=functools.partial(torch.optim.AdamW, lr=0.01, weight_decay=0.01),
+        optimizer=functools.partial(torch.optim.AdamW, lr=lr, weight_decay=0.01),
         step_rows=16,
+        group_settings=settings,
     )
     selection = InnerSelection(len(nets), "loss", patience, min_delta, [False] * len(nets))
     trainer = _bare_fit(module, [selection], fold_loaders([batches], [batches]), epochs, 2)
@@ -139,21 +147,26 @@ def _bare_fit(module, callbacks: list, loaders: tuple, epochs: int, sanity_steps
 
 def test_candidates_train_side_by_side_as_each_would_alone():
     """Capacities fitted in one Lightning fit: each candidate ends where it would alone
-    (its own gradient from the summed loss, its own AdamW state), its inner logits kept for
-    every epoch (none from the sanity check) and its weights left at its best epoch."""
+    (its own gradient from the summed loss, its own AdamW state and settings: the linear
+    one's larger lr, the others' shared), its inner logits kept for every epoch (none from
+    the sanity check) and its weights left at its best epoch."""
     import copy
 
     torch.manual_seed(0)
     nets = [build_mlp(in_dim=4, num_classes=3, hidden=h) for h in ([8], [], [6, 5])]
+    settings = [{}, {"lr": 0.05}, {}]
     alone = [copy.deepcopy(n) for n in nets]
     initial = [copy.deepcopy(n) for n in nets]
-    fits, x, y, _ = _candidates_fit(nets, epochs=4, patience=10)
-    for net, single, fit, start in zip(nets, alone, fits, initial, strict=True):
+    fits, x, y, _ = _candidates_fit(nets, epochs=4, patience=10, settings=settings)
+    for net, single, fit, start, own_settings in zip(
+        nets, alone, fits, initial, settings, strict=True
+    ):
         # trained, each of its weight tensors: AdamW moves a weight by about lr (1e-2) a
         # step, at least 4 steps to its best epoch; 1e-3 is far above any rounding (1e-5)
         pairs = zip(net.parameters(), start.parameters(), strict=True)
         assert all(float((a - b).abs().max()) > 1e-3 for a, b in pairs)
-        (own,), _, _, _ = _candidates_fit([single], epochs=4, patience=10)
+        # alone, with its lr the optimizer's own
+        (own,), _, _, _ = _candidates_fit([single], 4, 10, lr=own_settings.get("lr", 0.01))
         # the same rows, steps and updates: equal up to float rounding (other kernels may
         # sum a stacked batch's rows in another order), ~1e-7 on weights of ~0.5
         for a, b in zip(net.state_dict().values(), single.state_dict().values(), strict=True):

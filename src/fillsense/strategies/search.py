@@ -10,6 +10,7 @@ rounding)."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -52,13 +53,15 @@ class CandidatesModule(Classifier):
         self.stopped = [False] * len(nets)
 
     def configure_optimizers(self):
-        # one parameter group per net: its own settings (a linear model's larger lr), each
-        # scaled alike by the schedule
-        groups = [
-            {"params": list(net.parameters()), **settings}
-            for net, settings in zip(self.nets, self.group_settings, strict=True)
-        ]
-        optimizer = self.optimizer_factory(groups)
+        # One parameter group per distinct setting (a linear model's larger lr), each scaled
+        # alike by the schedule. Not a group per net: AdamW updates each parameter by its own
+        # state either way, and its fused update runs once per group (15 groups a step cost
+        # an MLP selection 2-5 % more time, with the same accuracies).
+        groups: dict[str, dict] = {}
+        for net, settings in zip(self.nets, self.group_settings, strict=True):
+            key = json.dumps(settings, sort_keys=True)
+            groups.setdefault(key, {**settings, "params": []})["params"] += net.parameters()
+        optimizer = self.optimizer_factory(list(groups.values()))
         if self.lr_schedule_factory is None:
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": self.lr_schedule_factory(optimizer)}

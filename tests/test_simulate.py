@@ -480,6 +480,27 @@ def test_same_seed_same_bytes_other_seed_other_episode(sim_cfg: dict, tmp_path: 
     assert not np.allclose(a[50][1].position, c[50][1].position)
 
 
+@pytest.mark.slow
+def test_the_worker_processes_write_what_this_process_writes(
+    sim_cfg: dict, tiny_dataset: Path, tmp_path: Path
+):
+    """The tiny dataset, written by the command's 2 worker processes (forked on Linux, so
+    they start with this process's state: a state that leaked into a recording would show
+    here), holds the bytes that writing its first and last recordings in this process gives."""
+    settings, classes = settings_from_config(sim_cfg)
+    specs = episode_specs(
+        classes,
+        sim_cfg["scale"]["episodes_per_class"],
+        int(sim_cfg["seed"]),
+        instances_of(settings.containers),
+    )
+    for spec in (specs[0], specs[-1]):
+        write_recording(spec, settings, tmp_path)
+        name = f"{spec.recording}/{spec.recording}_0.mcap"
+        ours = (tmp_path / name).read_bytes()
+        assert ours == (tiny_dataset / "recordings" / name).read_bytes(), spec.recording
+
+
 def test_specs_spread_classes_seeds_and_instances(sim_cfg: dict):
     settings, classes = settings_from_config(sim_cfg)
     instances = instances_of(settings.containers)

@@ -4,6 +4,8 @@
 
 - frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
   JPEG-decodes the same frames (bytes already in memory), each the best of 3 runs;
+- the most one process can reach against that loop while the cache key is the SHA-256 of
+  every byte: decode / (decode + hashing), as if nothing else cost anything;
 - speed-up with 2 processes;
 - both again with the files' digests remembered (every shard rebuilt, as after a change of a
   preprocessing option): the first ingestion's SHA-256 of every byte left out;
@@ -14,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -81,6 +84,15 @@ def _warm(dataset: Path) -> None:
                 pass
 
 
+def _hash_time(dataset: Path) -> float:
+    """Seconds to SHA-256 every bag of ``dataset``, as the first ingestion's key does."""
+    t0 = time.perf_counter()
+    for path in sorted((dataset / "recordings").rglob("*.mcap")):
+        with open(path, "rb") as f:
+            hashlib.file_digest(f, "sha256")
+    return time.perf_counter() - t0
+
+
 def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path]:
     """Seconds of a first ingestion (the files hashed, every shard built), of a second one of
     the unchanged dataset (the cache reused: the files' digests remembered, nothing decoded)
@@ -145,7 +157,7 @@ def main() -> None:
         _warm(ds)
         cache = _ingest_time(ds, 1)[-1]
         frames = _used_frames(cache, ds, topic)
-        one, two, decode = [], [], []
+        one, two, decode, hashing = [], [], [], []
         for _ in range(REPEATS):  # alternated, each figure the best of its repeats
             one.append(_ingest_time(ds, 1)[:3])
             two.append(_ingest_time(ds, 2)[:3])
@@ -153,9 +165,10 @@ def main() -> None:
             for buf in frames:
                 cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
             decode.append(time.perf_counter() - t0)
+            hashing.append(_hash_time(ds))
         t1, t_again, t1_known = (min(x) for x in zip(*one, strict=True))
         t2, _, t2_known = (min(x) for x in zip(*two, strict=True))
-        t_decode = min(decode)
+        t_decode, t_hash = min(decode), min(hashing)
         rows.append(
             {
                 "dataset": name,
@@ -163,6 +176,9 @@ def main() -> None:
                 "ingest_fps_1proc": len(frames) / t1,
                 "decode_loop_fps": len(frames) / t_decode,
                 "ratio_vs_decode": t_decode / t1,
+                "sha256_s": t_hash,
+                # one process hashes and decodes in turn: its ratio cannot pass this
+                "ratio_ceiling_1proc": t_decode / (t_decode + t_hash),
                 "ingest_fps_2proc": len(frames) / t2,
                 "speedup_2proc": t1 / t2,
                 # the digests remembered: decoding without the first ingestion's SHA-256
@@ -200,6 +216,12 @@ def main() -> None:
             f"{'used frames/s, 1 proc vs JPEG decode, ' + r['dataset']:<52}"
             f"{r['ingest_fps_1proc']:>10.0f}{r['decode_loop_fps']:>10.0f}"
             f"{r['ratio_vs_decode']:>8.2f}"
+        )
+        print(
+            f"{'1 proc ceiling: decode s vs + SHA-256 s, ' + r['dataset']:<52}"
+            f"{r['used_frames'] / r['decode_loop_fps']:>10.2f}"
+            f"{r['used_frames'] / r['decode_loop_fps'] + r['sha256_s']:>10.2f}"
+            f"{r['ratio_ceiling_1proc']:>8.2f}"
         )
         print(
             f"{'used frames/s, 2 procs vs 1, ' + r['dataset']:<52}"

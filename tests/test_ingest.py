@@ -25,6 +25,7 @@ from fillsense.ingest import (
     ingest_settings,
     parse_data_config,
 )
+from fillsense.ingest import cache as cache_module
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.held import force_windows
 from fillsense.ingest.images import reduction_for, square_crop
@@ -231,6 +232,32 @@ def test_worker_processes_build_the_cache_that_one_process_builds(
 
     monkeypatch.setattr(pools, "forks", lambda: False)  # loky's pool, as on macOS
     assert _files(ingest(settings("spawned", 2), progress=False)) == one
+
+
+_INGESTING_PID = [0]  # the test's process: the shards it builds itself are built as usual
+_BUILD_SHARD = cache_module._build_shard
+
+
+def _killed_in_a_worker(job, boxes, s):
+    if os.getpid() != _INGESTING_PID[0]:
+        os.kill(os.getpid(), signal.SIGKILL)  # what the out-of-memory killer does
+    return _BUILD_SHARD(job, boxes, s)
+
+
+@pytest.mark.parametrize("forked", [True, False], ids=["forked", "loky"])
+def test_a_worker_killed_mid_ingestion_is_named_and_leaves_no_cache(
+    tiny_dataset: Path, tmp_path: Path, monkeypatch, forked: bool
+):
+    ds, _ = _subset(tiny_dataset, tmp_path / "ds")
+    if not forked:
+        monkeypatch.setattr(pools, "forks", lambda: False)
+    _INGESTING_PID[0] = os.getpid()
+    monkeypatch.setattr(cache_module, "_build_shard", _killed_in_a_worker)
+    cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=2"])
+    died = r"a worker process died while ingesting \S+/recordings/rec_\d+ or another"
+    with pytest.raises(IngestError, match=died + r"(.|\n)*data.ingest_workers=1"):
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
+    assert not list((tmp_path / "cache").glob("*/meta.json"))  # never a partial cache
 
 
 def test_a_failed_ingestion_leaves_no_cache(tiny_dataset: Path, tmp_path: Path):

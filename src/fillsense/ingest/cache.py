@@ -16,6 +16,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import ExitStack
 from dataclasses import dataclass
 from functools import partial
@@ -323,6 +324,13 @@ def _run(
             _report(job, result())
         except IngestError as e:
             bad[job.recording] = str(e)
+        except BrokenProcessPool as e:  # loky's TerminatedWorkerError is one too
+            raise IngestError(
+                f"a worker process died while ingesting {job.path} or another recording of "
+                f"{s.dataset_dir} ({e}): killed for memory, or a crash in a decoder; no cache "
+                "was written. data.ingest_workers=1 ingests in this process, one recording "
+                "at a time, with the least memory"
+            ) from None
         bar.update()
 
     try:

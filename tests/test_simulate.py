@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.containers import instances_of
 from fillsense.simulate.dataset import (
     SimConfigError,
+    SimulationError,
     episode_specs,
     settings_from_config,
     simulate_dataset,
@@ -644,6 +647,29 @@ def test_a_failing_episode_leaves_no_dataset(sim_cfg: dict, tmp_path: Path, monk
     monkeypatch.setattr(dataset, "write_recording", flaky)
     cfg = sim_cfg | {"out_dir": str(tmp_path / "ds"), "workers": 1}
     with pytest.raises(RuntimeError, match="disk full"):
+        simulate_dataset(cfg)
+    assert list(tmp_path.iterdir()) == []
+
+
+_SIMULATING_PID = [0]
+
+
+def _killed_in_a_worker(spec, settings, rec_dir):
+    if os.getpid() != _SIMULATING_PID[0]:
+        os.kill(os.getpid(), signal.SIGKILL)  # what the out-of-memory killer does
+    return write_recording(spec, settings, rec_dir)
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_simulation_is_named_and_leaves_no_dataset(
+    sim_cfg: dict, tmp_path: Path, monkeypatch
+):
+    import fillsense.simulate.dataset as dataset
+
+    _SIMULATING_PID[0] = os.getpid()
+    monkeypatch.setattr(dataset, "write_recording", _killed_in_a_worker)
+    cfg = sim_cfg | {"out_dir": str(tmp_path / "ds"), "workers": 2}
+    with pytest.raises(SimulationError, match=r"died while writing rec_\d+(.|\n)*workers=1"):
         simulate_dataset(cfg)
     assert list(tmp_path.iterdir()) == []
 

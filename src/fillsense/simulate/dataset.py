@@ -9,6 +9,7 @@ import os
 import shutil
 import time
 from concurrent.futures import as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import fields as dc_fields
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,10 @@ RECORDING_GAP_NS = 120_000_000_000
 
 class SimConfigError(ValueError):
     """A simulator setting that cannot work; the message names the key."""
+
+
+class SimulationError(RuntimeError):
+    """A simulation that could not finish (a worker process died); nothing was written."""
 
 
 def _knobs(cls, cfg: dict, key: str):
@@ -276,7 +281,15 @@ def _run(
             with process_pool(workers) as pool:
                 futures = {pool.submit(write_recording, s, settings, rec_dir): s for s in specs}
                 for fut in as_completed(futures):
-                    results.append(fut.result())
+                    try:
+                        results.append(fut.result())
+                    except BrokenProcessPool as e:  # loky's TerminatedWorkerError is one too
+                        raise SimulationError(
+                            f"a worker process died while writing {futures[fut].recording} or "
+                            f"another recording ({e}): killed for memory, most likely; no "
+                            "dataset was written. workers=1 writes one recording at a time in "
+                            "this process"
+                        ) from None
                     bar.update()
     finally:
         bar.close()

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from hydra.utils import get_class
 from omegaconf import OmegaConf
 
@@ -109,6 +110,8 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     assert len(events.Images("val/confusion_matrix")) == 1
     # the run's hparams and their metrics are on disk when run returns (its writer closed)
     assert events.Scalars("hp/accuracy")[0].value == pytest.approx(metrics["accuracy"])
+    hparams = yaml.safe_load((run_dir / "hparams.yaml").read_text())
+    assert hparams["strategy"] == strategy and hparams["seed"] == metrics["seed"]
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state
     if kind.trains:

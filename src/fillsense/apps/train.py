@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+import yaml
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -23,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from fillsense.rundir import files
 from fillsense.rundir.files import clear_results, write_failure
 from fillsense.rundir.keys import RUN_ONLY_KEYS
+from fillsense.utils.atomic import write_text
 from fillsense.utils.compose import sense_subsets  # noqa: F401  (registers conf/'s resolvers)
 from fillsense.utils.hashing import json_digest
 from fillsense.utils.paths import CONF_DIR
@@ -277,6 +279,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         # Lightning closed the logger when validate ended; the hparams opened its writer
         # again: closed, so they are on disk now and the sweep's process keeps no thread
         logger.finalize("success")
+        # Lightning wrote hparams.yaml ({}) when validate ended, and keeps a file it finds
+        write_text(
+            Path(logger.log_dir) / files.HPARAMS,
+            yaml.safe_dump(dict(logger.hparams), sort_keys=False),
+        )
     log.info(
         "%s %s seed %d: accuracy %.3f on %d validation samples (store: %d trained, %d reused)",
         s.name,

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -86,10 +85,11 @@ def _warm(dataset: Path) -> None:
 
 def _hash_time(dataset: Path) -> float:
     """Seconds to SHA-256 every bag of ``dataset``, as the first ingestion's key does."""
+    from fillsense.ingest.cache import file_sha256
+
     t0 = time.perf_counter()
     for path in sorted((dataset / "recordings").rglob("*.mcap")):
-        with open(path, "rb") as f:
-            hashlib.file_digest(f, "sha256")
+        file_sha256(path)
     return time.perf_counter() - t0
 
 

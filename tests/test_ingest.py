@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -234,12 +235,12 @@ def test_worker_processes_build_the_cache_that_one_process_builds(
     assert _files(ingest(settings("spawned", 2), progress=False)) == one
 
 
-_INGESTING_PID = [0]  # the test's process: the shards it builds itself are built as usual
 _BUILD_SHARD = cache_module._build_shard
 
 
-def _killed_in_a_worker(job, boxes, s):
-    if os.getpid() != _INGESTING_PID[0]:
+def _killed_in_a_worker(ingesting_pid: int, job, boxes, s):
+    # the ingesting process builds its own shards as usual; a worker dies
+    if os.getpid() != ingesting_pid:
         os.kill(os.getpid(), signal.SIGKILL)  # what the out-of-memory killer does
     return _BUILD_SHARD(job, boxes, s)
 
@@ -251,8 +252,7 @@ def test_a_worker_killed_mid_ingestion_is_named_and_leaves_no_cache(
     ds, _ = _subset(tiny_dataset, tmp_path / "ds")
     if not forked:
         monkeypatch.setattr(pools, "forks", lambda: False)
-    _INGESTING_PID[0] = os.getpid()
-    monkeypatch.setattr(cache_module, "_build_shard", _killed_in_a_worker)
+    monkeypatch.setattr(cache_module, "_build_shard", partial(_killed_in_a_worker, os.getpid()))
     cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=2"])
     died = r"a worker process died while ingesting \S+/recordings/rec_\d+ or another"
     with pytest.raises(IngestError, match=died + r"(.|\n)*data.ingest_workers=1"):

@@ -7,6 +7,7 @@ import json
 import os
 import signal
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -651,11 +652,8 @@ def test_a_failing_episode_leaves_no_dataset(sim_cfg: dict, tmp_path: Path, monk
     assert list(tmp_path.iterdir()) == []
 
 
-_SIMULATING_PID = [0]
-
-
-def _killed_in_a_worker(spec, settings, rec_dir):
-    if os.getpid() != _SIMULATING_PID[0]:
+def _killed_in_a_worker(simulating_pid: int, spec, settings, rec_dir):
+    if os.getpid() != simulating_pid:
         os.kill(os.getpid(), signal.SIGKILL)  # what the out-of-memory killer does
     return write_recording(spec, settings, rec_dir)
 
@@ -666,8 +664,7 @@ def test_a_worker_killed_mid_simulation_is_named_and_leaves_no_dataset(
 ):
     import fillsense.simulate.dataset as dataset
 
-    _SIMULATING_PID[0] = os.getpid()
-    monkeypatch.setattr(dataset, "write_recording", _killed_in_a_worker)
+    monkeypatch.setattr(dataset, "write_recording", partial(_killed_in_a_worker, os.getpid()))
     cfg = sim_cfg | {"out_dir": str(tmp_path / "ds"), "workers": 2}
     with pytest.raises(SimulationError, match=r"died while writing rec_\d+(.|\n)*workers=1"):
         simulate_dataset(cfg)

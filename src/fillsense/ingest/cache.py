@@ -16,7 +16,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from contextlib import ExitStack
 from dataclasses import dataclass
 from functools import partial
@@ -33,7 +32,7 @@ from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording
 from fillsense.utils.atomic import file_lock, write_text
 from fillsense.utils.hashing import json_digest
-from fillsense.utils.pools import process_pool
+from fillsense.utils.pools import WorkerDied, process_pool
 
 log = logging.getLogger(__name__)
 CACHE_FORMAT = 1
@@ -70,7 +69,7 @@ class FileDigests:
     def digest(self, file: Path) -> str:
         if (known := self._remembered(file)) is not None:
             return known
-        return self._remember(file, _sha256(file))
+        return self._remember(file, file_sha256(file))
 
     def prefetch(self, files: list[Path], threads: int) -> None:
         """Hash, ``threads`` at a time, the files whose digest is not remembered (hashlib
@@ -80,7 +79,7 @@ class FileDigests:
             return
         todo = [f for f in files if self._remembered(f) is None]
         with ThreadPoolExecutor(threads) as pool:
-            for file, digest in zip(todo, pool.map(_sha256, todo), strict=True):
+            for file, digest in zip(todo, pool.map(file_sha256, todo), strict=True):
                 self._remember(file, digest)
 
     @staticmethod
@@ -105,7 +104,8 @@ class FileDigests:
             self.changed = False
 
 
-def _sha256(file: Path) -> str:
+def file_sha256(file: Path) -> str:
+    """The hex SHA-256 of ``file``'s bytes: what the cache key holds of each file."""
     with open(file, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
@@ -324,7 +324,7 @@ def _run(
             _report(job, result())
         except IngestError as e:
             bad[job.recording] = str(e)
-        except BrokenProcessPool as e:  # loky's TerminatedWorkerError is one too
+        except WorkerDied as e:
             raise IngestError(
                 f"a worker process died while ingesting {job.path} or another recording of "
                 f"{s.dataset_dir} ({e}): killed for memory, or a crash in a decoder; no cache "
@@ -344,8 +344,8 @@ def _run(
         queue = deque(sorted(todo, key=lambda j: -j.size))
         lock = threading.RLock()  # a future already done runs its callback at once
         running: list[tuple[RecordingJob, Future]] = []
-        # This process builds shards too, from the start: a worker that is not forked needs
-        # 0.3-0.5 s to start and import numpy, OpenCV and mcap, a tenth of a demo-size ingestion.
+        # This process builds shards too, from the start: where the workers are not forked
+        # (process_pool), each takes 0.3-0.5 s to start
         with process_pool(workers - 1) as pool:
 
             def feed(_: Future | None = None) -> None:  # a worker's next job, as one ends

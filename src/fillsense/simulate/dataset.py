@@ -9,7 +9,6 @@ import os
 import shutil
 import time
 from concurrent.futures import as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import fields as dc_fields
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from fillsense.simulate.render import RendererKnobs
 from fillsense.simulate.robot import ArmKnobs
 from fillsense.simulate.tactile import TactileKnobs
 from fillsense.utils.hashing import json_digest
-from fillsense.utils.pools import process_pool
+from fillsense.utils.pools import WorkerDied, process_pool
 
 log = logging.getLogger(__name__)
 
@@ -283,7 +282,7 @@ def _run(
                 for fut in as_completed(futures):
                     try:
                         results.append(fut.result())
-                    except BrokenProcessPool as e:  # loky's TerminatedWorkerError is one too
+                    except WorkerDied as e:
                         raise SimulationError(
                             f"a worker process died while writing {futures[fut].recording} or "
                             f"another recording ({e}): killed for memory, most likely; no "

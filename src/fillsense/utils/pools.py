@@ -7,6 +7,11 @@ import multiprocessing
 import sys
 import warnings
 from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+# What a pool's futures raise once one of its workers has died (killed for memory, a crash
+# in native code), with either pool: loky's TerminatedWorkerError is one
+WorkerDied = BrokenProcessPool
 
 
 def forks() -> bool:

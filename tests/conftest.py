@@ -33,8 +33,8 @@ def _share_the_cores() -> None:
 
 
 _share_the_cores()
-# shared/ lies beside the checkout (CI, the developers' machines); FILLSENSE_SHARED overrides.
-FIXTURES = Path(os.environ.get("FILLSENSE_SHARED", REPO.parent / "shared")) / "fixtures"
+# Bags written by the real rosbag2 recorder (tests/fixtures/rosbag2/NOTICE: where they come from).
+FIXTURES = REPO / "tests" / "fixtures"
 
 
 def compose_config(name: str, overrides: list[str] | None = None) -> dict:

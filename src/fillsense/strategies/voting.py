@@ -11,8 +11,9 @@ from typing import ClassVar
 import numpy as np
 import torch
 
+from fillsense.verdicts import UNDECIDED
+
 log = logging.getLogger(__name__)
-UNDECIDED = -1
 
 
 def prediction_name(pred: int, class_names: list[str]) -> str:

@@ -151,7 +151,10 @@ def test_every_app_has_a_console_script_and_a_module_entry_point():
     ``python -m fillsense.<app>`` (an entry-point module that calls the app's main)."""
     import importlib.util
 
-    import tomllib
+    try:
+        import tomllib  # novermin: 3.11 on, tomli before (a dev dependency there)
+    except ModuleNotFoundError:
+        import tomli as tomllib
 
     import fillsense.apps
 

@@ -104,10 +104,20 @@ class FileDigests:
             self.changed = False
 
 
+_HASH_CHUNK = 1 << 20  # bytes read at a time: large enough that hashlib releases the GIL
+
+
 def file_sha256(file: Path) -> str:
-    """The hex SHA-256 of ``file``'s bytes: what the cache key holds of each file."""
-    with open(file, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+    """The hex SHA-256 of ``file``'s bytes: what the cache key holds of each file. Read in
+    chunks into one buffer, not with ``hashlib.file_digest``, which is new in Python 3.11 and
+    ROS 2 Humble runs 3.10; the digest is the same."""
+    sha = hashlib.sha256()
+    buffer = bytearray(_HASH_CHUNK)
+    view = memoryview(buffer)
+    with open(file, "rb", buffering=0) as f:
+        while n := f.readinto(buffer):
+            sha.update(view[:n])
+    return sha.hexdigest()
 
 
 def _files(path: Path) -> list[Path]:

@@ -410,8 +410,8 @@ def test_anytime_accuracy_reads_only_each_lifts_first_seconds():
 
     rows = _timed_rows(
         {
-            # wrong for its first second, right after: the majority ties at 2 s (wrong) and
-            # is right on the whole lift; the log-probabilities are right from 2 s on
+            # wrong for its first second, right after: the majority ties at 2 s, broken by
+            # the log-probabilities (right), which are right from 2 s on
             "r1": (A, [(0.0, B, 0.6), (0.4, B, 0.6), (1.5, A, 0.7), (2.0, A, 0.7), (3.0, A, 0.7)]),
             # one confident right frame outweighs two hesitant wrong ones in log-probability,
             # not in the majority
@@ -419,7 +419,7 @@ def test_anytime_accuracy_reads_only_each_lifts_first_seconds():
         }
     )
     got = anytime_accuracy(rows, horizons=(0.5, 1.0, 2.0, None))
-    assert got["majority"] == {0.5: 0.0, 1.0: 0.0, 2.0: 0.0, None: 0.5}
+    assert got["majority"] == {0.5: 0.0, 1.0: 0.0, 2.0: 0.5, None: 0.5}
     assert got["log_prob"] == {0.5: 0.0, 1.0: 0.5, 2.0: 1.0, None: 1.0}
     # a hard vote writes no probabilities: the majority only
     votes = [{k: v for k, v in r.items() if not k.startswith("prob_")} for r in rows]
@@ -699,12 +699,13 @@ def test_cross_fit_mid_fusion_can_be_evaluated_on_the_mean_of_its_fold_nets(
 def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
     """The demo's shape (``data.split.method=sample,recording`` in one sweep dir), tiny: the
     report puts the two protocols side by side, never pools them, and its per-lift
-    accuracy is the majority vote over each held-out lift's predictions."""
+    accuracy is the majority verdict (``fillsense.verdicts``) of each held-out lift."""
     import csv
-    from collections import Counter, defaultdict
+    from collections import defaultdict
 
     from fillsense.apps.report import report
     from fillsense.apps.train import run
+    from fillsense.verdicts import lift_verdicts
 
     # the jobs of such a sweep, run in this process (the sweep's launchers and isolation have
     # tests of their own: tests/test_sweep.py)
@@ -732,17 +733,16 @@ def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
                 continue
             accs[m["split"]].append(100 * m["accuracy"])
             if m["split"] == "recording":
-                votes, truth = defaultdict(Counter), {}
+                names = m["class_names"]
+                preds, probs, truth = defaultdict(list), defaultdict(list), {}
                 with open(d / "predictions.csv") as f:
                     for row in csv.DictReader(f):
-                        votes[row["recording"]][row["pred"]] += 1
-                        truth[row["recording"]] = row["label"]
-                right = []
-                for rec, c in votes.items():
-                    top = c.most_common()
-                    right.append(
-                        top[0][0] == truth[rec] and (len(top) < 2 or top[1][1] < top[0][1])
-                    )
+                        preds[row["recording"]].append(names.index(row["pred"]))
+                        probs[row["recording"]].append([float(row[f"prob_{c}"]) for c in names])
+                        truth[row["recording"]] = names.index(row["label"])
+                right = [
+                    lift_verdicts(preds[rec], probs[rec]).majority == truth[rec] for rec in preds
+                ]
                 lifts.append(100 * np.mean(right))
         for split, values in accs.items():
             assert float(table[(strategy, split)]["mean_accuracy"]) == pytest.approx(

@@ -14,7 +14,7 @@ import hashlib
 import os
 import re
 import sys
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -47,6 +47,7 @@ from fillsense.utils.reliability import (
     mean_of_runs,
     pooled_ece,
 )
+from fillsense.verdicts import LIFT_RULES, UNDECIDED, UNDECIDED_NAME, LiftTally
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std) in %, by strategy, each
 # with the config it was measured under (``when``: dotted keys of a run's config, old runs'
@@ -133,30 +134,60 @@ def predictions(run: dict) -> list[dict[str, str]] | None:
     return run["predictions"]
 
 
-def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
-    """The share of held-out lifts whose samples' majority prediction is the lift's class
-    (a tie, or a majority of undecided votes, is wrong), from predictions.csv's rows."""
-    if rows is None:
-        return None
-    votes: dict[str, Counter] = defaultdict(Counter)
-    truth: dict[str, str] = {}
+def _lift_rows(rows: list[dict[str, str]]) -> dict[str, list[dict[str, str]]]:
+    """predictions.csv's rows by lift (recording), each lift's in time order."""
+    lifts: dict[str, list[dict[str, str]]] = defaultdict(list)
     for row in rows:
-        votes[row["recording"]][row["pred"]] += 1
-        truth[row["recording"]] = row["label"]
+        lifts[row["recording"]].append(row)
+    return {rec: sorted(lift, key=lambda r: int(r["stamp_ns"])) for rec, lift in lifts.items()}
+
+
+def _classes(rows: list[dict[str, str]]) -> tuple[list[str], bool]:
+    """The classes of predictions.csv's rows (its ``prob_<class>`` columns' order, else the
+    names it holds) and whether the rows hold the strategy's probabilities."""
+    classes = [k.removeprefix("prob_") for k in rows[0] if k.startswith("prob_")]
+    if classes and rows[0][f"prob_{classes[0]}"] != "":
+        return classes, True
+    names = {r["label"] for r in rows} | {r["pred"] for r in rows}
+    return sorted(names - {UNDECIDED_NAME}), False
+
+
+def _lift_tally(classes: list[str], with_probs: bool, sequential: bool) -> tuple[LiftTally, Any]:
+    """A fresh tally of a lift and how to add predictions.csv's rows to it."""
+    index = {c: i for i, c in enumerate(classes)}
+    tally = LiftTally(len(classes), with_probs=with_probs, sequential=sequential)
+
+    def add(lift_rows: list[dict[str, str]]) -> None:
+        preds = [UNDECIDED if r["pred"] == UNDECIDED_NAME else index[r["pred"]] for r in lift_rows]
+        probs = (
+            [[float(r[f"prob_{c}"]) for c in classes] for r in lift_rows] if with_probs else None
+        )
+        tally.add(preds, probs)
+
+    return tally, add
+
+
+def _right(verdict: int | None, classes: list[str], label: str) -> bool:
+    return verdict is not None and classes[verdict] == label
+
+
+def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
+    """The share of held-out lifts whose majority verdict (``fillsense.verdicts``: undecided
+    samples are no votes, a tie goes to the summed log-probabilities where the rows hold
+    them, else it is undecided, and wrong) is the lift's class, from predictions.csv's rows."""
+    if not rows:
+        return None
+    classes, with_probs = _classes(rows)
     right = 0
-    for rec, counts in votes.items():
-        (top, n), *rest = counts.most_common()
-        right += top == truth[rec] and not (rest and rest[0][1] == n)
-    return right / len(votes) if votes else None
+    for lift in _lift_rows(rows).values():
+        tally, add = _lift_tally(classes, with_probs, sequential=False)
+        add(lift)
+        right += _right(tally.verdicts().majority, classes, lift[0]["label"])
+    return right / len({r["recording"] for r in rows})
 
 
 # The anytime horizons: seconds from a held-out lift's first sample (None: the whole lift).
 ANYTIME_S: tuple[float | None, ...] = (0.5, 1.0, 2.0, 4.0, None)
-# How a lift's frames give one verdict: the majority of their predictions (a tie wrong), the
-# class of the largest summed log-probability (where the run wrote its probabilities), or a
-# sequential kind's own (its prediction at the last sample seen: it read the lift so far).
-LIFT_RULES = ("majority", "log_prob", "own")
-PROB_FLOOR = 1e-12  # a probability written as 0 still counts as a very unlikely class
 
 
 def anytime_accuracy(
@@ -166,33 +197,29 @@ def anytime_accuracy(
 ) -> dict[str, dict[float | None, float]] | None:
     """Per-lift accuracy from only each held-out lift's samples stamped within the first t
     seconds of its first one, for each t of ``horizons``, by each rule of ``LIFT_RULES``
-    (``log_prob`` only where predictions.csv holds the strategy's ``prob_<class>``
-    columns, ``own`` only for a ``sequential`` run's); None without predictions."""
+    (``fillsense.verdicts``; ``log_prob`` only where predictions.csv holds the strategy's
+    ``prob_<class>`` columns, ``own`` only for a ``sequential`` run's); None without
+    predictions."""
     if not rows:
         return None
-    classes = [k.removeprefix("prob_") for k in rows[0] if k.startswith("prob_")]
-    with_probs = bool(classes) and rows[0][f"prob_{classes[0]}"] != ""
-    lifts: dict[str, list[dict[str, str]]] = defaultdict(list)
-    for row in rows:
-        lifts[row["recording"]].append(row)
+    classes, with_probs = _classes(rows)
+    lifts = _lift_rows(rows)
     has = {"majority": True, "log_prob": with_probs, "own": sequential}
     out = {rule: dict.fromkeys(horizons, 0.0) for rule in LIFT_RULES if has[rule]}
-    for lift in lifts.values():  # each lift's rows read once, then cut at every horizon
+    # each lift's rows added once, in time order, to one tally read at every horizon
+    ordered = sorted(horizons, key=lambda t: np.inf if t is None else t)
+    for lift in lifts.values():
         since = np.array([int(r["stamp_ns"]) for r in lift])
-        since -= since.min()
-        if with_probs:
-            logp = np.log(
-                np.maximum([[float(r[f"prob_{c}"]) for c in classes] for r in lift], PROB_FLOOR)
-            )
-        for t in horizons:
-            seen = np.ones(len(lift), bool) if t is None else since <= t * 1e9
-            out["majority"][t] += lift_accuracy([r for r, s in zip(lift, seen, strict=True) if s])
-            if with_probs:
-                best = classes[int(np.argmax(logp[seen].sum(0)))]
-                out["log_prob"][t] += best == lift[0]["label"]
-            if sequential:
-                last = int(np.flatnonzero(seen)[np.argmax(since[seen])])
-                out["own"][t] += lift[last]["pred"] == lift[0]["label"]
+        since -= since[0]
+        tally, add = _lift_tally(classes, with_probs, sequential)
+        added = 0
+        for t in ordered:
+            upto = len(lift) if t is None else int(np.searchsorted(since, t * 1e9, "right"))
+            add(lift[added:upto])
+            added = upto
+            verdicts = tally.verdicts()
+            for rule in out:
+                out[rule][t] += _right(verdicts.by(rule), classes, lift[0]["label"])
     return {rule: {t: n / len(lifts) for t, n in by_t.items()} for rule, by_t in out.items()}
 
 
@@ -396,7 +423,9 @@ def _anytime_table(rows: list[dict], several: bool) -> list[str]:
         "",
         "Per-lift accuracy % (mean ± std over runs) from only the samples within t seconds of "
         "each held-out lift's first sample (the held phase's start): the majority of the "
-        "frames' predictions (a tie is wrong) or the class of their summed log-probabilities "
+        "frames' predictions (undecided frames are no votes; a tie goes to the tied class of "
+        "the larger summed log-probability, else it is undecided, and wrong: "
+        "`fillsense.verdicts`) or the class of their summed log-probabilities "
         "(strategies that give probabilities; a hard vote gives vote shares), and a temporal "
         "strategy's own verdict (its prediction at the last sample seen, having read the lift "
         "up to it). The last column: how soon a verdict reaches 90 % of its whole-lift "
@@ -1012,7 +1041,8 @@ def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
         "`split=sample` is the paper's protocol (a random 80:20 split over samples: frames of "
         "one lift on both sides); `split=recording` holds whole lifts out. The leakage gap is "
         "what a net gains from having seen other frames of the validation lifts. Per lift: "
-        "the share of held-out lifts whose samples' majority vote is right (a temporal "
+        "the share of held-out lifts whose samples' majority vote is right (the rule of "
+        "the anytime table below, the robot's and predict's too; a temporal "
         "strategy's: its own verdict at each lift's last sample; its per-sample accuracy is "
         "that of its verdicts so far, at every sample of the lift). The paper's "
         "Table 1 was measured under its protocol, with its method (mid fusion: in-sample "

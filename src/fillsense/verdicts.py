@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 UNDECIDED = -1  # a prediction that abstains (a hard vote's tie): no class
+UNDECIDED_NAME = "undecided"  # its name where predictions are written (predictions.csv)
 PROB_FLOOR = 1e-12  # a probability written as 0 still counts as a very unlikely class
 LIFT_RULES = ("majority", "log_prob", "own")
 
@@ -139,6 +140,12 @@ def lift_verdicts(
     return tally.add(preds, probs).verdicts()
 
 
+def prediction_name(pred: int, class_names: list[str]) -> str:
+    """A prediction's class name, ``UNDECIDED_NAME`` for an abstention (counted as wrong: it
+    equals no label)."""
+    return UNDECIDED_NAME if pred == UNDECIDED else class_names[pred]
+
+
 def verdict_name(verdict: int | None, class_names: list[str]) -> str | None:
     """A verdict's class name, None where it is undecided."""
     return None if verdict is None else class_names[verdict]
@@ -148,8 +155,10 @@ __all__ = [
     "LIFT_RULES",
     "PROB_FLOOR",
     "UNDECIDED",
+    "UNDECIDED_NAME",
     "LiftTally",
     "LiftVerdicts",
     "lift_verdicts",
+    "prediction_name",
     "verdict_name",
 ]

@@ -11,15 +11,11 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from fillsense.verdicts import UNDECIDED
+# the rule of a lift's verdict owns what an abstention is (re-exported for the callers here)
+from fillsense.verdicts import UNDECIDED as UNDECIDED
+from fillsense.verdicts import prediction_name as prediction_name
 
 log = logging.getLogger(__name__)
-
-
-def prediction_name(pred: int, class_names: list[str]) -> str:
-    """A prediction's class name, ``"undecided"`` for an abstention (counted as wrong: it
-    equals no label)."""
-    return "undecided" if pred == UNDECIDED else class_names[pred]
 
 
 def _present(probs: torch.Tensor, present: torch.Tensor | None) -> torch.Tensor:

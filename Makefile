@@ -12,6 +12,13 @@ DATA ?= data
 OUTPUTS ?= outputs
 export PIP_DISABLE_PIP_VERSION_CHECK = 1
 
+# After a sweep that failed (its status in $$failed) and its report of what finished: the
+# sweep's summary again, last on the screen, and its exit status. The same command again
+# reruns only the jobs that did not finish.
+fail_with_summary = if [ -n "$$failed" ]; then echo ""; cat $(1)/failed_jobs.txt 2>/dev/null; \
+	echo "make: the sweep failed (exit status $$failed); run the same make command again to rerun only what did not finish"; \
+	exit $$failed; fi
+
 .PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean-data
 
 setup:
@@ -41,20 +48,24 @@ demo: setup
 	$(PY) -m fillsense.ingest data.dataset_dir=$(DATA)/simulated/$(SCALE) data.cache_dir=$(DATA)/cache \
 		'hydra.run.dir=$(OUTPUTS)/ingest/$${now:%Y-%m-%d_%H-%M-%S}'
 	$(PY) -m fillsense.train -m experiment=demo data.dataset_dir=$(DATA)/simulated/$(SCALE) \
-		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/demo
-	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/demo
-	@echo ""
-	@echo "Report:      $(OUTPUTS)/sweeps/demo/report.md (figures beside it)"
-	@echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"
+		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/demo \
+		|| failed=$$?; \
+	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/demo || exit $$?; \
+	echo ""; \
+	echo "Report:      $(OUTPUTS)/sweeps/demo/report.md (figures beside it)"; \
+	echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"; \
+	$(call fail_with_summary,$(OUTPUTS)/sweeps/demo)
 
 # Containers never seen: make demo (resumed where done), then experiment=unseen (whole instances
 # held out, 3 folds x 3 seeds) and one report of both sweeps: the three protocols side by side.
 unseen: demo
 	$(PY) -m fillsense.train -m experiment=unseen data.dataset_dir=$(DATA)/simulated/$(SCALE) \
-		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/unseen
-	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/unseen --with $(OUTPUTS)/sweeps/demo
-	@echo ""
-	@echo "Report:      $(OUTPUTS)/sweeps/unseen/report.md (make demo's runs pooled in)"
+		data.cache_dir=$(DATA)/cache store_dir=$(OUTPUTS)/store hydra.sweep.dir=$(OUTPUTS)/sweeps/unseen \
+		|| failed=$$?; \
+	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/unseen --with $(OUTPUTS)/sweeps/demo || exit $$?; \
+	echo ""; \
+	echo "Report:      $(OUTPUTS)/sweeps/unseen/report.md (make demo's runs pooled in)"; \
+	$(call fail_with_summary,$(OUTPUTS)/sweeps/unseen)
 
 tensorboard: setup
 	$(VENV)/bin/tensorboard --logdir $(OUTPUTS) --port 6006

@@ -35,6 +35,10 @@ strategies:
   fusions: hard_vote,soft_vote,product_vote,mid_fusion,sensor_fusion
 
 hydra:
+  callbacks:
+    # a multirun with a failed, killed or missing job exits 1 with one summary, after all ran
+    sweep_outcome:
+      _target_: fillsense.apps.sweep_outcome.SweepOutcome
   run:
     dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S-%f}
   sweep:

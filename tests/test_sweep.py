@@ -43,12 +43,19 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path
     data = {"dataset_dir": str(tiny_dataset)}
     # a planted failure: mid_fusion's stacking method does not exist (tactile reads none)
     proc = _sweep(data, sweep, store, cache, "stacking.method=bogus")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job
-    # and the failed jobs' errors; the details (Lightning's lines among them) are in each
-    # job's train.log
+    # every job ran, and the sweep failed: one summary of the jobs that did not finish
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "2 of 4 jobs of the sweep" in proc.stderr and "did not finish" in proc.stderr
+    summary = (sweep / "failed_jobs.txt").read_text()
+    assert (
+        summary.count("\n  failed ") == 2 and summary.count("stacking.method must be one of") == 2
+    )
+    assert summary.splitlines()[0] in proc.stderr
+    # a quiet console: the launcher's lines, the ingestion's bar, one line per finished job,
+    # the failed jobs' errors and the summary; the details (Lightning's lines among them) are
+    # in each job's train.log
     console = [ln for ln in (proc.stdout + proc.stderr).split("\n") if ln.strip()]
-    assert len(console) <= 12, "\n".join(console)
+    assert len(console) <= 16, "\n".join(console)
     assert sum(line.startswith("[job ") and "accuracy" in line for line in console) == 2
     logs = "".join(p.read_text() for p in sweep.rglob("*.log"))
     assert "GPU available" in logs and "training unimodal net" in logs
@@ -81,7 +88,7 @@ def test_sweep_with_a_failing_job_report_and_resume(tiny_dataset: Path, tmp_path
         m["run_dir"]: (sweep / m["run_dir"] / "metrics.json").stat().st_mtime_ns for m in runs
     }
     proc = _sweep(data, sweep, store, cache, "stacking.method=bogus")
-    assert proc.returncode == 0
+    assert proc.returncode == 1 and "2 of 4 jobs" in proc.stderr  # the same two again
     assert sorted(store.glob("*.pt")) == nets
     assert {d: (sweep / d / "metrics.json").stat().st_mtime_ns for d in stamps} == stamps
 
@@ -193,7 +200,9 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
         )
 
     proc = submit()
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    # the killed job fails the sweep, in the process that submitted it (docs/sweeps.md)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "1 of 2 jobs" in proc.stderr and "failed mid_fusion: " in proc.stderr
     assert len(list((sweep / ".submitit").glob("*/*_submitted.pkl"))) == 2  # submitit's jobs
     runs, failed = collect(sweep)
     assert [m["strategy"] for m in runs] == ["soft_vote"]
@@ -212,9 +221,57 @@ def test_a_submitit_sweep_shares_the_store_and_a_killed_job_resumes(
     nets = sorted(store.glob("*.pt"))
     proc = submit()
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not (sweep / "failed_jobs.txt").exists()  # the last sweep's summary is gone
     runs, failed = collect(sweep)
     assert len(runs) == 2 and not failed
     log = (sweep / "mid_fusion" / "train.log").read_text()
     assert "resuming from" in log and "last.ckpt" in log
     assert "already done" in (sweep / "soft_vote" / "train.log").read_text()
     assert sorted(store.glob("*.pt")) == nets  # nothing trained again
+
+
+def test_a_basic_sweep_with_a_failing_job_fails_after_the_others_ran(
+    tiny_cache_cfg: dict, tmp_path: Path
+):
+    """Hydra's basic launcher (jobs in turn, in the launching process): the failing job
+    first, the other still runs, then one summary and exit status 1."""
+    sweep = tmp_path / "sweep"
+    proc = run_cli(
+        "fillsense.train",
+        "-m",
+        "strategy=tactile",
+        "seed=0",
+        "unimodal.tactile.batch_size=0,16",
+        f"hydra.sweep.dir={sweep}",
+        "hydra.sweep.subdir=batch${unimodal.tactile.batch_size}",
+        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+        f"store_dir={tmp_path / 'store'}",
+        *[o for o in TINY_TRAINING if not o.startswith("strategy.")],
+    )
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    runs, failed = collect(sweep)
+    assert [m["run_dir"] for m in runs] == ["batch16"]
+    assert [f["run_dir"] for f in failed] == ["batch0"]
+    lines = proc.stderr.strip().splitlines()
+    start = next(i for i, ln in enumerate(lines) if "jobs of the sweep" in ln)
+    assert "1 of 2 jobs" in lines[start]
+    assert lines[start + 1].startswith("  failed batch0: ")
+    assert "batch_size must be a positive integer, got 0" in lines[start + 1]
+    assert (sweep / "failed_jobs.txt").read_text().splitlines() == lines[start : start + 3]
+
+
+def test_a_sweep_counts_a_killed_and_a_missing_job(tmp_path: Path):
+    """Jobs the record saw start and never end (their process killed with no marker) and
+    jobs the sweeper planned that never started are failures too."""
+    from fillsense.apps.sweep_outcome import outcomes
+
+    done, killed = tmp_path / "a", tmp_path / "b"
+    done.mkdir()
+    (done / "metrics.json").write_text("{}")
+    jobs = [
+        {"num": 0, "run_dir": str(done), "overrides": ["seed=0"], "ended": True},
+        {"num": 1, "run_dir": str(killed), "overrides": ["seed=1"], "ended": False},
+    ]
+    bad = outcomes(tmp_path, jobs, [("seed=0",), ("seed=1",), ("seed=2",)])
+    assert [(b.what, b.run_dir) for b in bad] == [("killed", "b"), ("missing", "seed=2")]

@@ -42,6 +42,10 @@ LAST_CHECKPOINT = f"{CHECKPOINTS}/{LAST}"
 FAILURE_MARKER = "FAILED.txt"
 NETS = "nets"  # a folder: the learning curves of the unimodal nets the run trained
 HYDRA = ".hydra"  # a folder: Hydra's record of a job (its config and overrides)
+# A sweep folder's own: each job's start and end (apps/sweep_outcome.py), and the summary of
+# the jobs that did not finish, written where the sweep failed.
+SWEEP_JOBS = ".jobs"  # a folder: <job number>.json
+SWEEP_FAILURES = "failed_jobs.txt"
 
 # What a run writes as its result; a run directory holds them for its current config or not at all.
 RESULTS = (

@@ -19,7 +19,7 @@ fail_with_summary = if [ -n "$$failed" ]; then echo ""; cat $(1)/failed_jobs.txt
 	echo "make: the sweep failed (exit status $$failed); run the same make command again to rerun only what did not finish"; \
 	exit $$failed; fi
 
-.PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean-data
+.PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean clean-data clean-outputs
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -93,5 +93,11 @@ lint: setup
 	$(VENV)/bin/ruff check src tests
 	$(VENV)/bin/ruff format --check src tests
 
+# What make demo writes: data/ (recordings and cache) and outputs/ (runs, store, reports).
+clean: clean-data clean-outputs
+
 clean-data:
-	rm -rf data/simulated
+	rm -rf $(DATA)/simulated $(DATA)/cache
+
+clean-outputs:
+	find $(OUTPUTS) -mindepth 1 -maxdepth 1 ! -name .gitkeep -exec rm -rf {} +

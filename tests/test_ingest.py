@@ -333,8 +333,8 @@ def test_missing_joint_or_sensor_is_counted_then_an_error(tiny_dataset: Path, tm
     streams["tactile"]["sources"][0]["keys"] = [0, 1, 2, 3, 9]
     with pytest.raises(
         IngestError,
-        match=r"no usable message on /right/AllSensors.*"
-        r"missing entries \(/right/AllSensors\)",
+        match=r"no message on /right/AllSensors has id\(s\) \[9\] \(they have id \[0, 1, 2, 3, "
+        r"4\]\)\. Fix data.streams.tactile.sources\[0\].keys",
     ):
         _one(tiny_dataset, tmp_path, {"streams": streams})
     streams = json.loads(json.dumps(cfg["streams"]))
@@ -516,6 +516,64 @@ def test_ingest_command_line_builds_then_reuses(tiny_dataset: Path, tmp_path: Pa
     assert again.returncode == 0 and "is up to date" in again.stderr + again.stdout
     bad = run_cli("fillsense.ingest", *args, "data.dataset_dir=/nonexistent")
     assert bad.returncode == 2 and "/nonexistent does not exist" in bad.stderr
+
+
+def _error_lines(message: str) -> list[str]:
+    return [line for line in message.splitlines() if line.startswith("  ")]
+
+
+def test_a_wrong_topic_is_one_line_for_all_the_bags_and_names_the_key(
+    tiny_dataset: Path, tmp_path: Path
+):
+    """A data config that does not fit the bags: one line for the problem, however many
+    bags it hits, with the config key to fix and the topics the bags have; nothing says to
+    re-copy bags that are fine."""
+    from conftest import run_cli
+
+    proc = run_cli(
+        "fillsense.ingest",
+        f"data.dataset_dir={tiny_dataset}",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        f"hydra.run.dir={tmp_path / 'logs'}",
+        "data.ingest_workers=2",  # the errors come back from a worker process
+        "data.streams.tactile.sources.0.topic=/right/AllSensor",
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    (line,) = _error_lines(proc.stderr)
+    assert line.startswith("  14 of 14 recordings (rec_0000, rec_0001, rec_0002, ...): ")
+    assert "missing topic /right/AllSensor (data.streams.tactile.sources[0].topic)" in line
+    # every topic the bags have, the nearest first
+    assert "nearest first: /right/AllSensors, " in line
+    assert "/head_camera/color/image_raw/compressed" in line
+    assert "Fix data.streams.tactile.sources[0].topic in the data config" in line
+    assert "fix the data config" in proc.stderr and "re-copy" not in proc.stderr
+
+
+def test_a_wrong_joint_name_is_one_line_beside_a_bag_that_cannot_be_read(
+    tiny_dataset: Path, tmp_path: Path
+):
+    ds, recs = _subset(tiny_dataset, tmp_path / "ds")
+    _damage(ds, tiny_dataset, recs[0], 3000)  # cut inside its first chunk: re-copy it
+    cfg = data_config(ds, tmp_path / "cache", ["data.ingest_workers=2"])
+    names = cfg["streams"]["proprio"]["sources"][0]["names"]
+    cfg["streams"]["proprio"]["sources"][0]["names"] = [
+        "r_jiont2" if n == "r_joint2" else n for n in names
+    ]
+    with pytest.raises(IngestError) as err:
+        ingest(ingest_settings(parse_data_config(cfg)), progress=False)
+    message = str(err.value)
+    damaged, wrong = _error_lines(message)
+    assert damaged.startswith(f"  {recs[0]}: ") and "first complete chunk" in damaged
+    assert wrong == (
+        f"  3 of 4 recordings ({', '.join(recs[1:])}): no message on "
+        "/right/open_manipulator_p/joint_states has name(s) ['r_jiont2'] ('r_jiont2': nearest "
+        "['r_joint2', 'r_joint8', 'r_joint7']). Fix data.streams.proprio.sources[0].names in "
+        "the data config"
+    )
+    assert message.splitlines()[-1] == (
+        "fix the data config as said above; re-copy or remove the other bags (no recording "
+        "could be ingested)"
+    )
 
 
 def _damage(ds: Path, source: Path, recording: str, keep: float | int) -> Path:

@@ -32,6 +32,18 @@ class BagReadError(ValueError):
     """A bag that cannot be read as asked; the message names the file or topic."""
 
 
+class MissingTopics(BagReadError):
+    """Topics asked of a bag that it does not have: ``missing``, of the bag's ``topics``
+    (for a caller that names where the asked topics come from)."""
+
+    def __init__(self, message: str, missing: list[str], topics: list[str]) -> None:
+        super().__init__(message)
+        self.missing, self.topics = missing, topics
+
+    def __reduce__(self):  # from a worker process: rebuilt with its arguments
+        return type(self), (str(self), self.missing, self.topics)
+
+
 # what the mcap reader raises on a damaged file (a damaged zstd chunk: the decompressor's own)
 _MCAP_ERRORS = (McapError, struct.error, ValueError, EOFError, ZstdError)
 _DECODE_ERRORS = (
@@ -242,9 +254,11 @@ class Bag:
         """Raise naming each wanted topic the bag lacks, or that is not CDR-encoded."""
         missing = [t for t in topics if t not in self.topics]
         if missing:
-            raise BagReadError(
+            raise MissingTopics(
                 f"{self.path}: missing topic(s) {missing}; the bag has "
-                f"{sorted(self.topics)} (fix the topic names in the data config)"
+                f"{sorted(self.topics)} (fix the topic names in the data config)",
+                missing,
+                sorted(self.topics),
             )
         for t in topics:
             fmt = self.topics[t].serialization_format

@@ -26,10 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 from fillsense import __version__
-from fillsense.bags.reader import BagReadError, recording_name
+from fillsense.bags.reader import BagReadError, MissingTopics, recording_name
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
-from fillsense.ingest.recording import IngestError, ingest_recording
+from fillsense.ingest.recording import IngestError, ingest_recording, missing_topics_error
 from fillsense.utils.atomic import file_lock, write_text
 from fillsense.utils.hashing import json_digest
 from fillsense.utils.pools import WorkerDied, process_pool
@@ -234,6 +234,8 @@ def _build_shard(job: RecordingJob, boxes: dict[str, Boxes], s: IngestSettings) 
     cv2.setNumThreads(1)
     try:
         arrays, stats = ingest_recording(job.path, job.recording, job.row, boxes, s)
+    except MissingTopics as e:
+        raise missing_topics_error(e, job.path, s) from None
     except BagReadError as e:
         raise IngestError(str(e)) from None
     tmp = job.shard.with_name(f".{job.shard.name}.{os.getpid()}.tmp")
@@ -281,13 +283,22 @@ def _build(
 ) -> Path:
     todo = [j for j in jobs if not j.shard.exists()]
     started = time.perf_counter()
-    bad = _run(todo, boxes, s, progress) if todo else {}
+    errors = _run(todo, boxes, s, progress) if todo else {}
+    bad = {rec: str(e) for rec, e in errors.items()}
     if bad:
-        listed = "\n".join(f"  {rec}: {error}" for rec, error in sorted(bad.items()))
+        listed = _problems(errors, len(jobs))
         if s.on_bad_recording == "fail" or len(bad) == len(jobs):
+            # the advice fits the cause: a data config that does not fit the bags is fixed;
+            # only bags that cannot be read are re-copied
+            config = [e.config for e in errors.values()]
+            advice = [
+                *(["fix the data config as said above"] if any(config) else []),
+                *(["re-copy or remove the other bags"] if any(config) and not all(config) else []),
+                *(["re-copy or remove them"] if not any(config) else []),
+            ]
             raise IngestError(
                 f"{len(bad)} of {len(jobs)} recordings of {s.dataset_dir} cannot be ingested:\n"
-                f"{listed}\nre-copy or remove them"
+                f"{listed}\n{'; '.join(advice)}"
                 + (
                     ", or set data.on_bad_recording=skip to leave them out"
                     if len(bad) < len(jobs)
@@ -315,9 +326,25 @@ def _build(
     return final
 
 
+def _problems(errors: dict[str, IngestError], total: int) -> str:
+    """One line per distinct problem: a problem of the data config's, the same for every
+    recording it hits, once, with how many it hit; a bag's own problem per bag."""
+    hit: dict[str, list[str]] = {}
+    for rec, e in sorted(errors.items()):
+        hit.setdefault(e.problem or f"{rec}: {e}", []).append(rec)
+    lines = []
+    for problem, recs in hit.items():
+        if errors[recs[0]].problem is None:
+            lines.append(f"  {problem}")
+            continue
+        named = ", ".join(recs[:3]) + (", ..." if len(recs) > 3 else "")
+        lines.append(f"  {len(recs)} of {total} recordings ({named}): {problem}")
+    return "\n".join(lines)
+
+
 def _run(
     todo: list[RecordingJob], boxes: dict[str, Boxes], s: IngestSettings, progress: bool
-) -> dict[str, str]:
+) -> dict[str, IngestError]:
     """Build the shards of ``todo``; returns the bad recordings with their errors (all of
     them: one bad recording does not stop the others)."""
     bar = tqdm(
@@ -327,13 +354,13 @@ def _run(
         disable=True if not progress else None,  # None: only on a terminal, never in a log
         dynamic_ncols=True,
     )
-    bad: dict[str, str] = {}
+    bad: dict[str, IngestError] = {}
 
     def build(job: RecordingJob, result: Callable[[], dict]) -> None:
         try:
             _report(job, result())
         except IngestError as e:
-            bad[job.recording] = str(e)
+            bad[job.recording] = e
         except WorkerDied as e:
             raise IngestError(
                 f"a worker process died while ingesting {job.path} or another recording of "

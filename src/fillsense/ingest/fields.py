@@ -11,6 +11,7 @@ A source is one topic and a selector:
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -34,8 +35,22 @@ def get_path(msg: Any, path: str) -> Any:
         try:
             value = getattr(value, part)
         except AttributeError:
-            raise FieldError(f"no field {part!r} in {path!r}") from None
+            inside = f" in {path!r}" if part != path else ""
+            raise FieldError(f"no field {part!r}{inside}{_fields_hint(value, part)}") from None
     return value
+
+
+def _fields_hint(value: Any, wanted: str) -> str:
+    """The fields ``value`` has, nearest to ``wanted`` first, for an error that names a
+    field it lacks."""
+    try:
+        names = [k for k in vars(value) if not k.startswith("_")]
+    except TypeError:  # no __dict__: a dataclass with slots (rosbags' messages)
+        names = list(getattr(value, "__dataclass_fields__", None) or ())
+    if not names:
+        return ""
+    names.sort(key=lambda n: -difflib.SequenceMatcher(None, wanted, n).ratio())
+    return f" (it has, nearest first: {', '.join(names)})"
 
 
 @dataclass(frozen=True)
@@ -184,6 +199,15 @@ class Source:
                 for path in (self.key, *self.fields):
                     get_path(e, path)
             raise
+
+    def entries_in(self, msg: Any) -> list:
+        """The joint names (``names``) or keys (``array``/``key``) that ``msg`` holds, in its
+        order; [] for plain field paths."""
+        if self.names is not None:
+            return list(get_path(msg, self.name_field))
+        if self.array is not None:
+            return [get_path(e, self.key) for e in get_path(msg, self.array)]
+        return []
 
     def missing_in(self, msg: Any) -> list[str]:
         """Which selected names/keys/fields a sample message lacks (for inspection)."""

@@ -4,6 +4,7 @@ counts of what was dropped."""
 
 from __future__ import annotations
 
+import difflib
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ import numpy as np
 
 from fillsense.bags.fastcdr import columns_decoder
 from fillsense.bags.frames import every_nth_frame
-from fillsense.bags.reader import Bag, TopicRows
+from fillsense.bags.reader import Bag, MissingTopics, TopicRows
 from fillsense.ingest.annotations import Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.fields import FieldError, MissingEntries, Source
@@ -29,7 +30,53 @@ SourceKey = tuple[str, str]  # (sense, topic)
 
 
 class IngestError(ValueError):
-    """A recording that cannot be ingested; the message names it and what to do."""
+    """A recording that cannot be ingested; the message names it and what to do.
+    ``problem``: the same words for every recording it hits (no path, no name), by which
+    ingestion lists a problem once, with how many recordings it hit; ``config``: the data
+    config does not fit the bags, so the advice is to fix the config, not the bags."""
+
+    def __init__(self, message: str, problem: str | None = None, config: bool = False) -> None:
+        super().__init__(message)
+        self.problem, self.config = problem, config
+
+
+def _config_error(path: Path, problem: str) -> IngestError:
+    return IngestError(f"{path}: {problem}", problem=problem, config=True)
+
+
+def source_key(s: IngestSettings, src: Source) -> str:
+    """The data config's key of a source, as its parser names it."""
+    for m, sources in s.sources.items():
+        for i, x in enumerate(sources):
+            if x is src:
+                return f"data.streams.{m}.sources[{i}]"
+    return f"the source of {src.topic}"
+
+
+def missing_topics_error(e: MissingTopics, path: Path, s: IngestSettings) -> IngestError:
+    """A bag without topics that the data config names: the config's keys that name them,
+    and the bag's topics, nearest first (the same words for every bag with those topics)."""
+    problems = []
+    for topic in e.missing:
+        keys = [f"data.streams.{m}.topic" for m, c in s.images.items() if c.topic == topic]
+        keys += [
+            f"{source_key(s, src)}.topic"
+            for sources in s.sources.values()
+            for src in sources
+            if src.topic == topic
+        ]
+        where = " and ".join(keys) or "the data config"
+        near = sorted(
+            e.topics, key=lambda t: -difflib.SequenceMatcher(None, topic, t).ratio()
+        )  # stable: equally near ones stay in name order
+        shown = ", ".join(near[:8]) + (
+            ", ... (python -m fillsense.inspect BAG lists them all)" if len(near) > 8 else ""
+        )
+        problems.append(
+            f"missing topic {topic} ({where}); the bag's {len(near)} topic(s), nearest "
+            f"first: {shown or 'none'}. Fix {where} in the data config"
+        )
+    return _config_error(path, "; ".join(problems))
 
 
 @dataclass
@@ -186,7 +233,8 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
             }
     for topic, sources in by_topic.items():
         for st in sources:
-            st.t, st.values = _vectors(st.source, rows[topic], bag.path, dropped)
+            where = source_key(s, st.source)
+            st.t, st.values = _vectors(st.source, rows[topic], bag.path, dropped, where)
     return read
 
 
@@ -195,11 +243,11 @@ def _any_nth(every: tuple[int, ...], pos: int) -> bool:
 
 
 def _vectors(
-    src: Source, rows: TopicRows, path: Path, dropped: Counter
+    src: Source, rows: TopicRows, path: Path, dropped: Counter, where: str
 ) -> tuple[np.ndarray, np.ndarray]:
     """A source's (stamps, vectors) from its topic's messages, in the bag's order: those that
     share a layout read at once, the others one by one; as the one-by-one path drops, counts
-    and refuses them."""
+    and refuses them. ``where``: the source's key in the data config, for the errors."""
     topic = src.topic
     found: list[tuple[np.ndarray, np.ndarray]] = []  # (positions in the topic, vectors)
     missing = 0
@@ -220,7 +268,11 @@ def _vectors(
                     continue
                 found.append((np.array([seg.first + i]), vec[None]))
     except FieldError as e:
-        raise IngestError(f"{path}: {e} (fix the field path in the data config)") from None
+        raise _config_error(
+            path, f"{e}: fix the field path at {where} in the data config"
+        ) from None
+    if missing and not found:
+        raise _no_entries(src, rows, path, where)
     if missing:
         dropped[f"missing entries ({topic})"] += missing
     finite = []
@@ -244,6 +296,33 @@ def _vectors(
     values = np.concatenate([v for _, v in finite])
     order = np.argsort(at, kind="stable")
     return np.asarray(rows.stamps, np.int64)[at[order]], values[order]
+
+
+def _no_entries(src: Source, rows: TopicRows, path: Path, where: str) -> IngestError:
+    """Every message of a source lacks a selected name or key: a name that is not the
+    robot's (a typo, another robot's joints), with the names its messages hold."""
+    seg = next(seg for seg in rows.segments if len(seg.raws))
+    present = src.entries_in(seg.message(0))
+    selected, key = (src.names, "names") if src.names is not None else (src.keys, "keys")
+    lacking = [n for n in selected or () if n not in present]
+    if not lacking:  # every entry there, but a field with fewer values than names
+        return _config_error(
+            path,
+            f"no message on {src.topic} has a value of each of {list(src.fields)} for each "
+            f"selected name (JointState may leave velocity or effort empty): select the "
+            f"fields that hold values at {where}.fields in the data config",
+        )
+    if all(isinstance(n, str) for n in [*lacking, *present]):
+        near = "; ".join(
+            f"{n!r}: nearest {difflib.get_close_matches(n, present, 3, 0.0)}" for n in lacking
+        )
+    else:
+        near = f"they have {src.key or 'name'} {sorted(present)[:40]}"
+    return _config_error(
+        path,
+        f"no message on {src.topic} has {src.key or 'name'}(s) {lacking} ({near}). Fix "
+        f"{where}.{key} in the data config",
+    )
 
 
 def _camera_frames(
@@ -315,11 +394,12 @@ def _held_windows(s: IngestSettings, arrays, held_row, bag_path, recording):
     t, v = arrays[(h.modality, topic)]
     windows = force_windows(t, v, h)
     if not windows:
-        raise IngestError(
-            f"{bag_path}: the force on {topic} "
+        raise _config_error(
+            bag_path,
+            f"the force on {topic} "
             f"never exceeds data.held.on_threshold={h.on_threshold:g} for "
             f"{h.min_duration_s:g} s: lower the threshold, or use "
-            "data.held.method=manifest"
+            "data.held.method=manifest",
         )
     return windows
 

@@ -21,6 +21,7 @@ from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.data.datamodule import to_batch
 from fillsense.deploy import FORMATS, SIDECAR, ExportedModel, ExportError, export_run
+from fillsense.deploy.inputs import InputsError
 from fillsense.rundir.load import load_run
 
 TOLERANCE = 1e-5
@@ -213,7 +214,7 @@ def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tm
     assert "final: " in proc.stdout
     rows = out.read_text().splitlines()
     assert len(rows) == 1 + len(from_run) and rows[0].startswith("stamp_ns,samples,verdict")
-    with pytest.raises(ExportError, match="fixed_box"):
+    with pytest.raises(InputsError, match="fixed_box"):
         LiftClassifier.from_run(runs["sensor_fusion"])  # a camera with no box
 
 

@@ -65,8 +65,8 @@ def _camera_bag(path: Path) -> None:
 
 def test_ingestion_and_export_use_the_same_frames(tmp_path: Path):
     from fillsense.apps.export_frames import export_frames
-    from fillsense.apps.predict import FixedBox
     from fillsense.ingest import ingest_settings, parse_data_config
+    from fillsense.ingest.annotations import FixedBox
     from fillsense.ingest.recording import ingest_recording
 
     assert list(every_nth_frame(STAMPS, 2)) == PICKED

@@ -16,13 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import OmegaConf
 
-from fillsense.bags.reader import Bag, BagReadError, recording_name
+from fillsense.bags.reader import BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
-from fillsense.ingest import DataConfigError, IngestError, ingest_settings, parse_data_config
-from fillsense.ingest.annotations import AnnotationError, Boxes, FixedBox
-from fillsense.ingest.images import decode
+from fillsense.deploy.inputs import InputsError, resolve_inputs
+from fillsense.ingest import IngestError
 from fillsense.ingest.recording import ingest_recording
 from fillsense.rundir.load import RunError, TrainedRun, load_run
 from fillsense.strategies.voting import UNDECIDED, prediction_name
@@ -35,74 +33,16 @@ class PredictError(ValueError):
     pass
 
 
-def ingest_settings_of(run: TrainedRun):
-    raw = OmegaConf.to_container(run.cfg.data, resolve=True)
-    try:
-        data = parse_data_config(raw)
-    except DataConfigError as e:
-        raise PredictError(f"{run.path}: the run's data config does not parse: {e}") from None
-    if data.held.method == "manifest":
-        # a new recording has no manifest row: find the held phase from the force sense
-        force = data.held.modality
-        method = (
-            "force" if force in data.modalities and data.sense_type(force) == "vector" else "none"
-        )
-        log.warning(
-            "the run used data.held.method=manifest; new recordings have no manifest, using %s",
-            method,
-        )
-        data = parse_data_config({**raw, "held": {**raw["held"], "method": method}})
-    return ingest_settings(data)
-
-
-def _boxes(
-    run: TrainedRun, settings, recordings: list[Path], annotations: Path | dict | None
-) -> dict[str, Any]:
-    """Each camera's container boxes: its file of ``annotations`` (one file for every
-    camera, or a file per image sense), else the run's ``data.preprocess.fixed_box``."""
-    if not isinstance(annotations, dict):
-        annotations = {m: annotations for m in settings.images} if annotations else {}
-    if unknown := sorted(set(annotations) - set(settings.images)):
-        raise PredictError(
-            f"--annotations names {unknown}, not an image sense of the run's data "
-            f"({list(settings.images)})"
-        )
-    fixed = (run.cfg.data.get("preprocess") or {}).get("fixed_box")
-    out: dict[str, Any] = {}
-    for m, camera in settings.images.items():
-        if m in annotations:
-            try:
-                out[m] = Boxes.load(annotations[m])
-            except AnnotationError as e:
-                raise PredictError(str(e)) from None
-            continue
-        if fixed:
-            for _, _, _, msg in Bag(recordings[0]).messages([camera.topic], lazy=[camera.topic]):
-                img, _ = decode(msg.decode())
-                out[m] = FixedBox(list(fixed), (img.shape[1], img.shape[0]))
-                break
-            continue
-        uses_images = any(m in settings.images for m in run.modalities)
-        raise PredictError(
-            f"{m} needs the container's box: pass --annotations (a COCO file, e.g. from "
-            "fillsense.export_frames and CVAT; [SENSE=]FILE per camera) or set "
-            "data.preprocess.fixed_box in the run's data config"
-            + (
-                "; or use a run of a strategy without a camera (e.g. tactile, proprio, or a "
-                "fusion with modalities=[tactile,proprio])"
-                if uses_images
-                else ""
-            )
-        )
-    return out
-
-
 def predict(
     run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
 ) -> list[dict[str, Any]]:
     """``annotations``: one COCO file for every camera, or {image sense: file}."""
-    settings = ingest_settings_of(run)
-    boxes = _boxes(run, settings, recordings, annotations)
+    try:
+        # the run's camera leads even where the model reads none: its stamps, not its frames
+        inputs = resolve_inputs(run, annotations, recording=recordings[0] if recordings else None)
+    except InputsError as e:
+        raise PredictError(str(e)) from None
+    settings, boxes = inputs.settings, inputs.boxes
     names = run.class_names
     out = []
     for path in recordings:

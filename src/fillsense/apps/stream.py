@@ -19,6 +19,7 @@ from pathlib import Path
 
 from fillsense.bags.reader import Bag, BagReadError
 from fillsense.deploy.export import SIDECAR, ExportError
+from fillsense.deploy.inputs import InputsError
 from fillsense.deploy.stream import LiftClassifier, Verdict
 from fillsense.rundir.load import RunError, load_run
 from fillsense.utils.atomic import write_text
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                 load_run(args.run, args.strategy), args.annotations, args.frame_size
             )
         verdicts = replay(clf, args.bag, args.realtime)
-    except (RunError, ExportError, BagReadError) as e:
+    except (RunError, ExportError, InputsError, BagReadError) as e:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)
         return 2
     if not verdicts:

@@ -16,6 +16,7 @@ import torch
 from omegaconf import OmegaConf
 
 from fillsense import __version__
+from fillsense.deploy.inputs import resolve_inputs
 from fillsense.deploy.paths import (
     STATE_MEANING,
     STATE_NAMES,
@@ -135,7 +136,8 @@ def sidecar(
     ``first_state``: a sequential kind's state before a lift (None: a frame kind)."""
     sequential = first_state is not None
     data = OmegaConf.to_container(run.cfg.data, resolve=True)
-    parsed = parse_data_config(data)
+    # the consumer brings the boxes: the settings say which cameras need them
+    settings = resolve_inputs(run, with_boxes=False).settings
     metrics = files.read_metrics(run.path) if (run.path / files.METRICS).exists() else {}
     info = {
         "format": fmt,
@@ -152,7 +154,7 @@ def sidecar(
             "validation_accuracy": metrics.get("accuracy"),
         },
         "class_names": run.class_names,
-        "senses": _sense_table(run, set(parsed.images)),
+        "senses": _sense_table(run, set(settings.images)),
         "inputs": inputs,
         "outputs": outputs,
         "scores": (
@@ -170,6 +172,16 @@ def sidecar(
         # sync, preprocess (crop margin, size, inversion, fixed box) and causal switch, what
         # fillsense.stream parses to apply the same ingestion live
         "data": {k: v for k, v in data.items() if k != "_target_"},
+        # what a new recording's ingestion applies of it (deploy/inputs.py), so that a
+        # consumer needs no fillsense to know: the held-phase rule (a manifest's is the force
+        # rule: a robot has no manifest row), the cameras whose crops the model reads (each
+        # needs the container's box), and the cameras read for their stamps alone (they lead
+        # the synchronisation; their frames are never decoded)
+        "ingestion": {
+            "held": settings.held.method,
+            "boxes": list(settings.cropped),
+            "stamps_only": list(settings.stamps_only),
+        },
     }
     if sequential:
         state = [s for s in STATE_NAMES if s in inputs]

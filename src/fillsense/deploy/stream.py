@@ -14,12 +14,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from fillsense.apps.report import PROB_FLOOR  # the report's per-lift log-probability rule
-from fillsense.deploy.export import ExportedModel, ExportError, exportable, presence
-from fillsense.ingest import ingest_settings, parse_data_config
-from fillsense.ingest.annotations import Boxes, FixedBox
+from fillsense.deploy.export import ExportedModel, exportable, presence
+from fillsense.deploy.inputs import resolve_inputs
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
 
@@ -70,27 +68,6 @@ def _causal(settings: IngestSettings) -> IngestSettings:
     return replace(settings, causal=True)
 
 
-def _boxes(settings: IngestSettings, data: dict, boxes, frame_size) -> dict[str, Any]:
-    """Each camera's boxes: ``boxes`` (a COCO file, a ``Boxes``, or {sense: either}), else
-    the data config's ``preprocess.fixed_box`` on frames of ``frame_size``."""
-    if boxes is not None and not isinstance(boxes, dict):
-        boxes = {m: boxes for m in settings.images}
-    boxes = {m: Boxes.load(b) if isinstance(b, str | Path) else b for m, b in (boxes or {}).items()}
-    fixed = (data.get("preprocess") or {}).get("fixed_box")
-    for m in settings.images:
-        if m in boxes:
-            continue
-        if fixed and frame_size:
-            boxes[m] = FixedBox(list(fixed), tuple(frame_size))
-            continue
-        raise ExportError(
-            f"{m} needs the container's box on each frame: pass boxes (--annotations: a COCO "
-            "file of the frames, or one per camera), or set data.preprocess.fixed_box in the "
-            "run's data config and pass the camera's frame_size (--frame-size W H)"
-        )
-    return boxes
-
-
 class LiftClassifier:
     """``feed(topic, stamp_ns, message)`` -> a ``Verdict`` for each sample that message
     completes; ``finish()`` at the end of the lift -> the rest; ``reset()`` starts a new lift.
@@ -104,26 +81,23 @@ class LiftClassifier:
 
     @classmethod
     def from_run(cls, run, boxes=None, frame_size=None) -> LiftClassifier:
-        """From a trained run (``rundir.load.load_run``) or its directory."""
-        from fillsense.apps.predict import ingest_settings_of
+        """From a trained run (``rundir.load.load_run``) or its directory. ``boxes``: the
+        annotations of ``deploy.inputs.resolve_inputs`` (none where the run reads no camera);
+        ``frame_size``: the camera's (width, height), for the data config's fixed box."""
         from fillsense.rundir.load import load_run
 
         if isinstance(run, str | Path):
             run = load_run(Path(run))
-        settings = ingest_settings_of(run)
-        data = OmegaConf.to_container(run.cfg.data, resolve=True)
-        return cls(_TorchModel(run), settings, _boxes(settings, data, boxes, frame_size),
-                   run.class_names)  # fmt: skip
+        inputs = resolve_inputs(run, boxes, frame_size)
+        return cls(_TorchModel(run), inputs.settings, inputs.boxes, run.class_names)
 
     @classmethod
     def from_export(cls, folder, boxes=None, frame_size=None) -> LiftClassifier:
         """From an export (``fillsense.export``): needs only its folder and onnxruntime or
-        torch."""
+        torch; ``boxes`` and ``frame_size`` as ``from_run``'s."""
         model = ExportedModel(Path(folder))
-        data = model.info["data"]
-        settings = ingest_settings(parse_data_config(data))
-        return cls(model, settings, _boxes(settings, data, boxes, frame_size),
-                   model.info["class_names"])  # fmt: skip
+        inputs = resolve_inputs(model.info, boxes, frame_size)
+        return cls(model, inputs.settings, inputs.boxes, model.info["class_names"])
 
     @property
     def topics(self) -> list[str]:

@@ -141,7 +141,8 @@ def _box(boxes, recording: str, stamp: int):
 class CausalIngest:
     """``push(topic, stamp, message)`` -> the samples that message completes; ``finish()``
     at the end of a recording -> the rest. ``dropped``: counts by reason, as ingestion's.
-    ``boxes``: each image sense's boxes (``Boxes`` or ``FixedBox``); ``held_row``:
+    ``boxes``: each cropped image sense's boxes (``Boxes`` or ``FixedBox``; none for a camera
+    of ``IngestSettings.stamps_only``); ``held_row``:
     the manifest row where ``held.method`` is manifest."""
 
     def __init__(
@@ -209,7 +210,8 @@ class CausalIngest:
             n = self._frames[m]
             self._frames[m] += 1
             if n % self.s.images[m].every_nth == 0:
-                self._append(("image", m), stamp, msg)
+                # a camera read for its stamps alone keeps no frame
+                self._append(("image", m), stamp, None if m in self.s.stamps_only else msg)
         for m, k, src in self.sources.get(topic, ()):
             try:
                 vec = src.extract(msg)
@@ -287,6 +289,9 @@ class CausalIngest:
         for m in self.s.images:
             p = self.streams[("image", m)]
             t, msg = p.t[chosen[("image", m)]], p.items[chosen[("image", m)]]
+            stamps[m] = t
+            if m in self.s.stamps_only:
+                continue
             boxes = self.boxes.get(m)
             box = _box(boxes, self.recording, t)
             if box is None:
@@ -306,7 +311,6 @@ class CausalIngest:
             except ImageError:
                 self.dropped["undecodable image"] += 1
                 return None
-            stamps[m] = t
         for m, srcs in self.s.sources.items():
             parts = []
             for k in range(len(srcs)):

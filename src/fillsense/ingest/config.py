@@ -38,6 +38,11 @@ class IngestSettings:
     workers: int
     on_bad_recording: str  # fail | skip; the cache key names what was skipped
     causal: bool = False  # the live rules (ingest/causal.py), not the offline ones
+    # image senses whose camera is read for its stamps alone: it still leads or partners the
+    # synchronisation, so the samples are those of the cache, but no frame of it is decoded
+    # or cropped and it needs no box; the samples hold only its stamps. What a model that does
+    # not read the camera needs (deploy/inputs.py); never a cache's (it holds every sense)
+    stamps_only: tuple[str, ...] = ()
 
     def fingerprint(self) -> dict[str, Any]:
         """Everything that changes what ingestion produces (not where, not how fast: the
@@ -47,6 +52,8 @@ class IngestSettings:
             d.pop(k)
         if not d["causal"]:  # the offline rules keep the cache keys they had before it
             d.pop("causal")
+        if not d["stamps_only"]:  # every cache's: every camera cropped
+            d.pop("stamps_only")
         # which COCO file holds the boxes changes nothing: their content keys each shard
         d["images"] = {
             m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()
@@ -55,6 +62,11 @@ class IngestSettings:
 
     def sense_type(self, sense: str) -> str:
         return "image" if sense in self.images else "vector"
+
+    @property
+    def cropped(self) -> dict[str, ImageStream]:
+        """The image senses whose frames are decoded and cropped (each needs a box)."""
+        return {m: c for m, c in self.images.items() if m not in self.stamps_only}
 
 
 def ingest_settings(cfg: DataConfig) -> IngestSettings:

@@ -142,7 +142,7 @@ def ingest_recording(
     aligned = _align(s, arrays, frames, windows, dropped)
     total = len(aligned.lead_t)
     images: dict[str, list[np.ndarray]] = {}
-    if s.images:
+    if s.cropped:
         images, aligned = _crops(frames, aligned, boxes or {}, s, recording, dropped)
     if len(aligned.lead) == 0:
         raise IngestError(
@@ -196,7 +196,8 @@ def _causal_recording(
         )
     out: dict[str, np.ndarray] = {"lead_ns": np.array([x.lead_ns for x in samples], np.int64)}
     for m in s.modalities:
-        out[m] = np.stack([x.values[m] for x in samples])
+        if m not in s.stamps_only:
+            out[m] = np.stack([x.values[m] for x in samples])
         out[f"stamp_{m}"] = np.array([x.stamps[m] for x in samples], np.int64)
     return out, _stats(
         bag, recording, len(engine.streams[engine.lead].t), len(samples), dropped, []
@@ -216,8 +217,9 @@ def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:
         cameras.setdefault(c.topic, []).append(m)
     topics = list(by_topic) + [c for c in cameras if c not in by_topic]
     # a camera's frames of the every-n-th rule are kept on the way, its other messages skipped
+    # (all of them for a camera read for its stamps alone)
     keep = {
-        topic: partial(_any_nth, tuple(s.images[m].every_nth for m in senses))
+        topic: partial(_any_nth, tuple(s.images[m].every_nth for m in senses if m in s.cropped))
         for topic, senses in cameras.items()
     }
     rows = bag.rows(topics, time_base=s.time_base, keep=keep)
@@ -332,6 +334,8 @@ def _camera_frames(
     in frame-index order; where stamps went back, the camera topic is read again for them."""
     topic = s.images[sense].topic
     picked = every_nth_frame(read.frame_stamps[sense], s.images[sense].every_nth)
+    if sense in s.stamps_only:  # the same frames by the same stamps, none of them kept
+        return [(int(read.frame_stamps[sense][pos]), None) for pos in picked]
     if list(picked) == list(read.frames_on_the_way[sense]):
         return list(read.frames_on_the_way[sense].values())
     msg = (
@@ -453,11 +457,11 @@ def _crops(
 ) -> tuple[dict[str, list[np.ndarray]], Alignment]:
     """The container crop of each aligned frame of every camera; a sample one of whose
     frames has no box or does not decode is dropped, with its partners."""
-    images: dict[str, list[np.ndarray]] = {m: [] for m in s.images}
+    images: dict[str, list[np.ndarray]] = {m: [] for m in s.cropped}
     good = []
     for pos in range(len(aligned.lead)):
         crops = {}
-        for m, camera in s.images.items():
+        for m, camera in s.cropped.items():
             t, lazy_msg = frames[m][aligned.partners[(m, camera.topic)][pos]]
             b = boxes.get(m)
             box = b.lookup(recording, t, s.box_tolerance_ms * 1e6) if b else None
@@ -488,13 +492,15 @@ def _samples(
     frames: dict[str, list[tuple[int, Any]]],
     s: IngestSettings,
 ) -> dict[str, np.ndarray]:
-    """The recording's samples: each camera's crops, each vector sense's vectors (its
-    sources concatenated, averaged over the window where one is set), and their stamps."""
+    """The recording's samples: each camera's crops (none of a camera read for its stamps
+    alone), each vector sense's vectors (its sources concatenated, averaged over the window
+    where one is set), and their stamps."""
     lead_ns = aligned.stamps
     out: dict[str, np.ndarray] = {"lead_ns": lead_ns}
-    for m, crops in images.items():
-        out[m] = np.stack(crops).astype(np.uint8)
-        used = aligned.partners[(m, s.images[m].topic)]
+    for m, camera in s.images.items():
+        if m in images:
+            out[m] = np.stack(images[m]).astype(np.uint8)
+        used = aligned.partners[(m, camera.topic)]
         out[f"stamp_{m}"] = np.array([frames[m][j][0] for j in used], np.int64)
     for m, sources in s.sources.items():
         parts = []

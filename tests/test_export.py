@@ -178,9 +178,11 @@ def test_the_stream_gives_what_causal_ingestion_and_the_torch_path_give(runs, na
     assert [v.samples for v in verdicts] == list(range(1, len(verdicts) + 1))
     last = verdicts[-1]
     assert last.rule == ("own" if name in SEQUENTIAL else "majority")
-    assert (
-        last.log_prob == trained.class_names[int(np.log(np.maximum(want, 1e-12)).sum(0).argmax())]
-    )
+    if trained.strategy.scores_are_probabilities:  # a hard vote's vote shares: no log-prob
+        summed = np.log(np.maximum(want, 1e-12)).sum(0)
+        assert last.log_prob == trained.class_names[int(summed.argmax())]
+    else:
+        assert last.log_prob is None
 
 
 @pytest.mark.slow

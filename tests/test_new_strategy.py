@@ -119,7 +119,7 @@ def test_a_toy_strategy_trains_predicts_and_shows_in_robustness_and_the_report(
     recording = sorted((tiny_dataset / "recordings").iterdir())[0]
     (result,) = predict(load_run(toy_run), [recording], tiny_dataset / "annotations.json")
     assert result["samples"] > 0
-    assert result["verdict"]["mean_probability"]["class"] in metrics["class_names"]
+    assert result["verdict"]["log_prob"]["class"] in metrics["class_names"]
 
     # robustness: its curves, a missing sense included, level 0 its own accuracy
     assert robustness([str(toy_run), "--out", str(tmp_path / "robust")]) == 0

@@ -41,7 +41,7 @@ def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, 
         str(out),
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert rec in proc.stdout and "mean probability" in proc.stdout
+    assert rec in proc.stdout and "summed log-probability" in proc.stdout
     result = json.loads(out.read_text())["recordings"][0]
     with open(trained / "predictions.csv") as f:
         val = [r for r in csv.DictReader(f) if r["recording"] == rec]
@@ -49,7 +49,7 @@ def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, 
     assert [s["pred"] for s in result["per_sample"]] == [r["pred"] for r in val]
     assert result["samples"] == len(val)
     verdict = result["verdict"]
-    assert 0 < verdict["mean_probability"]["confidence"] <= 1
+    assert 0 < verdict["log_prob"]["confidence"] <= 1
     assert 0 < verdict["majority"]["fraction"] <= 1
 
 
@@ -77,7 +77,7 @@ def test_held_out_lifts_get_the_verdict_the_data_allows(known_answer, tmp_path):
         load_run(tmp_path / "run"), [known_answer["dataset"] / "recordings" / r for r in held_out]
     )
     assert [r["recording"] for r in results] == held_out
-    right = [r["verdict"]["mean_probability"]["class"] == labels[r["recording"]] for r in results]
+    right = [r["verdict"]["log_prob"]["class"] == labels[r["recording"]] for r in results]
     majority = [r["verdict"]["majority"]["class"] == labels[r["recording"]] for r in results]
     assert bayes >= 0.95, bayes  # the data allows it
     # 9 held-out lifts of ~100 frames each, most frames right: one wrong verdict is slack

@@ -355,7 +355,7 @@ def test_four_senses_through_every_strategy_predict_robustness_and_the_report(ar
             load_run(sweep / name), [recording], {"scene": arm["dataset"] / "scene_boxes.json"}
         )
         assert result["samples"] == SAMPLES
-        assert result["verdict"]["mean_probability"]["class"] in CLASSES
+        assert result["verdict"]["log_prob"]["class"] in CLASSES
 
     # robustness: the image corruptions apply to the camera only
     assert robustness([str(sweep / "sensor_fusion"), "--out", str(tmp_path / "robust")]) == 0

@@ -55,10 +55,16 @@ class LiftVerdicts:
     majority: int | None
     log_prob: int | None  # None also where the strategy gives no probabilities
     own: int | None  # a sequential kind's; None for a frame kind
+    rule: str  # the rule of the lift's verdict: "own" for a sequential kind, else "majority"
     samples: int
     undecided: int  # samples whose prediction was UNDECIDED (no vote)
     votes: np.ndarray  # (C,) each class's votes
     log_probs: np.ndarray | None  # (C,) the summed log-probabilities; None without them
+
+    @property
+    def verdict(self) -> int | None:
+        """The lift's verdict: by ``rule`` (the report's per-lift figure, the robot's)."""
+        return self.by(self.rule)
 
     def by(self, rule: str) -> int | None:
         """The verdict of one of ``LIFT_RULES``."""
@@ -80,7 +86,8 @@ class LiftTally:
 
     def add(self, preds, probs=None) -> LiftTally:
         """Samples in time order: ``preds`` (N,) class indices or UNDECIDED (or one int),
-        ``probs`` (N, C) their class probabilities (needed where the tally has them)."""
+        ``probs`` (N, C) their class probabilities (needed where the tally sums them,
+        ignored where it does not)."""
         preds = np.atleast_1d(np.asarray(preds, np.int64))
         if not len(preds):
             return self
@@ -117,6 +124,7 @@ class LiftTally:
             majority=majority,
             log_prob=log_prob,
             own=own,
+            rule="own" if self.sequential else "majority",
             samples=self.samples,
             undecided=self.undecided,
             votes=self.votes.copy(),

@@ -3,7 +3,8 @@
 RUN is a trained run directory, or a sweep directory (its best run, ``--strategy`` to pick
 one). Each recording (a rosbag2 folder or an .mcap, no manifest needed) goes through the
 run's own ingestion (held phase, synchronisation, preprocessing, normalisation); the answer
-is per sample and per recording (mean probability over the lift, and the majority vote)."""
+is per sample and per recording, by the per-lift rule of the report and the live classifier
+(``fillsense.verdicts``: the majority, the summed log-probabilities, a temporal kind's own)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ import argparse
 import json
 import logging
 import sys
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -23,14 +23,48 @@ from fillsense.deploy.inputs import InputsError, resolve_inputs
 from fillsense.ingest import IngestError
 from fillsense.ingest.recording import ingest_recording
 from fillsense.rundir.load import RunError, TrainedRun, load_run
-from fillsense.strategies.voting import UNDECIDED, prediction_name
 from fillsense.utils.atomic import write_text
+from fillsense.verdicts import UNDECIDED, lift_verdicts, prediction_name
 
 log = logging.getLogger("fillsense.predict")
 
 
 class PredictError(ValueError):
     pass
+
+
+def lift_verdict(run: TrainedRun, preds, scores) -> dict[str, dict]:
+    """A recording's verdicts by the per-lift rule (``fillsense.verdicts``), from its samples
+    in time order: the majority (with the share of samples that voted for it, and how many
+    were undecided), the summed log-probability's (where the scores are probabilities, with
+    that class's mean probability) and a sequential kind's own (its last sample's)."""
+    names = run.class_names
+    with_probs = run.strategy.scores_are_probabilities
+    sequential = bool(getattr(run.strategy, "sequential", False))
+    v = lift_verdicts(preds, scores if with_probs else None, sequential, len(names))
+    samples = max(v.samples, 1)
+
+    def name(c: int | None) -> str:
+        return prediction_name(UNDECIDED if c is None else c, names)
+
+    out = {
+        "majority": {
+            "class": name(v.majority),
+            "fraction": 0.0 if v.majority is None else float(v.votes[v.majority]) / samples,
+            "undecided_samples": v.undecided,
+        }
+    }
+    if with_probs:
+        out["log_prob"] = {
+            "class": name(v.log_prob),
+            "confidence": 0.0 if v.log_prob is None else float(scores[:, v.log_prob].mean()),
+        }
+    if sequential:
+        out["own"] = {
+            "class": name(v.own),
+            "confidence": 0.0 if v.own is None else float(scores[-1, v.own]),
+        }
+    return out
 
 
 def predict(
@@ -60,32 +94,13 @@ def predict(
             rec = run.module.evaluate(batch)
         probs = rec.scores.numpy()
         preds = rec.pred.numpy()
-        mean = probs.mean(0)
-        votes = Counter(int(p) for p in preds if p != UNDECIDED)
-        majority, count = votes.most_common(1)[0] if votes else (UNDECIDED, 0)
-        # a sequential kind's last sample read the whole lift (the samples are in time order)
-        own = (
-            {"own": {"class": names[int(probs[-1].argmax())], "confidence": float(probs[-1].max())}}
-            if getattr(run.strategy, "sequential", False) and len(probs)
-            else {}
-        )
         out.append(
             {
                 "recording": name,
                 "path": str(path),
                 "samples": int(len(preds)),
                 "dropped": stats["dropped"],
-                "verdict": {
-                    "mean_probability": {
-                        "class": names[int(mean.argmax())],
-                        "confidence": float(mean.max()),
-                    },
-                    "majority": {
-                        "class": prediction_name(majority, names),
-                        "fraction": count / max(len(preds), 1),
-                    },
-                    **own,
-                },
+                "verdict": lift_verdict(run, preds, probs),
                 "per_sample": [
                     {
                         "stamp_ns": int(t),
@@ -107,12 +122,12 @@ def format_table(results: list[dict], run: TrainedRun) -> str:
             if run.picked != "the run given"
             else []
         ),
-        f"{'recording':<22}{'samples':>8}  {'mean probability':<28}{'majority':<26}"
+        f"{'recording':<22}{'samples':>8}  {'summed log-probability':<28}{'majority':<26}"
         + ("its own (whole lift)" if any("own" in r["verdict"] for r in results) else ""),
     ]
     for r in results:
-        mp, mj = r["verdict"]["mean_probability"], r["verdict"]["majority"]
-        mean_txt = f"{mp['class']} ({mp['confidence']:.2f})"
+        lp, mj = r["verdict"].get("log_prob"), r["verdict"]["majority"]
+        mean_txt = f"{lp['class']} ({lp['confidence']:.2f})" if lp else "- (no probabilities)"
         major_txt = f"{mj['class']} ({mj['fraction']:.0%} of samples)"
         own = r["verdict"].get("own")
         own_txt = f"{own['class']} ({own['confidence']:.2f})" if own else ""

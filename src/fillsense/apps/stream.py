@@ -29,7 +29,7 @@ def _line(v: Verdict) -> str:
     label = v.label or "undecided"
     return (
         f"{v.samples:4d} samples  {label:<14} {v.probability:5.2f} ({v.rule})  "
-        f"log-prob: {v.log_prob:<14} held: {'yes' if v.held else 'no '}"
+        f"log-prob: {v.log_prob or '-':<14} held: {'yes' if v.held else 'no '}"
     )
 
 
@@ -67,7 +67,7 @@ def timeline_csv(verdicts: list[Verdict], class_names: list[str]) -> str:
                 *(f"prob_{c}" for c in class_names)])  # fmt: skip
     for v in verdicts:
         head = [v.stamp_ns, v.samples, v.label or "undecided", f"{v.probability:.6f}", v.rule]
-        tail = [v.log_prob, v.sample_label or "undecided", *(f"{p:.6f}" for p in v.scores)]
+        tail = [v.log_prob or "", v.sample_label or "undecided", *(f"{p:.6f}" for p in v.scores)]
         w.writerow(head + tail)
     return buf.getvalue()
 
@@ -103,8 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     last = verdicts[-1]
+    log_prob = (last.log_prob or "undecided") if clf.model.probabilities else "- (vote shares)"
     print(f"final: {last.label or 'undecided'} ({last.rule}, {last.samples} samples); "
-          f"summed log-probabilities: {last.log_prob}")  # fmt: skip
+          f"summed log-probabilities: {log_prob}")  # fmt: skip
     if args.output:
         write_text(args.output, timeline_csv(verdicts, clf.class_names))
         print(f"written: {args.output}")

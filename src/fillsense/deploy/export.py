@@ -247,6 +247,8 @@ class ExportedModel:
         self.senses = [s["name"] for s in self.info["senses"]]
         self.dtypes = {s["name"]: np.dtype(s["dtype"]) for s in self.info["senses"]}
         self.sequential = bool(self.info["sequential"])
+        # a hard vote's scores are vote shares: no summed log-probability verdict
+        self.probabilities = self.info["scores"] == "class probabilities"
         file = folder / self.info["file"]
         if self.info["format"] == "onnx":
             try:

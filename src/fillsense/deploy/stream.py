@@ -1,9 +1,9 @@
 """A live verdict per lift: ``LiftClassifier`` takes one decoded message at a time (topic,
 stamp, message), applies the run's ingestion under the causal rules (``ingest/causal.py``,
 the same engine as ``data.causal=true`` ingestion), classifies each new sample, and gives the
-running verdict on the lift: the report's per-lift rule (the majority of the samples so far,
-a tie undecided; a sequential kind's own verdict), and the class of the summed
-log-probabilities."""
+running verdict on the lift by the per-lift rule of the report and predict
+(``fillsense.verdicts``: the majority of the samples so far, or a sequential kind's own
+verdict), and the class of the summed log-probabilities."""
 
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from fillsense.apps.report import PROB_FLOOR  # the report's per-lift log-probability rule
 from fillsense.deploy.export import ExportedModel, exportable, presence
 from fillsense.deploy.inputs import resolve_inputs
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
+from fillsense.verdicts import LiftTally
 
 
 @dataclass
@@ -28,10 +28,11 @@ class Verdict:
 
     stamp_ns: int  # the new sample's (its lead sense's stamp)
     samples: int  # samples of this lift so far
-    label: str | None  # the verdict by ``rule`` (None: undecided, a tied majority)
+    label: str | None  # the verdict by ``rule`` (None: undecided, ``fillsense.verdicts``)
     probability: float  # that class's mean probability over the samples (own: its own)
     rule: str  # "majority" or "own" (a sequential kind's), as the report's per-lift figure
-    log_prob: str  # the class of the summed log-probabilities so far
+    log_prob: str | None  # the class of the summed log-probabilities so far (None: a tie,
+    # or scores that are no probabilities, a hard vote's)
     sample_label: str | None  # the new sample's own prediction (None: undecided)
     scores: np.ndarray  # the new sample's scores (C,)
     held: bool = True
@@ -43,6 +44,7 @@ class _TorchModel:
     def __init__(self, run) -> None:
         self.path, _, _, self.sequential = exportable(run)
         self.senses = list(run.modalities)
+        self.probabilities = bool(run.strategy.scores_are_probabilities)
 
     def _values(self, senses: dict, present: dict | None) -> list[torch.Tensor]:
         masks = presence(self.senses, len(senses[self.senses[0]]), present)
@@ -116,9 +118,10 @@ class LiftClassifier:
     def reset(self, recording: str = "live") -> None:
         self.engine = CausalIngest(self.settings, self.boxes, recording)
         self.state = self.model.initial_state(1) if self.sequential else None
-        self._logp = np.zeros(len(self.class_names))
-        self._probs = np.zeros(len(self.class_names))
-        self._votes: Counter = Counter()
+        self.tally = LiftTally(
+            len(self.class_names), with_probs=self.model.probabilities, sequential=self.sequential
+        )
+        self._scores = np.zeros(len(self.class_names))  # for each class's mean probability
         self.samples = 0
 
     def feed(self, topic: str, stamp_ns: int, message: Any) -> list[Verdict]:
@@ -134,27 +137,23 @@ class LiftClassifier:
         else:
             scores, pred = self.model(senses)
         scores, pred = scores[0], int(pred[0])
-        self.samples += 1
-        self._probs += scores
-        self._logp += np.log(np.maximum(scores, PROB_FLOOR))
-        if pred >= 0:
-            self._votes[pred] += 1
-        name = lambda c: None if c is None or c < 0 else self.class_names[c]  # noqa: E731
-        if self.sequential:
-            rule, best, probability = "own", int(np.argmax(scores)), float(np.max(scores))
+        self._scores += scores
+        v = self.tally.add(pred, scores[None]).verdicts()
+        self.samples, best = v.samples, v.verdict
+        if best is None:
+            probability = 0.0
+        elif self.sequential:
+            probability = float(scores[best])
         else:
-            rule, best = "majority", None
-            ranked = self._votes.most_common(2)
-            if ranked and not (len(ranked) > 1 and ranked[1][1] == ranked[0][1]):
-                best = ranked[0][0]
-            probability = float(self._probs[best] / self.samples) if best is not None else 0.0
+            probability = float(self._scores[best] / v.samples)
+        name = lambda c: None if c is None or c < 0 else self.class_names[c]  # noqa: E731
         return Verdict(
             stamp_ns=sample.lead_ns,
             samples=self.samples,
             label=name(best),
             probability=probability,
-            rule=rule,
-            log_prob=self.class_names[int(np.argmax(self._logp))],
+            rule=v.rule,
+            log_prob=name(v.log_prob),
             sample_label=name(pred),
             scores=scores,
             held=self.held,

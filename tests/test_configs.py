@@ -173,3 +173,39 @@ def test_every_app_has_a_console_script_and_a_module_entry_point():
         spec = importlib.util.find_spec(module)
         assert spec is not None, module
         assert f"from fillsense.apps.{app} import main" in Path(spec.origin).read_text()
+
+
+def test_the_books_small_ablation_sweeps_what_it_says():
+    """docs/sweeps.md's small ablation: its command-line values replace the experiment's
+    own, so it is 2 fusions x 2 subsets x 2 seeds, and every job composes."""
+    import re
+    import shlex
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from fillsense.apps.sweep_outcome import planned_jobs
+
+    book = (CONF_DIR.parent / "docs" / "sweeps.md").read_text()
+    block = re.search(r"### A small ablation.*?```bash\n(.*?)```", book, re.S)[1]
+    command = block.replace("\\\n", " ").splitlines()[0]
+    args = shlex.split(command)
+    overrides = args[args.index("fillsense.train") + 2 :]  # after the multirun flag, -m
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
+    base = _train_with_hydra(fixed)
+    params = OmegaConf.to_container(base.hydra.sweeper.params, resolve=True)
+    jobs = planned_jobs(params, overrides)
+    assert len(jobs) == 8
+    seen = set()
+    for job in jobs:
+        cfg = _train_with_hydra(list(job))
+        seen.add((cfg.strategy.name, tuple(cfg.modalities), cfg.seed))
+        assert cfg.data.preprocess.image_size == 64 and cfg.unimodal.name == "paper_demo"
+    assert {m for _, m, _ in seen} == {("vision", "tactile"), ("tactile", "proprio")}
+    assert {s for s, _, _ in seen} == {"soft_vote", "mid_fusion"} and len(seen) == 8
+
+
+def _train_with_hydra(overrides: list[str]):
+    """The train config with its ``hydra`` node (the sweeper's params), as a job sees it."""
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=overrides, return_hydra_config=True)

@@ -50,25 +50,30 @@ def _job_key(overrides: list[str]) -> tuple[str, ...]:
     return tuple(overrides)
 
 
-def _expected_jobs(config: DictConfig) -> list[tuple[str, ...]] | None:
-    """The jobs Hydra's basic sweeper launches (its own splitting of the sweep's overrides),
-    or None for another sweeper (an optimiser chooses its jobs as it goes)."""
-    sweeper = config.hydra.sweeper
-    if sweeper.get("_target_") != BASIC_SWEEPER:
-        return None
+def planned_jobs(params: dict[str, Any], overrides: list[str]) -> list[tuple[str, ...]]:
+    """Each job's overrides as Hydra's basic sweeper splits a sweep: its ``params``
+    (``hydra.sweeper.params``) then the command line's ``overrides``, a later value of a key
+    replacing an earlier one."""
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
+    arguments = [f"{k}={v}" for k, v in params.items()] + list(overrides)
+    parsed = OverridesParser.create().parse_overrides(arguments)
+    return [_job_key(job) for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
+
+
+def _expected_jobs(config: DictConfig) -> list[tuple[str, ...]] | None:
+    """The jobs Hydra's basic sweeper launches, or None for another sweeper (an optimiser
+    chooses its jobs as it goes)."""
+    sweeper = config.hydra.sweeper
+    if sweeper.get("_target_") != BASIC_SWEEPER:
+        return None
     params = sweeper.get("params")
     params = OmegaConf.to_container(params, resolve=True) if params is not None else {}
-    arguments = [f"{k}={v}" for k, v in params.items()]
-    arguments += list(OmegaConf.to_container(config.hydra.overrides.task, resolve=False))
     try:
-        parsed = OverridesParser.create().parse_overrides(arguments)
-        batches = BasicSweeper.split_arguments(parsed, None)
+        return planned_jobs(params, OmegaConf.to_container(config.hydra.overrides.task))
     except Exception:  # a sweep syntax that needs the config loader (glob): count what ran
         return None
-    return [_job_key(job) for batch in batches for job in batch]
 
 
 def _first_line(text: str) -> str:

@@ -130,7 +130,7 @@ def test_the_export_command_and_its_errors(runs, tmp_path, capsys):
     senses = [s["name"] for s in meta["senses"]]
     assert meta["inputs"] == [*senses, *(f"present_{m}" for m in senses)]
     assert main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
-    assert "no trained run" in capsys.readouterr().err
+    assert "nothing: no such directory" in capsys.readouterr().err
     exported = ExportedModel(out)
     with pytest.raises(ExportError, match="missing"):
         exported({})

@@ -106,8 +106,33 @@ def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
     )
     with pytest.raises(RunError, match=r"trained with fillsense 9.0.0"):
         load_run(broken)
-    with pytest.raises(RunError, match="no trained run"):
+    with pytest.raises(RunError, match="nothing_here: no such directory"):
         load_run(tmp_path / "nothing_here")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunError, match="empty: no trained run"):
+        load_run(tmp_path / "empty")
+
+
+@pytest.mark.slow
+def test_a_bag_that_is_not_there_and_the_run_a_sweep_gave(
+    trained: Path, tiny_dataset: Path, tmp_path, capsys
+):
+    """predict names every recording that is not there, before it reads anything; the stream
+    of a sweep says which run it picked (as predict and export do)."""
+    from fillsense.apps import predict as predict_app
+    from fillsense.apps import stream
+
+    there = next((tiny_dataset / "recordings").iterdir())
+    gone = [tmp_path / "no_bag", tmp_path / "nor.mcap"]
+    assert predict_app.main([str(trained), str(there), *map(str, gone)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: no such recording: {gone[0]}, {gone[1]} (give rosbag2" in err
+    assert "Traceback" not in err
+    boxes = str(tiny_dataset / "annotations.json")
+    assert stream.main([str(trained.parent), str(there), "--annotations", boxes]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"run: {trained} (the best of 1 runs"), out[:300]
+    assert "final: " in out
 
 
 def test_a_sweep_over_both_splits_gives_a_lifts_held_out_run(tmp_path: Path):
@@ -147,6 +172,32 @@ def _finished_run(d: Path, strategy: str, modalities: list[str], seed: int, acc:
         "config": {"data.split.method": "recording", "data.seed": seed},
     }
     (d / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_a_strategy_the_sweep_lacks_and_a_run_that_is_not_there(tmp_path: Path, capsys):
+    """predict, export and stream: ``--strategy`` with a typo lists the strategies the sweep
+    holds (and the nearest); a run path that does not exist says so (not "no trained run")."""
+    from fillsense.apps import export, stream
+    from fillsense.apps import predict as predict_app
+
+    sweep = tmp_path / "sweep"
+    _finished_run(sweep / "a", "soft_vote", ["tactile", "proprio"], 0, 0.7)
+    _finished_run(sweep / "b", "tactile", ["tactile"], 0, 0.6)
+    bag = str(tmp_path / "bag.mcap")  # never read: the run is refused first
+    apps = {
+        "predict": (predict_app.main, lambda run: [run, bag]),
+        "export": (export.main, lambda run: [run, "--out", str(tmp_path / "out")]),
+        "stream": (stream.main, lambda run: [run, bag]),
+    }
+    for name, (main, argv) in apps.items():
+        assert main([*argv(str(sweep)), "--strategy", "soft_vot"]) == 2
+        assert capsys.readouterr().err == (
+            f"fillsense.{name}: error: {sweep}: no trained run of strategy 'soft_vot' "
+            "(did you mean 'soft_vote'?); the sweep holds soft_vote, tactile\n"
+        )
+        assert main(argv(str(tmp_path / "nowhere"))) == 2
+        err = capsys.readouterr().err
+        assert err == f"fillsense.{name}: error: {tmp_path / 'nowhere'}: no such directory\n"
 
 
 def test_a_run_picked_from_a_sweep_is_quoted_beside_its_groups_mean(tmp_path: Path):

@@ -37,8 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     except (RunError, ExportError) as e:
         print(f"fillsense.export: error: {e}", file=sys.stderr)
         return 2
-    if run.picked != "the run given":
-        print(f"run: {run.path} ({run.picked})")
+    if run.which:
+        print(run.which)
     print(f"exported {run.info['strategy']} ({'+'.join(run.modalities)}): {args.out}")
     print(f"written: {args.out / FORMATS[args.format]}, {meta}")
     return 0

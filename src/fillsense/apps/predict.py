@@ -71,6 +71,10 @@ def predict(
     run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
 ) -> list[dict[str, Any]]:
     """``annotations``: one COCO file for every camera, or {image sense: file}."""
+    if missing := [str(p) for p in recordings if not Path(p).exists()]:
+        raise PredictError(
+            f"no such recording: {', '.join(missing)} (give rosbag2 folders or .mcap files)"
+        )
     try:
         # the run's camera leads even where the model reads none: its stamps, not its frames
         inputs = resolve_inputs(run, annotations, recording=recordings[0] if recordings else None)
@@ -116,12 +120,8 @@ def predict(
 
 def format_table(results: list[dict], run: TrainedRun) -> str:
     lines = [
-        f"model: {run.info['strategy']} {run.modalities} from {run.path}",
-        *(
-            ["picked: " + run.picked.replace("\n", "\n        ")]
-            if run.picked != "the run given"
-            else []
-        ),
+        f"model: {run.info['strategy']} {run.modalities}",
+        run.which or f"run: {run.path}",
         f"{'recording':<22}{'samples':>8}  {'summed log-probability':<28}{'majority':<26}"
         + ("its own (whole lift)" if any("own" in r["verdict"] for r in results) else ""),
     ]

@@ -87,9 +87,10 @@ def main(argv: list[str] | None = None) -> int:
         if (args.run / SIDECAR).exists() and not (args.run / "metrics.json").exists():
             clf = LiftClassifier.from_export(args.run, args.annotations, args.frame_size)
         else:
-            clf = LiftClassifier.from_run(
-                load_run(args.run, args.strategy), args.annotations, args.frame_size
-            )
+            run = load_run(args.run, args.strategy)
+            if run.which:  # a sweep: which of its runs answers
+                print(run.which)
+            clf = LiftClassifier.from_run(run, args.annotations, args.frame_size)
         verdicts = replay(clf, args.bag, args.realtime)
     except (RunError, ExportError, InputsError, BagReadError) as e:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from difflib import get_close_matches
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,9 @@ class RunError(RunDirError):
     """A directory that is not a usable trained run; says what is missing."""
 
 
+GIVEN = "the run given"  # TrainedRun.picked where the path was the run itself
+
+
 @dataclass
 class TrainedRun:
     path: Path
@@ -33,8 +37,14 @@ class TrainedRun:
     info: dict
     module: torch.nn.Module
     norm: dict[str, tuple[np.ndarray, np.ndarray]]
-    picked: str = "the run given"  # why this run, where a sweep directory was given
+    picked: str = GIVEN  # why this run, where a sweep directory was given
     strategy: Any = None  # its kind (strategies.kinds.Strategy): how its batches are laid out
+
+    @property
+    def which(self) -> str | None:
+        """Which run of a sweep was picked, and why (None: the run was given itself): what
+        the apps print, so a user knows what answered."""
+        return None if self.picked == GIVEN else f"run: {self.path} ({self.picked})"
 
     @property
     def modalities(self) -> list[str]:
@@ -50,12 +60,24 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
     and why it picked that run. In a sweep over both splits the best validation accuracy is
     a sample-split run's, which saw other frames of its validation lifts (leaky): the
     runs whose split held whole lifts out (recording, group splits) are preferred."""
+    if not path.is_dir():
+        raise RunError(
+            f"{path}: no such directory" if not path.exists() else f"{path}: not a directory"
+        )
     if (path / files.MODEL).exists():
-        return path, "the run given"
+        return path, GIVEN
     try:
         runs = finished_trained_runs(path, strategy)
+        held = sorted({str(info.get("strategy")) for _, info in finished_trained_runs(path)})
     except RunDirError as e:
         raise RunError(str(e)) from None
+    if not runs and strategy and held:
+        near = get_close_matches(strategy, held, n=1)
+        raise RunError(
+            f"{path}: no trained run of strategy {strategy!r}"
+            + (f" (did you mean {near[0]!r}?)" if near else "")
+            + f"; the sweep holds {', '.join(held)}"
+        )
     if not runs:
         raise RunError(
             f"{path}: no trained run ({files.MODEL} + {files.FINAL_CHECKPOINT})"

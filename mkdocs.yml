@@ -27,4 +27,12 @@ nav:
   - Export to the robot: deploy.md
   - Architecture: architecture.md
   - Benchmarks: benchmarks.md
-  - Measurements log: measurements.md
+  - Measurements log:
+      - The log: measurements/index.md
+      - "2026-12-13": measurements/2026-12-13.md
+      - "2026-12-14": measurements/2026-12-14.md
+      - "2026-12-17": measurements/2026-12-17.md
+      - "2026-12-18": measurements/2026-12-18.md
+      - "2026-12-21": measurements/2026-12-21.md
+      - "2026-12-22": measurements/2026-12-22.md
+      - "2026-12-24": measurements/2026-12-24.md

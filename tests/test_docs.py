@@ -2,7 +2,7 @@
 names exist, and every command that it and the README show is run by a test or a benchmark, or
 says why it is not.
 
-The convention. Every fenced block in README.md and docs/*.md names its language (``text`` for
+The convention. Every fenced block in README.md and docs/**/*.md names its language (``text`` for
 a tree, a diagram or output). A block of commands (``bash``, ``sh``, ``shell``, ``console``,
 ``zsh``) has, on the line just before its opening fence, one of
 
@@ -46,7 +46,7 @@ MODULE = re.compile(r"[A-Za-z_]\w*(\.\w+)*")
 
 
 def documents() -> list[Path]:
-    return [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    return [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
 
 
 @dataclass

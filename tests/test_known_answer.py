@@ -16,9 +16,9 @@ from fillsense.data import build_datamodule
 BAYES_MARGIN = 0.03  # issue #12's target
 # Issue #22's: the default recipe, which chooses the capacity (a linear model among its
 # candidates), within 1 point of a logistic regression on the same cached features and
-# split, on every seed 0-2 (docs/measurements.md; this test runs seed 0). On ~1100 validation
-# samples two good classifiers that disagree on ~8 % of them differ by ~0.8 points (one
-# standard error) by chance alone, so this is as tight as the data can tell.
+# split, on every seed 0-2 (docs/measurements/2026-12-17.md; this test runs seed 0). On ~1100
+# validation samples two good classifiers that disagree on ~8 % of them differ by ~0.8 points
+# (one standard error) by chance alone, so this is as tight as the data can tell.
 LOGISTIC_MARGIN = 0.01
 
 
@@ -33,7 +33,7 @@ def test_nets_reach_the_bayes_accuracy_of_known_answer_data(known_answer, tmp_pa
     }
     got = {}
     # the product vote is the fusion that the data's answer is known for (the senses are
-    # independent given the class); the other fusions are measured in docs/measurements.md
+    # independent given the class); the other fusions are measured in docs/measurements/
     for strategy in ("tactile", "proprio", "product_vote"):
         mods = [] if strategy in ("tactile", "proprio") else ["modalities=[tactile,proprio]"]
         cfg = known_answer_config(known_answer, strategy, ["~logger", *mods])

@@ -18,7 +18,7 @@ net:
   head: [100, 100, 100]
 # The paper gives none. 10, its CNN's, stop the conv arm while it is still learning on the
 # default simulated data (lifts held out, seeds 0-2: 60.4 % at 10 epochs, 71.6 at 20;
-# docs/measurements.md, 2026-12-21), as the sense-dropout recipes found with an arm per sense.
+# docs/measurements/2026-12-21.md), as the sense-dropout recipes found with an arm per sense.
 epochs: 20
 batch_size: 32
 batches_per_read: 1       # batches per loader read, stepped one by one (conf/unimodal/paper.yaml)

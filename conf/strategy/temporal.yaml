@@ -4,7 +4,7 @@
 # first trained as sensor fusion's net is (frame_epochs on shuffled samples), then the whole
 # net on whole lifts (epochs, batch_size lifts per step); needs a split that keeps lifts
 # whole. On make demo's data, lifts held out, this recipe was chosen on seeds 0-9 (README,
-# "One verdict per lift"; docs/measurements.md, 2026-12-21).
+# "One verdict per lift"; docs/measurements/2026-12-21.md).
 defaults:
   - /optimizer@optimizer: adam   # conf/optimizer/
   - _self_

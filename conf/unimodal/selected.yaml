@@ -55,7 +55,7 @@ vector: &vector
   # patience 10: each fold stops 10 epochs after its least inner loss (about 20 epochs, 30 at
   # patience 20), a quarter less time; every strategy within a paired standard error of
   # patience 20 or above it, with lifts and with instances held out (patience 5 lost the soft
-  # vote 2.5 +- 1.3 points with instances held out; docs/measurements.md, 2026-12-22)
+  # vote 2.5 +- 1.3 points with instances held out; docs/measurements/2026-12-22.md)
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0, refit: true,
      capacity: [{net: {hidden: []}, optimizer: {lr: 0.005}},

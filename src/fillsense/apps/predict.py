@@ -26,8 +26,6 @@ from fillsense.rundir.load import RunError, TrainedRun, load_run
 from fillsense.utils.atomic import write_text
 from fillsense.verdicts import UNDECIDED, lift_verdicts, prediction_name
 
-log = logging.getLogger("fillsense.predict")
-
 
 class PredictError(ValueError):
     pass
@@ -70,7 +68,8 @@ def lift_verdict(run: TrainedRun, preds, scores) -> dict[str, dict]:
 def predict(
     run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
 ) -> list[dict[str, Any]]:
-    """``annotations``: one COCO file for every camera, or {image sense: file}."""
+    """``annotations``: one COCO file for every camera the model reads, or {image sense:
+    file}; a model that reads no camera needs none (``deploy.inputs``)."""
     if missing := [str(p) for p in recordings if not Path(p).exists()]:
         raise PredictError(
             f"no such recording: {', '.join(missing)} (give rosbag2 folders or .mcap files)"

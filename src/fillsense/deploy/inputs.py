@@ -126,7 +126,7 @@ def _boxes(
         if unknown := sorted(set(given) - set(s.images)):
             raise InputsError(
                 f"annotations name {unknown}, not an image sense of the data "
-                f"({list(s.images)}); give them as SENSE=FILE"
+                f"({list(s.images)}): the SENSE of --annotations SENSE=FILE is a camera's"
             )
     else:
         given = {m: annotations for m in s.cropped}

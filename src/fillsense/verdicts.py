@@ -7,7 +7,8 @@ A lift's samples give three verdicts (``LIFT_RULES``):
 - ``majority``: the class most of the samples predict;
 - ``log_prob``: the class of the largest summed log-probability over the samples (only where
   the strategy's scores are probabilities; a hard vote's are vote shares);
-- ``own``: a sequential kind's prediction at the last sample, having read the lift up to it.
+- ``own``: a sequential kind's prediction at the last sample, having read the lift up to it
+  (undecided where that prediction is).
 
 The policy, the same for every verdict:
 
@@ -19,7 +20,9 @@ The policy, the same for every verdict:
   log-probability: they are evidence, only the argmax abstained.
 - **A tie among the top classes goes to the tied class of the largest summed
   log-probability**, where the samples have probabilities: it is the lift's evidence, read
-  more finely than a count. Without probabilities (or should the log-probabilities tie
+  more finely than a count, and the sum is the ``log_prob`` verdict's own (the Bayes verdict
+  for samples independent given the class), not a fourth rule such as the summed
+  probability. Without probabilities (or should the log-probabilities tie
   exactly too) the verdict is undecided: there is nothing to break the tie on that is not
   arbitrary (the first class seen, the lowest index).
 - **A lift with no decided sample is undecided**, as is an empty one.
@@ -155,8 +158,9 @@ def prediction_name(pred: int, class_names: list[str]) -> str:
 
 
 def verdict_name(verdict: int | None, class_names: list[str]) -> str | None:
-    """A verdict's class name, None where it is undecided."""
-    return None if verdict is None else class_names[verdict]
+    """A verdict's (or a prediction's) class name, None where it is undecided (None or
+    UNDECIDED)."""
+    return None if verdict is None or verdict == UNDECIDED else class_names[verdict]
 
 
 __all__ = [

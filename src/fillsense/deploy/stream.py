@@ -19,7 +19,7 @@ from fillsense.deploy.export import ExportedModel, exportable, presence
 from fillsense.deploy.inputs import resolve_inputs
 from fillsense.ingest.causal import CausalIngest, Sample
 from fillsense.ingest.config import IngestSettings
-from fillsense.verdicts import LiftTally
+from fillsense.verdicts import LiftTally, verdict_name
 
 
 @dataclass
@@ -146,7 +146,7 @@ class LiftClassifier:
             probability = float(scores[best])
         else:
             probability = float(self._scores[best] / v.samples)
-        name = lambda c: None if c is None or c < 0 else self.class_names[c]  # noqa: E731
+        name = lambda c: verdict_name(c, self.class_names)  # noqa: E731
         return Verdict(
             stamp_ns=sample.lead_ns,
             samples=self.samples,

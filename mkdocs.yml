@@ -17,6 +17,7 @@ validation:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Results: results.md
   - Your own robot's bags: bags.md
   - The simulator: simulator.md
   - Training and strategies: training.md

@@ -2,8 +2,8 @@
 # sense dropout (each training sample also seen with each sense dropped with p 0.3, paired
 # with its whole copy) and a head on each sense's arm (sense_loss). On make demo's data, lifts
 # held out, 10 paired seeds: within 2 points of the best other way with any one sense
-# missing, within 1.3 of the same net without dropout with every sense (README, "When a
-# sensor fails"; docs/measurements/2026-12-21.md). Not the paper's net: its own name.
+# missing, within 1.3 of the same net without dropout with every sense (docs/predict.md,
+# "When a sensor fails"; docs/measurements/2026-12-21.md). Not the paper's net: its own name.
 defaults:
   - sensor_fusion
   - _self_

@@ -3,7 +3,7 @@
 # over the evidence in time order adding what unfolds over the lift. The frame encoder is
 # first trained as sensor fusion's net is (frame_epochs on shuffled samples), then the whole
 # net on whole lifts (epochs, batch_size lifts per step); needs a split that keeps lifts
-# whole. On make demo's data, lifts held out, this recipe was chosen on seeds 0-9 (README,
+# whole. On make demo's data, lifts held out, this recipe was chosen on seeds 0-9 (docs/results.md,
 # "One verdict per lift"; docs/measurements/2026-12-21.md).
 defaults:
   - /optimizer@optimizer: adam   # conf/optimizer/

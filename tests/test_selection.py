@@ -21,6 +21,7 @@ from fillsense.nets import build_mlp
 from fillsense.strategies.calibration import TemperatureScaled, calibration, ece, fit_temperature
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import VoteInference
+from fillsense.strategies.store import LOGS
 from fillsense.strategies.voting import ProductVote, class_prior, product_vote, soft_vote
 from fillsense.utils.compose import compose_config
 from fillsense.utils.reliability import RELIABILITY_KEYS, pooled_ece
@@ -367,11 +368,14 @@ def test_bad_selection_keys_are_named(tiny_cache_cfg, tmp_path):
             )
 
 
-def _scalars(run_dir: Path) -> dict[str, dict[str, list[float]]]:
+def _scalars(store: Path, names: set[str] | None = None) -> dict[str, dict[str, list[float]]]:
+    """The learning curves of the store's nets (of ``names``, default all), by net."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     out = {}
-    for d in sorted((run_dir / "nets").iterdir()):
+    for d in sorted((store / LOGS).iterdir()):
+        if names is not None and d.name not in names:
+            continue
         acc = EventAccumulator(str(d))
         acc.Reload()
         out[d.name] = {t: [e.value for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
@@ -400,17 +404,25 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
         ],
     )
     metrics = run(cfg, tmp_path / "run")
-    curves = _scalars(tmp_path / "run")
+    # the nets' curves are the store's, a log root of their own: the run directory holds
+    # the run's events alone, so that TensorBoard on a sweep lists its jobs
+    assert not (tmp_path / "run" / "nets").exists()
+    assert not list((tmp_path / "run").glob("*/events.out.tfevents.*"))
+    curves = _scalars(store)
     selected = {n: t for n, t in curves.items() if not n.endswith("_refit")}
     assert sorted(n.split("_")[0] for n in selected) == ["proprio", "tactile"]
     for name, tags in selected.items():
         epochs = len(tags["train/loss"])
         assert 1 <= epochs <= 6
+        # the selection's fits: their validation is the inner rows'
         assert len(tags["inner/loss"]) == len(tags["inner/accuracy"]) == epochs, name
         assert tags["selection/temperature"][0] > 0
-        # refit on the whole training split for the selected epochs: its own curve
+        # refit on the whole training split for the selected epochs: its own curve, with
+        # its accuracy on the run's validation split every epoch
         refit = curves[f"{name}_refit"]
         assert len(refit["train/loss"]) == tags["selection/best_epoch"][0] + 1, name
+        assert len(refit["val/accuracy"]) == len(refit["val/loss"]) == len(refit["train/loss"])
+        assert all(0 <= a <= 1 for a in refit["val/accuracy"])
         assert not any(t.startswith("inner/") for t in refit), name
     for pt in store.glob("*.pt"):
         state = torch.load(pt, weights_only=True)
@@ -432,10 +444,12 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     assert any(r["corruption"] == "missing" for r in rows)
     # the paper recipe trains its fixed epochs: no inner split, no temperature
     paper = train_config(tiny_cache_cfg, store, "tactile", ["data.split.method=sample"])
+    before = {d.name for d in (store / LOGS).iterdir()}
     run(paper, tmp_path / "paper")
-    (name,) = [d.name for d in (tmp_path / "paper" / "nets").iterdir()]
-    tags = _scalars(tmp_path / "paper")[name]
+    (name,) = {d.name for d in (store / LOGS).iterdir()} - before
+    tags = _scalars(store, {name})[name]
     assert len(tags["train/loss"]) == paper.unimodal.tactile.epochs
+    assert len(tags["val/accuracy"]) == paper.unimodal.tactile.epochs
     assert "inner/loss" not in tags
 
 
@@ -475,7 +489,7 @@ def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_p
     before = event_writers()
     metrics = run(train_config(tiny_cache_cfg, store, "tactile", overrides), tmp_path / "run")
     assert event_writers() <= before  # the folds' and the selection's writers closed
-    curves = _scalars(tmp_path / "run")
+    curves = _scalars(store)
     (name,) = [n for n in curves if "_" not in n.removeprefix("tactile_")]
     folds = [curves[f"{name}_cv{i}of3"] for i in range(3)]
     best = curves[name]["selection/best_epoch"]
@@ -656,7 +670,7 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
     folds = {k: i for k, i in infos.items() if i["fold"] is not None}
     assert sorted(i["modality"] for i in wholes.values()) == ["proprio", "tactile"]
     assert len(folds) == 4
-    curves = _scalars(tmp_path / "run")
+    curves = _scalars(store)
     for key, info in folds.items():
         whole = info["as_selected_for"]["net"]
         chosen = wholes[whole]["selected"]
@@ -779,7 +793,7 @@ def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, 
     assert len(scores) == 2 and selected["capacity"] == int(np.argmin(scores))
     chosen = {**dict(cfg.unimodal.proprio.net), **capacity[selected["capacity"]]}
     assert selected["net"] == chosen
-    curves = _scalars(tmp_path / "run")
+    curves = _scalars(store)
     for c in range(2):  # each capacity on each fold, under its own name
         for f in range(2):
             assert any(n.endswith(f"_c{c}_cv{f}of2") for n in curves), sorted(curves)
@@ -812,8 +826,9 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
     assert info["selected"]["epochs"] == paper.epochs
     assert info["selected"]["net"] == dict(paper.net) | {"hidden": list(paper.net.hidden)}
     assert torch.load(next(store.glob("*.pt")), weights_only=True)["temperature"] == 1.0
-    (name,) = [d.name for d in (tmp_path / "run" / "nets").iterdir()]
-    assert len(_scalars(tmp_path / "run")[name]["train/loss"]) == paper.epochs
+    (name,) = [d.name for d in (store / LOGS).iterdir()]
+    assert len(_scalars(store)[name]["train/loss"]) == paper.epochs
+    assert len(_scalars(store)[name]["val/accuracy"]) == paper.epochs
     assert metrics["recipe"] == "selected"
 
 

@@ -110,6 +110,21 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     assert len(events.Images("val/confusion_matrix")) == 1
     # the run's hparams and their metrics are on disk when run returns (its writer closed)
     assert events.Scalars("hp/accuracy")[0].value == pytest.approx(metrics["accuracy"])
+    # the accuracy per lift: the report's figure from predictions.csv (one verdict rule),
+    # every epoch and in the hparams
+    from fillsense.apps.report import anytime_accuracy, lift_rule
+
+    assert metrics["lifts_held_out"]  # the tiny runs hold out whole recordings
+    anytime = anytime_accuracy(rows, sequential=metrics["sequential"])
+    assert metrics["lift_rule"] == lift_rule(anytime)
+    assert metrics["lift_accuracy"] == pytest.approx(anytime[lift_rule(anytime)][None])
+    if kind.scores_are_probabilities:
+        assert metrics["lift_accuracy_log_prob"] == pytest.approx(anytime["log_prob"][None])
+    assert metrics["n_lifts"] == len({r["recording"] for r in rows})
+    lifts = events.Scalars("val/lift_accuracy")
+    assert len(lifts) == len(events.Scalars("val/accuracy"))
+    assert lifts[-1].value == pytest.approx(metrics["lift_accuracy"])
+    assert events.Scalars("hp/lift_accuracy")[0].value == pytest.approx(metrics["lift_accuracy"])
     hparams = yaml.safe_load((run_dir / "hparams.yaml").read_text())
     assert hparams["strategy"] == strategy and hparams["seed"] == metrics["seed"]
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
@@ -185,6 +200,58 @@ def test_a_fusion_on_nets_it_trained_equals_one_on_the_same_nets_stored(tiny_cac
     assert a["accuracy"] == b["accuracy"] and a["confusion_matrix"] == b["confusion_matrix"]
     preds = [(tmp_path / d / "predictions.csv").read_text() for d in ("cold", "warm")]
     assert preds[0] == preds[1]
+
+
+def _net_curves(logs: Path) -> dict[str, dict[str, list[float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = {}
+    for d in sorted(logs.iterdir()):
+        acc = EventAccumulator(str(d))
+        acc.Reload()
+        out[d.name] = {t: [e.value for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+    return out
+
+
+@pytest.mark.slow
+def test_learning_curves_logged_or_not_leave_the_weights_the_same(tiny_cache_cfg, tmp_path):
+    """The nets' validation curves read the run's validation split every epoch. A run with
+    TensorBoard trains the same nets and the same fusion as one without: nothing is chosen on
+    a curve, and its passes draw from no random stream that training draws from (the
+    fusion's sense dropout draws from torch's global one)."""
+    from omegaconf import open_dict
+
+    from fillsense.strategies.store import LOGS
+
+    weights = {}
+    for d, logged in (("logged", True), ("quiet", False)):
+        cfg = train_config(
+            tiny_cache_cfg,
+            tmp_path / f"store_{d}",
+            "mid_fusion",
+            ["modalities=[tactile,proprio]", "strategy.sense_dropout=0.3"],
+        )
+        if not logged:
+            with open_dict(cfg):
+                cfg.logger = None
+        run(cfg, tmp_path / d)
+        stored = sorted((tmp_path / f"store_{d}").glob("*.pt"))
+        weights[d] = {p.name: torch.load(p, weights_only=True) for p in stored}
+        weights[d]["fusion"] = torch.load(
+            tmp_path / d / "checkpoints" / "final.pt", weights_only=True
+        )
+    # the whole split's nets with their validation curves, the stacking's fold nets without
+    curves = _net_curves(tmp_path / "store_logged" / LOGS)
+    folds = [c for c in curves if "_fold" in c]
+    assert len(folds) == 4 and len(curves) == 6, curves
+    for name, tags in curves.items():
+        epochs = len(tags["train/loss"])
+        assert len(tags.get("val/accuracy", [])) == (0 if name in folds else epochs), name
+    assert not (tmp_path / "store_quiet" / LOGS).exists()
+    assert weights["logged"].keys() == weights["quiet"].keys()
+    for name, state in weights["logged"].items():
+        for k, v in state.items():
+            assert torch.equal(v, weights["quiet"][name][k]), (name, k)
 
 
 @pytest.mark.slow

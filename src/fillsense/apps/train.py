@@ -193,6 +193,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         dm.class_names,
         can_abstain=strategy.can_abstain,
         scores_are_probabilities=strategy.scores_are_probabilities,
+        # the accuracy per lift, where the validation lifts are whole (the report's figure)
+        lifts=(dm.recordings, dm.stamps) if dm.splitter.keeps_lifts_whole else None,
+        sequential=strategy.sequential,
     )
     stamp = {"config_hash": config_hash(cfg), "cache": dm.meta["key"]}
     logger = instantiate(cfg.logger, save_dir=str(run_dir)) if cfg.get("logger") else False
@@ -204,8 +207,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         callbacks=[metrics_cb, _stamp_callback(stamp), *callbacks],
         default_root_dir=str(run_dir),
     )
-    # the nets the store trains for this run log their learning curves under it
-    store = ModelStore(cfg.store_dir, log_dir=run_dir if logger else None)
+    # the nets the store trains for this run log their learning curves in the store, under a
+    # log root of their own: TensorBoard on the runs lists the runs, not their nets
+    store = ModelStore(cfg.store_dir, log_curves=bool(logger))
     module, train_loader = strategy.build(cfg, dm, store, modalities, world_size=trainer.world_size)
     save_run_info(run_dir, cfg, dm, modalities, store.nets)
     if (train_loader is not None) != strategy.trains:
@@ -267,6 +271,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 **(
                     {"hp/ece": metrics["ece"], "hp/nll": metrics["nll"]}
                     if metrics["ece"] is not None
+                    else {}
+                ),
+                **(
+                    {"hp/lift_accuracy": metrics["lift_accuracy"]}
+                    if metrics["lift_accuracy"] is not None
                     else {}
                 ),
                 **{

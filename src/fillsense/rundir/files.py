@@ -14,8 +14,11 @@ A run directory (``python -m fillsense.train``; a sweep job's is Hydra's ``subdi
     metrics.json                 the result (written last: a run finished)
     predictions.csv              each validation sample's prediction
     hparams.yaml, events.out.tfevents.*   TensorBoard's (logger=tensorboard)
-    nets/<net>/                  the learning curves of the unimodal nets the run trained
     FAILED.txt                   a failed run's error and traceback
+
+The learning curves of the unimodal nets a run trains are the store's, under a log root of
+their own (``<store_dir>/logs/<net>/``, ``strategies/store.py``): TensorBoard on a sweep lists
+its runs, not their nets.
 """
 
 from __future__ import annotations
@@ -40,7 +43,6 @@ FINAL_CHECKPOINT = f"{CHECKPOINTS}/{FINAL}"  # relative to the run directory
 LAST_CHECKPOINT = f"{CHECKPOINTS}/{LAST}"
 # A run that failed: the error and traceback. A sweep job's failure stays beside its config.
 FAILURE_MARKER = "FAILED.txt"
-NETS = "nets"  # a folder: the learning curves of the unimodal nets the run trained
 HYDRA = ".hydra"  # a folder: Hydra's record of a job (its config and overrides)
 # A sweep folder's own: each job's start and end (apps/sweep_outcome.py), and the summary of
 # the jobs that did not finish, written where the sweep failed.

@@ -1,6 +1,7 @@
 """The metrics every strategy shares: accuracy (an undecided vote counts as wrong), accuracy
-per class, the confusion matrix and the calibration of the class probabilities (ECE, NLL,
-reliability bins), logged to TensorBoard and kept for metrics.json."""
+per class, the confusion matrix, the calibration of the class probabilities (ECE, NLL,
+reliability bins) and, where the split holds lifts whole, the accuracy per lift, logged to
+TensorBoard and kept for metrics.json; and the validation curve of a unimodal net."""
 
 from __future__ import annotations
 
@@ -16,10 +17,11 @@ import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
 from fillsense.rundir.files import METRICS, PREDICTIONS
-from fillsense.strategies.calibration import calibration
+from fillsense.strategies.calibration import calibration, nll
 from fillsense.strategies.modules import Validated
 from fillsense.strategies.voting import UNDECIDED, prediction_name
 from fillsense.utils.atomic import atomic_path
+from fillsense.verdicts import lift_verdicts
 
 log = logging.getLogger(__name__)
 
@@ -29,17 +31,70 @@ def _atomic_write(path: Path, write) -> None:
         write(f)
 
 
+def _as_written(scores: torch.Tensor) -> np.ndarray:
+    """Class probabilities as predictions.csv holds them (6 decimals): the verdicts computed
+    from them are those the report computes from the file."""
+    return np.array([float(f"{float(x):.6f}") for x in scores.flatten().tolist()]).reshape(
+        scores.shape
+    )
+
+
+def lift_accuracy(
+    pred: np.ndarray,
+    probs: np.ndarray | None,
+    label: np.ndarray,
+    lift: np.ndarray,
+    stamp: np.ndarray,
+    num_classes: int,
+    sequential: bool,
+) -> dict[str, Any]:
+    """The share of validation lifts whose verdict is their class, by the one rule
+    (``fillsense.verdicts``: undecided samples are no votes, a tie goes to the summed
+    log-probability, an undecided verdict is wrong): ``lift_accuracy`` by the lift's rule (a
+    sequential kind's own verdict, else the majority), ``lift_accuracy_log_prob`` by the
+    summed log-probability where there are ``probs``; each row's ``lift`` (recording) and
+    ``stamp`` put a lift's samples in time order."""
+    order = np.lexsort((stamp, lift))
+    lifts, starts = np.unique(lift[order], return_index=True)
+    right = {"lift": 0, "log_prob": 0}
+    rule = None
+    for rows in np.split(order, starts[1:]):
+        v = lift_verdicts(
+            pred[rows], None if probs is None else probs[rows], sequential, num_classes
+        )
+        rule = v.rule
+        right["lift"] += v.verdict == label[rows[0]]
+        right["log_prob"] += v.log_prob == label[rows[0]]
+    n = len(lifts)
+    return {
+        "lift_accuracy": right["lift"] / n if n else None,
+        "lift_accuracy_log_prob": right["log_prob"] / n if n and probs is not None else None,
+        "lift_rule": rule,
+        "n_lifts": n,
+    }
+
+
 class FillMetrics(L.Callback):
     """Collects the validation records of any strategy module (``modules.Validated``).
     ``can_abstain``: the strategy's undecided rate is reported; ``scores_are_probabilities``:
     its class scores are calibrated (ECE, NLL), not a hard vote's vote shares (the strategy
-    kind says both: ``kinds.Strategy``)."""
+    kind says both: ``kinds.Strategy``). ``lifts``: each cache row's recording and stamp,
+    where the split holds lifts whole (None: no accuracy per lift, the lifts' other samples
+    were trained on); ``sequential``: a lift's verdict is the strategy's own at its last
+    sample."""
 
     def __init__(
-        self, class_names: list[str], *, can_abstain: bool, scores_are_probabilities: bool
+        self,
+        class_names: list[str],
+        *,
+        can_abstain: bool,
+        scores_are_probabilities: bool,
+        lifts: tuple[np.ndarray, np.ndarray] | None = None,
+        sequential: bool = False,
     ) -> None:
         self.class_names = list(class_names)
         self.can_abstain, self.scores_are_probabilities = can_abstain, scores_are_probabilities
+        self.lifts, self.sequential = lifts, sequential
         c = len(class_names) + 1  # + an "undecided" column for hard voting
         self.accuracy = MulticlassAccuracy(num_classes=c, average="micro")
         self.per_class = MulticlassAccuracy(num_classes=c, average=None)
@@ -104,6 +159,10 @@ class FillMetrics(L.Callback):
         for name, value in zip(self.class_names, per, strict=True):
             if value is not None:
                 pl_module.log(f"val_class/{name}", value, sync_dist=False)
+        per_lift = self._per_lift(r)
+        for key in ("lift_accuracy", "lift_accuracy_log_prob"):
+            if per_lift.get(key) is not None:
+                pl_module.log(f"val/{key}", per_lift[key], sync_dist=False)
         self.result = {
             "n_val": int(len(label)),
             "accuracy": acc,
@@ -114,9 +173,24 @@ class FillMetrics(L.Callback):
             "undecided_fraction": undecided,
             "calibration": cal,
             "modality_calibration": per_sense,
+            "per_lift": per_lift,
             "records": r,
         }
         self._log_confusion(trainer, cm.numpy())
+
+    def _per_lift(self, r: dict[str, Any]) -> dict[str, Any]:
+        if self.lifts is None:
+            return {}
+        index = r["index"].numpy()
+        return lift_accuracy(
+            r["pred"].numpy(),
+            _as_written(r["probs"]) if self.scores_are_probabilities else None,
+            r["label"].numpy(),
+            self.lifts[0][index],
+            self.lifts[1][index],
+            len(self.class_names),
+            self.sequential,
+        )
 
     def _gather(self, pl_module) -> dict[str, Any]:
         cat = {
@@ -197,6 +271,12 @@ class FillMetrics(L.Callback):
             "nll": None if r["calibration"] is None else r["calibration"]["nll"],
             "reliability": None if r["calibration"] is None else r["calibration"]["reliability"],
             "modality_calibration": r["modality_calibration"],
+            # the share of validation lifts judged right (None where the split does not hold
+            # lifts whole): lift_rule's verdict, and the summed log-probability's
+            **{
+                k: r.get("per_lift", {}).get(k)
+                for k in ("lift_accuracy", "lift_accuracy_log_prob", "lift_rule", "n_lifts")
+            },
         }
         _atomic_write(run_dir / METRICS, lambda f: json.dump(metrics, f, indent=2))
         rec = r["records"]
@@ -243,3 +323,26 @@ class FillMetrics(L.Callback):
 
         _atomic_write(run_dir / PREDICTIONS, rows)
         return metrics
+
+
+class ValidationCurve(L.Callback):
+    """A unimodal net's accuracy and loss (NLL) on the run's validation split after every
+    epoch (``val/accuracy``, ``val/loss``, to the fit's logger): the learning curve of a net
+    trained for fixed epochs, beside its ``train/loss``. Nothing is chosen on it."""
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:
+        self._probs: list[torch.Tensor] = []
+        self._labels: list[torch.Tensor] = []
+
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs: Validated, batch, batch_idx, dataloader_idx=0
+    ) -> None:
+        self._probs.append(outputs.evaluation.scores.detach().float().cpu())
+        self._labels.append(outputs.label.detach().cpu())
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if trainer.sanity_checking or not self._labels:
+            return
+        probs, labels = torch.cat(self._probs), torch.cat(self._labels)
+        pl_module.log("val/accuracy", float((probs.argmax(-1) == labels).float().mean()))
+        pl_module.log("val/loss", nll(probs, labels))

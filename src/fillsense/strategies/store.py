@@ -1,5 +1,15 @@
 """Trained unimodal nets, shared by every strategy of a seed (and by concurrent sweep jobs):
-keyed by a hash of what determines them, trained once under a file lock, written atomically."""
+keyed by a hash of what determines them, trained once under a file lock, written atomically.
+
+A store directory::
+
+    <key>.pt, <key>.json, <key>.oof.pt   a net's weights, what made it and what its training
+                                         selected, its selection folds' out-of-fold probabilities
+    logs/<net>/                          each net's learning curves (TensorBoard), written by
+                                         the run that trained it: a log root of their own
+                                         (``tensorboard --logdir <store>/logs``), apart from
+                                         the runs' (a sweep's jobs are the runs, not their nets)
+"""
 
 from __future__ import annotations
 
@@ -26,6 +36,7 @@ log = logging.getLogger(__name__)
 # chooses the net's capacity too (``selected["net"]``), and falls back on data too small for it;
 # 5: a net selected on k folds keeps its folds' out-of-fold probabilities (``<key>.oof.pt``)
 STORE_FORMAT = 5
+LOGS = "logs"  # a folder: the nets' learning curves, one folder each
 
 
 def store_key(material: dict[str, Any]) -> str:
@@ -41,12 +52,11 @@ def versioned(material: dict[str, Any]) -> dict[str, Any]:
 
 
 class ModelStore:
-    def __init__(self, root: str | os.PathLike, log_dir: str | os.PathLike | None = None) -> None:
-        """``log_dir``: where the nets this store trains write their learning curves
-        (TensorBoard, ``<log_dir>/nets/<net>/``): the run directory of the run that trains
-        them; None writes none."""
+    def __init__(self, root: str | os.PathLike, log_curves: bool = False) -> None:
+        """``log_curves``: the nets this store trains write their learning curves
+        (TensorBoard, ``<root>/logs/<net>/``, ``log_dir``); False writes none."""
         self.root = Path(root)
-        self.log_dir = Path(log_dir) if log_dir is not None else None
+        self.log_dir = self.root / LOGS if log_curves else None
         self.root.mkdir(parents=True, exist_ok=True)
         self.trained: list[str] = []
         self.reused: list[str] = []

@@ -6,6 +6,7 @@ fold nets."""
 from __future__ import annotations
 
 import logging
+import shutil
 from collections.abc import Callable
 
 import lightning as L
@@ -19,11 +20,11 @@ from torch import nn
 from fillsense.data import FillDataModule
 from fillsense.ingest import DataConfigError
 from fillsense.nets import use_channels_last
-from fillsense.rundir import files
 from fillsense.rundir.keys import NET_KEY_IGNORES
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import UnimodalInference
+from fillsense.strategies.metrics import ValidationCurve
 from fillsense.strategies.modules import Classifier
 from fillsense.strategies.recipes import (
     capacities,
@@ -127,8 +128,10 @@ class UnimodalTraining:
     by side on each fold's rest, each stopped early on its own inner metric and kept at its
     best epoch (``search.InnerSelection``); the capacity with the best mean inner metric is
     kept, with its folds' mean best epoch count; with ``calibrate`` the temperature is fitted
-    on its inner logits at that epoch count. Learning curves go to TensorBoard under the run
-    that trains the net (``<run>/nets/<name>[_c<capacity>][_cv<i>of<k>]/``)."""
+    on its inner logits at that epoch count. Learning curves go to TensorBoard in the store,
+    written by the run that trains the net (``<store>/logs/<name>[_c<capacity>][_cv<i>of<k>]/``,
+    ``<name>_refit/``): a fit for fixed epochs logs its accuracy on the run's validation split
+    every epoch, a selection's fits their inner validation's."""
 
     def __init__(self, cfg: DictConfig, dm: FillDataModule, store: ModelStore, sense: str) -> None:
         self.cfg, self.dm, self.store, self.sense = cfg, dm, store, sense
@@ -231,8 +234,10 @@ class UnimodalTraining:
             return seeded(seed, bool(cfg.get("channels_last")), lambda: self.skeleton(net_cfg))
 
         def train() -> tuple[nn.Module, dict | None, dict | None]:
+            self._forget_curves(name)  # of a training of this net that was killed
             if fixed is None:
-                return self._train(rows, new_net, name, seed, material.get("selection_plan"))
+                plan = material.get("selection_plan")
+                return self._train(rows, new_net, name, seed, plan, curve=fold is None)
             # a net trained as another was selected: its net, epochs and temperature
             net = new_net(fixed["architecture"])
             recipe = (
@@ -240,7 +245,7 @@ class UnimodalTraining:
                 if fixed.get("fallback")
                 else with_optimizer(self.ucfg, fixed["optimizer"])
             )
-            self._fit_epochs(recipe, rows, base_net(net), fixed["epochs"], name)
+            self._fit_epochs(recipe, rows, base_net(net), fixed["epochs"], name, curve=False)
             if isinstance(net, TemperatureScaled) and fixed["temperature"] is not None:
                 net.temperature.fill_(float(fixed["temperature"]))
             return net, None, None
@@ -276,20 +281,21 @@ class UnimodalTraining:
         )
 
     # -- training
-    def _train(self, rows, new_net, name: str, seed: int, plan: dict | None):
+    def _train(self, rows, new_net, name: str, seed: int, plan: dict | None, curve: bool = True):
         """The trained net (``new_net(net_config)`` builds a seeded untrained one) and what
-        its training selected (None without ``selection``)."""
+        its training selected (None without ``selection``); ``curve``: a fit for fixed epochs
+        logs its validation curve (``_fit_epochs``)."""
         ucfg, sel = self.ucfg, self.ucfg.get("selection")
         if sel is None:
             net = new_net(None)
-            self._fit_epochs(ucfg, rows, base_net(net), int(ucfg.epochs), name)
+            self._fit_epochs(ucfg, rows, base_net(net), int(ucfg.epochs), name, curve)
             return net, None, None
         plan = plan or {"folds": int(sel.get("folds", 1))}
         if "fallback" in plan:
             recipe = fallback_recipe(self.cfg, self.sense, self.sense_type)
             chosen = OmegaConf.to_container(recipe.net, resolve=True)
             net = new_net(chosen)  # the temperature stays 1
-            self._fit_epochs(recipe, rows, base_net(net), int(recipe.epochs), name)
+            self._fit_epochs(recipe, rows, base_net(net), int(recipe.epochs), name, curve)
             summary = {"fallback": "paper", "epochs": int(recipe.epochs), "temperature": 1.0}
             return net, {**summary, "net": chosen}, None
         k = int(plan["folds"])
@@ -442,31 +448,61 @@ class UnimodalTraining:
         )
         return net, {**summary, **kept}, out_of_fold
 
-    def _fit_epochs(self, recipe: DictConfig, rows, base: nn.Module, epochs: int, name: str):
+    def _fit_epochs(
+        self, recipe: DictConfig, rows, base: nn.Module, epochs: int, name: str, curve: bool = True
+    ):
         """``epochs`` of the recipe's training of ``base`` on ``rows``, on its learning-rate
         schedule, with nothing held out: a recipe without selection (the paper's fixed
-        epochs), the refit, and a stacking fold net trained as the whole split's net was
-        selected. Its learning curve goes under ``name``."""
+        epochs), the refit, and a stacking fold net. Its learning curve goes under ``name``:
+        ``train/loss`` and, with ``curve``, its accuracy and loss on the run's validation
+        split every epoch (``val/accuracy``, ``val/loss``). A stacking fold net logs no
+        validation: it serves the fusion's training features only, it is two thirds of the
+        nets make demo trains, and a CNN's pass over the validation split costs a third of
+        its training epoch there (0.25 s of 0.8 s, one thread)."""
         module = Classifier(
             UnimodalInference(base, self.sense),
             optimizer=instantiate(recipe.optimizer),
             step_rows=int(recipe.batch_size),
             lr_schedule=_lr_schedule(recipe),
         )
-        self._trainer(int(epochs), self._logger(name), []).fit(
-            module, train_dataloaders=self._train_loader(recipe, rows)
+        logger = self._logger(name)
+        curve = bool(logger) and curve
+        self._trainer(int(epochs), logger, [ValidationCurve()] if curve else []).fit(
+            module,
+            train_dataloaders=self._train_loader(recipe, rows),
+            val_dataloaders=self._curve_loader() if curve else None,
         )
 
+    def _curve_loader(self):
+        """The run's validation rows of this sense, for a learning curve only."""
+        loader = self.dm.loader(
+            self.dm.val_rows, shuffle=False, batch_size=1024, modalities=[self.sense]
+        )
+        if isinstance(loader, torch.utils.data.DataLoader):
+            # Each pass over a DataLoader draws its workers' base seed from the generator it
+            # has, torch's global one by default: with one of its own, a curve logged or not
+            # leaves the weights the same (the global stream drives dropout, where a net has it)
+            loader.generator = torch.Generator()
+        return loader
+
     def _logger(self, version: str) -> TensorBoardLogger | bool:
-        """Learning curves of a net the store trains, under the run that trains it."""
+        """Learning curves of a net the store trains, in the store's log root (a net is
+        trained once, whichever run needs it first)."""
         if self.store.log_dir is None:
             return False
         return TensorBoardLogger(
             save_dir=str(self.store.log_dir),
-            name=files.NETS,
+            name="",
             version=version,
             default_hp_metric=False,
         )
+
+    def _forget_curves(self, name: str) -> None:
+        """The curves an earlier training of the net ``name`` left (killed before it was
+        stored): the new training's are its only ones."""
+        if self.store.log_dir is not None:
+            for d in [self.store.log_dir / name, *self.store.log_dir.glob(f"{name}_*")]:
+                shutil.rmtree(d, ignore_errors=True)
 
     def _trainer(self, epochs: int, logger, callbacks: list) -> L.Trainer:
         # One device: the store trains under a file lock, which a DDP launch (the other ranks

@@ -574,6 +574,10 @@ def test_a_wrong_joint_name_is_one_line_beside_a_bag_that_cannot_be_read(
         "fix the data config as said above; re-copy or remove the other bags (no recording "
         "could be ingested)"
     )
+    # the causal rules, message by message, name it the same way
+    with pytest.raises(IngestError) as err:
+        ingest(ingest_settings(parse_data_config(cfg | {"causal": True})), progress=False)
+    assert _error_lines(str(err.value)) == [damaged, wrong]
 
 
 def _damage(ds: Path, source: Path, recording: str, keep: float | int) -> Path:

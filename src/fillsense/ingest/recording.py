@@ -187,9 +187,11 @@ def _causal_recording(
             samples += engine.push(topic, t, msg)
         samples += engine.finish()
     except CausalError as e:
+        _check_sources(bag, s)
         raise IngestError(f"{bag.path}: {e}") from None
     dropped = engine.dropped
     if not samples:
+        _check_sources(bag, s)
         raise IngestError(
             f"{recording}: no sample left under the causal rules (dropped: {_fmt(dropped)}); "
             "check data.held thresholds, data.sync.slop_ms and the boxes"
@@ -202,6 +204,13 @@ def _causal_recording(
     return out, _stats(
         bag, recording, len(engine.streams[engine.lead].t), len(samples), dropped, []
     )
+
+
+def _check_sources(bag: Bag, s: IngestSettings) -> None:
+    """Raise where a source of the data config does not fit the bag (a field path, a name or
+    key no message holds), as the offline reader says it, the same words for every bag: the
+    causal engine, message by message, sees only a drop or a failing message."""
+    _read(bag, s, Counter())
 
 
 def _read(bag: Bag, s: IngestSettings, dropped: Counter) -> Read:

@@ -19,7 +19,7 @@ fail_with_summary = if [ -n "$$failed" ]; then echo ""; cat $(1)/failed_jobs.txt
 	echo "make: the sweep failed (exit status $$failed); run the same make command again to rerun only what did not finish"; \
 	exit $$failed; fi
 
-.PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean clean-data clean-outputs
+.PHONY: setup test test-fast demo unseen tensorboard bench bench-paper lint clean clean-data clean-outputs tensorboard-nets
 
 setup:
 	@if [ -f "$(STAMP)" ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then \
@@ -53,7 +53,7 @@ demo: setup
 	$(PY) -m fillsense.report $(OUTPUTS)/sweeps/demo || exit $$?; \
 	echo ""; \
 	echo "Report:      $(OUTPUTS)/sweeps/demo/report.md (figures beside it)"; \
-	echo "TensorBoard: make tensorboard   (then open http://localhost:6006)"; \
+	echo "TensorBoard: make tensorboard   (then open http://localhost:6006; the nets' own curves: make tensorboard-nets)"; \
 	$(call fail_with_summary,$(OUTPUTS)/sweeps/demo)
 
 # Containers never seen: make demo (resumed where done), then experiment=unseen (whole instances
@@ -67,8 +67,13 @@ unseen: demo
 	echo "Report:      $(OUTPUTS)/sweeps/unseen/report.md (make demo's runs pooled in)"; \
 	$(call fail_with_summary,$(OUTPUTS)/sweeps/unseen)
 
+# The jobs of every sweep and single run; the unimodal nets' own learning curves (each net once,
+# in the store, whichever job trained it) apart, in make tensorboard-nets.
 tensorboard: setup
-	$(VENV)/bin/tensorboard --logdir $(OUTPUTS) --port 6006
+	$(VENV)/bin/tensorboard --logdir_spec sweeps:$(OUTPUTS)/sweeps,runs:$(OUTPUTS)/runs --port 6006
+
+tensorboard-nets: setup
+	$(VENV)/bin/tensorboard --logdir $(OUTPUTS)/store/logs --port 6007
 
 # Speed against baselines measured in the same run (results in outputs/bench/). bench_demo runs
 # make demo from empty folders first; the others then use its recordings (about 12 min in all).

@@ -174,7 +174,7 @@ def test_the_report_judges_each_run_and_the_mean_per_run_ece_against_the_band(tm
     in the pooled bins (the pooled ECE, shown beside, is never above the mean per-run ECE).
     The mean's band is that of the mean of independent calibrated runs: narrower than one
     run's."""
-    from fillsense.apps.report import calibration_summary
+    from fillsense.reporting.calibration import calibration_summary
 
     runs = []
     for seed in range(4):
@@ -220,7 +220,11 @@ def _lift_frames(right_lifts: int, lifts: int = 14, frames: int = 21, conf: floa
 def test_a_run_erring_a_lift_at_a_time_is_inside_the_lift_wise_band_only(tmp_path):
     """14 lifts at confidence 0.7, 8 of them right: an ECE of 0.13, far over what 294
     independent samples allow, well inside what 14 lifts allow."""
-    from fillsense.apps.report import calibration_md, calibration_summary, write_calibration_csv
+    from fillsense.reporting.calibration import (
+        calibration_md,
+        calibration_summary,
+        write_calibration_csv,
+    )
 
     frames = _lift_frames(8)
     correct = sum(right for _, right, _ in frames)
@@ -245,7 +249,7 @@ def test_the_lift_bootstrap_draws_physical_recordings_with_all_their_runs_frames
     run alike (the recording effect dominates): the interval is the cluster bootstrap over the
     12 recordings, computed here directly, and far wider than resampling the 60 (run,
     recording) pairs as if they were independent."""
-    from fillsense.apps.report import calibration_summary
+    from fillsense.reporting.calibration import calibration_summary
 
     rng = np.random.default_rng(5)
     # as predictions.csv writes them (6 decimals)
@@ -282,7 +286,8 @@ def test_the_lift_bootstrap_draws_physical_recordings_with_all_their_runs_frames
 def test_the_calibration_table_keeps_senses_apart_as_the_accuracy_table_does(tmp_path):
     """``strategy=unimodal`` on tactile and on proprioception: two calibration rows, as the
     accuracy table has; the calibration groups are the accuracy table's."""
-    from fillsense.apps.report import calibration_summary, summarise
+    from fillsense.reporting.calibration import calibration_summary
+    from fillsense.reporting.groups import summarise
 
     bins = _gapped(0.0)
     runs = [

@@ -58,7 +58,7 @@ def test_containers_held_out_by_3_fold_cross_validation_end_to_end(
     import csv
     import json
 
-    from fillsense.apps.report import report
+    from fillsense.reporting.sweep import report
 
     split = ["data.split.method=group", "data.split.group=container", "data.split.folds=3"]
     quick = ["~logger", "unimodal=paper", "unimodal.tactile.epochs=1", "unimodal.proprio.epochs=1"]

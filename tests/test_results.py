@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from conftest import run_cli, train_config
-from fillsense.apps.report import PAPER_CLASSES, ReportError
 from fillsense.apps.train import run
+from fillsense.reporting.paper import PAPER_CLASSES
+from fillsense.reporting.runs import ReportError
 from fillsense.rundir.scan import collect
 from fillsense.strategies.kinds import Unimodal, strategy_of
 from fillsense.utils.compose import compose_config
@@ -233,7 +234,7 @@ def _fake_run(
 
 
 def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
-    from fillsense.apps.report import report
+    from fillsense.reporting.sweep import report
 
     sweep = tmp_path / "sweep"
     lifts = {  # majority right, majority wrong, a tie (wrong)
@@ -321,7 +322,7 @@ def test_report_groups_by_what_differs_and_shows_both_protocols(tmp_path):
 
 
 def test_report_of_one_protocol_says_which(tmp_path):
-    from fillsense.apps.report import report
+    from fillsense.reporting.sweep import report
 
     for seed in (0, 1):
         _fake_run(tmp_path, f"r{seed}", "tactile", seed, 0.5, "recording", {"r1": (A, [A])})
@@ -337,7 +338,7 @@ def test_report_of_one_protocol_says_which(tmp_path):
 def test_a_report_pools_another_sweeps_runs_beside_its_own(tmp_path):
     """experiment=unseen's containers held out beside make demo's two protocols: one
     headline, three protocols, the gaps between them; the other sweep's runs named by path."""
-    from fillsense.apps.report import report
+    from fillsense.reporting.sweep import report
 
     demo, unseen = tmp_path / "demo", tmp_path / "unseen"
     lift = {"r1": (A, [A])}
@@ -406,7 +407,7 @@ def _timed_rows(lifts: dict[str, tuple[str, list[tuple[float, str, float]]]]) ->
 
 
 def test_anytime_accuracy_reads_only_each_lifts_first_seconds():
-    from fillsense.apps.report import anytime_accuracy
+    from fillsense.reporting.lifts import anytime_accuracy
 
     rows = _timed_rows(
         {
@@ -503,7 +504,8 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
     """The report sums the runs' confusion matrices and undecided counts: 50 right, 10 wrong,
     40 undecided over two runs shows 0.50 on the diagonal. Runs older than the per-class
     undecided counts get the decided samples only, and the title says so."""
-    import fillsense.apps.report as report_module
+    import fillsense.reporting.figures as figures_module
+    from fillsense.reporting.sweep import report
     from fillsense.utils.plots import confusion_figure
 
     drawn = {}
@@ -512,7 +514,7 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
         drawn[title.split(",")[0]] = fig = confusion_figure(cm, class_names, title, **kw)
         return fig
 
-    monkeypatch.setattr(report_module, "confusion_figure", keep)
+    monkeypatch.setattr(figures_module, "confusion_figure", keep)
     monkeypatch.setattr("matplotlib.pyplot.close", lambda fig: None)
     names = NAMES
     for seed, (right, wrong, und) in enumerate([(30, 5, 25), (20, 5, 15)]):
@@ -525,13 +527,13 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
             if per_class:
                 m["undecided_by_class"] = [und] + [0] * (len(names) - 1)
             (d / "metrics.json").write_text(json.dumps(m))
-    report_module.report(tmp_path / "new", plots=True)
+    report(tmp_path / "new", plots=True)
     columns, shares = _drawn_confusion(drawn["hard_vote"])
     assert columns == [*names, "undecided"]
     assert shares[0, [0, 1, len(names)]].tolist() == pytest.approx([0.5, 0.1, 0.4])
     assert (tmp_path / "new" / "confusion_hard_vote.png").stat().st_size > 1000
     drawn.clear()
-    report_module.report(tmp_path / "old", plots=True)
+    report(tmp_path / "old", plots=True)
     fig = drawn["hard_vote"]
     columns, shares = _drawn_confusion(fig)
     assert columns == names and shares[0, 0] == pytest.approx(50 / 60)
@@ -544,7 +546,10 @@ def test_per_class_png_is_a_heatmap_of_strategy_by_class_per_protocol(tmp_path):
     and written with its mean accuracy, "n/a" where a class has no validation sample."""
     from matplotlib import pyplot as plt
 
-    from fillsense.apps.report import PAPER, per_class_figure, report, summarise
+    from fillsense.reporting.figures import per_class_figure
+    from fillsense.reporting.groups import summarise
+    from fillsense.reporting.paper import PAPER
+    from fillsense.reporting.sweep import report
 
     strategies = list(PAPER)
     for i, strategy in enumerate(strategies):
@@ -703,8 +708,8 @@ def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
     import csv
     from collections import defaultdict
 
-    from fillsense.apps.report import report
     from fillsense.apps.train import run
+    from fillsense.reporting.sweep import report
     from fillsense.verdicts import lift_verdicts
 
     # the jobs of such a sweep, run in this process (the sweep's launchers and isolation have

@@ -5,11 +5,13 @@ cache key all follow."""
 from __future__ import annotations
 
 import dataclasses
+import pkgutil
 import subprocess
 import sys
 
 from hydra import compose, initialize_config_dir
 
+import fillsense.reporting
 from fillsense.apps.train import config_content, config_hash
 from fillsense.ingest import IngestSettings, ingest_settings, parse_data_config
 from fillsense.rundir.keys import (
@@ -23,14 +25,22 @@ from fillsense.utils.paths import CONF_DIR
 
 
 def test_the_scan_and_the_report_import_no_torch():
-    """A sweep copied off a cluster is scanned and reported where no torch is installed."""
+    """A sweep copied off a cluster is scanned and reported where no torch is installed:
+    every module of the reporting package, and its command line."""
+    reporting = sorted(
+        f"fillsense.reporting.{m.name}" for m in pkgutil.iter_modules(fillsense.reporting.__path__)
+    )
+    assert len(reporting) >= 8
+    heavy = "sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning'))"
     code = (
         "import sys, fillsense.rundir.scan, fillsense.rundir.files, fillsense.rundir.keys, "
-        "fillsense.apps.report; "
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning')))"
+        + ", ".join(reporting)
+        + f"; print({heavy}, sorted(m for m in sys.modules if m.startswith('fillsense.apps')))"
+        + f"; import fillsense.apps.report; print({heavy})"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout
+    # the library imports no app: the command line is above it
+    assert out.stdout.split("\n")[:2] == ["[] []", "[]"], out.stdout
 
 
 def test_what_changes_no_result_is_one_list():
@@ -66,17 +76,19 @@ def test_what_changes_no_result_is_one_list():
 def test_the_papers_figure_is_beside_the_config_it_was_measured_under():
     """Mid fusion's figure is of in-sample stacking: ``stacking.method``, or an older run's
     ``strategy.stacking``."""
-    from fillsense.apps.report import PAPER, PAPER_CLASSES, PAPER_SENSES, _paper
+    from fillsense.reporting.paper import PAPER, PAPER_CLASSES, PAPER_SENSES, paper_figure
 
     def paper(flat: dict):
-        return _paper("mid_fusion", list(PAPER_SENSES), flat, list(PAPER_CLASSES))
+        return paper_figure("mid_fusion", list(PAPER_SENSES), flat, list(PAPER_CLASSES))
 
     figure = PAPER["mid_fusion"]["figure"]
     assert paper({"stacking.method": "in_sample"}) == figure
     assert paper({"strategy.stacking": "in_sample"}) == figure  # an older run's name
     assert paper({"stacking.method": "cross_fit", "strategy.stacking": "in_sample"}) is None
     assert paper({"stacking.method": "cross_fit"}) is None and paper({}) is None
-    assert _paper("tactile", ["tactile"], {}, list(PAPER_CLASSES)) == PAPER["tactile"]["figure"]
+    assert (
+        paper_figure("tactile", ["tactile"], {}, list(PAPER_CLASSES)) == PAPER["tactile"]["figure"]
+    )
 
 
 def test_a_run_older_than_a_key_pools_with_new_runs_of_its_default():

@@ -19,7 +19,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from conftest import run_cli
-from fillsense.apps.report import PAPER_CLASSES
+from fillsense.reporting.paper import PAPER_CLASSES
 from fillsense.simulate.camera import FisheyeCamera
 from fillsense.simulate.containers import instances_of
 from fillsense.simulate.dataset import (

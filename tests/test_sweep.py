@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import TINY_TRAINING, run_cli
-from fillsense.apps.report import report
+from fillsense.reporting.sweep import report
 from fillsense.rundir.scan import collect
 
 
@@ -100,7 +100,7 @@ def test_report_of_an_empty_sweep_is_a_clear_error(tmp_path: Path):
 
 @pytest.mark.parametrize("paper_classes", [True, False])
 def test_report_numbers_are_the_runs_means(tmp_path: Path, paper_classes: bool):
-    from fillsense.apps.report import PAPER_CLASSES
+    from fillsense.reporting.paper import PAPER_CLASSES
 
     names = sorted(PAPER_CLASSES) if paper_classes else ["a", "b"]
     for i, (strategy, acc) in enumerate([("tactile", 0.5), ("tactile", 0.7), ("soft_vote", 0.9)]):

@@ -130,7 +130,7 @@ def test_without_a_gru_the_scores_are_the_accumulated_evidence_alone():
 
 
 def test_the_report_takes_a_sequential_runs_verdict_at_the_last_sample_seen():
-    from fillsense.apps.report import anytime_accuracy
+    from fillsense.reporting.lifts import anytime_accuracy
 
     def row(rec, t_s, pred, label="full"):
         return {"recording": rec, "stamp_ns": str(int(t_s * 1e9)), "pred": pred, "label": label}
@@ -443,8 +443,8 @@ def test_a_temporal_run_is_predicted_reported_and_corrupted_like_the_rest(
     tiny_cache_cfg, tiny_dataset, tmp_path, strategy
 ):
     from fillsense.apps.predict import predict
-    from fillsense.apps.report import report
     from fillsense.apps.robustness import evaluate_run
+    from fillsense.reporting.sweep import report
     from fillsense.rundir.load import load_run
 
     sweep = tmp_path / "sweep"

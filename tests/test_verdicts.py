@@ -140,7 +140,8 @@ def _report_verdicts(case: Case, names: list[str], tmp_path: Path) -> dict[str, 
     with that class as its label in a run's predictions.csv (the columns a run writes, no
     ``prob_`` columns for a strategy without probabilities), the report counts right; None
     where it counts every label wrong."""
-    from fillsense.apps.report import anytime_accuracy, lift_accuracy, predictions
+    from fillsense.reporting.lifts import anytime_accuracy, lift_accuracy
+    from fillsense.reporting.runs import predictions
 
     preds, probs = case.script(7, len(names))
     right: dict[str, list[int]] = {}

@@ -1,0 +1,55 @@
+"""The runs a report reads: the finished, failed and missing runs of its sweeps (found by
+``fillsense.rundir.scan``), each run's predictions.csv and the recordings its cache left out."""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from fillsense.rundir import files
+from fillsense.rundir.files import RunDirError
+from fillsense.rundir.scan import collect, missing_runs
+
+
+class ReportError(RunDirError):
+    pass
+
+
+def predictions(run: dict) -> list[dict[str, str]] | None:
+    """A run's predictions.csv rows (None without the file), read once per run: the lift
+    accuracy and the lift-wise calibration both read them."""
+    if "predictions" not in run:
+        path = Path(run.get("path", run["run_dir"])) / files.PREDICTIONS
+        if path.exists():
+            with open(path, newline="") as f:
+                run["predictions"] = list(csv.DictReader(f))
+        else:
+            run["predictions"] = None
+    return run["predictions"]
+
+
+def pooled_runs(sweep: Path, pooled: Sequence[Path]):
+    """The finished, failed and missing runs of ``sweep`` and of each ``pooled`` sweep, their
+    run directories relative to ``sweep``."""
+    runs, failed, missing = [], [], []
+    for d in [sweep, *pooled]:
+        if not d.is_dir():
+            raise ReportError(f"{d}: no such sweep directory")
+        done, bad = collect(d)
+        rel = Path(os.path.relpath(d, sweep))
+        # the draw seed keeps the run's name in its own sweep: pooling changes no verdict
+        runs += [m | {"run_dir": str(rel / m["run_dir"]), "own_dir": m["run_dir"]} for m in done]
+        failed += [f | {"run_dir": str(rel / f["run_dir"])} for f in bad]
+        missing += [str(rel / m) for m in missing_runs(d)]
+    return runs, failed, missing
+
+
+def skipped_recordings(runs: list[dict]) -> dict[str, tuple[int, str]]:
+    """The bad recordings the runs' caches left out: recording -> (runs, error)."""
+    out: dict[str, tuple[int, str]] = {}
+    for m in runs:
+        for rec, error in (m.get("skipped_recordings") or {}).items():
+            out[rec] = (out.get(rec, (0, error))[0] + 1, error)
+    return dict(sorted(out.items()))

@@ -1,0 +1,129 @@
+"""A sweep's report: its runs read and grouped, report.md, table.csv, per_class.csv,
+calibration.csv, calibration_runs.csv and the figures written into the sweep, and the text
+summary the command line prints."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from fillsense.reporting.calibration import (
+    calibration_md,
+    calibration_summary,
+    write_calibration_csv,
+    write_calibration_runs_csv,
+)
+from fillsense.reporting.figures import group_plots, reliability_plots
+from fillsense.reporting.groups import summarise
+from fillsense.reporting.runs import ReportError, pooled_runs, skipped_recordings
+from fillsense.reporting.tables import (
+    anytime_table,
+    fold_table,
+    headline,
+    md_table,
+    per_class_md,
+    tag,
+    text_table,
+    write_per_class_csv,
+    write_table_csv,
+)
+from fillsense.rundir.scan import SPLIT_KEY
+from fillsense.utils.atomic import write_text
+
+
+def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
+    """Write ``sweep``'s report (report.md, the CSVs, the figures) into ``sweep`` and return
+    its text summary. ``pooled``: other sweeps whose runs join the tables (make demo's two
+    protocols beside ``experiment=unseen``'s containers held out)."""
+    runs, failed, missing = pooled_runs(Path(sweep), [Path(p) for p in pooled])
+    if not runs:
+        raise ReportError(
+            f"{sweep}: no finished run (no metrics.json below it)"
+            + (f"; {len(failed)} failed runs" if failed else "")
+            + (f"; {len(missing)} runs without a result or failure marker" if missing else "")
+        )
+    rows, grouping = summarise(runs)
+    names = rows[0]["class_names"]
+    several = len(grouping["splits"]) > 1
+    header, body = headline(rows, grouping)
+    table = text_table(header, body)
+    write_table_csv(sweep / "table.csv", rows)
+    write_per_class_csv(sweep / "per_class.csv", rows, names)
+    images = group_plots(sweep, rows, several) if plots else []
+    calibrated = calibration_summary(runs)
+    write_calibration_csv(sweep / "calibration.csv", calibrated)
+    write_calibration_runs_csv(sweep / "calibration_runs.csv", calibrated)
+    images += reliability_plots(sweep, calibrated) if plots else []
+    keys = [k for k in grouping["keys"] if k != SPLIT_KEY]
+    grouped = (
+        "Runs are grouped by strategy"
+        + (", senses" if grouping["vary_modalities"] else "")
+        + ", split"
+        + (
+            " and what else differs between their configs: " + ", ".join(f"`{k}`" for k in keys)
+            if keys
+            else "; nothing else differs between their configs"
+        )
+        + ". Seeds are pooled (mean ± std over runs; keys that follow the seed one-to-one, "
+        "such as `data.seed`, with them); a seed is counted once per group."
+    )
+    warnings = [
+        f"duplicate: `{a}` is the same config and seed as `{b}`: counted once"
+        for a, b in grouping["duplicates"]
+    ]
+    warnings += [
+        f"{tag(r, several)}: no validation sample of {c} in {n} of {r['n_runs']} runs: "
+        "left out of that class's mean"
+        for r in rows
+        for c, n in r["absent"].items()
+    ]
+    md = [
+        f"# Sweep report: {sweep.name}"
+        + "".join(f" + {Path(p).name}" for p in pooled)
+        + (" (runs pooled)" if pooled else ""),
+        "",
+        f"{len(runs)} finished runs, {len(failed)} failed, {len(missing)} missing.",
+        "",
+        grouped,
+        "",
+        "## Validation accuracy by protocol (mean ± std over runs, runs in brackets)",
+        "",
+        "`split=sample` is the paper's protocol (a random 80:20 split over samples: frames of "
+        "one lift on both sides); `split=recording` holds whole lifts out. The leakage gap is "
+        "what a net gains from having seen other frames of the validation lifts. Per lift: "
+        "the share of held-out lifts whose samples' majority vote is right (the rule of "
+        "the anytime table below, the robot's and predict's too; a temporal "
+        "strategy's: its own verdict at each lift's last sample; its per-sample accuracy is "
+        "that of its verdicts so far, at every sample of the lift). The paper's "
+        "Table 1 was measured under its protocol, with its method (mid fusion: in-sample "
+        "stacking).",
+        "",
+        *md_table(header, body),
+        "",
+        *fold_table(rows, several),
+        *anytime_table(rows, several),
+        *per_class_md(rows, names),
+    ]
+    und = [r for r in rows if r["undecided"] is not None]
+    if und:
+        md += ["", "## Undecided (a hard vote's ties, counted as wrong)", ""]
+        md += [f"- {tag(r, True)}: {r['undecided']:.1f} % of samples" for r in und]
+    md += calibration_md(calibrated)
+    if warnings:
+        md += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
+    skipped = skipped_recordings(runs)
+    if skipped:
+        md += ["", "## Recordings left out (bad, `data.on_bad_recording=skip`)", ""]
+        md += [f"- `{rec}` ({n} runs): {error}" for rec, (n, error) in skipped.items()]
+    md += ["", "## Failed runs", ""]
+    md += [f"- `{f['run_dir']}`: {f['error']}" for f in failed] or ["none"]
+    md += ["", "## Missing runs (no metrics.json, no FAILED.txt: killed, or still running)", ""]
+    md += [f"- `{d}`" for d in missing] or ["none"]
+    if images:
+        md += ["", "## Figures", ""] + [f"![{i}]({i})" for i in images]
+    write_text(sweep / "report.md", "\n".join(md) + "\n")
+    notes = [f"WARNING {w}" for w in warnings]
+    notes += [f"LEFT OUT {rec} ({n} runs): {error}" for rec, (n, error) in skipped.items()]
+    notes += [f"FAILED {f['run_dir']}: {f['error']}" for f in failed]
+    notes += [f"MISSING {d}: no metrics.json and no FAILED.txt" for d in missing]
+    return "\n".join([grouped, "", table, *notes])

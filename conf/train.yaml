@@ -38,7 +38,7 @@ hydra:
   callbacks:
     # a multirun with a failed, killed or missing job exits 1 with one summary, after all ran
     sweep_outcome:
-      _target_: fillsense.apps.sweep_outcome.SweepOutcome
+      _target_: fillsense.rundir.sweep_outcome.SweepOutcome
   run:
     dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S-%f}
   sweep:

@@ -183,7 +183,7 @@ def test_the_books_small_ablation_sweeps_what_it_says():
 
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    from fillsense.apps.sweep_outcome import planned_jobs
+    from fillsense.rundir.sweep_outcome import planned_jobs
 
     book = (CONF_DIR.parent / "docs" / "sweeps.md").read_text()
     block = re.search(r"### A small ablation.*?```bash\n(.*?)```", book, re.S)[1]

@@ -264,7 +264,7 @@ def test_a_basic_sweep_with_a_failing_job_fails_after_the_others_ran(
 def test_a_sweep_counts_a_killed_and_a_missing_job(tmp_path: Path):
     """Jobs the record saw start and never end (their process killed with no marker) and
     jobs the sweeper planned that never started are failures too."""
-    from fillsense.apps.sweep_outcome import outcomes
+    from fillsense.rundir.sweep_outcome import outcomes
 
     done, killed = tmp_path / "a", tmp_path / "b"
     done.mkdir()

@@ -44,7 +44,7 @@ LAST_CHECKPOINT = f"{CHECKPOINTS}/{LAST}"
 # A run that failed: the error and traceback. A sweep job's failure stays beside its config.
 FAILURE_MARKER = "FAILED.txt"
 HYDRA = ".hydra"  # a folder: Hydra's record of a job (its config and overrides)
-# A sweep folder's own: each job's start and end (apps/sweep_outcome.py), and the summary of
+# A sweep folder's own: each job's start and end (rundir/sweep_outcome.py), and the summary of
 # the jobs that did not finish, written where the sweep failed.
 SWEEP_JOBS = ".jobs"  # a folder: <job number>.json
 SWEEP_FAILURES = "failed_jobs.txt"

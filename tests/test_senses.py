@@ -378,8 +378,8 @@ def test_four_senses_through_every_strategy_predict_robustness_and_the_report(ar
 
 
 def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monkeypatch):
-    """A camera's statistics come from a draw of its own (a seed from its name and the
-    cache), not from a generator shared in the order the cameras load; and they are part of
+    """A camera's statistics come from a draw of its own (a seed from its name and the run
+    seed), not from a generator shared in the order the cameras load; and they are part of
     its net's store key, so a net never meets inputs normalised otherwise than in training."""
     from fillsense.data import datamodule
     from fillsense.data.datamodule import FillDataModule

@@ -324,10 +324,13 @@ class FillDataModule(L.LightningDataModule):
         return norm
 
     def _normalisation_rng(self, sense: str) -> np.random.Generator:
-        """The generator of a camera's draw, seeded by its name, the cache and the seed: one
-        generator shared in load order would give a camera other statistics when another
-        camera loads too. A digest, not ``hash()``, which Python salts per process."""
-        digest = json_digest({"normalisation": sense, "cache": self.meta["key"], "seed": self.seed})
+        """The generator of a camera's draw, seeded by its name and the seed: one generator
+        shared in load order would give a camera other statistics when another camera loads
+        too. Not by the cache key: the same recordings under another content hash or other
+        ingest rules draw alike (seeds come from settings, never from the data's bytes:
+        ``strategies.unimodal.seed_material``). A digest, not ``hash()``, which Python salts
+        per process."""
+        digest = json_digest({"normalisation": sense, "seed": self.seed})
         return np.random.default_rng(int(digest[:16], 16))
 
     def normalisation_digest(self, sense: str) -> str:

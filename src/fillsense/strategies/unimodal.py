@@ -40,6 +40,10 @@ from fillsense.strategies.store import ModelStore, store_key, versioned
 
 log = logging.getLogger(__name__)
 
+# The split's own fields (``dm.split_info()``) in a net's material: which rows it trains on
+# follows from them and the cache
+SPLIT_FIELDS = ("method", "seed", "val_fraction", "group", "folds", "fold")
+
 
 def seeded(seed: int, channels_last: bool, make: Callable[[], nn.Module]) -> nn.Module:
     """``make()`` with every RNG seeded first, its convolutions channels-last where the run
@@ -58,6 +62,32 @@ def base_net(net: nn.Module) -> nn.Module:
 
 def _seed_for(key: str) -> int:
     return int(key[:8], 16) % (2**31)
+
+
+# What a net's material holds of its data rather than of its settings: the cache's key and
+# the rows' digest (and a fold net's as_selected_for, the whole split's net's store key).
+DATA_MATERIAL = ("cache", "rows")
+
+
+def seed_material(material: dict) -> dict:
+    """The part of a net's store material (``UnimodalTraining.material``) that seeds it: the
+    run seed, the sense, the split's fields, the fold, the recipe's net config, precision,
+    the selection's plan and, for a fold net trained as the whole split's net was selected,
+    the settings it trains by (epochs, architecture, optimizer, fallback). Never what holds
+    the data: the cache key (a hash of the files' bytes and the ingest rules), the rows or
+    the whole net's store key (which holds both). The store key keeps them, so a net is never
+    reused on other data; but the same recordings ingested otherwise (another content hash,
+    another topic in the bags, the causal rules, other row counts) start every net from the
+    same weights and draw the same inner folds, and two caches compare run for run. The
+    selected temperature is left out too: a float fitted on the data, it scales the logits
+    after training and changes no weight."""
+    seed = {k: v for k, v in material.items() if k not in DATA_MATERIAL}
+    if "as_selected_for" in seed:
+        drop = ("net", "temperature")
+        seed["as_selected_for"] = {
+            k: v for k, v in seed["as_selected_for"].items() if k not in drop
+        }
+    return seed
 
 
 def predict_probs(net: nn.Module, sense: str, dm: FillDataModule, rows: np.ndarray) -> torch.Tensor:
@@ -147,7 +177,7 @@ class UnimodalTraining:
         dm = self.dm
         material = {
             "cache": dm.meta["key"],
-            "split": {k: dm.split_info()[k] for k in ("method", "seed", "val_fraction")},
+            "split": {k: dm.split_info()[k] for k in SPLIT_FIELDS},
             "seed": int(self.cfg.seed),
             "modality": self.sense,
             "fold": fold,
@@ -213,8 +243,9 @@ class UnimodalTraining:
                 "fallback": chosen.get("fallback"),
             }
             material["as_selected_for"] = {"net": whole, **fixed}
-        # the net's seed comes from what its weights depend on; the key adds the code's version
-        seed = _seed_for(store_key(material))
+        # the net's seed comes from its settings, not its data (seed_material); the key holds
+        # both, and adds the code's version and the normalisation
+        seed = _seed_for(store_key(seed_material(material)))
         material = self._keyed(material)
         key = store_key(material)
         if cfg.get("reuse_only") and not store.path(key).exists():

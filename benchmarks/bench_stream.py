@@ -41,7 +41,7 @@ STRATEGIES = (
 
 def _train(dataset: Path, work: Path, size: int, strategy: str) -> Path:
     from fillsense.apps.train import run
-    from fillsense.strategies.kinds import strategy_of
+    from fillsense.strategies.config import strategy_of
     from fillsense.utils.compose import compose_config
 
     overrides = [

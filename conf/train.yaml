@@ -49,5 +49,5 @@ hydra:
     config:
       override_dirname:
         # the overrides left out of a job's directory name (they change no result):
-        # fillsense/rundir/keys.py's DIRNAME_EXCLUDES, the one list of what changes none
+        # fillsense/formats/inert_keys.py's DIRNAME_EXCLUDES, the one list of what changes none
         exclude_keys: ${fillsense.dirname_excludes:}

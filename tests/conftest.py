@@ -135,7 +135,7 @@ TINY_TRAINING = [
 def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | None = None):
     """The train config composed through Hydra, pointed at the tiny cache and shrunk: the
     epochs of a strategy that trains (its kind says), two folds where it stacks."""
-    from fillsense.strategies.kinds import strategy_of
+    from fillsense.strategies.config import strategy_of
 
     extra = extra or []
     overrides = [

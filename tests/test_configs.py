@@ -10,7 +10,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fillsense.strategies.kinds import strategy_of
+from fillsense.strategies.config import strategy_of
 from fillsense.utils.compose import compose_config
 from fillsense.utils.paths import CONF_DIR
 
@@ -124,8 +124,8 @@ def test_a_strategy_config_is_strict_and_the_old_stacking_keys_are_aliases(caplo
     ignored); mid fusion's old stacking keys still work, read as the stacking group's."""
     import pytest
 
+    from fillsense.strategies.config import with_aliases
     from fillsense.strategies.errors import StrategyError
-    from fillsense.strategies.kinds import with_aliases
     from fillsense.strategies.stacking import Stacking
 
     cfg = compose_config("train", ["strategy=soft_vote", "+strategy.rules=hard"])
@@ -137,7 +137,7 @@ def test_a_strategy_config_is_strict_and_the_old_stacking_keys_are_aliases(caplo
     old = compose_config(
         "train", ["strategy=mid_fusion", "strategy.stacking=in_sample", "strategy.folds=3"]
     )
-    with caplog.at_level("WARNING", logger="fillsense.strategies.kinds"):
+    with caplog.at_level("WARNING", logger="fillsense.strategies.config"):
         new = with_aliases(old)
     assert Stacking.of(new) == Stacking("in_sample", 3, "full")
     assert "strategy.stacking is the old name of stacking.method" in caplog.text

@@ -17,7 +17,8 @@ from fillsense.apps.train import run
 from fillsense.reporting.paper import PAPER_CLASSES
 from fillsense.reporting.runs import ReportError
 from fillsense.rundir.scan import collect
-from fillsense.strategies.kinds import Unimodal, strategy_of
+from fillsense.strategies.config import strategy_of
+from fillsense.strategies.kinds import Unimodal
 from fillsense.utils.compose import compose_config
 
 
@@ -201,10 +202,12 @@ def _fake_run(
     d = sweep / name
     (d / ".hydra").mkdir(parents=True)
     mods = ["tactile"] if strategy == "tactile" else ["proprio", "tactile", "vision"]
+    method, _, group = split.partition("=")  # a split's name (group=<column>), as train's
     flat = {
         "seed": seed,
         "data.seed": seed,
-        "data.split.method": split,
+        "data.split.method": method,
+        "data.split.group": group or None,
         "data.preprocess.image_size": 64,
         "strategy.name": strategy,
         **config,
@@ -538,6 +541,47 @@ def test_the_reports_hard_vote_confusion_has_an_undecided_column(tmp_path, monke
     columns, shares = _drawn_confusion(fig)
     assert columns == names and shares[0, 0] == pytest.approx(50 / 60)
     assert "undecided not counted per class" in fig.axes[0].get_title()
+
+
+def test_a_split_is_read_from_its_fields_and_an_old_runs_from_its_name(tmp_path):
+    """The report names a split by metrics.json's fields (its config's method and group, its
+    folds), never by parsing the split's name; a run older than the config in metrics.json
+    holds only the name (sample, recording, group=<column>), the one thing read from it."""
+    from fillsense.reporting.protocols import protocol, unseen
+    from fillsense.reporting.sweep import report
+    from fillsense.rundir.scan import RunSplit, run_split
+
+    config = {"data.split.method": "group", "data.split.group": "instance"}
+    new = {"split": "group=instance", "folds": 3, "config": config}
+    old = {"split": "group=instance", "folds": 3}
+    assert run_split(new) == run_split(old) == RunSplit("group", "instance", 3)
+    assert run_split({**new, "split": "recording"}) == RunSplit("group", "instance", 3)
+    assert run_split({"split": "recording"}) == RunSplit("recording")
+    assert RunSplit("group", "instance", 3).name == "group=instance, 3 folds"
+    assert protocol(RunSplit("group", "instance", 3)) == (
+        "whole instances held out (split=group, group=instance), 3 folds"
+    )
+    assert unseen(RunSplit("group", "instance")) and not unseen(RunSplit("group", "recording"))
+    # a sweep of old runs reports as the same sweep of new ones
+    lift, folds = {"r1": (A, [A])}, {"data.split.folds": 3, "data.split.fold": 0}
+    for sweep in ("new", "old"):
+        for seed in (0, 1):
+            _fake_run(tmp_path / sweep, f"s{seed}", "tactile", seed, 0.8)
+            _fake_run(tmp_path / sweep, f"r{seed}", "tactile", seed, 0.6, "recording", lift)
+            _fake_run(
+                tmp_path / sweep, f"g{seed}", "tactile", seed, 0.4, "group=instance", lift, **folds
+            )
+        for path in (tmp_path / sweep).glob("*/metrics.json"):
+            m = json.loads(path.read_text())
+            if path.parent.name.startswith("g"):
+                m.update(folds=3, fold=0, lifts_held_out=True)
+            if sweep == "old":
+                del m["config"]
+            path.write_text(json.dumps(m))
+    texts = [report(tmp_path / sweep, plots=False) for sweep in ("new", "old")]
+    assert texts[0] == texts[1]
+    assert "whole instances held out (split=group, group=instance), 3 folds" in texts[0]
+    assert "unseen gap (recording - group=instance, 3 folds)" in texts[0]
 
 
 def test_per_class_png_is_a_heatmap_of_strategy_by_class_per_protocol(tmp_path):

@@ -11,29 +11,32 @@ import sys
 
 from hydra import compose, initialize_config_dir
 
+import fillsense.formats
 import fillsense.reporting
 from fillsense.apps.train import config_content, config_hash
-from fillsense.ingest import IngestSettings, ingest_settings, parse_data_config
-from fillsense.rundir.keys import (
+from fillsense.formats.inert_keys import (
     DIRNAME_EXCLUDES,
     INGEST_ONLY_KEYS,
     NET_KEY_IGNORES,
     RUN_ONLY_KEYS,
 )
+from fillsense.ingest import IngestSettings, ingest_settings, parse_data_config
 from fillsense.utils.compose import compose_config, data_config
 from fillsense.utils.paths import CONF_DIR
 
 
 def test_the_scan_and_the_report_import_no_torch():
     """A sweep copied off a cluster is scanned and reported where no torch is installed:
-    every module of the reporting package, and its command line."""
+    every module of the reporting package and of the formats, and its command line."""
     reporting = sorted(
-        f"fillsense.reporting.{m.name}" for m in pkgutil.iter_modules(fillsense.reporting.__path__)
+        f"{package.__name__}.{m.name}"
+        for package in (fillsense.reporting, fillsense.formats)
+        for m in pkgutil.iter_modules(package.__path__)
     )
-    assert len(reporting) >= 8
+    assert len(reporting) >= 13
     heavy = "sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning'))"
     code = (
-        "import sys, fillsense.rundir.scan, fillsense.rundir.files, fillsense.rundir.keys, "
+        "import sys, fillsense.rundir.scan, "
         + ", ".join(reporting)
         + f"; print({heavy}, sorted(m for m in sys.modules if m.startswith('fillsense.apps')))"
         + f"; import fillsense.apps.report; print({heavy})"
@@ -105,3 +108,25 @@ def test_a_run_older_than_a_key_pools_with_new_runs_of_its_default():
         "old": "strategy.sense_dropout=0.0",
         "other": "strategy.sense_dropout=0.3",
     }
+
+
+def test_the_old_config_keys_are_one_table_that_both_readers_follow():
+    """Each old key of ``formats.legacy_keys`` is read as its new one alike by a command line
+    or a run's saved config (``strategies.config.with_aliases``) and by the scan of an old
+    run's metrics.json (``rundir.scan.config_value``): the two once mapped 3 and 2 keys."""
+    from omegaconf import OmegaConf
+
+    from fillsense.formats.legacy_keys import RENAMED_KEYS, old_names
+    from fillsense.rundir.scan import config_value
+    from fillsense.strategies.config import with_aliases
+
+    values = {"stacking.method": "in_sample", "stacking.folds": 3, "stacking.evaluate_with": "x"}
+    assert set(RENAMED_KEYS.values()) == set(values)
+    overrides = [f"{old}={values[new]}" for old, new in RENAMED_KEYS.items()]
+    read = with_aliases(compose_config("train", ["strategy=mid_fusion", *overrides]))
+    for old, new in RENAMED_KEYS.items():
+        assert OmegaConf.select(read, new) == values[new], new
+        assert old.removeprefix("strategy.") not in read.strategy
+        assert old_names(new) == (old,)
+        assert config_value({old: values[new]}, new) == values[new]  # an old run's
+        assert config_value({old: "old", new: values[new]}, new) == values[new]

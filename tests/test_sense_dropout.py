@@ -11,17 +11,16 @@ from torch import nn
 
 from conftest import train_config
 from fillsense.apps.train import run
+from fillsense.formats.batch_keys import LIFT_KEY, present_key
 from fillsense.nets import build_mlp, build_sensor_fusion
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
-    LIFT_KEY,
     MidFusionInference,
     SensorFusionInference,
     VoteInference,
     drop_senses,
     keep_mask,
     paired,
-    present_key,
 )
 from fillsense.strategies.modules import Classifier, MidFusionModule, SensorFusionModule
 from fillsense.strategies.voting import VOTE_RULES

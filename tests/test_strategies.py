@@ -16,8 +16,8 @@ from omegaconf import OmegaConf
 from conftest import event_writers, run_cli, train_config
 from fillsense.apps.train import run
 from fillsense.rundir.scan import strategy_order
+from fillsense.strategies.config import strategy_of
 from fillsense.strategies.errors import StrategyError
-from fillsense.strategies.kinds import strategy_of
 from fillsense.strategies.voting import UNDECIDED, hard_vote, soft_vote
 from fillsense.utils.paths import CONF_DIR
 

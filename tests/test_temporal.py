@@ -17,15 +17,14 @@ import knownanswer
 from conftest import known_answer_config, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
+from fillsense.formats.batch_keys import LIFT_KEY, present_key
+from fillsense.formats.run_files import FINAL_CHECKPOINT
 from fillsense.nets import build_temporal_fusion
-from fillsense.rundir.files import FINAL_CHECKPOINT
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
-    LIFT_KEY,
     SensorFusionInference,
     TemporalInference,
     drop_senses,
-    present_key,
 )
 from fillsense.strategies.modules import SensorFusionModule, TemporalModule
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -10,13 +9,13 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.formats import cache_files
 from fillsense.utils.paths import CONF_DIR
 
 
 def summary(cache: Path) -> str:
-    meta = json.loads((cache / "meta.json").read_text())
-    with open(cache / "index.csv") as f:
-        labels = Counter(line.split(",")[3] for line in list(f)[1:])
+    meta = cache_files.read_meta(cache)
+    labels = Counter(row[cache_files.COL_LABEL] for row in cache_files.read_index(cache))
     dropped: Counter = Counter()
     for stats in meta["recordings"].values():
         dropped.update(stats["dropped"])

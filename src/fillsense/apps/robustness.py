@@ -21,8 +21,8 @@ from torch.nn import functional as F
 
 from fillsense.data import build_datamodule
 from fillsense.data.normalise import denormalise, normalise
-from fillsense.rundir import files
-from fillsense.rundir.files import RunDirError
+from fillsense.formats import run_files
+from fillsense.formats.run_files import RunDirError
 from fillsense.rundir.load import RunError, TrainedRun, load_run
 from fillsense.rundir.scan import trained_runs, variants
 from fillsense.utils.atomic import atomic_path
@@ -152,7 +152,7 @@ def evaluate_run(run: TrainedRun, modalities: list[str], seed: int = 0) -> list[
 def _runs(paths: list[Path]) -> list[Path]:
     found = [run for p in paths for run in trained_runs(p)]
     if not found:
-        raise RunError(f"no trained run ({files.MODEL}) in {[str(p) for p in paths]}")
+        raise RunError(f"no trained run ({run_files.MODEL}) in {[str(p) for p in paths]}")
     return found
 
 
@@ -161,9 +161,9 @@ def run_variants(paths: list[Path]) -> dict[Path, str]:
     besides strategy, senses and seed, split included), from their metrics.json."""
     ms = []
     for p in paths:
-        if (p / files.METRICS).exists():
+        if (p / run_files.METRICS).exists():
             try:
-                m = files.read_metrics(p)
+                m = run_files.read_metrics(p)
             except RunDirError as e:
                 raise RunError(str(e)) from None
             m["run_dir"] = str(p)

@@ -21,9 +21,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from fillsense.rundir import files
-from fillsense.rundir.files import clear_results, write_failure
-from fillsense.rundir.keys import RUN_ONLY_KEYS
+from fillsense.formats import run_files
+from fillsense.formats.inert_keys import RUN_ONLY_KEYS
+from fillsense.formats.run_files import clear_results, write_failure
 from fillsense.utils.atomic import write_text
 from fillsense.utils.compose import sense_subsets  # noqa: F401  (registers conf/'s resolvers)
 from fillsense.utils.hashing import json_digest
@@ -95,7 +95,7 @@ def save_run_info(
 
     from fillsense import __version__
 
-    OmegaConf.save(cfg, run_dir / files.CONFIG, resolve=True)
+    OmegaConf.save(cfg, run_dir / run_files.CONFIG, resolve=True)
     info = {
         "fillsense_version": __version__,
         "strategy": cfg.strategy.name,
@@ -107,9 +107,9 @@ def save_run_info(
         "data_modalities": list(dm.settings.modalities),
         "unimodal_nets": nets,
     }
-    (run_dir / files.MODEL).write_text(json.dumps(info, indent=1))
+    (run_dir / run_files.MODEL).write_text(json.dumps(info, indent=1))
     np.savez(
-        run_dir / files.NORMALISATION,
+        run_dir / run_files.NORMALISATION,
         **{
             f"{m}_{k}": v
             for m, (mean, std) in dm.norm.items()
@@ -172,8 +172,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     import torch
 
     from fillsense.data import build_datamodule
+    from fillsense.strategies.config import strategy_of, with_aliases
     from fillsense.strategies.errors import StrategyError
-    from fillsense.strategies.kinds import strategy_of, with_aliases
     from fillsense.strategies.metrics import FillMetrics
     from fillsense.strategies.store import ModelStore
 
@@ -188,7 +188,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     dm = build_datamodule(cfg.data, load=modalities)
     dm.prepare_data()
     dm.setup("fit")
-    dm.save_split(run_dir / files.SPLIT)
+    dm.save_split(run_dir / run_files.SPLIT)
     metrics_cb = FillMetrics(
         dm.class_names,
         can_abstain=strategy.can_abstain,
@@ -219,7 +219,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         )
     if strategy.trains:
         # a run killed midway goes on from its last epoch (same run directory, same config)
-        last = run_dir / files.LAST_CHECKPOINT
+        last = run_dir / run_files.LAST_CHECKPOINT
         resume = _resumable(last, stamp)
         if resume:
             log.info("resuming from %s", last)
@@ -254,7 +254,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if trainer.global_rank != 0:
         return {}
     metrics = metrics_cb.write(run_dir, header, dm.index)
-    path = run_dir / files.FINAL_CHECKPOINT
+    path = run_dir / run_files.FINAL_CHECKPOINT
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(module.state_dict(), path)
     if logger:
@@ -290,7 +290,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         logger.finalize("success")
         # Lightning wrote hparams.yaml ({}) when validate ended, and keeps a file it finds
         write_text(
-            Path(logger.log_dir) / files.HPARAMS,
+            Path(logger.log_dir) / run_files.HPARAMS,
             yaml.safe_dump(dict(logger.hparams), sort_keys=False),
         )
     log.info(
@@ -316,7 +316,7 @@ def attempt(cfg: DictConfig, run_dir: Path) -> tuple[dict[str, Any] | None, int]
     except Exception as e:
         # The sweep goes on; the marker tells the report (and the user) what happened. A
         # failed run has no result, even where it got as far as writing one.
-        (run_dir / files.METRICS).unlink(missing_ok=True)
+        (run_dir / run_files.METRICS).unlink(missing_ok=True)
         write_failure(run_dir, traceback.format_exc())
         if isinstance(e, StrategyError | DataConfigError | IngestError):
             print(f"fillsense.train: error: {e}", file=sys.stderr)
@@ -355,7 +355,7 @@ def attempt_isolated(
         message = (
             f"the run's process was killed ({codes[1] if codes else 'exit status unknown'}): "
             "out of memory, or a signal; "
-            f"the same sweep again resumes it from {files.LAST_CHECKPOINT}"
+            f"the same sweep again resumes it from {run_files.LAST_CHECKPOINT}"
         )
         write_failure(run_dir, f"{e}\n{message}\n")
         log.error("%s: %s", run_dir, message)
@@ -388,8 +388,8 @@ def main(cfg: DictConfig) -> float | None:
     verbose = bool(hc.verbose)  # hydra.verbose=true (or a logger's name): details on the console
     quiet_console(verbose, lightning=False)
     started = time.perf_counter()
-    if (run_dir / files.METRICS).exists():
-        previous = files.read_metrics(run_dir)
+    if (run_dir / run_files.METRICS).exists():
+        previous = run_files.read_metrics(run_dir)
         if previous.get("config_hash") == config_hash(cfg):
             # a re-run of the same sweep resumes: finished runs are kept as they are
             log.info("%s has metrics.json of this config: already done, skipped", run_dir)
@@ -405,7 +405,7 @@ def main(cfg: DictConfig) -> float | None:
             run_dir,
         )
         clear_results(run_dir)
-    (run_dir / files.FAILURE_MARKER).unlink(missing_ok=True)
+    (run_dir / run_files.FAILURE_MARKER).unlink(missing_ok=True)
     try:
         cfg.threads = job_threads(cfg.get("threads", "auto"), hc.launcher)
     except ValueError as e:

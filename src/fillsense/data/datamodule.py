@@ -24,6 +24,7 @@ from torch.utils.data import (
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.normalise import normalise
 from fillsense.data.splits import SplitError, SplitTable, Splitter, splitter_class
+from fillsense.formats.batch_keys import LIFT_KEY
 from fillsense.ingest import (
     DataConfig,
     DataConfigError,
@@ -33,7 +34,6 @@ from fillsense.ingest import (
     parse_data_config,
 )
 from fillsense.ingest.cache import read_manifest
-from fillsense.strategies.inference import LIFT_KEY
 from fillsense.utils.atomic import write_text
 from fillsense.utils.hashing import json_digest
 

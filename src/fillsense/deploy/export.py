@@ -1,4 +1,4 @@
-"""Export a trained run's inference path (``paths``) as one ONNX or TorchScript file with a
+"""Export a trained run's inference path (``modules``) as one ONNX or TorchScript file with a
 JSON sidecar that says everything a consumer needs (``SIDECAR``), and run an export back
 (``ExportedModel``: onnxruntime or torch.jit, numpy in and out)."""
 
@@ -17,15 +17,15 @@ from omegaconf import OmegaConf
 
 from fillsense import __version__
 from fillsense.deploy.inputs import resolve_inputs
-from fillsense.deploy.paths import (
+from fillsense.deploy.modules import (
     STATE_MEANING,
     STATE_NAMES,
     FramePath,
     StepPath,
     present_name,
 )
+from fillsense.formats import run_files
 from fillsense.ingest import parse_data_config
-from fillsense.rundir import files
 from fillsense.rundir.load import TrainedRun
 from fillsense.utils.atomic import write_bytes, write_text
 
@@ -138,7 +138,7 @@ def sidecar(
     data = OmegaConf.to_container(run.cfg.data, resolve=True)
     # the consumer brings the boxes: the settings say which cameras need them
     settings = resolve_inputs(run, with_boxes=False).settings
-    metrics = files.read_metrics(run.path) if (run.path / files.METRICS).exists() else {}
+    metrics = run_files.read_metrics(run.path) if (run.path / run_files.METRICS).exists() else {}
     info = {
         "format": fmt,
         "file": FORMATS[fmt],

@@ -39,7 +39,7 @@ class Verdict:
 
 
 class _TorchModel:
-    """A trained run's path (``deploy.paths``) with ``ExportedModel``'s interface."""
+    """A trained run's path (``deploy.modules``) with ``ExportedModel``'s interface."""
 
     def __init__(self, run) -> None:
         self.path, _, _, self.sequential = exportable(run)

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from fillsense.formats.inert_keys import INGEST_ONLY_KEYS
 from fillsense.ingest.data_config import (
     DataConfig,
     DataConfigError,
@@ -15,7 +16,6 @@ from fillsense.ingest.data_config import (
     VectorStream,
 )
 from fillsense.ingest.fields import Source
-from fillsense.rundir.keys import INGEST_ONLY_KEYS
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ class IngestSettings:
 
     def fingerprint(self) -> dict[str, Any]:
         """Everything that changes what ingestion produces (not where, not how fast: the
-        settings of ``rundir.keys.INGEST_ONLY_KEYS`` are left out)."""
+        settings of ``formats.inert_keys.INGEST_ONLY_KEYS`` are left out)."""
         d = asdict(self)
         for k in INGEST_ONLY_KEYS:
             d.pop(k)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from fillsense.formats.run_files import COL_CONFIDENCE, COL_LABEL, COL_PRED, COL_RECORDING
 from fillsense.reporting.runs import predictions
 from fillsense.rundir.scan import group_runs
 from fillsense.utils.atomic import atomic_path
@@ -32,12 +33,12 @@ def lift_confidences(rows: list[dict[str, str]] | None) -> dict[str, np.ndarray]
     """Each validation sample's confidence (the strategy's probability of its prediction),
     correctness and lift, from predictions.csv's rows; None where the run wrote no
     confidences (a hard vote, or a run older than the column)."""
-    if not rows or not rows[0].get("confidence"):
+    if not rows or not rows[0].get(COL_CONFIDENCE):
         return None
     return {
-        "confidence": np.array([float(r["confidence"]) for r in rows]),
-        "correct": np.array([r["pred"] == r["label"] for r in rows], float),
-        "lift": np.array([r["recording"] for r in rows]),
+        "confidence": np.array([float(r[COL_CONFIDENCE]) for r in rows]),
+        "correct": np.array([r[COL_PRED] == r[COL_LABEL] for r in rows], float),
+        "lift": np.array([r[COL_RECORDING] for r in rows]),
     }
 
 

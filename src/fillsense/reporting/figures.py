@@ -14,6 +14,7 @@ from fillsense.reporting.calibration import calibration_tag
 from fillsense.reporting.lifts import ANYTIME_S
 from fillsense.reporting.protocols import in_report_order, protocol
 from fillsense.reporting.tables import tag
+from fillsense.rundir.scan import RunSplit
 from fillsense.utils.atomic import atomic_path
 from fillsense.utils.plots import confusion_figure
 
@@ -34,12 +35,12 @@ def anytime_figure(rows: list[dict], several: bool):
     from matplotlib import pyplot as plt
 
     timed = [r for r in rows if r["anytime"]]
-    splits = sorted({r["split"] for r in timed})
+    splits = sorted({r["run_split"] for r in timed}, key=lambda s: s.name)
     fig, axes = plt.subplots(1, len(splits), figsize=(5.5 * len(splits), 4), squeeze=False)
     finite = [t for t in ANYTIME_S if t is not None]
     xs = [*finite, 2 * finite[-1]]  # the whole lift drawn one doubling further on
     for ax, split in zip(axes[0], splits, strict=True):
-        for r in (r for r in timed if r["split"] == split):
+        for r in (r for r in timed if r["run_split"] == split):
             rule = next(k for k in ("own", "log_prob", "majority") if k in r["anytime"])
             curve = r["anytime"][rule]
             label = tag(r, False) + {"own": "", "log_prob": "", "majority": " (majority)"}[rule]
@@ -56,15 +57,15 @@ def anytime_figure(rows: list[dict], several: bool):
     return fig
 
 
-def per_class_grids(rows: list[dict]) -> dict[str, tuple[list[str], np.ndarray]]:
+def per_class_grids(rows: list[dict]) -> dict[RunSplit, tuple[list[str], np.ndarray]]:
     """Per split (in the report's order): the groups' labels (strategy, senses, variant)
     and their mean accuracy per class in %, groups x classes (NaN where a class has no
     validation sample): what per_class.png draws."""
     names = rows[0]["class_names"]
-    splits = in_report_order(r["split"] for r in rows)
+    splits = in_report_order(r["run_split"] for r in rows)
     grids = {}
     for split in splits:
-        mine = [r for r in rows if r["split"] == split]
+        mine = [r for r in rows if r["run_split"] == split]
         values = [
             [np.nan if r["per_class"][c] is None else r["per_class"][c] for c in names]
             for r in mine

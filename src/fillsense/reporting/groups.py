@@ -53,8 +53,9 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
                 "strategy": key[0],
                 "modalities": key[1],
                 "variant": key[2],
-                "split": key[3],
-                "protocol": protocol(key[3]),
+                "split": key[3],  # its name (table.csv's column)
+                "run_split": group.run_split,  # its fields, what the tables ask
+                "protocol": protocol(group.run_split),
                 "n_runs": len(kept),
                 "mean": mean,
                 "std": std,
@@ -79,6 +80,6 @@ def summarise(runs: list[dict]) -> tuple[list[dict], dict[str, Any]]:
     return rows, {
         "vary_modalities": grouping.vary_modalities,
         "keys": grouping.keys,
-        "splits": in_report_order(r["split"] for r in rows),
+        "splits": in_report_order(r["run_split"] for r in rows),
         "duplicates": grouping.duplicates,
     }

@@ -8,6 +8,14 @@ from typing import Any
 
 import numpy as np
 
+from fillsense.formats.run_files import (
+    COL_LABEL,
+    COL_PRED,
+    COL_RECORDING,
+    COL_STAMP,
+    prob_classes,
+    prob_column,
+)
 from fillsense.rundir.scan import mean_std
 from fillsense.verdicts import LIFT_RULES, UNDECIDED, UNDECIDED_NAME, LiftTally
 
@@ -19,17 +27,17 @@ def _lift_rows(rows: list[dict[str, str]]) -> dict[str, list[dict[str, str]]]:
     """predictions.csv's rows by lift (recording), each lift's in time order."""
     lifts: dict[str, list[dict[str, str]]] = defaultdict(list)
     for row in rows:
-        lifts[row["recording"]].append(row)
-    return {rec: sorted(lift, key=lambda r: int(r["stamp_ns"])) for rec, lift in lifts.items()}
+        lifts[row[COL_RECORDING]].append(row)
+    return {rec: sorted(lift, key=lambda r: int(r[COL_STAMP])) for rec, lift in lifts.items()}
 
 
 def _classes(rows: list[dict[str, str]]) -> tuple[list[str], bool]:
     """The classes of predictions.csv's rows (its ``prob_<class>`` columns' order, else the
     names it holds) and whether the rows hold the strategy's probabilities."""
-    classes = [k.removeprefix("prob_") for k in rows[0] if k.startswith("prob_")]
-    if classes and rows[0][f"prob_{classes[0]}"] != "":
+    classes = prob_classes(rows[0])
+    if classes and rows[0][prob_column(classes[0])] != "":
         return classes, True
-    names = {r["label"] for r in rows} | {r["pred"] for r in rows}
+    names = {r[COL_LABEL] for r in rows} | {r[COL_PRED] for r in rows}
     return sorted(names - {UNDECIDED_NAME}), False
 
 
@@ -39,9 +47,11 @@ def _lift_tally(classes: list[str], with_probs: bool, sequential: bool) -> tuple
     tally = LiftTally(len(classes), with_probs=with_probs, sequential=sequential)
 
     def add(lift_rows: list[dict[str, str]]) -> None:
-        preds = [UNDECIDED if r["pred"] == UNDECIDED_NAME else index[r["pred"]] for r in lift_rows]
+        preds = [
+            UNDECIDED if r[COL_PRED] == UNDECIDED_NAME else index[r[COL_PRED]] for r in lift_rows
+        ]
         probs = (
-            [[float(r[f"prob_{c}"]) for c in classes] for r in lift_rows] if with_probs else None
+            [[float(r[prob_column(c)]) for c in classes] for r in lift_rows] if with_probs else None
         )
         tally.add(preds, probs)
 
@@ -63,8 +73,8 @@ def lift_accuracy(rows: list[dict[str, str]] | None) -> float | None:
     for lift in _lift_rows(rows).values():
         tally, add = _lift_tally(classes, with_probs, sequential=False)
         add(lift)
-        right += _right(tally.verdicts().majority, classes, lift[0]["label"])
-    return right / len({r["recording"] for r in rows})
+        right += _right(tally.verdicts().majority, classes, lift[0][COL_LABEL])
+    return right / len({r[COL_RECORDING] for r in rows})
 
 
 def anytime_accuracy(
@@ -86,7 +96,7 @@ def anytime_accuracy(
     # each lift's rows added once, in time order, to one tally read at every horizon
     ordered = sorted(horizons, key=lambda t: np.inf if t is None else t)
     for lift in lifts.values():
-        since = np.array([int(r["stamp_ns"]) for r in lift])
+        since = np.array([int(r[COL_STAMP]) for r in lift])
         since -= since[0]
         tally, add = _lift_tally(classes, with_probs, sequential)
         added = 0
@@ -96,7 +106,7 @@ def anytime_accuracy(
             added = upto
             verdicts = tally.verdicts()
             for rule in out:
-                out[rule][t] += _right(verdicts.by(rule), classes, lift[0]["label"])
+                out[rule][t] += _right(verdicts.by(rule), classes, lift[0][COL_LABEL])
     return {rule: {t: n / len(lifts) for t, n in by_t.items()} for rule, by_t in out.items()}
 
 

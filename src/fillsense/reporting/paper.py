@@ -8,7 +8,7 @@ from fillsense.rundir.scan import config_matches
 
 # Table 1 of the paper: validation accuracy over ten runs (mean, std) in %, by strategy, each
 # with the config it was measured under (``when``: dotted keys of a run's config, old runs'
-# names read too, scan.RENAMED_KEYS): a group is set beside the paper's figure only where its
+# names read too, formats.legacy_keys): a group is set beside the paper's figure only where its
 # config matches. Mid fusion is the paper's with in-sample stacking (cross_fit is not what
 # the paper measured).
 PAPER: dict[str, dict[str, Any]] = {

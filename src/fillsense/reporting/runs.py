@@ -8,8 +8,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from fillsense.rundir import files
-from fillsense.rundir.files import RunDirError
+from fillsense.formats import run_files
+from fillsense.formats.run_files import RunDirError
 from fillsense.rundir.scan import collect, missing_runs
 
 
@@ -21,7 +21,7 @@ def predictions(run: dict) -> list[dict[str, str]] | None:
     """A run's predictions.csv rows (None without the file), read once per run: the lift
     accuracy and the lift-wise calibration both read them."""
     if "predictions" not in run:
-        path = Path(run.get("path", run["run_dir"])) / files.PREDICTIONS
+        path = Path(run.get("path", run["run_dir"])) / run_files.PREDICTIONS
         if path.exists():
             with open(path, newline="") as f:
                 run["predictions"] = list(csv.DictReader(f))

@@ -27,7 +27,6 @@ from fillsense.reporting.tables import (
     write_per_class_csv,
     write_table_csv,
 )
-from fillsense.rundir.scan import SPLIT_KEY
 from fillsense.utils.atomic import write_text
 
 
@@ -54,7 +53,7 @@ def report(sweep: Path, plots: bool = True, pooled: Sequence[Path] = ()) -> str:
     write_calibration_csv(sweep / "calibration.csv", calibrated)
     write_calibration_runs_csv(sweep / "calibration_runs.csv", calibrated)
     images += reliability_plots(sweep, calibrated) if plots else []
-    keys = [k for k in grouping["keys"] if k != SPLIT_KEY]
+    keys = grouping["keys"]
     grouped = (
         "Runs are grouped by strategy"
         + (", senses" if grouping["vary_modalities"] else "")

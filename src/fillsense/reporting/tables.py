@@ -8,7 +8,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from fillsense.reporting.lifts import ANYTIME_S
-from fillsense.reporting.protocols import protocol, unseen
+from fillsense.reporting.protocols import RECORDING, SAMPLE, protocol, unseen
+from fillsense.rundir.scan import RunSplit
 from fillsense.utils.atomic import atomic_path
 
 
@@ -54,20 +55,20 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
     """The main table: strategy (x senses x variant) by protocol, side by side, with the
     leakage gap (sample minus recording), per-lift accuracy and the paper's Table 1."""
     splits = grouping["splits"]
-    lines: dict[tuple, dict[str, dict]] = defaultdict(dict)
+    lines: dict[tuple, dict[RunSplit, dict]] = defaultdict(dict)
     for r in rows:
-        lines[(r["strategy"], r["modalities"], r["variant"])][r["split"]] = r
+        lines[(r["strategy"], r["modalities"], r["variant"])][r["run_split"]] = r
     any_variant = any(k[2] for k in lines)
-    both = "sample" in splits and "recording" in splits
+    both = SAMPLE in splits and RECORDING in splits
     # containers never seen: the gap from lifts held out to whole groups held out
-    unseen_splits = [s for s in splits if unseen(s)] if "recording" in splits else []
-    lifted = [s for s in splits if any(r["lifts_held_out"] for r in rows if r["split"] == s)]
+    unseen_splits = [s for s in splits if unseen(s)] if RECORDING in splits else []
+    lifted = [s for s in splits if any(r["lifts_held_out"] for r in rows if r["run_split"] == s)]
     header = ["strategy"] + (["senses"] if grouping["vary_modalities"] else [])
     header += ["variant"] if any_variant else []
     header += [f"{protocol(s)} %" for s in splits]
     header += ["leakage gap (sample - recording)"] if both else []
-    header += [f"unseen gap (recording - {s})" for s in unseen_splits]
-    header += [f"per lift % (split={s})" for s in lifted]
+    header += [f"unseen gap (recording - {s.name})" for s in unseen_splits]
+    header += [f"per lift % (split={s.name})" for s in lifted]
     # the paper's column only where some row is the paper's task and method
     with_paper = any(r["paper"] for r in rows)
     header += ["paper Table 1 % (split=sample)"] if with_paper else []
@@ -83,15 +84,15 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
         ]
         if both:
             gap = (
-                by_split["sample"]["mean"] - by_split["recording"]["mean"]
-                if "sample" in by_split and "recording" in by_split
+                by_split[SAMPLE]["mean"] - by_split[RECORDING]["mean"]
+                if SAMPLE in by_split and RECORDING in by_split
                 else None
             )
             cells.append("-" if gap is None else f"{gap:+.1f}")
         for s in unseen_splits:
             gap = (
-                by_split["recording"]["mean"] - by_split[s]["mean"]
-                if "recording" in by_split and s in by_split
+                by_split[RECORDING]["mean"] - by_split[s]["mean"]
+                if RECORDING in by_split and s in by_split
                 else None
             )
             cells.append("-" if gap is None else f"{gap:+.1f}")

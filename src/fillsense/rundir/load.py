@@ -12,8 +12,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from fillsense import __version__
-from fillsense.rundir import files
-from fillsense.rundir.files import RunDirError
+from fillsense.formats import run_files
+from fillsense.formats.run_files import RunDirError
 from fillsense.rundir.scan import (
     finished_runs,
     finished_trained_runs,
@@ -64,7 +64,7 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
         raise RunError(
             f"{path}: no such directory" if not path.exists() else f"{path}: not a directory"
         )
-    if (path / files.MODEL).exists():
+    if (path / run_files.MODEL).exists():
         return path, GIVEN
     try:
         runs = finished_trained_runs(path, strategy)
@@ -80,7 +80,7 @@ def pick_run(path: Path, strategy: str | None = None) -> tuple[Path, str]:
         )
     if not runs:
         raise RunError(
-            f"{path}: no trained run ({files.MODEL} + {files.FINAL_CHECKPOINT})"
+            f"{path}: no trained run ({run_files.MODEL} + {run_files.FINAL_CHECKPOINT})"
             + (f" of strategy {strategy}" if strategy else "")
             + "; train one with python -m fillsense.train"
         )
@@ -125,15 +125,15 @@ def group_note(sweep: Path, best: Path) -> str:
 
 
 def load_run(path: Path, strategy: str | None = None) -> TrainedRun:
+    from fillsense.strategies.config import strategy_of, with_aliases
     from fillsense.strategies.errors import StrategyError
-    from fillsense.strategies.kinds import strategy_of, with_aliases
 
     path, picked = pick_run(Path(path), strategy)
     try:
-        info = files.read_model_info(path)
-        cfg = OmegaConf.load(path / files.CONFIG)
-        state = torch.load(path / files.FINAL_CHECKPOINT, weights_only=True)
-        with np.load(path / files.NORMALISATION) as z:
+        info = run_files.read_model_info(path)
+        cfg = OmegaConf.load(path / run_files.CONFIG)
+        state = torch.load(path / run_files.FINAL_CHECKPOINT, weights_only=True)
+        with np.load(path / run_files.NORMALISATION) as z:
             norm = {m: (z[f"{m}_mean"], z[f"{m}_std"]) for m in info["dims"]}
     except FileNotFoundError as e:
         raise RunError(f"{path}: incomplete run, {Path(e.filename).name} is missing") from None

@@ -19,48 +19,35 @@ from typing import Any
 import numpy as np
 from omegaconf import OmegaConf
 
-from fillsense.rundir import files
+from fillsense.formats import run_files
+from fillsense.formats.legacy_keys import ADDED_KEYS, old_names
 from fillsense.utils.paths import CONF_DIR
 
 # What a metrics.json holds to be a run's.
 RUN_KEYS = ("strategy", "modalities", "seed", "accuracy", "class_names")
+# A run's split, in its flat config: the method, and the manifest column held out whole.
 SPLIT_KEY = "data.split.method"
-# Pooled (seeds, the folds of k-fold cross-validation), a column of their own (the senses) or
-# part of the split's name (its grouping, its number of folds), or a name that changes no
+GROUP_KEY = "data.split.group"
+# Pooled (seeds, the folds of k-fold cross-validation), a column of their own (the senses, the
+# split: its method, grouping and number of folds, ``RunSplit``), or a name that changes no
 # result (the experiment's: sweeps pooled into one report, make demo's beside unseen's): never
 # a variant.
 NOT_VARIANTS = (
     "seed",
     "modalities",
+    SPLIT_KEY,
+    GROUP_KEY,
     "data.split.fold",
     "data.split.folds",
-    "data.split.group",
     "experiment_name",
 )
-# Config keys renamed since older runs wrote their metrics.json: the key -> its old names,
-# read where a run's config lacks the key. The experiment-wide stacking of mid fusion moved
-# from the strategy's config (``strategy.stacking``, ``strategy.folds``) to a config group of
-# its own (``stacking.method``, ``stacking.folds``).
-RENAMED_KEYS: dict[str, tuple[str, ...]] = {
-    "stacking.method": ("strategy.stacking",),
-    "stacking.folds": ("strategy.folds",),
-}
-
-# Config keys added since older runs wrote their metrics.json, with the value that the older
-# runs ran under (what their config would have said): a run without the key is read with it,
-# so that it pools with new runs of the same setting.
-ADDED_KEYS: dict[str, Any] = {
-    "strategy.sense_dropout": 0.0,
-    "strategy.sense_dropout_mode": "replace",
-}
-
 
 # --- the scan -------------------------------------------------------------------------------
 
 
 def run_dirs(root: Path, marker: str) -> list[Path]:
     """The directories at or below ``root`` that hold the file ``marker`` (a name of
-    ``rundir.files``), in the order of the markers' paths."""
+    ``formats.run_files``), in the order of the markers' paths."""
     return [p.parent for p in sorted(Path(root).rglob(marker))]
 
 
@@ -70,8 +57,8 @@ def finished_runs(sweep: Path) -> list[dict[str, Any]]:
     metrics.json is not a run's (lacks ``RUN_KEYS``)."""
     sweep = Path(sweep)
     runs = []
-    for d in run_dirs(sweep, files.METRICS):
-        m = files.read_metrics(d, required=RUN_KEYS)
+    for d in run_dirs(sweep, run_files.METRICS):
+        m = run_files.read_metrics(d, required=RUN_KEYS)
         m["run_dir"] = str(d.relative_to(sweep))
         m["path"] = d
         runs.append(m)
@@ -83,9 +70,9 @@ def failed_runs(sweep: Path) -> list[dict[str, str]]:
     ``error``, the marker's last line."""
     sweep = Path(sweep)
     return [
-        {"run_dir": str(d.relative_to(sweep)), "error": files.failure(d)}
-        for d in run_dirs(sweep, files.FAILURE_MARKER)
-        if not (d / files.METRICS).exists()
+        {"run_dir": str(d.relative_to(sweep)), "error": run_files.failure(d)}
+        for d in run_dirs(sweep, run_files.FAILURE_MARKER)
+        if not (d / run_files.METRICS).exists()
     ]
 
 
@@ -98,12 +85,12 @@ def missing_runs(sweep: Path) -> list[str]:
     """Run directories (Hydra's ``.hydra/``, or a started run's split.json) with neither
     metrics.json nor FAILED.txt: killed without a marker, or still running."""
     sweep = Path(sweep)
-    dirs = {p.parent for p in sweep.rglob(files.HYDRA) if p.is_dir()}
-    dirs |= set(run_dirs(sweep, files.SPLIT))
+    dirs = {p.parent for p in sweep.rglob(run_files.HYDRA) if p.is_dir()}
+    dirs |= set(run_dirs(sweep, run_files.SPLIT))
     return sorted(
         str(d.relative_to(sweep)) or "."
         for d in dirs
-        if not (d / files.METRICS).exists() and not (d / files.FAILURE_MARKER).exists()
+        if not (d / run_files.METRICS).exists() and not (d / run_files.FAILURE_MARKER).exists()
     )
 
 
@@ -111,9 +98,9 @@ def trained_runs(path: Path) -> list[Path]:
     """``path`` itself where it is a trained run (holds model.json), else the trained runs
     below it, by path: what robustness evaluates (``rundir.load.load_run`` loads each)."""
     path = Path(path)
-    if (path / files.MODEL).exists():
+    if (path / run_files.MODEL).exists():
         return [path]
-    return sorted(run_dirs(path, files.MODEL))
+    return sorted(run_dirs(path, run_files.MODEL))
 
 
 def finished_trained_runs(sweep: Path, strategy: str | None = None) -> list[tuple[Path, dict]]:
@@ -121,10 +108,10 @@ def finished_trained_runs(sweep: Path, strategy: str | None = None) -> list[tupl
     with its metrics.json (as it is: predict picks by accuracy and split), in the order of
     their metrics.json's paths."""
     runs = []
-    for d in run_dirs(sweep, files.METRICS):
-        if not (d / files.MODEL).exists():
+    for d in run_dirs(sweep, run_files.METRICS):
+        if not (d / run_files.MODEL).exists():
             continue
-        info = files.read_metrics(d)
+        info = run_files.read_metrics(d)
         if not strategy or info.get("strategy") == strategy:
             runs.append((d, info))
     return runs
@@ -133,17 +120,42 @@ def finished_trained_runs(sweep: Path, strategy: str | None = None) -> list[tupl
 # --- the grouping ---------------------------------------------------------------------------
 
 
-def split_name(m: dict, flat: dict | None = None) -> str:
-    """A run's split as the report groups by it: metrics.json's ``split`` (sample, recording,
-    group=<column>), with its folds under k-fold cross-validation (``recording, 5 folds``)."""
-    flat = (m.get("config") or {}) if flat is None else flat
-    split = str(m.get("split", flat.get(SPLIT_KEY)))
-    return split + (f", {m['folds']} folds" if m.get("folds") else "")
+@dataclass(frozen=True)
+class RunSplit:
+    """A run's split as its fields hold it: the method (``data.split.method``), the manifest
+    column the method ``group`` holds out whole (``data.split.group``; None for any other
+    method) and k under k-fold cross-validation (None without)."""
+
+    method: str
+    group: str | None = None
+    folds: int | None = None
+
+    @property
+    def name(self) -> str:
+        """The split's name, as the report groups by it and table.csv writes it: ``sample``,
+        ``recording``, ``group=<column>``, with its folds (``recording, 5 folds``). Made from
+        the fields, never read back: the fields are what the report asks."""
+        base = f"group={self.group}" if self.method == "group" else self.method
+        return base + (f", {self.folds} folds" if self.folds else "")
+
+
+def run_split(m: dict) -> RunSplit:
+    """A run's split (metrics.json ``m``): the method and group of its flat config, and its
+    ``folds``. A run older than the config in metrics.json holds only ``split``, the split's
+    name without its folds (sample, recording, group=<column>): read from it, the one place
+    a split's name is parsed (a fallback for those files only)."""
+    flat = m.get("config") or {}
+    folds = m.get("folds") or None
+    if SPLIT_KEY in flat:
+        method = str(flat[SPLIT_KEY])
+        return RunSplit(method, flat.get(GROUP_KEY) if method == "group" else None, folds)
+    method, _, group = str(m.get("split")).partition("=")
+    return RunSplit(method, group or None, folds)
 
 
 def lifts_held_out(m: dict) -> bool:
     """Whether a run's split held its lifts whole (older runs: the recording split)."""
-    return bool(m.get("lifts_held_out", m.get("split") == "recording"))
+    return bool(m.get("lifts_held_out", run_split(m).method == "recording"))
 
 
 def run_fold(m: dict) -> int | None:
@@ -152,27 +164,26 @@ def run_fold(m: dict) -> int | None:
 
 
 def run_config(m: dict) -> dict[str, Any]:
-    """A run's config by dotted key (metrics.json's ``config``; older runs: the split only)."""
-    flat = dict(m.get("config") or {})
-    flat[SPLIT_KEY] = split_name(m, flat)
-    return flat
+    """A run's config by dotted key (metrics.json's ``config``; older runs have none)."""
+    return dict(m.get("config") or {})
 
 
 _ABSENT = object()
 
 
 def config_value(flat: dict[str, Any], key: str, default: Any = None) -> Any:
-    """``key`` of a run's config (``run_config``), under its old name (``RENAMED_KEYS``)
+    """``key`` of a run's config (``run_config``), under its old name (``legacy_keys``)
     where the run predates the new one; ``default`` where it has neither."""
-    for name in (key, *RENAMED_KEYS.get(key, ())):
+    for name in (key, *old_names(key)):
         if name in flat:
             return flat[name]
     return default
 
 
 def setting(flat: dict[str, Any], key: str) -> Any:
-    """``key`` of a run's config as it ran: under an old name (``RENAMED_KEYS``), or the
-    value a run older than the key ran under (``ADDED_KEYS``); None where the kind lacks it."""
+    """``key`` of a run's config as it ran: under an old name (``legacy_keys.RENAMED_KEYS``),
+    or the value a run older than the key ran under (``legacy_keys.ADDED_KEYS``); None where
+    the kind lacks it."""
     return config_value(flat, key, ADDED_KEYS.get(key))
 
 
@@ -221,9 +232,7 @@ def variants(runs: list[dict], keys: dict[str, list[str]] | None = None) -> dict
     keys = variant_keys(runs) if keys is None else keys
     return {
         m["run_dir"]: ", ".join(
-            f"{k}={_value(setting(run_config(m), k))}"
-            for k in keys[m["strategy"]]
-            if k != SPLIT_KEY
+            f"{k}={_value(setting(run_config(m), k))}" for k in keys[m["strategy"]]
         )
         for m in runs
     }
@@ -241,7 +250,7 @@ def senses_vary(runs: list[dict]) -> bool:
 def group_key(m: dict, variant: dict[str, str], vary: bool) -> tuple[str, str, str, str]:
     """A run's group in every table: strategy, senses (where they vary), variant, split."""
     mods = "+".join(m["modalities"]) if vary else ""
-    return (m["strategy"], mods, variant[m["run_dir"]], run_config(m)[SPLIT_KEY])
+    return (m["strategy"], mods, variant[m["run_dir"]], run_split(m).name)
 
 
 def rank(key: str, known: Iterable[str]) -> int:
@@ -269,12 +278,17 @@ class Group:
     strategy: str
     modalities: str
     variant: str
-    split: str
+    split: str  # its name (``RunSplit.name``)
     runs: list[dict]
 
     @property
     def key(self) -> tuple[str, str, str, str]:
         return (self.strategy, self.modalities, self.variant, self.split)
+
+    @property
+    def run_split(self) -> RunSplit:
+        """The split's fields (every run of the group has them)."""
+        return run_split(self.runs[0])
 
 
 @dataclass(frozen=True)

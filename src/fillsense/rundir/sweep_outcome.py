@@ -24,7 +24,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from fillsense.rundir import files
+from fillsense.formats import run_files
 from fillsense.utils.atomic import write_text
 
 BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
@@ -43,7 +43,7 @@ class JobOutcome:
 
 
 def _ledger(config: DictConfig) -> Path:
-    return Path(str(config.hydra.sweep.dir)) / files.SWEEP_JOBS
+    return Path(str(config.hydra.sweep.dir)) / run_files.SWEEP_JOBS
 
 
 def _job_key(overrides: list[str]) -> tuple[str, ...]:
@@ -90,10 +90,10 @@ def outcomes(sweep: Path, jobs: list[dict[str, Any]], expected: list[tuple] | No
             where = str(run_dir.relative_to(sweep))
         except ValueError:
             where = str(run_dir)
-        if (run_dir / files.METRICS).exists():
+        if (run_dir / run_files.METRICS).exists():
             continue
-        if (run_dir / files.FAILURE_MARKER).exists():
-            bad.append(JobOutcome("failed", where, files.failure(run_dir)))
+        if (run_dir / run_files.FAILURE_MARKER).exists():
+            bad.append(JobOutcome("failed", where, run_files.failure(run_dir)))
         elif job.get("error"):  # raised out of the job (Hydra recorded it, we did not)
             bad.append(JobOutcome("failed", where, job["error"]))
         elif not job.get("ended"):
@@ -127,7 +127,7 @@ class SweepOutcome(Callback):
         ledger = _ledger(config)
         shutil.rmtree(ledger, ignore_errors=True)  # an earlier sweep's record of this folder
         ledger.mkdir(parents=True, exist_ok=True)
-        (ledger.parent / files.SWEEP_FAILURES).unlink(missing_ok=True)
+        (ledger.parent / run_files.SWEEP_FAILURES).unlink(missing_ok=True)
 
     def _record(self, config: DictConfig, **entry: Any) -> None:
         hc = config.hydra
@@ -163,6 +163,6 @@ class SweepOutcome(Callback):
         if not bad:
             return
         text = summary(sweep, max(len(jobs), len(expected or [])), bad)
-        write_text(sweep / files.SWEEP_FAILURES, text + "\n")
+        write_text(sweep / run_files.SWEEP_FAILURES, text + "\n")
         print(text, file=sys.stderr, flush=True)
         sys.exit(1)

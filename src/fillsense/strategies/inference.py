@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from fillsense.formats.batch_keys import LIFT_KEY, present_key
 from fillsense.strategies.voting import VoteRule
 
 Batch = dict[str, torch.Tensor]
@@ -57,17 +58,6 @@ def missing_probs(n: int, num_classes: int, like: torch.Tensor) -> torch.Tensor:
 def missing_input(n: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     """A missing sense's raw input: its training mean, zeros after normalisation."""
     return torch.zeros(n, *shape, device=like.device)
-
-
-# The batch key of each row's lift id (N,), in the batches of a temporal kind's loader
-# (``FillDataModule.loader(..., lifts=True)``): whole lifts, each a run of rows in time order.
-LIFT_KEY = "lift"
-
-
-def present_key(sense: str) -> str:
-    """The batch key of a sense's per-sample presence, a bool (N,) mask: where it is False
-    the sample's sense is missing, as if the batch lacked it."""
-    return f"present/{sense}"
 
 
 def where_present(x: torch.Tensor, batch: Batch, sense: str, missing: torch.Tensor) -> torch.Tensor:

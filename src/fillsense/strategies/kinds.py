@@ -1,4 +1,6 @@
-"""The strategy classes, one each, named by ``_target_`` in conf/strategy/<name>.yaml.
+"""The strategy classes, one each, named by ``_target_`` in conf/strategy/<name>.yaml (saved
+runs' configs name them here: ``fillsense.strategies.kinds.<Class>``). Their config is
+resolved in ``config`` (``strategy_of``), their paths' specs are in ``specs``.
 
 A strategy knows which senses it fuses, whether it trains, whether it can abstain and which
 unimodal nets it needs; its one ``inference`` method lays out its path (a plain module,
@@ -10,18 +12,15 @@ one yaml and one subclass of ``Strategy`` (docs: architecture)."""
 
 from __future__ import annotations
 
-import inspect
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import lightning as L
 import torch
-from hydra.errors import InstantiationException
-from hydra.utils import get_class, instantiate
-from omegaconf import DictConfig, open_dict
+from hydra.utils import instantiate
+from omegaconf import DictConfig
 from torch import nn
 from torch.utils.data import DataLoader
 
@@ -54,9 +53,8 @@ from fillsense.strategies.recipes import (
     recipe_key,
     sample_shape,
     sense_types,
-    unimodal_recipe,
-    unimodal_skeleton,
 )
+from fillsense.strategies.specs import ModelSpec, NetSource, SkeletonNets
 from fillsense.strategies.stacking import KNOB as STACKING_KNOB
 from fillsense.strategies.stacking import FeatureSet, FoldMean, Stacking, stacking_features
 from fillsense.strategies.store import ModelStore
@@ -67,143 +65,6 @@ log = logging.getLogger(__name__)
 # What ``trainer.fit`` trains on, made in Lightning's ``train_dataloader`` hook: under DDP the
 # process group exists only then, and each rank's loader must batch its own share.
 LoaderFactory = Callable[[], DataLoader]
-# Keys mid fusion's yaml had before they moved to the experiment-wide stacking group
-# (conf/stacking/). Its yaml keeps them as null aliases, so that a command line like
-# strategy.stacking=in_sample keeps working: read as the new key, with a warning (docs:
-# training and strategies). No class takes them.
-ALIASES = {"stacking": "method", "folds": "folds", "evaluate_with": "evaluate_with"}
-
-
-def with_aliases(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with the old ``strategy.stacking``/``folds``/``evaluate_with`` moved to
-    ``stacking.method``/``folds``/``evaluate_with`` (null ones dropped)."""
-    old = [k for k in ALIASES if k in cfg.strategy]
-    if not old:
-        return cfg
-    cfg = cfg.copy()
-    with open_dict(cfg):
-        for k in old:
-            value = cfg.strategy.pop(k)
-            if value is None:
-                continue
-            log.warning(
-                "strategy.%s is the old name of stacking.%s: read as stacking.%s=%s",
-                k,
-                ALIASES[k],
-                ALIASES[k],
-                value,
-            )
-            if cfg.get("stacking") is None:
-                cfg.stacking = {}
-            cfg.stacking[ALIASES[k]] = value
-    return cfg
-
-
-def settings_of(cls: type) -> list[str]:
-    """The keywords a strategy class takes: its ``__init__``'s and, where that passes
-    ``**kwargs`` on, its bases' in turn (a kind that adds a setting names only that one)."""
-    names: list[str] = []
-    for klass in cls.__mro__:
-        init = klass.__dict__.get("__init__")
-        if init is None:
-            continue
-        params = list(inspect.signature(init).parameters.values())
-        names += [
-            p.name
-            for p in params
-            if p.name != "self"
-            and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
-            and p.name not in names
-        ]
-        if not any(p.kind == p.VAR_KEYWORD for p in params):
-            break
-    return names
-
-
-def strategy_of(node: DictConfig) -> Strategy:
-    """The strategy that a strategy config names (``_target_``), built from its keys, each
-    of which the class must take."""
-    name = node.get("name", "?")
-    if "_target_" not in node:
-        raise StrategyError(
-            f"strategy {name}: its config names no class (_target_), as a config of an "
-            "older fillsense; see conf/strategy/*.yaml for the form, or retrain the run"
-        )
-    try:
-        cls = get_class(node._target_)
-    except Exception as e:
-        raise StrategyError(f"strategy {name}: {node._target_} is not a class ({e})") from None
-    if not (isinstance(cls, type) and issubclass(cls, Strategy)):
-        raise StrategyError(
-            f"strategy {name}: {node._target_} is not a fillsense.strategies.kinds.Strategy"
-        )
-    takes = settings_of(cls)
-    aliases = [k for k in ALIASES if k in node and node[k] is None]  # unset (with_aliases)
-    if unknown := sorted(set(node) - set(takes) - {"_target_", *aliases}):
-        moved = [k for k in unknown if k in ALIASES]
-        raise StrategyError(
-            f"strategy {name}: {', '.join(f'strategy.{k}' for k in unknown)} is not a setting "
-            f"of {cls.__name__} (its settings: {', '.join(takes)})"
-            + (
-                f"; {', '.join(moved)} moved to the stacking group (stacking.method, "
-                "stacking.folds, stacking.evaluate_with)"
-                if moved
-                else "; check the spelling in conf/strategy/ or in the override"
-            )
-        )
-    if aliases:
-        node = node.copy()
-        with open_dict(node):
-            for k in aliases:
-                node.pop(k)
-    try:
-        # the nets' and optimizers' _target_ are built later, with their inputs
-        return instantiate(node, _recursive_=False)
-    except InstantiationException as e:
-        if isinstance(e.__cause__, StrategyError):
-            raise e.__cause__ from None
-        raise StrategyError(f"strategy {name}: {e}") from None
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """What a strategy's path is laid out for: its senses, each sense's type (image,
-    vector) and cache dims, and the number of classes."""
-
-    senses: list[str]
-    types: dict[str, str]
-    dims: dict[str, tuple[int, ...]]
-    num_classes: int
-
-    @classmethod
-    def of_data(cls, dm: FillDataModule, senses: list[str]) -> ModelSpec:
-        types = {m: dm.config.sense_type(m) for m in senses}
-        return cls(sorted(senses), types, dict(dm.dims), dm.num_classes)
-
-
-class NetSource(Protocol):
-    """Where a path's unimodal nets come from: trained (``unimodal.TrainedNets``) or
-    untrained, to load a run's weights into (``SkeletonNets``)."""
-
-    def net(self, sense: str) -> nn.Module: ...
-
-    def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]: ...
-
-
-class SkeletonNets:
-    """Untrained unimodal nets by the config's recipe (a run's: with the capacities its
-    selection chose, ``recipes.with_selected_nets``)."""
-
-    def __init__(self, cfg: DictConfig, spec: ModelSpec) -> None:
-        self.cfg, self.spec = cfg, spec
-
-    def net(self, sense: str) -> nn.Module:
-        sense_type = self.spec.types[sense]
-        ucfg = unimodal_recipe(self.cfg.unimodal, sense, sense_type)
-        return unimodal_skeleton(ucfg, sense_type, self.spec.dims[sense], self.spec.num_classes)
-
-    def fold_nets(self, sense: str, k: int, knob: str) -> list[nn.Module]:
-        return [self.net(sense) for _ in range(k)]
 
 
 class Strategy(ABC):

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix
 
-from fillsense.rundir.files import METRICS, PREDICTIONS
+from fillsense.formats import cache_files, run_files
 from fillsense.strategies.calibration import calibration, nll
 from fillsense.strategies.modules import Validated
 from fillsense.strategies.voting import UNDECIDED, prediction_name
@@ -278,42 +278,31 @@ class FillMetrics(L.Callback):
                 for k in ("lift_accuracy", "lift_accuracy_log_prob", "lift_rule", "n_lifts")
             },
         }
-        _atomic_write(run_dir / METRICS, lambda f: json.dump(metrics, f, indent=2))
+        _atomic_write(run_dir / run_files.METRICS, lambda f: json.dump(metrics, f, indent=2))
         rec = r["records"]
         mods = list(rec["modality_probs"])
-        prob_cols = [f"p_{m}_{c}" for m in mods for c in self.class_names]
+        prob_cols = [run_files.sense_prob_column(m, c) for m in mods for c in self.class_names]
         # the strategy's own class probabilities (none for a hard vote's vote shares): what
         # a lift's verdict from its frames' summed log-probabilities needs (the report's
         # anytime accuracy), and their largest, the confidence, what a calibration read per
         # lift needs (reliability.lift_wise_calibrated_ece)
         own = rec["probs"] if self.scores_are_probabilities else None
-        own_cols = [f"prob_{c}" for c in self.class_names] if own is not None else []
+        own_cols = [run_files.prob_column(c) for c in self.class_names] if own is not None else []
         confidence = own.max(-1).values if own is not None else None
 
         def rows(f):
             w = csv.writer(f)
-            w.writerow(
-                [
-                    "index",
-                    "recording",
-                    "stamp_ns",
-                    "label",
-                    "pred",
-                    "confidence",
-                    *own_cols,
-                    *prob_cols,
-                ]
-            )
+            w.writerow([*run_files.PREDICTION_COLUMNS, *own_cols, *prob_cols])
             for i in range(len(rec["index"])):
                 row = index_rows[int(rec["index"][i])]
                 p = int(rec["pred"][i])
                 extra = [f"{float(x):.6f}" for m in mods for x in rec["modality_probs"][m][i]]
-                w.writerow(
+                w.writerow(  # in the order of run_files.PREDICTION_COLUMNS, then the rest
                     [
                         int(rec["index"][i]),
-                        row["recording"],
-                        row["stamp_ns"],
-                        row["label"],
+                        row[cache_files.COL_RECORDING],
+                        row[cache_files.COL_STAMP],
+                        row[cache_files.COL_LABEL],
                         prediction_name(p, self.class_names),
                         "" if confidence is None else f"{float(confidence[i]):.6f}",
                         *([] if own is None else [f"{float(x):.6f}" for x in own[i]]),
@@ -321,7 +310,7 @@ class FillMetrics(L.Callback):
                     ]
                 )
 
-        _atomic_write(run_dir / PREDICTIONS, rows)
+        _atomic_write(run_dir / run_files.PREDICTIONS, rows)
         return metrics
 
 

@@ -11,8 +11,8 @@ import lightning as L
 import torch
 from torch.nn import functional as F
 
+from fillsense.formats.batch_keys import LIFT_KEY, present_key
 from fillsense.strategies.inference import (
-    LIFT_KEY,
     SENSE_DROPOUT_MODES,
     Batch,
     Evaluation,
@@ -23,7 +23,6 @@ from fillsense.strategies.inference import (
     drop_senses,
     missing_probs,
     paired,
-    present_key,
     sample_keep_mask,
     sense_probs,
 )

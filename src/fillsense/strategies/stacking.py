@@ -13,8 +13,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from fillsense.formats.batch_keys import LIFT_KEY
 from fillsense.strategies.errors import StrategyError
-from fillsense.strategies.inference import LIFT_KEY
 from fillsense.strategies.unimodal import TrainedNets, predict_probs
 
 METHODS = ("in_sample", "cross_fit")

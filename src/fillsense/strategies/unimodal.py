@@ -18,9 +18,9 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from fillsense.data import FillDataModule
+from fillsense.formats.inert_keys import NET_KEY_IGNORES
 from fillsense.ingest import DataConfigError
 from fillsense.nets import use_channels_last
-from fillsense.rundir.keys import NET_KEY_IGNORES
 from fillsense.strategies.calibration import TemperatureScaled, calibration, fit_temperature
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import UnimodalInference

@@ -11,8 +11,8 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
+from fillsense.formats.inert_keys import dirname_excludes
 from fillsense.ingest.data_config import DataConfigError
-from fillsense.rundir.keys import dirname_excludes
 from fillsense.utils.paths import CONF_DIR
 
 

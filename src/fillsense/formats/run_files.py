@@ -1,6 +1,7 @@
-"""The names of a run directory's files, what counts as a run's result, and the small readers
-and writers that more than one app shares (train writes a run; report, predict and
-robustness read it, none importing another). Torch-free: the standard library only.
+"""A run directory's format: its files' names, predictions.csv's columns, what counts as a
+run's result, and the small readers and writers that more than one package shares (the train
+app and the strategies' metrics write a run; the report, predict, robustness and the export
+read it, none importing another). The standard library only: any floor reads and writes by it.
 
 A run directory (``python -m fillsense.train``; a sweep job's is Hydra's ``subdir``)::
 
@@ -48,6 +49,35 @@ HYDRA = ".hydra"  # a folder: Hydra's record of a job (its config and overrides)
 # the jobs that did not finish, written where the sweep failed.
 SWEEP_JOBS = ".jobs"  # a folder: <job number>.json
 SWEEP_FAILURES = "failed_jobs.txt"
+
+# predictions.csv (``strategies.metrics.FillMetrics.write``): one row per validation sample,
+# these columns first, then the strategy's own class probabilities (``prob_column``; none
+# where its scores are not probabilities: a hard vote's vote shares), then each fused
+# sense's (``sense_prob_column``). Every value is text; probabilities have 6 decimals.
+COL_ROW = "index"  # the sample's row in the cache
+COL_RECORDING = "recording"  # its lift
+COL_STAMP = "stamp_ns"  # its lead stamp, by which a lift's samples are in time order
+COL_LABEL = "label"  # its class's name
+COL_PRED = "pred"  # the predicted class's name (``verdicts.UNDECIDED_NAME``: it abstained)
+COL_CONFIDENCE = "confidence"  # the largest own probability ("" without them)
+PREDICTION_COLUMNS = (COL_ROW, COL_RECORDING, COL_STAMP, COL_LABEL, COL_PRED, COL_CONFIDENCE)
+_PROB = "prob_"
+
+
+def prob_column(class_name: str) -> str:
+    """predictions.csv's column of the strategy's own probability of ``class_name``."""
+    return f"{_PROB}{class_name}"
+
+
+def prob_classes(columns) -> list[str]:
+    """The classes of predictions.csv's own-probability columns among ``columns``, in order."""
+    return [c.removeprefix(_PROB) for c in columns if c.startswith(_PROB)]
+
+
+def sense_prob_column(sense: str, class_name: str) -> str:
+    """predictions.csv's column of a fused sense's probability of ``class_name``."""
+    return f"p_{sense}_{class_name}"
+
 
 # What a run writes as its result; a run directory holds them for its current config or not at all.
 RESULTS = (

@@ -1,5 +1,6 @@
 """What changes no result: the config keys that say where or how something runs, never what
-it produces. The one list of them; torch-free (the standard library only).
+it produces. The one list of them; the standard library only (ingestion's cache key, the
+unimodal nets' store key and the apps' config hash all read it, from every floor).
 
 - the config hash of a run (``apps.train.config_content``: a finished run is kept, a
   resumed one goes on, while it holds): the whole composed config less ``RUN_ONLY_KEYS``;

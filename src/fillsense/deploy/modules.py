@@ -16,7 +16,8 @@ import torch
 from torch import nn
 
 from fillsense.data.normalise import normalise
-from fillsense.strategies.inference import Inference, present_key
+from fillsense.formats.batch_keys import present_key
+from fillsense.strategies.inference import Inference
 
 
 def present_name(sense: str) -> str:

@@ -4,11 +4,12 @@
 
 - frames/s of used frames through the whole ingestion (1 process) vs a bare loop that only
   JPEG-decodes the same frames (bytes already in memory), each the best of 3 runs;
-- the most one process can reach against that loop while the cache key is the SHA-256 of
-  every byte: decode / (decode + hashing), as if nothing else cost anything;
+- the cache key's hash of every byte (``CONTENT_HASH``, xxh3-128) beside SHA-256 (its hash
+  until cache format 2) and BLAKE3, and the most one process can reach against that loop with
+  each: decode / (decode + hashing), as if nothing else cost anything;
 - speed-up with 2 processes;
 - both again with the files' digests remembered (every shard rebuilt, as after a change of a
-  preprocessing option): the first ingestion's SHA-256 of every byte left out;
+  preprocessing option): the first ingestion's hash of every byte left out;
 - a second ingestion of the unchanged dataset (the cache reused) against the first;
 - peak RSS of an ingestion process for a dataset and one with 4x longer bags (flat is good).
 """
@@ -16,6 +17,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -23,7 +25,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -83,14 +87,48 @@ def _warm(dataset: Path) -> None:
                 pass
 
 
-def _hash_time(dataset: Path) -> float:
-    """Seconds to SHA-256 every bag of ``dataset``, as the first ingestion's key does."""
-    from fillsense.ingest.cache import file_sha256
+def _chunked(new: Callable[[], Any]) -> Callable[[Path], str]:
+    """A file's hex digest by the hash ``new()`` makes, read as ``file_digest`` reads."""
 
-    t0 = time.perf_counter()
-    for path in sorted((dataset / "recordings").rglob("*.mcap")):
-        file_sha256(path)
-    return time.perf_counter() - t0
+    def digest(file: Path) -> str:
+        h = new()
+        buffer = bytearray(1 << 20)
+        view = memoryview(buffer)
+        with open(file, "rb", buffering=0) as f:
+            while n := f.readinto(buffer):
+                h.update(view[:n])
+        return h.hexdigest()
+
+    return digest
+
+
+def _hashes() -> dict[str, Callable[[Path], str]]:
+    """The candidate content hashes, the cache key's own (``file_digest``) first. BLAKE3 is no
+    dependency: measured where installed (``pip install blake3``)."""
+    from fillsense.ingest.cache import CONTENT_HASH, file_digest
+
+    hashes = {f"{CONTENT_HASH} (the key's)": file_digest, "SHA-256": _chunked(hashlib.sha256)}
+    try:
+        import blake3
+
+        # one thread, as the key hashes (a process pool's workers each hash their own files)
+        hashes["BLAKE3, one thread"] = _chunked(blake3.blake3)
+    except ImportError:
+        print("blake3 not installed: BLAKE3 not measured (pip install blake3)", file=sys.stderr)
+    return hashes
+
+
+def _hash_times(dataset: Path) -> dict[str, float]:
+    """Seconds to hash every bag of ``dataset`` by each candidate hash (``_hashes``), as the
+    first ingestion's key does."""
+    times = {}
+    files = sorted((dataset / "recordings").rglob("*.mcap"))
+    for name, digest in _hashes().items():
+        t0 = time.perf_counter()
+        for path in files:
+            digest(path)
+        times[name] = time.perf_counter() - t0
+    return times
 
 
 def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path]:
@@ -113,7 +151,7 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path
         keep = Path(tempfile.mkdtemp()) / "cache"
         cache.rename(keep)
         for shard in (Path(tmp) / "shards").glob("*.npz"):
-            shard.unlink()  # file_digests.json stays
+            shard.unlink()  # the remembered digests (file_digests.<hash>.json) stay
         s = ingest_settings(parse_data_config(_cfg(dataset, Path(tmp), workers)))
         t0 = time.perf_counter()
         rebuilt = ingest(s, progress=False)
@@ -165,10 +203,12 @@ def main() -> None:
             for buf in frames:
                 cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
             decode.append(time.perf_counter() - t0)
-            hashing.append(_hash_time(ds))
+            hashing.append(_hash_times(ds))
         t1, t_again, t1_known = (min(x) for x in zip(*one, strict=True))
         t2, _, t2_known = (min(x) for x in zip(*two, strict=True))
-        t_decode, t_hash = min(decode), min(hashing)
+        t_decode = min(decode)
+        t_hashes = {h: min(t[h] for t in hashing) for h in hashing[0]}
+        t_hash = next(iter(t_hashes.values()))  # the key's
         rows.append(
             {
                 "dataset": name,
@@ -176,12 +216,16 @@ def main() -> None:
                 "ingest_fps_1proc": len(frames) / t1,
                 "decode_loop_fps": len(frames) / t_decode,
                 "ratio_vs_decode": t_decode / t1,
-                "sha256_s": t_hash,
-                # one process hashes and decodes in turn: its ratio cannot pass this
+                "hash_s": t_hashes,
+                # one process hashes and decodes in turn: its ratio cannot pass this (by the
+                # key's hash; by each candidate's)
                 "ratio_ceiling_1proc": t_decode / (t_decode + t_hash),
+                "ratio_ceiling_1proc_by_hash": {
+                    h: t_decode / (t_decode + t) for h, t in t_hashes.items()
+                },
                 "ingest_fps_2proc": len(frames) / t2,
                 "speedup_2proc": t1 / t2,
-                # the digests remembered: decoding without the first ingestion's SHA-256
+                # the digests remembered: decoding without the first ingestion's hashing
                 "ingest_fps_1proc_known": len(frames) / t1_known,
                 "ratio_vs_decode_known": t_decode / t1_known,
                 "ingest_fps_2proc_known": len(frames) / t2_known,
@@ -217,12 +261,13 @@ def main() -> None:
             f"{r['ingest_fps_1proc']:>10.0f}{r['decode_loop_fps']:>10.0f}"
             f"{r['ratio_vs_decode']:>8.2f}"
         )
-        print(
-            f"{'1 proc ceiling: decode s vs + SHA-256 s, ' + r['dataset']:<52}"
-            f"{r['used_frames'] / r['decode_loop_fps']:>10.2f}"
-            f"{r['used_frames'] / r['decode_loop_fps'] + r['sha256_s']:>10.2f}"
-            f"{r['ratio_ceiling_1proc']:>8.2f}"
-        )
+        t_decode = r["used_frames"] / r["decode_loop_fps"]
+        for h, t in r["hash_s"].items():
+            print(
+                f"{f'1 proc ceiling: decode s vs + {h} s, ' + r['dataset']:<52}"
+                f"{t_decode:>10.2f}{t_decode + t:>10.2f}"
+                f"{r['ratio_ceiling_1proc_by_hash'][h]:>8.2f}"
+            )
         print(
             f"{'used frames/s, 2 procs vs 1, ' + r['dataset']:<52}"
             f"{r['ingest_fps_2proc']:>10.0f}{r['ingest_fps_1proc']:>10.0f}"

@@ -6,7 +6,6 @@ leaves a cache that looks complete."""
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import logging
 import os
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import xxhash
 from tqdm import tqdm
 
 from fillsense import __version__
@@ -35,7 +35,19 @@ from fillsense.utils.hashing import json_digest
 from fillsense.utils.pools import WorkerDied, process_pool
 
 log = logging.getLogger(__name__)
-CACHE_FORMAT = 1
+# 2: the content key of a recording's files is xxh3-128 of their bytes (SHA-256 until 1)
+CACHE_FORMAT = 2
+# The hash of every byte of every recording file in the cache key (``file_digest``): xxh3-128,
+# 128 bits of a non-cryptographic hash. The key tells a recording's content from another's
+# (a re-copied, re-recorded or damaged bag), never against an adversary who forges a
+# collision. Measured beside SHA-256 and BLAKE3 by benchmarks/bench_ingest.py on the demo's
+# 1.4 GB (2-core EPYC, 2026-12-24, best of 3, docs/benchmarks.md): SHA-256 1.78 s, BLAKE3 (one
+# thread) 0.81 s, xxh3-128 0.28 s, reading alone 0.21 s; SHA-256 cost one process as much as
+# its JPEG decoding. xxhash's wheels cover CPython 3.10-3.12 on x86-64 and aarch64 (BLAKE3's
+# newest has none for 3.10, which ROS 2 Humble runs).
+CONTENT_HASH = "xxh3-128"
+# What the format before this one was, in the line that says why a cache is rebuilt
+FORMAT_CHANGES = {2: f"the content key is now {CONTENT_HASH} of every byte"}
 
 
 @dataclass(frozen=True)
@@ -49,14 +61,15 @@ class RecordingJob:
 
 
 class FileDigests:
-    """Content digests (SHA-256) of the recordings' files, so that a cache key depends on what
-    the files hold, never on where they lie or when they were written: a copy of a dataset
-    in another folder, with new modification times, has the same key. Each file is hashed
-    once; the digest is remembered in ``<cache_dir>/shards/file_digests.json`` against the file's
-    path, size, modification and change times and inode, and read again only when one of
-    them changes."""
+    """Content digests (``CONTENT_HASH``) of the recordings' files, so that a cache key depends
+    on what the files hold, never on where they lie or when they were written: a copy of a
+    dataset in another folder, with new modification times, has the same key. Each file is
+    hashed once; the digest is remembered in ``<cache_dir>/shards/file_digests.<hash>.json``
+    against the file's path, size, modification and change times and inode, and read again
+    only when one of them changes. The file is named by its hash: the SHA-256 digests of
+    format 1 (``file_digests.json``) are never served as another hash's."""
 
-    NAME = "file_digests.json"
+    NAME = f"file_digests.{CONTENT_HASH}.json"
 
     def __init__(self, cache_dir: Path) -> None:
         self.path = cache_dir / self.NAME
@@ -69,17 +82,16 @@ class FileDigests:
     def digest(self, file: Path) -> str:
         if (known := self._remembered(file)) is not None:
             return known
-        return self._remember(file, file_sha256(file))
+        return self._remember(file, file_digest(file))
 
     def prefetch(self, files: list[Path], threads: int) -> None:
-        """Hash, ``threads`` at a time, the files whose digest is not remembered (hashlib
-        releases the GIL while it hashes, so threads run in parallel; the digests are those
-        ``digest`` computes one by one)."""
+        """Hash, ``threads`` at a time, the files whose digest is not remembered (the reads
+        release the GIL; the digests are those ``digest`` computes one by one)."""
         if threads < 2:
             return
         todo = [f for f in files if self._remembered(f) is None]
         with ThreadPoolExecutor(threads) as pool:
-            for file, digest in zip(todo, pool.map(file_sha256, todo), strict=True):
+            for file, digest in zip(todo, pool.map(file_digest, todo), strict=True):
                 self._remember(file, digest)
 
     @staticmethod
@@ -104,20 +116,20 @@ class FileDigests:
             self.changed = False
 
 
-_HASH_CHUNK = 1 << 20  # bytes read at a time: large enough that hashlib releases the GIL
+_HASH_CHUNK = 1 << 20  # bytes read at a time into one buffer
 
 
-def file_sha256(file: Path) -> str:
-    """The hex SHA-256 of ``file``'s bytes: what the cache key holds of each file. Read in
-    chunks into one buffer, not with ``hashlib.file_digest``, which is new in Python 3.11 and
-    ROS 2 Humble runs 3.10; the digest is the same."""
-    sha = hashlib.sha256()
+def file_digest(file: Path) -> str:
+    """The hex ``CONTENT_HASH`` (xxh3-128) of ``file``'s bytes: what the cache key holds of
+    each file. Read in chunks into one buffer (no ``hashlib.file_digest``: new in Python 3.11,
+    and ROS 2 Humble runs 3.10)."""
+    digest = xxhash.xxh3_128()
     buffer = bytearray(_HASH_CHUNK)
     view = memoryview(buffer)
     with open(file, "rb", buffering=0) as f:
         while n := f.readinto(buffer):
-            sha.update(view[:n])
-    return sha.hexdigest()
+            digest.update(view[:n])
+    return digest.hexdigest()
 
 
 def _files(path: Path) -> list[Path]:
@@ -264,6 +276,7 @@ def ingest(s: IngestSettings, progress: bool = True) -> Path:
     if (final / "meta.json").exists():
         log.info("cache %s is up to date", final)
         return final
+    _say_why_rebuilt(s, final)
     (s.cache_dir / "shards").mkdir(parents=True, exist_ok=True)
     # Concurrent sweep jobs that need this cache build it once: the others wait here.
     with file_lock(s.cache_dir / "shards" / f".{key}.lock"):
@@ -271,6 +284,31 @@ def ingest(s: IngestSettings, progress: bool = True) -> Path:
             log.info("cache %s is up to date (built by another process)", final)
             return final
         return _build(jobs, boxes, s, final, key, progress)
+
+
+def _say_why_rebuilt(s: IngestSettings, final: Path) -> None:
+    """A line for each cache of another format (``meta.json``'s ``format``) of the same
+    recordings folder and settings in ``s.cache_dir``: why ``final`` is built though a cache
+    of this data was there (the format is in the key, so an old cache is never reused)."""
+    settings = json.loads(json.dumps(s.fingerprint(), default=str))  # as meta.json holds them
+    for meta_file in sorted(s.cache_dir.glob("*/meta.json")):
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        old = meta.get("format")
+        if old == CACHE_FORMAT or meta.get("dataset_dir") != str(s.dataset_dir):
+            continue
+        if meta.get("settings") != settings:
+            continue
+        log.warning(
+            "cache format %s → %s (%s): rebuilding %s as %s",
+            old,
+            CACHE_FORMAT,
+            FORMAT_CHANGES.get(CACHE_FORMAT, "another cache layout"),
+            meta_file.parent.name,
+            final.name,
+        )
 
 
 def _build(

@@ -249,6 +249,7 @@ def test_learning_curves_logged_or_not_leave_the_weights_the_same(tiny_cache_cfg
         assert len(tags.get("val/accuracy", [])) == (0 if name in folds else epochs), name
     assert not (tmp_path / "store_quiet" / LOGS).exists()
     assert weights["logged"].keys() == weights["quiet"].keys()
+    # exact: the same computation run twice in one process, logging the only difference
     for name, state in weights["logged"].items():
         for k, v in state.items():
             assert torch.equal(v, weights["quiet"][name][k]), (name, k)

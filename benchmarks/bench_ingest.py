@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from fillsense.formats import cache_files
 from fillsense.utils.compose import data_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,11 +67,9 @@ def _simulate(out: Path, *extra: str) -> Path:
 def _used_frames(cache: Path, dataset: Path, topic: str) -> list[bytes]:
     from fillsense.bags.reader import Bag
 
-    with open(cache / "index.csv") as f:
-        rows = [line.split(",") for line in list(f)[1:]]
     wanted: dict[str, set[int]] = {}
-    for r in rows:
-        wanted.setdefault(r[1], set()).add(int(r[2]))
+    for r in cache_files.read_index(cache):
+        wanted.setdefault(r[cache_files.COL_RECORDING], set()).add(int(r[cache_files.COL_STAMP]))
     frames = []
     for rec, stamps in wanted.items():
         for _, t, _, msg in Bag(dataset / "recordings" / rec).messages([topic]):
@@ -150,7 +149,7 @@ def _ingest_time(dataset: Path, workers: int) -> tuple[float, float, float, Path
         assert again == cache, (again, cache)  # the same key: the cache was reused
         keep = Path(tempfile.mkdtemp()) / "cache"
         cache.rename(keep)
-        for shard in (Path(tmp) / "shards").glob("*.npz"):
+        for shard in (Path(tmp) / cache_files.SHARDS).glob("*.npz"):
             shard.unlink()  # the remembered digests (file_digests.<hash>.json) stay
         s = ingest_settings(parse_data_config(_cfg(dataset, Path(tmp), workers)))
         t0 = time.perf_counter()

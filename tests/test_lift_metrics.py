@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from fillsense.apps.report import anytime_accuracy, lift_rule
+from fillsense.reporting.lifts import anytime_accuracy, lift_rule
 from fillsense.strategies.metrics import FillMetrics
 from fillsense.verdicts import UNDECIDED
 

@@ -587,7 +587,8 @@ def test_a_copy_of_the_dataset_elsewhere_gives_the_same_keys_and_metrics(tiny_da
 def test_report_calibration_section_and_reliability_diagram(tmp_path):
     """Runs of two recipes: one calibration row each (the recipe is a variant), the bins
     summed over seeds, a hard vote left out, one reliability diagram per row."""
-    from fillsense.apps.report import calibration_md, calibration_summary, reliability_plots
+    from fillsense.reporting.calibration import calibration_md, calibration_summary
+    from fillsense.reporting.figures import reliability_plots
 
     def metrics(recipe, seed, strategy="tactile", ece_=0.1):
         return {

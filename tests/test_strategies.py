@@ -112,7 +112,7 @@ def _check_files(run_dir: Path, strategy: str, modalities: list[str]) -> dict:
     assert events.Scalars("hp/accuracy")[0].value == pytest.approx(metrics["accuracy"])
     # the accuracy per lift: the report's figure from predictions.csv (one verdict rule),
     # every epoch and in the hparams
-    from fillsense.apps.report import anytime_accuracy, lift_rule
+    from fillsense.reporting.lifts import anytime_accuracy, lift_rule
 
     assert metrics["lifts_held_out"]  # the tiny runs hold out whole recordings
     anytime = anytime_accuracy(rows, sequential=metrics["sequential"])

@@ -13,23 +13,7 @@ import sys
 from pathlib import Path
 
 from fillsense.formats.run_files import RunDirError
-
-# The library's names tests of other packages import from here (tests/test_strategies.py,
-# tests/test_selection.py, tests/test_lift_metrics.py): they live in fillsense.reporting.
-from fillsense.reporting.calibration import calibration_md, calibration_summary
-from fillsense.reporting.figures import reliability_plots
-from fillsense.reporting.lifts import anytime_accuracy, lift_rule
 from fillsense.reporting.sweep import report
-
-__all__ = [
-    "anytime_accuracy",
-    "calibration_md",
-    "calibration_summary",
-    "lift_rule",
-    "main",
-    "reliability_plots",
-    "report",
-]
 
 
 def main(argv: list[str] | None = None) -> int:

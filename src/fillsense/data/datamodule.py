@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import os
@@ -24,6 +23,7 @@ from torch.utils.data import (
 from fillsense.data.device_cache import DeviceCache, choose_device
 from fillsense.data.normalise import normalise
 from fillsense.data.splits import SplitError, SplitTable, Splitter, splitter_class
+from fillsense.formats import cache_files
 from fillsense.formats.batch_keys import LIFT_KEY
 from fillsense.ingest import (
     DataConfig,
@@ -278,17 +278,18 @@ class FillDataModule(L.LightningDataModule):
             return
         # prepare_data ran in this process (rank 0), or another rank's did: find the cache
         cache = self._prepared or self.settings.cache_dir / cache_key(self.settings)
-        if not (cache / "meta.json").exists():
+        if not (cache / cache_files.META).exists():
             cache = ingest(self.settings)  # used outside a Trainer: build it here
         self.cache = cache
-        self.meta = json.loads((cache / "meta.json").read_text())
-        with open(cache / "index.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
+        self.meta = cache_files.read_meta(cache)
+        rows = cache_files.read_index(cache)
         self.index = rows
-        self.recordings = np.array([r["recording"] for r in rows])
-        self.stamps = np.array([int(r["stamp_ns"]) for r in rows], np.int64)
-        self.labels = np.array([int(r["label_index"]) for r in rows], np.int64)
-        self.arrays = {m: np.load(cache / f"{m}.npy", mmap_mode="r") for m in self.load}
+        self.recordings = np.array([r[cache_files.COL_RECORDING] for r in rows])
+        self.stamps = np.array([int(r[cache_files.COL_STAMP]) for r in rows], np.int64)
+        self.labels = np.array([int(r[cache_files.COL_LABEL_INDEX]) for r in rows], np.int64)
+        self.arrays = {
+            m: np.load(cache / cache_files.array_file(m), mmap_mode="r") for m in self.load
+        }
         # The manifest's columns, for the split methods that group by one. Each recording's
         # row is part of its shard's key, so this cache was built from these very rows.
         manifest = read_manifest(self.settings.dataset_dir, self.settings.class_names)

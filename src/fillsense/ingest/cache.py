@@ -27,6 +27,8 @@ from tqdm import tqdm
 
 from fillsense import __version__
 from fillsense.bags.reader import BagReadError, MissingTopics, recording_name
+from fillsense.formats import cache_files
+from fillsense.formats.cache_files import INDEX_COLUMNS, META, SHARDS, array_file, stamp_column
 from fillsense.ingest.annotations import AnnotationError, Boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording, missing_topics_error
@@ -204,14 +206,14 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
         except AnnotationError as e:
             raise IngestError(str(e)) from None
     settings_key = json_digest([CACHE_FORMAT, s.fingerprint()])
-    digests = FileDigests(s.cache_dir / "shards")  # beside the per-recording shards
+    digests = FileDigests(s.cache_dir / SHARDS)  # beside the per-recording shards
     digests.prefetch([f for path in recordings.values() for f in _files(path)], s.workers)
     jobs = []
     for rec, path in recordings.items():
         row = manifest[rec]
         files = _file_key(path, digests)
         key = json_digest([settings_key, rec, row, files, _boxes_key(boxes, rec)])
-        shard = s.cache_dir / "shards" / f"{rec}-{key[:16]}.npz"
+        shard = s.cache_dir / SHARDS / f"{rec}-{key[:16]}.npz"
         size = sum(size for _, size, _ in files)
         jobs.append(RecordingJob(rec, path, row["label"], row, shard, size))
     digests.save()
@@ -273,14 +275,14 @@ def ingest(s: IngestSettings, progress: bool = True) -> Path:
     jobs, boxes = plan(s)
     key = _assembled_key(s, jobs, {})
     final = s.cache_dir / key
-    if (final / "meta.json").exists():
+    if (final / META).exists():
         log.info("cache %s is up to date", final)
         return final
     _say_why_rebuilt(s, final)
-    (s.cache_dir / "shards").mkdir(parents=True, exist_ok=True)
+    (s.cache_dir / SHARDS).mkdir(parents=True, exist_ok=True)
     # Concurrent sweep jobs that need this cache build it once: the others wait here.
-    with file_lock(s.cache_dir / "shards" / f".{key}.lock"):
-        if (final / "meta.json").exists():
+    with file_lock(s.cache_dir / SHARDS / f".{key}.lock"):
+        if (final / META).exists():
             log.info("cache %s is up to date (built by another process)", final)
             return final
         return _build(jobs, boxes, s, final, key, progress)
@@ -349,7 +351,7 @@ def _build(
         jobs = [j for j in jobs if j.recording not in bad]
         key = _assembled_key(s, jobs, bad)
         final = s.cache_dir / key
-        if (final / "meta.json").exists():
+        if (final / META).exists():
             log.info("cache %s is up to date", final)
             return final
     stats = _assemble(jobs, s, final, key, bad)
@@ -484,11 +486,11 @@ def _assemble(
             # numpy writes the .npy header; the arrays are then appended by plain writes, not
             # through the map, whose written pages would all count in this process's memory
             header = np.lib.format.open_memmap(
-                tmp / f"{m}.npy", mode="w+", dtype=dtypes[m], shape=(n, *dims[m])
+                tmp / array_file(m), mode="w+", dtype=dtypes[m], shape=(n, *dims[m])
             )
             offset = header.offset
             del header
-            out[m] = files.enter_context(open(tmp / f"{m}.npy", "r+b"))  # noqa: SIM115
+            out[m] = files.enter_context(open(tmp / array_file(m), "r+b"))  # noqa: SIM115
             out[m].seek(offset)
         rows, per_rec, pos = [], {}, 0
         label_index = {c: i for i, c in enumerate(s.class_names)}
@@ -516,18 +518,9 @@ def _assemble(
             per_rec[job.recording] = stats
             pos += k
         files.close()
-        with open(tmp / "index.csv", "w", newline="") as f:
+        with open(tmp / cache_files.INDEX, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(
-                [
-                    "index",
-                    "recording",
-                    "stamp_ns",
-                    "label",
-                    "label_index",
-                    *[f"stamp_{m}" for m in s.modalities],
-                ]
-            )
+            w.writerow([*INDEX_COLUMNS, *[stamp_column(m) for m in s.modalities]])
             w.writerows(rows)
         meta = {
             "key": key,
@@ -543,11 +536,11 @@ def _assemble(
             # bad recordings left out (data.on_bad_recording=skip), with their errors
             "skipped": skipped,
         }
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+        (tmp / META).write_text(json.dumps(meta, indent=1, default=str))
         try:
             os.replace(tmp, final)
         except OSError:
-            if not (final / "meta.json").exists():  # another process finished first: fine
+            if not (final / META).exists():  # another process finished first: fine
                 raise
             shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:

@@ -86,7 +86,7 @@ def test_a_new_split_method_is_one_splitter_in_one_place(tiny_cache_cfg: dict, m
     split, an inner set, the folds and the selection's plan all follow its rule; an unknown
     method is an error naming the key and the methods there are."""
     from fillsense.data import splits
-    from fillsense.strategies.unimodal import selection_plan
+    from fillsense.strategies.unimodal_training import selection_plan
     from fillsense.utils.compose import compose_config
 
     class LatestTake(splits.Splitter):

@@ -9,9 +9,9 @@ import pytest
 
 from conftest import train_config
 from fillsense.data import build_datamodule
-from fillsense.strategies import unimodal
+from fillsense.strategies import unimodal_training as unimodal
 from fillsense.strategies.store import ModelStore
-from fillsense.strategies.unimodal import TrainedNets, seed_material
+from fillsense.strategies.unimodal_training import TrainedNets, seed_material
 
 SENSES = ("tactile", "proprio", "vision")
 

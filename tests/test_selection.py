@@ -466,7 +466,7 @@ def test_k_fold_selection_holds_out_every_training_row_once_by_the_outer_rule(kn
         assert set(dm.labels[held]) <= set(dm.labels[fit])  # a fold net saw every class
     # a class with one training lift cannot be held out and trained on at once: the plan
     # falls back to the paper recipe rather than deal folds that miss it
-    from fillsense.strategies.unimodal import selection_plan
+    from fillsense.strategies.unimodal_training import selection_plan
 
     rows = dm.train_rows
     lifts = np.unique(dm.recordings[rows][dm.labels[rows] == dm.labels[rows][0]])
@@ -700,7 +700,7 @@ def test_cross_fit_stacks_the_selections_own_out_of_fold_probabilities(
     selection's folds' probabilities at the kept epoch count, with the kept temperature, each
     row's from the fold that held it out (stored with the net, so a later run reads them)."""
     import fillsense.strategies.stacking as stacking
-    import fillsense.strategies.unimodal as unimodal
+    import fillsense.strategies.unimodal_training as unimodal
 
     folds, features = {}, []
     real_folds = unimodal.UnimodalTraining._fit_folds
@@ -816,7 +816,7 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
 
     store = tmp_path / "store"
     cfg = train_config(tiny_cache_cfg, store, "tactile", ["unimodal=selected"])
-    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal"):
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal_training"):
         metrics = run(cfg, tmp_path / "run")
     warned = [r.getMessage() for r in caplog.records if "none to hold out" in r.getMessage()]
     assert warned and "unimodal.tactile.selection" in warned[0], caplog.text
@@ -836,7 +836,7 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
 def test_selection_uses_as_many_folds_as_every_class_can_fill(known_answer, caplog):
     import logging
 
-    from fillsense.strategies.unimodal import selection_plan
+    from fillsense.strategies.unimodal_training import selection_plan
 
     dm = build_datamodule({**known_answer["data"], "seed": 0}, load=["tactile"])
     dm.setup("fit")
@@ -846,7 +846,7 @@ def test_selection_uses_as_many_folds_as_every_class_can_fill(known_answer, capl
     first = dm.labels[rows][0]
     lifts = np.unique(dm.recordings[rows][dm.labels[rows] == first])
     two = rows[~np.isin(dm.recordings[rows], lifts[2:])]  # 2 training lifts of that class
-    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal"):
+    with caplog.at_level(logging.WARNING, logger="fillsense.strategies.unimodal_training"):
         assert selection_plan(dm, ucfg, two, "unimodal.tactile.selection") == {"folds": 2}
     assert f"{dm.class_names[first]} has 2 training recordings, fewer than folds=3" in caplog.text
     one = rows[~np.isin(dm.recordings[rows], lifts[1:])]

@@ -384,7 +384,7 @@ def test_a_cameras_normalisation_is_its_own_and_in_its_nets_store_key(arm, monke
     from fillsense.data import datamodule
     from fillsense.data.datamodule import FillDataModule
     from fillsense.strategies.store import store_key
-    from fillsense.strategies.unimodal import UnimodalTraining
+    from fillsense.strategies.unimodal_training import UnimodalTraining
 
     monkeypatch.setattr(datamodule, "NORM_IMAGES", 40)  # a draw of some training images
     data = parse_data_config(two_cameras(arm))

@@ -258,7 +258,7 @@ def test_learning_curves_logged_or_not_leave_the_weights_the_same(tiny_cache_cfg
 @pytest.mark.slow
 def test_cross_fit_never_feeds_a_samples_own_prediction(tiny_cache_cfg, tmp_path, monkeypatch):
     import fillsense.strategies.stacking as stacking
-    import fillsense.strategies.unimodal as unimodal
+    import fillsense.strategies.unimodal_training as unimodal
 
     seen = []
     real = unimodal.UnimodalTraining.net

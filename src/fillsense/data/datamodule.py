@@ -329,8 +329,8 @@ class FillDataModule(L.LightningDataModule):
         shared in load order would give a camera other statistics when another camera loads
         too. Not by the cache key: the same recordings under another content hash or other
         ingest rules draw alike (seeds come from settings, never from the data's bytes:
-        ``strategies.unimodal.seed_material``). A digest, not ``hash()``, which Python salts
-        per process."""
+        ``strategies.unimodal_training.seed_material``). A digest, not ``hash()``, which
+        Python salts per process."""
         digest = json_digest({"normalisation": sense, "seed": self.seed})
         return np.random.default_rng(int(digest[:16], 16))
 

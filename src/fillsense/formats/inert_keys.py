@@ -8,7 +8,8 @@ unimodal nets' store key and the apps' config hash all read it, from every floor
   ``${fillsense.dirname_excludes:}``): its overrides less ``DIRNAME_EXCLUDES``;
 - the data cache's key (``ingest.IngestSettings.fingerprint``): the ingestion settings less
   ``INGEST_ONLY_KEYS``;
-- a unimodal net's store key (``strategies.unimodal``): its recipe less ``NET_KEY_IGNORES``.
+- a unimodal net's store key (``strategies.unimodal_training``): its recipe less
+  ``NET_KEY_IGNORES``.
 
 A key joins a list here, and nowhere else; the values these lists give (every hash, key and
 directory name above) are those the lists kept by hand gave."""

@@ -58,7 +58,7 @@ from fillsense.strategies.specs import ModelSpec, NetSource, SkeletonNets
 from fillsense.strategies.stacking import KNOB as STACKING_KNOB
 from fillsense.strategies.stacking import FeatureSet, FoldMean, Stacking, stacking_features
 from fillsense.strategies.store import ModelStore
-from fillsense.strategies.unimodal import TrainedNets
+from fillsense.strategies.unimodal_training import TrainedNets
 from fillsense.strategies.voting import VOTE_RULES, class_prior
 
 log = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ from torch import nn
 
 from fillsense.formats.batch_keys import LIFT_KEY
 from fillsense.strategies.errors import StrategyError
-from fillsense.strategies.unimodal import TrainedNets, predict_probs
+from fillsense.strategies.unimodal_training import TrainedNets, predict_probs
 
 METHODS = ("in_sample", "cross_fit")
 EVALUATE_WITH = ("full", "fold_mean")

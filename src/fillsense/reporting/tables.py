@@ -51,6 +51,14 @@ def md_table(header: list[str], body: list[list[str]]) -> list[str]:
     ]
 
 
+def _gap(by_split: dict, hi: str, lo: str) -> str:
+    """A protocol's mean accuracy less another's (the leakage and unseen gaps), "-" where
+    either is missing."""
+    if hi not in by_split or lo not in by_split:
+        return "-"
+    return f"{by_split[hi]['mean'] - by_split[lo]['mean']:+.1f}"
+
+
 def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str]]]:
     """The main table: strategy (x senses x variant) by protocol, side by side, with the
     leakage gap (sample minus recording), per-lift accuracy and the paper's Table 1."""
@@ -83,19 +91,8 @@ def headline(rows: list[dict], grouping: dict) -> tuple[list[str], list[list[str
             for s in splits
         ]
         if both:
-            gap = (
-                by_split[SAMPLE]["mean"] - by_split[RECORDING]["mean"]
-                if SAMPLE in by_split and RECORDING in by_split
-                else None
-            )
-            cells.append("-" if gap is None else f"{gap:+.1f}")
-        for s in unseen_splits:
-            gap = (
-                by_split[RECORDING]["mean"] - by_split[s]["mean"]
-                if RECORDING in by_split and s in by_split
-                else None
-            )
-            cells.append("-" if gap is None else f"{gap:+.1f}")
+            cells.append(_gap(by_split, SAMPLE, RECORDING))
+        cells += [_gap(by_split, RECORDING, s) for s in unseen_splits]
         for s in lifted:
             cells.append(pm(by_split[s]["lift"]) if s in by_split else "-")
         paper = next((r["paper"] for r in by_split.values() if r["paper"]), None)

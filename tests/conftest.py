@@ -243,3 +243,35 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(items) -> None:
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))
+
+
+def stream_verdicts(classifier, bag: Path, recording: str) -> list:
+    """A bag's messages, in its order, through a live classifier (``LiftClassifier``): its
+    verdicts, the lift's last ones flushed."""
+    from fillsense.bags.reader import Bag
+
+    classifier.reset(recording)
+    out = []
+    messages = Bag(bag).messages(
+        classifier.topics,
+        time_base=classifier.settings.time_base,
+        lazy=list(classifier.engine.cameras),
+    )
+    for topic, t, _, msg in messages:
+        out += classifier.feed(topic, t, msg)
+    return out + classifier.finish()
+
+
+def net_curves(logs: Path, names: set[str] | None = None) -> dict[str, dict[str, list[float]]]:
+    """The learning curves under a log root (the store's ``logs/``), by net (of ``names``,
+    default all): each scalar tag's values."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = {}
+    for d in sorted(Path(logs).iterdir()):
+        if names is not None and d.name not in names:
+            continue
+        acc = EventAccumulator(str(d))
+        acc.Reload()
+        out[d.name] = {t: [e.value for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+    return out

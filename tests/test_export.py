@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli, train_config
+from conftest import run_cli, stream_verdicts, train_config
 from fillsense.apps.export import main
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
@@ -138,21 +138,6 @@ def test_the_export_command_and_its_errors(runs, tmp_path, capsys):
         ExportedModel(tmp_path)
 
 
-def _stream(classifier, bag: Path, recording: str) -> list:
-    from fillsense.bags.reader import Bag
-
-    classifier.reset(recording)
-    out = []
-    messages = Bag(bag).messages(
-        classifier.topics,
-        time_base=classifier.settings.time_base,
-        lazy=list(classifier.engine.cameras),
-    )
-    for topic, t, _, msg in messages:
-        out += classifier.feed(topic, t, msg)
-    return out + classifier.finish()
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [k[0] for k in KINDS])
 def test_the_stream_gives_what_causal_ingestion_and_the_torch_path_give(runs, name, tiny_dataset):
@@ -166,7 +151,7 @@ def test_the_stream_gives_what_causal_ingestion_and_the_torch_path_give(runs, na
     rec = json.loads((runs[name] / "split.json").read_text())["val_recordings"][0]
     bag = tiny_dataset / "recordings" / rec
     clf = LiftClassifier.from_run(trained, boxes=tiny_dataset / "annotations.json")
-    verdicts = _stream(clf, bag, rec)
+    verdicts = stream_verdicts(clf, bag, rec)
     offline, stats = ingest_recording(bag, rec, None, clf.boxes, clf.settings)
     assert [v.stamp_ns for v in verdicts] == offline["lead_ns"].tolist()
     assert stats["dropped"] == dict(clf.dropped)
@@ -193,8 +178,8 @@ def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tm
     bag = tiny_dataset / "recordings" / rec
     boxes = tiny_dataset / "annotations.json"
     export_run(load_run(runs["sensor_fusion"]), "onnx", tmp_path / "onnx")
-    from_export = _stream(LiftClassifier.from_export(tmp_path / "onnx", boxes), bag, rec)
-    from_run = _stream(LiftClassifier.from_run(runs["sensor_fusion"], boxes), bag, rec)
+    from_export = stream_verdicts(LiftClassifier.from_export(tmp_path / "onnx", boxes), bag, rec)
+    from_run = stream_verdicts(LiftClassifier.from_run(runs["sensor_fusion"], boxes), bag, rec)
     assert [v.stamp_ns for v in from_export] == [v.stamp_ns for v in from_run]
     np.testing.assert_allclose(
         np.stack([v.scores for v in from_export]),
@@ -303,7 +288,7 @@ def test_the_ros2_node_publishes_the_streams_verdicts(runs, tiny_dataset, tmp_pa
     clf = LiftClassifier.from_export(tmp_path / "ts", boxes)
     types = [f"--type={t}=pkg/msg/T" for t in clf.topics]
     node["main"]([str(tmp_path / "ts"), *types, "--annotations", str(boxes), "--recording", rec])
-    want = _stream(clf, bag, rec)
+    want = stream_verdicts(clf, bag, rec)
     got = [json.loads(p) for p in published]
     assert [g["stamp_ns"] for g in got] == [v.stamp_ns for v in want]
     assert [g["verdict"] for g in got] == [v.label for v in want]

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import data_config, train_config
+from conftest import data_config, stream_verdicts, train_config
 from fillsense.apps.predict import main as predict_main
 from fillsense.apps.train import run
-from fillsense.bags.reader import Bag, LazyMessage
+from fillsense.bags.reader import LazyMessage
 from fillsense.deploy import export_run
 from fillsense.deploy.inputs import InputsError, resolve_inputs
 from fillsense.ingest import ingest_settings, parse_data_config
@@ -79,20 +79,6 @@ def test_predict_of_a_tactile_run_reproduces_its_validation_rows_with_no_boxes(
     np.testing.assert_allclose(got, want, rtol=0, atol=TOLERANCE)
 
 
-def _stream(classifier, bag: Path, recording: str) -> list:
-    """The bag's messages, in its order, through the classifier; its verdicts."""
-    classifier.reset(recording)
-    verdicts = []
-    messages = Bag(bag).messages(
-        classifier.topics,
-        time_base=classifier.settings.time_base,
-        lazy=list(classifier.engine.cameras),
-    )
-    for topic, t, _, msg in messages:
-        verdicts += classifier.feed(topic, t, msg)
-    return verdicts + classifier.finish()
-
-
 @pytest.mark.slow
 def test_the_live_classifier_of_a_tactile_run_needs_no_box(
     tactile, tiny_dataset, tmp_path, caplog, monkeypatch
@@ -113,13 +99,13 @@ def test_the_live_classifier_of_a_tactile_run_needs_no_box(
     with monkeypatch.context() as m:  # from here on, no camera frame is decoded
         m.setattr(LazyMessage, "decode", lambda self: pytest.fail("a camera frame was decoded"))
         assert "/head_camera/color/image_raw/compressed" in from_run.topics  # it leads
-        verdicts = _stream(from_run, bag, rec)
+        verdicts = stream_verdicts(from_run, bag, rec)
         # a sidecar of a run that found the held phase in its manifest: a robot has none
         sidecar["data"]["held"]["method"] = "manifest"
         (tmp_path / "ts" / "model.json").write_text(json.dumps(sidecar))
         with caplog.at_level(logging.WARNING, logger="fillsense.deploy.inputs"):
             from_export = LiftClassifier.from_export(tmp_path / "ts")
-        exported = _stream(from_export, bag, rec)
+        exported = stream_verdicts(from_export, bag, rec)
     assert "held.method=manifest" in caplog.text and "force rule on tactile" in caplog.text
     assert from_export.settings.held.method == "force"
     stamps = [v.stamp_ns for v in verdicts]

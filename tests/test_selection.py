@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import event_writers, train_config
+from conftest import event_writers, net_curves, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.ingest import cache_key, ingest, ingest_settings, parse_data_config
@@ -368,20 +368,6 @@ def test_bad_selection_keys_are_named(tiny_cache_cfg, tmp_path):
             )
 
 
-def _scalars(store: Path, names: set[str] | None = None) -> dict[str, dict[str, list[float]]]:
-    """The learning curves of the store's nets (of ``names``, default all), by net."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    out = {}
-    for d in sorted((store / LOGS).iterdir()):
-        if names is not None and d.name not in names:
-            continue
-        acc = EventAccumulator(str(d))
-        acc.Reload()
-        out[d.name] = {t: [e.value for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
-    return out
-
-
 @pytest.mark.slow
 def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_cfg, tmp_path):
     store = tmp_path / "store"
@@ -408,7 +394,7 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     # the run's events alone, so that TensorBoard on a sweep lists its jobs
     assert not (tmp_path / "run" / "nets").exists()
     assert not list((tmp_path / "run").glob("*/events.out.tfevents.*"))
-    curves = _scalars(store)
+    curves = net_curves(store / LOGS)
     selected = {n: t for n, t in curves.items() if not n.endswith("_refit")}
     assert sorted(n.split("_")[0] for n in selected) == ["proprio", "tactile"]
     for name, tags in selected.items():
@@ -447,7 +433,7 @@ def test_store_nets_are_selected_calibrated_and_log_learning_curves(tiny_cache_c
     before = {d.name for d in (store / LOGS).iterdir()}
     run(paper, tmp_path / "paper")
     (name,) = {d.name for d in (store / LOGS).iterdir()} - before
-    tags = _scalars(store, {name})[name]
+    tags = net_curves(store / LOGS, {name})[name]
     assert len(tags["train/loss"]) == paper.unimodal.tactile.epochs
     assert len(tags["val/accuracy"]) == paper.unimodal.tactile.epochs
     assert "inner/loss" not in tags
@@ -489,7 +475,7 @@ def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_p
     before = event_writers()
     metrics = run(train_config(tiny_cache_cfg, store, "tactile", overrides), tmp_path / "run")
     assert event_writers() <= before  # the folds' and the selection's writers closed
-    curves = _scalars(store)
+    curves = net_curves(store / LOGS)
     (name,) = [n for n in curves if "_" not in n.removeprefix("tactile_")]
     folds = [curves[f"{name}_cv{i}of3"] for i in range(3)]
     best = curves[name]["selection/best_epoch"]
@@ -671,7 +657,7 @@ def test_stacking_fold_nets_train_as_the_whole_split_net_was_selected(tiny_cache
     folds = {k: i for k, i in infos.items() if i["fold"] is not None}
     assert sorted(i["modality"] for i in wholes.values()) == ["proprio", "tactile"]
     assert len(folds) == 4
-    curves = _scalars(store)
+    curves = net_curves(store / LOGS)
     for key, info in folds.items():
         whole = info["as_selected_for"]["net"]
         chosen = wholes[whole]["selected"]
@@ -794,7 +780,7 @@ def test_selection_chooses_the_capacity_and_the_run_rebuilds_it(tiny_cache_cfg, 
     assert len(scores) == 2 and selected["capacity"] == int(np.argmin(scores))
     chosen = {**dict(cfg.unimodal.proprio.net), **capacity[selected["capacity"]]}
     assert selected["net"] == chosen
-    curves = _scalars(store)
+    curves = net_curves(store / LOGS)
     for c in range(2):  # each capacity on each fold, under its own name
         for f in range(2):
             assert any(n.endswith(f"_c{c}_cv{f}of2") for n in curves), sorted(curves)
@@ -828,8 +814,8 @@ def test_the_default_recipe_falls_back_on_one_lift_per_class(tiny_cache_cfg, tmp
     assert info["selected"]["net"] == dict(paper.net) | {"hidden": list(paper.net.hidden)}
     assert torch.load(next(store.glob("*.pt")), weights_only=True)["temperature"] == 1.0
     (name,) = [d.name for d in (store / LOGS).iterdir()]
-    assert len(_scalars(store)[name]["train/loss"]) == paper.epochs
-    assert len(_scalars(store)[name]["val/accuracy"]) == paper.epochs
+    assert len(net_curves(store / LOGS)[name]["train/loss"]) == paper.epochs
+    assert len(net_curves(store / LOGS)[name]["val/accuracy"]) == paper.epochs
     assert metrics["recipe"] == "selected"
 
 

@@ -13,7 +13,7 @@ import yaml
 from hydra.utils import get_class
 from omegaconf import OmegaConf
 
-from conftest import event_writers, run_cli, train_config
+from conftest import event_writers, net_curves, run_cli, train_config
 from fillsense.apps.train import run
 from fillsense.rundir.scan import strategy_order
 from fillsense.strategies.config import strategy_of
@@ -202,17 +202,6 @@ def test_a_fusion_on_nets_it_trained_equals_one_on_the_same_nets_stored(tiny_cac
     assert preds[0] == preds[1]
 
 
-def _net_curves(logs: Path) -> dict[str, dict[str, list[float]]]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    out = {}
-    for d in sorted(logs.iterdir()):
-        acc = EventAccumulator(str(d))
-        acc.Reload()
-        out[d.name] = {t: [e.value for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
-    return out
-
-
 @pytest.mark.slow
 def test_learning_curves_logged_or_not_leave_the_weights_the_same(tiny_cache_cfg, tmp_path):
     """The nets' validation curves read the run's validation split every epoch. A run with
@@ -241,7 +230,7 @@ def test_learning_curves_logged_or_not_leave_the_weights_the_same(tiny_cache_cfg
             tmp_path / d / "checkpoints" / "final.pt", weights_only=True
         )
     # the whole split's nets with their validation curves, the stacking's fold nets without
-    curves = _net_curves(tmp_path / "store_logged" / LOGS)
+    curves = net_curves(tmp_path / "store_logged" / LOGS)
     folds = [c for c in curves if "_fold" in c]
     assert len(folds) == 4 and len(curves) == 6, curves
     for name, tags in curves.items():

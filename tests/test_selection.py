@@ -504,6 +504,27 @@ def test_k_fold_selection_refits_for_the_folds_mean_epochs(tiny_cache_cfg, tmp_p
         k: selected[k] for k in ("epochs", "best_epoch", "epochs_run")
     }
     assert again["temperature"] == pytest.approx(selected["temperature"], rel=1e-4)
+    # refit_length=steps: the same selection (the same seed: the same folds and fold nets),
+    # another net in the store, its refit as many steps as a fold's: 2/3 of the epochs,
+    # since 3 folds partition the rows
+    steps = tmp_path / "steps"
+    run(
+        train_config(
+            tiny_cache_cfg,
+            steps,
+            "tactile",
+            [*overrides, "unimodal.tactile.selection.refit_length=steps"],
+        ),
+        tmp_path / "run_steps",
+    )
+    (by_steps,) = steps.glob("*.json")
+    assert by_steps.name != info.name
+    chosen = json.loads(by_steps.read_text())["selected"]
+    assert chosen["best_epoch"] == selected["best_epoch"] and chosen["epochs"] == epochs
+    assert chosen["temperature"] == pytest.approx(selected["temperature"], rel=1e-4)
+    assert chosen["refit_epochs"] == max(1, int(np.rint(epochs * 2 / 3)))
+    (curve,) = [c for n, c in net_curves(steps / LOGS).items() if n.endswith("_refit")]
+    assert len(curve["train/loss"]) == chosen["refit_epochs"]
     with pytest.raises(StrategyError, match=r"selection.refit=true"):
         run(
             train_config(

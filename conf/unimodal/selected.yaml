@@ -40,6 +40,7 @@ image: &image
   # calibrated (docs/selection.md).
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: accuracy, patience: "${..epochs}", min_delta: 0.0, refit: true,
+     refit_length: epochs,
      capacity: [{net: {channels: 8}}, {net: {channels: 16}}]}
   calibrate: true
 vector: &vector
@@ -58,6 +59,7 @@ vector: &vector
   # vote 2.5 +- 1.3 points with instances held out; docs/measurements/2026-12-22.md)
   selection:
     {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0, refit: true,
+     refit_length: epochs,
      capacity: [{net: {hidden: []}, optimizer: {lr: 0.005}},
                 {net: {hidden: [100]}}, {net: {hidden: [100, 100]}},
                 {net: {hidden: [100, 100, 100]}}, {net: {hidden: [100, 100, 100, 100]}}]}

@@ -24,6 +24,13 @@ def check_batching(where: str, c: DictConfig) -> None:
         )
 
 
+# How long the refit trains on the whole training split: ``epochs``, the folds' mean best
+# epoch count (each epoch then k/(k-1) the steps of a fold's); ``steps``, as many optimizer
+# steps as the folds' nets took to that epoch, on the schedule at the same phase per step
+# (docs/selection.md: the refit).
+REFIT_LENGTHS = ("epochs", "steps")
+
+
 def check_selection(where: str, c: DictConfig) -> None:
     """The model-selection keys of a unimodal recipe (conf/unimodal/selected.yaml)."""
     sel = c.get("selection")
@@ -76,6 +83,11 @@ def check_selection(where: str, c: DictConfig) -> None:
     if not isinstance(sel.get("refit", False), bool):
         raise StrategyError(
             f"{where}.selection.refit must be true or false, got {sel.get('refit')!r}"
+        )
+    if sel.get("refit_length", "epochs") not in REFIT_LENGTHS:
+        raise StrategyError(
+            f"{where}.selection.refit_length must be one of {REFIT_LENGTHS}, got "
+            f"{sel.get('refit_length')!r}"
         )
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 
 from fillsense.data import FillDataModule
@@ -88,8 +88,14 @@ def seed_material(material: dict) -> dict:
     another topic in the bags, the causal rules, other row counts) start every net from the
     same weights and draw the same inner folds, and two caches compare run for run. The
     selected temperature is left out too: a float fitted on the data, it scales the logits
-    after training and changes no weight."""
+    after training and changes no weight; and the refit's length (``selection.refit_length``),
+    which changes none of the selection's nets."""
     seed = {k: v for k, v in material.items() if k not in DATA_MATERIAL}
+    if (seed.get("net") or {}).get("selection"):
+        # how long the refit trains changes neither the initial weights nor the folds: the
+        # refit lengths compare on the same selection
+        selection = {k: v for k, v in seed["net"]["selection"].items() if k != "refit_length"}
+        seed["net"] = {**seed["net"], "selection": selection}
     if "as_selected_for" in seed:
         drop = ("net", "temperature")
         seed["as_selected_for"] = {
@@ -197,6 +203,9 @@ class UnimodalTraining:
                 if k not in NET_KEY_IGNORES
             },
         }
+        selection = material["net"].get("selection") or {}
+        if selection.get("refit_length") == "epochs":  # as every net before the key
+            selection.pop("refit_length")
         precision = str(self.cfg.trainer.get("precision", "32-true"))
         if precision not in ("32", "32-true"):  # a bf16-trained net is another net
             material["precision"] = precision
@@ -458,13 +467,18 @@ class UnimodalTraining:
         if bool(sel.get("refit", False)):  # k folds: always (recipes.check_selection)
             # A selected net saw only its fit rows: with lifts held out, fewer lifts is less of
             # what generalises. The same initial weights are trained again on all the training
-            # rows for the selected number of epochs, on the same learning-rate schedule. The
-            # temperature fitted on the inner rows is kept: the refit net has seen them, so
-            # nothing is left to refit it on (it may be a little more confident than the nets
-            # the temperature was fitted to; docs: model selection and calibration).
+            # rows, for the selected number of epochs (refit_length: epochs) or for the steps
+            # the folds' nets took to it (steps). The temperature fitted on the inner rows is
+            # kept: the refit net has seen them, so nothing is left to refit it on; under
+            # steps the folds' logits it was fitted on are those of the refit's own recipe
+            # (the same steps at the same learning rates), under epochs the refit trains
+            # k/(k-1) their steps (docs: model selection and calibration).
             recipe = with_optimizer(self.ucfg, chosen["optimizer"])
-            self._fit_epochs(recipe, rows, base, epochs, f"{name}_refit")
-            summary["refit_epochs"] = epochs
+            refit_epochs = epochs
+            if str(sel.get("refit_length", "epochs")) == "steps":
+                recipe, refit_epochs = _steps_of_folds(recipe, epochs, len(rows), inner_rows)
+            self._fit_epochs(recipe, rows, base, refit_epochs, f"{name}_refit")
+            summary["refit_epochs"] = refit_epochs
         else:
             base.load_state_dict(fold_net.state_dict())
         log.info("%s: %s (candidate %s)", name, summary, chosen)
@@ -566,6 +580,22 @@ class UnimodalTraining:
             batch_size=int(recipe.batch_size) * int(recipe.batches_per_read),
             modalities=[self.sense],
         )
+
+
+def _steps_of_folds(
+    recipe: DictConfig, epochs: int, rows: int, inner_rows: list[np.ndarray]
+) -> tuple[DictConfig, int]:
+    """The refit's recipe and epoch count on ``rows`` rows for as many optimizer steps as
+    the folds' nets took in ``epochs`` on their fit rows (the rows less each fold's
+    ``inner_rows``): the epochs and the schedule's horizon (``recipe.epochs``, which an
+    epoch-stepped schedule such as the cosine's T_max reads) both scaled by the fit rows'
+    share, so that the learning rate at each step is the folds' at that step. At least one
+    epoch."""
+    share = 1.0 - float(np.mean([len(r) for r in inner_rows])) / rows
+    scaled = recipe.copy()
+    with open_dict(scaled):
+        scaled.epochs = max(1, int(np.rint(int(recipe.epochs) * share)))
+    return scaled, max(1, int(np.rint(epochs * share)))
 
 
 def _lr_schedule(ucfg: DictConfig):

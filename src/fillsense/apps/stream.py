@@ -5,8 +5,10 @@ RUN is a trained run directory, a sweep directory (its best run, ``--strategy`` 
 one) or an export folder (``fillsense.export``). The bag's messages go to
 ``LiftClassifier`` in the bag's order under the causal rules (``data.causal``), at recorded
 speed with ``--realtime``. The running verdict is printed on one updating line, then the
-final one; ``--output`` writes the timeline (one row per sample) as CSV. Exit code 0, or 2
-with a message on stderr."""
+final one; ``--output`` writes the timeline (one row per sample) as CSV, ``--output-mcap``
+the camera, the crops the net saw and the running verdict as an MCAP file to watch in
+Foxglove (``fillsense.deploy.watch``; examples/foxglove_layout.json lays it out). Exit code
+0, or 2 with a message on stderr."""
 
 from __future__ import annotations
 
@@ -18,9 +20,11 @@ import time
 from pathlib import Path
 
 from fillsense.bags.reader import Bag, BagReadError
+from fillsense.bags.writer import BagWriteError
 from fillsense.deploy.export import SIDECAR, ExportError
 from fillsense.deploy.inputs import InputsError
 from fillsense.deploy.stream import LiftClassifier, Verdict
+from fillsense.deploy.watch import Watch, recording
 from fillsense.rundir.load import RunError, load_run
 from fillsense.utils.atomic import write_text
 
@@ -33,8 +37,9 @@ def _line(v: Verdict) -> str:
     )
 
 
-def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.stdout):
-    """The bag through ``classifier``; its verdicts, one per sample."""
+def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.stdout, watch=None):
+    """The bag through ``classifier``; its verdicts, one per sample. ``watch``: a
+    ``deploy.watch.Watch`` that is given each message read and each verdict."""
     bag = Bag(bag_path)
     classifier.reset(bag_path.name)
     topics = classifier.topics
@@ -42,7 +47,7 @@ def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.s
     verdicts: list[Verdict] = []
     first, start = None, time.monotonic()
     lazy = list(classifier.engine.cameras)
-    for topic, t, _, msg in bag.messages(
+    for topic, t, log_time, msg in bag.messages(
         topics, time_base=classifier.settings.time_base, lazy=lazy
     ):
         if realtime:
@@ -50,14 +55,39 @@ def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.s
             wait = (t - first) / 1e9 - (time.monotonic() - start)
             if wait > 0:
                 time.sleep(wait)
+        if watch is not None:
+            watch.message(topic, t, log_time, msg)
         for v in classifier.feed(topic, t, msg):
             verdicts.append(v)
             print("\r" + _line(v), end="", file=out, flush=True)
+            if watch is not None:
+                watch.verdict(v)
     for v in classifier.finish():
         verdicts.append(v)
+        if watch is not None:
+            watch.verdict(v)
     if verdicts:
         print("\r" + _line(verdicts[-1]), file=out)
     return verdicts
+
+
+class _NoSample(Exception):
+    """A replay that gave no sample: the MCAP being written is dropped."""
+
+
+def _replay(clf: LiftClassifier, args) -> tuple[list[Verdict], Watch | None]:
+    """The replay, and its ``Watch`` where ``--output-mcap`` asks for one (no file is left
+    by a replay that gives no sample, or fails)."""
+    if not args.output_mcap:
+        return replay(clf, args.bag, args.realtime), None
+    try:
+        with recording(args.output_mcap, clf, args.bag) as watch:
+            verdicts = replay(clf, args.bag, args.realtime, watch=watch)
+            if not verdicts:
+                raise _NoSample
+    except _NoSample:
+        return [], None
+    return verdicts, watch
 
 
 def timeline_csv(verdicts: list[Verdict], class_names: list[str]) -> str:
@@ -82,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="with the data config's fixed_box: the camera's frame size")  # fmt: skip
     ap.add_argument("--realtime", action="store_true", help="at the recorded speed")
     ap.add_argument("--output", type=Path, help="write the timeline as CSV here")
+    ap.add_argument("--output-mcap", type=Path, metavar="OUT.mcap",
+                    help="write the camera, crops and verdicts here, for Foxglove")  # fmt: skip
     args = ap.parse_args(argv)
     try:
         if (args.run / SIDECAR).exists() and not (args.run / "metrics.json").exists():
@@ -91,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             if run.which:  # a sweep: which of its runs answers
                 print(run.which)
             clf = LiftClassifier.from_run(run, args.annotations, args.frame_size)
-        verdicts = replay(clf, args.bag, args.realtime)
-    except (RunError, ExportError, InputsError, BagReadError) as e:
+        verdicts, watch = _replay(clf, args)
+    except (RunError, ExportError, InputsError, BagReadError, BagWriteError) as e:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)
         return 2
     if not verdicts:
@@ -110,4 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.output:
         write_text(args.output, timeline_csv(verdicts, clf.class_names))
         print(f"written: {args.output}")
+    if watch is not None:
+        counts = ", ".join(f"{t} {n}" for t, n in watch.counts.items())
+        print(f"written: {args.output_mcap} ({counts} messages)")
     return 0

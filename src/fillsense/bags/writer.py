@@ -6,9 +6,14 @@ messages, chunked and compressed), optionally split by size like ``--max-bag-siz
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType
@@ -265,3 +270,47 @@ class BagWriter:
             # Leave no metadata.yaml: the folder does not look like a complete bag.
             self._close_file()
             self._closed = True
+
+
+def as_message(decoded: Any, msgtype: str) -> dict[str, Any]:
+    """A message as the reader decoded it (mcap_ros2's class or a fast decoder's namespace)
+    as the dict ``BagWriter.write`` takes, field by field of ``msgtype``'s vendored definition:
+    a message read from one bag, written into another."""
+    out: dict[str, Any] = {}
+    for ftype, name in fields(msgtype):
+        try:
+            value = getattr(decoded, name)
+        except AttributeError:
+            raise BagWriteError(f"{msgtype}: the message has no field {name!r}") from None
+        base, is_array = ftype.split("[")[0], "[" in ftype
+        if base not in _PRIMITIVES:
+            value = [as_message(v, base) for v in value] if is_array else as_message(value, base)
+        elif is_array:
+            value = bytes(value) if base == "uint8" else np.asarray(value).tolist()
+        elif isinstance(value, np.generic):
+            value = value.item()
+        out[name] = value
+    return out
+
+
+@contextmanager
+def mcap_file(path: str | os.PathLike, **options: Any) -> Iterator[BagWriter]:
+    """A ``BagWriter`` (``options``: its own, unsplit) whose recording becomes the single
+    ``.mcap`` file ``path``, what a viewer such as Foxglove opens, once the block succeeds.
+    It is written in a temporary folder beside ``path`` and renamed: a failed block, or one
+    that wrote no message, leaves ``path`` as it was and nothing else."""
+    path = Path(path)
+    if path.suffix != ".mcap":
+        raise BagWriteError(f"{path}: name the file .mcap")
+    if options.get("max_file_bytes"):
+        raise BagWriteError(f"{path}: a single file is not split (no max_file_bytes)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent))
+    try:
+        with BagWriter(scratch / path.stem, **options) as writer:
+            yield writer
+        if not writer._files:
+            raise BagWriteError(f"{path}: no message was written; nothing to save")
+        os.replace(writer.dir / writer._files[0]["path"], path)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)

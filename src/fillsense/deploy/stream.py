@@ -36,6 +36,10 @@ class Verdict:
     sample_label: str | None  # the new sample's own prediction (None: undecided)
     scores: np.ndarray  # the new sample's scores (C,)
     held: bool = True
+    # each class's probability by ``rule`` so far (C,): its mean over the samples (majority),
+    # the step's own (own); ``probability`` is the verdict's entry
+    running: np.ndarray | None = None
+    sample: Sample | None = None  # what the net was given (a camera's crop among its values)
 
 
 class _TorchModel:
@@ -140,12 +144,8 @@ class LiftClassifier:
         self._scores += scores
         v = self.tally.add(pred, scores[None]).verdicts()
         self.samples, best = v.samples, v.verdict
-        if best is None:
-            probability = 0.0
-        elif self.sequential:
-            probability = float(scores[best])
-        else:
-            probability = float(self._scores[best] / v.samples)
+        running = scores if self.sequential else self._scores / v.samples
+        probability = 0.0 if best is None else float(running[best])
         name = lambda c: verdict_name(c, self.class_names)  # noqa: E731
         return Verdict(
             stamp_ns=sample.lead_ns,
@@ -157,6 +157,8 @@ class LiftClassifier:
             sample_label=name(pred),
             scores=scores,
             held=self.held,
+            running=running,
+            sample=sample,
         )
 
 

@@ -205,6 +205,56 @@ def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tm
         LiftClassifier.from_run(runs["sensor_fusion"])  # a camera with no box
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["sensor_fusion", "temporal"])  # majority and own verdicts
+def test_the_stream_writes_an_mcap_to_watch(runs, name, tiny_dataset, tmp_path, capsys):
+    """``python -m fillsense.stream RUN BAG --output CSV --output-mcap OUT.mcap`` (its main, in
+    this process): the file holds the bag's camera and one crop and verdict per CSV row, and
+    its verdicts are the CSV's numbers, digit for digit (one computation, two writers);
+    tests/test_watch.py reads the rest of the file back."""
+    import csv
+
+    from fillsense.apps.stream import main as stream
+    from fillsense.bags.reader import Bag
+    from fillsense.deploy.watch import CROP, PREDICTION, VERDICT, VERDICT_CLASS
+
+    rec = json.loads((runs[name] / "split.json").read_text())["val_recordings"][0]
+    bag, boxes = tiny_dataset / "recordings" / rec, tiny_dataset / "annotations.json"
+    timeline, out = tmp_path / "timeline.csv", tmp_path / "watch.mcap"
+    given = [str(runs[name]), str(bag), "--annotations", str(boxes)]
+    assert stream([*given, "--output", str(timeline), "--output-mcap", str(out)]) == 0
+    assert f"written: {out}" in capsys.readouterr().out
+    with open(timeline) as f:
+        rows = list(csv.DictReader(f))
+    names, watched = load_run(runs[name]).class_names, Bag(out)
+    camera = next(t for t in watched.topics if not t.startswith("/fillsense/"))
+    assert {t: i.count for t, i in watched.topics.items()} == {
+        camera: Bag(bag).topics[camera].count,
+        **{t: len(rows) for t in (CROP, VERDICT, VERDICT_CLASS, PREDICTION)},
+    }
+    read = [[m for *_, m in watched.messages([t])] for t in (VERDICT, VERDICT_CLASS, PREDICTION)]
+    six = lambda r: f"{r.score:.6f}"  # noqa: E731 - the CSV's digits
+    for row, verdict, decided, prediction in zip(rows, *read, strict=True):
+        stamp = verdict.header.stamp.sec * 10**9 + verdict.header.stamp.nanosec
+        assert stamp == int(row["stamp_ns"])
+        assert [six(r) for r in prediction.results] == [row[f"prob_{c}"] for c in names]
+        if row["verdict"] == "undecided":
+            assert decided.results == []
+            continue
+        assert [(r.class_id, six(r)) for r in decided.results] == [
+            (row["verdict"], row["probability"])
+        ]
+        assert six(verdict.results[names.index(row["verdict"])]) == row["probability"]
+        if name in SEQUENTIAL:  # its own verdict: the step's scores
+            assert [r.score for r in verdict.results] == [r.score for r in prediction.results]
+    # a replay that gives no sample (no box for any frame) writes nothing, not even scratch
+    none = tmp_path / "none.json"
+    none.write_text(json.dumps({"images": [], "annotations": [], "categories": []}))
+    nothing = tmp_path / "nothing.mcap"
+    assert stream([*given[:2], "--annotations", str(none), "--output-mcap", str(nothing)]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["none.json", "timeline.csv", "watch.mcap"]
+
+
 def test_the_causal_rules_are_an_option_with_their_own_cache_key(tiny_dataset, tmp_path):
     from conftest import data_config
     from fillsense.ingest import DataConfigError, ingest_settings, parse_data_config

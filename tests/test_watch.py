@@ -191,3 +191,34 @@ def test_the_foxglove_layout_shows_what_the_replay_writes(tiny_dataset, tmp_path
             assert ps == [f"{ps[0].split('.')[0]}.results[{i}].score" for i in range(len(labels))]
     rules = layout["configById"]["Indicator!verdict"]["rules"]
     assert sorted(r["rawValue"] for r in rules) == sorted(clf.class_names)
+
+
+def test_the_live_view_serves_the_files_messages(tiny_dataset, tmp_path):
+    """``--foxglove``: the server is given exactly the file's messages, topics and schemas, read
+    back from the foxglove-sdk's own MCAP sink on the server's context (what a connected
+    Foxglove is sent), with no client to wait for."""
+    import foxglove
+
+    from fillsense.deploy.live import Live
+
+    clf = _classifier(tiny_dataset, tmp_path)
+    bag = tiny_dataset / "recordings" / RECORDING
+    kept, served = tmp_path / "kept.mcap", tmp_path / "served.mcap"
+    context = foxglove.Context()
+    with Live(port=0, context=context) as live:
+        assert live.url.startswith("ws://127.0.0.1:") and live.server.port > 0
+        sink = foxglove.open_mcap(served, context=context)
+        with recording(kept, clf, bag, live) as watch:
+            replay(clf, bag, realtime=False, out=io.StringIO(), watch=watch)
+        sink.close()
+    read = {}
+    for path in (kept, served):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            read[path] = [
+                (c.topic, c.message_encoding, s.name, s.encoding, s.data, m.log_time, m.data)
+                for s, c, m in reader.iter_messages(log_time_order=True)
+            ]
+    assert len(read[served]) == sum(watch.counts.values()) > 0
+    # one log time can hold several messages (a frame and its crop): order within it aside
+    assert sorted(read[served]) == sorted(read[kept])

@@ -7,8 +7,10 @@ one) or an export folder (``fillsense.export``). The bag's messages go to
 speed with ``--realtime``. The running verdict is printed on one updating line, then the
 final one; ``--output`` writes the timeline (one row per sample) as CSV, ``--output-mcap``
 the camera, the crops the net saw and the running verdict as an MCAP file to watch in
-Foxglove (``fillsense.deploy.watch``; examples/foxglove_layout.json lays it out). Exit code
-0, or 2 with a message on stderr."""
+Foxglove (``fillsense.deploy.watch``; examples/foxglove_layout.json lays it out), and
+``--foxglove`` serves them live, at the recorded speed, to Foxglove's WebSocket connection
+(``fillsense.deploy.live``, the ``foxglove`` extra). Exit code 0, or 2 with a message on
+stderr."""
 
 from __future__ import annotations
 
@@ -17,12 +19,14 @@ import csv
 import io
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 from fillsense.bags.reader import Bag, BagReadError
 from fillsense.bags.writer import BagWriteError
 from fillsense.deploy.export import SIDECAR, ExportError
 from fillsense.deploy.inputs import InputsError
+from fillsense.deploy.live import Live, LiveError
 from fillsense.deploy.stream import LiftClassifier, Verdict
 from fillsense.deploy.watch import Watch, recording
 from fillsense.rundir.load import RunError, load_run
@@ -71,22 +75,36 @@ def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.s
     return verdicts
 
 
+_CONNECT = (
+    "Foxglove: Open connection, Foxglove WebSocket, {}; the replay starts at the recorded "
+    "speed once it subscribes"
+)
+
+
 class _NoSample(Exception):
     """A replay that gave no sample: the MCAP being written is dropped."""
 
 
 def _replay(clf: LiftClassifier, args) -> tuple[list[Verdict], Watch | None]:
-    """The replay, and its ``Watch`` where ``--output-mcap`` asks for one (no file is left
-    by a replay that gives no sample, or fails)."""
-    if not args.output_mcap:
+    """The replay, and its ``Watch`` where ``--output-mcap`` or ``--foxglove`` asks for one
+    (no file is left by a replay that gives no sample, or fails)."""
+    if not (args.output_mcap or args.foxglove):
         return replay(clf, args.bag, args.realtime), None
-    try:
-        with recording(args.output_mcap, clf, args.bag) as watch:
-            verdicts = replay(clf, args.bag, args.realtime, watch=watch)
-            if not verdicts:
-                raise _NoSample
-    except _NoSample:
-        return [], None
+    with ExitStack() as stack:
+        live = stack.enter_context(Live(port=args.foxglove_port)) if args.foxglove else None
+        try:
+            with recording(args.output_mcap, clf, args.bag, live) as watch:
+                if live is not None:
+                    print(_CONNECT.format(live.url), flush=True)
+                    live.wait_for_viewer()
+                paced = args.realtime or live is not None
+                verdicts = replay(clf, args.bag, paced, watch=watch)
+                if not verdicts:
+                    raise _NoSample
+        except _NoSample:
+            return [], None
+        if live is not None:
+            time.sleep(1.0)  # the last messages on their way before the server stops
     return verdicts, watch
 
 
@@ -114,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--output", type=Path, help="write the timeline as CSV here")
     ap.add_argument("--output-mcap", type=Path, metavar="OUT.mcap",
                     help="write the camera, crops and verdicts here, for Foxglove")  # fmt: skip
+    ap.add_argument("--foxglove", action="store_true",
+                    help="serve them live to Foxglove (the foxglove extra)")  # fmt: skip
+    ap.add_argument("--foxglove-port", type=int, default=8765, help="its WebSocket port")
     args = ap.parse_args(argv)
     try:
         if (args.run / SIDECAR).exists() and not (args.run / "metrics.json").exists():
@@ -124,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(run.which)
             clf = LiftClassifier.from_run(run, args.annotations, args.frame_size)
         verdicts, watch = _replay(clf, args)
-    except (RunError, ExportError, InputsError, BagReadError, BagWriteError) as e:
+    except (RunError, ExportError, InputsError, BagReadError, BagWriteError, LiveError) as e:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)
         return 2
     if not verdicts:
@@ -144,5 +165,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"written: {args.output}")
     if watch is not None:
         counts = ", ".join(f"{t} {n}" for t, n in watch.counts.items())
-        print(f"written: {args.output_mcap} ({counts} messages)")
+        print(f"{'written: ' + str(args.output_mcap) if args.output_mcap else 'served'}: "
+              f"{counts} messages")  # fmt: skip
     return 0

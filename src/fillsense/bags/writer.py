@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -84,6 +84,20 @@ def _check(value: Any, ftype: str, where: str) -> None:
         _check(value[n], t, f"{where}.{n}")
 
 
+def check_message(message: Any, msgtype: str, where: str) -> None:
+    """Raise ``BagWriteError`` naming the field where ``message`` (a dict) does not fit
+    ``msgtype`` (``pkg/msg/Type``), as ``BagWriter.write`` checks a topic's messages."""
+    _check(message, msgtype.replace("/msg/", "/"), where)
+
+
+def cdr_encoder(msgtype: str) -> Callable[[dict[str, Any]], bytes]:
+    """``msgtype``'s CDR encoder: the fast one where there is one (``fastcdr``), else
+    mcap_ros2's from the vendored definition."""
+    if msgtype not in MSGDEFS:
+        raise BagWriteError(f"no message definition for {msgtype!r}; known: {sorted(MSGDEFS)}")
+    return fast_encoder(msgtype) or serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+
+
 class BagWriter:
     """Write one recording into the folder ``bag_dir`` (created; must not exist yet).
 
@@ -135,10 +149,9 @@ class BagWriter:
         self._qos[topic] = qos or _QOS
         self._counts.setdefault(topic, 0)
         if msgtype not in self._encoders:
-            fast = fast_encoder(msgtype)
-            if fast is not None:
+            if fast_encoder(msgtype) is not None:
                 self._fast.add(msgtype)
-            self._encoders[msgtype] = fast or serialize_dynamic(msgtype, MSGDEFS[msgtype])[msgtype]
+            self._encoders[msgtype] = cdr_encoder(msgtype)
 
     def _open_file(self) -> None:
         path = self.dir / f"{self.dir.name}_{len(self._files)}.mcap"

@@ -1,5 +1,6 @@
 """A verdict to watch: a bag replayed through the live classifier (``fillsense.stream RUN BAG
---output-mcap OUT.mcap``) as one MCAP file that Foxglove opens, beside the bag's camera.
+--output-mcap OUT.mcap``) as one MCAP file that Foxglove opens, beside the bag's camera;
+with ``--foxglove``, live to Foxglove's WebSocket view (``deploy.live``, the same messages).
 
 What the file holds, every message ROS 2 CDR of a standard type (``fillsense.bags`` writes
 it, with the vendored definitions):
@@ -28,14 +29,14 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from typing import Any
 
 import cv2
 import numpy as np
 
 from fillsense.bags.reader import Bag, LazyMessage
-from fillsense.bags.writer import BagWriter, as_message, mcap_file
+from fillsense.bags.writer import as_message, mcap_file
 from fillsense.deploy.stream import LiftClassifier, Verdict
 
 CROP = "/fillsense/crop"
@@ -72,28 +73,29 @@ def png(rgb: np.ndarray) -> bytes:
 
 
 class Watch:
-    """Writes a replay into ``writer``: ``message`` for each bag message read (the cameras'
-    are kept), ``verdict`` for each verdict. ``camera_types``: each camera topic's message
-    type, as the bag records it. ``counts``: messages written, per topic."""
+    """Writes a replay into each of ``writers`` (a ``BagWriter``, a ``deploy.live.Live``):
+    ``message`` for each bag message read (the cameras' are kept), ``verdict`` for each
+    verdict. ``camera_types``: each camera topic's message type, as the bag records it.
+    ``counts``: messages written, per topic."""
 
     def __init__(
-        self, writer: BagWriter, classifier: LiftClassifier, camera_types: dict[str, str]
+        self, writers: list, classifier: LiftClassifier, camera_types: dict[str, str]
     ) -> None:
-        self.writer, self.classifier = writer, classifier
+        self.writers, self.classifier = list(writers), classifier
         self.cameras = {c.topic: camera_types[c.topic] for c in classifier.settings.images.values()}
         self.crops = crop_topics(classifier)
         self._camera_of = {m: classifier.settings.images[m].topic for m in self.crops}
-        for topic, msgtype in self.cameras.items():
-            writer.add_topic(topic, msgtype)
-        for topic in self.crops.values():
-            writer.add_topic(topic, IMAGE)
-        for topic in (VERDICT, VERDICT_CLASS, PREDICTION):
-            writer.add_topic(topic, CLASSIFICATION)
+        topics = {**self.cameras, **dict.fromkeys(self.crops.values(), IMAGE)}
+        topics |= dict.fromkeys((VERDICT, VERDICT_CLASS, PREDICTION), CLASSIFICATION)
+        for writer in self.writers:
+            for topic, msgtype in topics.items():
+                writer.add_topic(topic, msgtype)
         self.frame_ids: dict[str, str] = {}  # each camera's, for its crops
         self.counts: Counter = Counter()
 
     def _write(self, topic: str, message: dict, log_time_ns: int, publish_ns=None) -> None:
-        self.writer.write(topic, message, int(log_time_ns), publish_ns)
+        for writer in self.writers:
+            writer.write(topic, message, int(log_time_ns), publish_ns)
         self.counts[topic] += 1
 
     def message(self, topic: str, stamp_ns: int, log_time_ns: int, msg: Any) -> None:
@@ -125,15 +127,17 @@ class Watch:
 
 @contextmanager
 def recording(
-    path: str | os.PathLike, classifier: LiftClassifier, bag: str | os.PathLike
+    path: str | os.PathLike | None, classifier: LiftClassifier, bag: str | os.PathLike, live=None
 ) -> Iterator[Watch]:
     """A ``Watch`` of the replay of ``bag`` into the MCAP file ``path``, which appears whole
-    when the block succeeds and not at all when it fails (``bags.writer.mcap_file``)."""
+    when the block succeeds and not at all when it fails (``bags.writer.mcap_file``), and to
+    ``live`` (a ``deploy.live.Live``; either may be None)."""
     bag = Bag(bag)
     bag.check_topics(classifier.topics)
     types = {name: info.type for name, info in bag.topics.items()}
-    with mcap_file(path) as writer:
-        yield Watch(writer, classifier, types)
+    with ExitStack() as stack:
+        writers = [] if path is None else [stack.enter_context(mcap_file(path))]
+        yield Watch(writers + ([] if live is None else [live]), classifier, types)
 
 
 __all__ = ["CROP", "PREDICTION", "VERDICT", "VERDICT_CLASS", "Watch", "crop_topics", "recording"]

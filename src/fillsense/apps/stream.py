@@ -41,9 +41,11 @@ def _line(v: Verdict) -> str:
     )
 
 
-def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=sys.stdout, watch=None):
-    """The bag through ``classifier``; its verdicts, one per sample. ``watch``: a
-    ``deploy.watch.Watch`` that is given each message read and each verdict."""
+def replay(classifier: LiftClassifier, bag_path: Path, realtime: bool, out=None, watch=None):
+    """The bag through ``classifier``; its verdicts, one per sample, printed to ``out``
+    (sys.stdout as it is at the call). ``watch``: a ``deploy.watch.Watch`` that is given
+    each message read and each verdict."""
+    out = sys.stdout if out is None else out
     bag = Bag(bag_path)
     classifier.reset(bag_path.name)
     topics = classifier.topics

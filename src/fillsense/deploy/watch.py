@@ -110,6 +110,8 @@ class Watch:
     def verdict(self, v: Verdict) -> None:
         names = self.classifier.class_names
         for m, topic in self.crops.items():
+            if m not in v.sample.values:  # a sample that went on without this camera's frame
+                continue
             stamp = v.sample.stamps[m]
             camera = self._camera_of[m]
             image = {

@@ -99,12 +99,26 @@ def test_bad_values_name_the_key(shipped):
     def bad(section: str, key: str, value):
         return shipped | {section: shipped[section] | {key: value}}
 
+    vision = shipped["streams"]["vision"]
     cases = [
         (bad("held", "smooth_s", -1), r"data.held.smooth_s must be a number >= 0"),
         (bad("split", "val_fraction", 1.5), r"data.split.val_fraction must be in \(0, 1\)"),
         (bad("split", "method", 3), r"data.split.method must name a split method"),
         (bad("preprocess", "invert", "yes"), r"data.preprocess.invert must be true or false"),
-        (bad("preprocess", "fixed_box", [1, 2]), r"data.preprocess.fixed_box must be null or"),
+        (
+            shipped | {"preprocess": shipped["preprocess"] | {"fixed_box": [1, 2]}},  # old key
+            r"data.streams.vision.box.fixed.box must be null or",
+        ),
+        (
+            shipped
+            | {"streams": shipped["streams"] | {"vision": {**vision, "box": {"source": "x"}}}},
+            r"data.streams.vision.box.source must be one of \['annotations', 'tf', 'detecti",
+        ),
+        (
+            shipped
+            | {"streams": shipped["streams"] | {"vision": {**vision, "box": {"source": "tf"}}}},
+            r"data.streams.vision.box.source=tf needs its settings in data.streams.vision.box.tf",
+        ),
         (shipped | {"ingest_workers": 0}, r"data.ingest_workers must be an integer >= 1"),
         (
             shipped | {"streams": shipped["streams"] | {"smell": {}}},
@@ -154,7 +168,7 @@ def test_inspect_and_export_frames_report_the_parsers_error(tmp_path: Path, caps
     robot = tmp_path / "arm.yaml"
     robot.write_text(yaml.safe_dump(cfg))
     assert load_data_config(str(robot))["streams"]["vision"] == {
-        k: cfg["streams"]["vision"][k] for k in ("type", "topic", "annotations")
+        k: cfg["streams"]["vision"][k] for k in ("type", "topic", "box")
     }
     message = "data.streams.vision: missing key(s) ['every_nth']"
     assert inspect_main([str(tmp_path), "--data", str(robot)]) == 2

@@ -321,7 +321,7 @@ def _one(tiny_dataset: Path, tmp_path: Path, cfg_changes: dict, rec_index: int =
     for k, v in cfg_changes.items():
         cfg[k] = v
     s = ingest_settings(parse_data_config(cfg))
-    boxes = {m: Boxes.load(tiny_dataset / c.annotations) for m, c in s.images.items()}
+    boxes = {m: Boxes.load(tiny_dataset / c.box.settings.file) for m, c in s.images.items()}
     return ingest_recording(
         tiny_dataset / "recordings" / row["recording"], row["recording"], row, boxes, s
     )

@@ -88,7 +88,12 @@ def test_the_live_classifier_of_a_tactile_run_needs_no_box(
     rec, bag = _a_validation_bag(tactile, tiny_dataset, tmp_path)
     export_run(load_run(tactile), "torchscript", tmp_path / "ts")
     sidecar = json.loads((tmp_path / "ts" / "model.json").read_text())
-    assert sidecar["ingestion"] == {"held": "force", "boxes": [], "stamps_only": ["vision"]}
+    assert sidecar["ingestion"] == {
+        "held": "force",
+        "boxes": [],
+        "box_sources": {},
+        "stamps_only": ["vision"],
+    }
     from_run = LiftClassifier.from_run(tactile)
     assert from_run.boxes == {} and from_run.settings.stamps_only == ("vision",)
     # the samples with the camera cropped too, under the same causal rules, each frame's box
@@ -134,7 +139,7 @@ def test_only_the_cameras_a_model_reads_need_a_box(tmp_path: Path, tiny_dataset:
     # a file of boxes given to a model without a camera is not needed, and not read
     assert resolve_inputs(_sidecar(tmp_path, ["tactile"]), tmp_path / "absent.json").boxes == {}
     fusion = _sidecar(tmp_path, ["vision", "tactile"])
-    with pytest.raises(InputsError, match=r"vision \(camera .*fixed_box.*without a camera"):
+    with pytest.raises(InputsError, match=r"vision \(camera .*--fixed-box.*without a camera"):
         resolve_inputs(fusion)
     with pytest.raises(InputsError, match=r"absent.json: no annotations file"):
         resolve_inputs(fusion, tmp_path / "absent.json")
@@ -142,17 +147,19 @@ def test_only_the_cameras_a_model_reads_need_a_box(tmp_path: Path, tiny_dataset:
         resolve_inputs(fusion, {"tactile": coco})
     boxed = resolve_inputs(fusion, {"vision": coco})
     assert isinstance(boxed.boxes["vision"], Boxes) and boxed.settings.stamps_only == ()
-    fixed = _sidecar(tmp_path, ["vision"], ["data.preprocess.fixed_box=[10,20,30,40]"])
-    with pytest.raises(InputsError, match="--frame-size"):
-        resolve_inputs(fixed)
+    # a fixed box: of the data config, where annotations are its source and none are given
+    # (what data.preprocess.fixed_box was), or its source; or --fixed-box, whatever the source
+    fixed = _sidecar(tmp_path, ["vision"], ["data.streams.vision.box.fixed.box=[10,20,30,40]"])
     box = resolve_inputs(fixed, frame_size=(640, 360)).boxes["vision"]
     assert isinstance(box, FixedBox) and box.frame_size("any") == (640, 360)
-    # without a frame size, a recording's first frame gives it
-    bag = next((tiny_dataset / "recordings").iterdir())
-    box = resolve_inputs(fixed, recording=bag).boxes["vision"]
-    with open(tiny_dataset / "annotations.json") as f:
-        size = next(iter(json.load(f)["images"]))
-    assert box.frame_size("any") == (size["width"], size["height"])
+    assert box.box == (10, 20, 30, 40)
+    assert resolve_inputs(fixed).boxes["vision"].frame_size("any") is None  # each frame's own
+    given = resolve_inputs(fusion, fixed_box=(1, 2, 3, 4))
+    assert given.boxes["vision"].box == (1, 2, 3, 4)
+    assert given.settings.images["vision"].box.fingerprint() == {
+        "source": "fixed",
+        "box": (1, 2, 3, 4),
+    }
     # the cache's key never holds the new field: every cache crops every camera
     cache = ingest_settings(parse_data_config(fusion["data"]))
     assert "stamps_only" not in cache.fingerprint()

@@ -15,7 +15,37 @@ streams:
     type: image
     topic: /head_camera/color/image_raw/compressed   # CompressedImage (jpeg/png) or Image
     every_nth: 10                                     # of the camera stream, as in the paper
-    annotations: annotations.json                     # the container's COCO boxes, in dataset_dir
+    # Where the container is on each frame: the crop is the square around this box
+    # (preprocess.margin wider), resized. source picks one of the sections below (one
+    # override: data.streams.vision.box.source=tf); docs/bags.md#the-containers-box
+    box:
+      source: annotations      # annotations | tf | detections | fixed
+      annotations:             # COCO boxes drawn on the frames (fillsense.export_frames, CVAT)
+        file: annotations.json #   in dataset_dir
+        tolerance_ms: 400.0    #   offline: interpolated between annotated frames this close
+      tf:                      # the robot's kinematics: a box around the hand, projected
+        tf_topic: /tf
+        tf_static_topic: /tf_static
+        camera_info: /head_camera/color/camera_info   # its distortion_model projects the box
+        hand_frame: right_hand                        # z out of the palm, x wrist to knuckles
+        camera_frame: head_camera_color_optical_frame
+        # The box in the hand frame (metres), one for the dataset, never per class (a
+        # container's size is part of its class: a box per class would leak the label): the
+        # smallest that holds every container of conf/simulate.yaml whole at every grasp the
+        # simulator draws. Side grasps (bottles, cans; y = the container's axis) put the axis
+        # r + 1.5 cm out of the palm, the palm at 0.3-0.6 of the height: x +-4.25 cm (can_large),
+        # y -16.8 (bottle_1l0 gripped at 0.6) to +19.6 cm (at 0.3), z 1.5 to 10 cm; the top
+        # grasp (spam) 2 cm above the lid: z 2 to 12 cm, x +-3, y +-5.75 cm. The crop's margin,
+        # not this box, leaves room for the robot's errors (calibration, encoders, latency,
+        # the grasp's offset: conf/simulate.yaml robot_frames.errors).
+        offset: [0.0, 0.014, 0.0675]
+        size: [0.085, 0.364, 0.105]
+      detections:              # a detector's vision_msgs/Detection2DArray
+        topic: /detections
+        class_id: null         #   the detection of this class with the highest score; null: any
+        hold_ms: 0.0           #   a frame without one: the last box at most this old; 0: dropped
+      fixed:                   # one box for every frame, [x, y, w, h] full-frame pixels; with
+        box: null              #   source annotations, predict's box for a bag without any
   tactile:
     type: vector
     sources:
@@ -56,9 +86,6 @@ preprocess:
   image_size: 64           # the paper uses 256; 64 trains ~30x faster on a CPU
   margin: 0.15             # square crop around the box, this much wider on each side
   invert: true             # colour inversion, as in the paper
-  box_tolerance_ms: 400.0  # interpolate boxes between annotated frames this close
-  fixed_box: null          # [x, y, w, h] full-frame pixels where the container stands: what
-                           #   predict uses for a new bag that has no annotations
 
 split:
   # recording: whole lifts held out, stratified by class (the default); sample: the paper's
@@ -78,11 +105,12 @@ split:
 seed: ${oc.select:seed,0}
 # false: the offline rules above, which may look ahead in a recording (the held phase's zero
 # from its first and last baseline_s, a centred moving mean, partners matched closest-first
-# over the whole recording, boxes interpolated up to box_tolerance_ms ahead). true: the rules
-# a live robot applies one message at a time (fillsense.stream): the zero from the first
-# baseline_s alone, a trailing mean, a contact held once it has lasted min_duration_s, each
-# lead sample in time order takes the nearest free partner within slop_ms, only a frame's own
-# box (or fixed_box); sync.window_ms must be 0 (docs/deploy.md)
+# over the whole recording, annotated boxes interpolated up to tolerance_ms ahead, tf between
+# the transforms around a frame). true: the rules a live robot applies one message at a time
+# (fillsense.stream): the zero from the first baseline_s alone, a trailing mean, a contact held
+# once it has lasted min_duration_s, each lead sample in time order takes the nearest free
+# partner within slop_ms, only a frame's own annotated box, tf stamped at most slop_ms after
+# the frame; sync.window_ms must be 0 (docs/deploy.md)
 causal: false
 
 ingest_workers: 2

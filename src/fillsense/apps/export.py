@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from fillsense.deploy import FORMATS, ExportError, export_run
+from fillsense.deploy.inputs import InputsError
 from fillsense.rundir.load import RunError, load_run
 
 
@@ -29,12 +30,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--format", choices=sorted(FORMATS), default="onnx")
     ap.add_argument("--out", type=Path, required=True, help="the folder to write")
     ap.add_argument("--strategy", help="with a sweep directory: the best run of this strategy")
+    ap.add_argument("--fixed-box", type=float, nargs=4, metavar=("X", "Y", "W", "H"),
+                    help="the export's box for every frame (full-frame pixels)")  # fmt: skip
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     try:
         run = load_run(args.run, args.strategy)
-        meta = export_run(run, args.format, args.out)
-    except (RunError, ExportError) as e:
+        meta = export_run(run, args.format, args.out, fixed_box=args.fixed_box)
+    except (RunError, ExportError, InputsError) as e:
         print(f"fillsense.export: error: {e}", file=sys.stderr)
         return 2
     if run.which:

@@ -260,9 +260,12 @@ def inspect_dataset(path: str | Path, data: DataConfig | None = None) -> dict[st
 
     annotated: Counter = Counter()
     n_images = None
-    # each camera's boxes (the image senses' annotations files; as shipped, annotations.json)
-    cameras = [data.streams[m] for m in data.images] if data else []
-    files = dict.fromkeys(c.annotations for c in cameras) or {"annotations.json": None}
+    # each annotated camera's boxes (their annotations files; as shipped, annotations.json)
+    all_cameras = [data.streams[m] for m in data.images] if data else []
+    cameras = [c for c in all_cameras if c.box.source == "annotations"]
+    files = dict.fromkeys(c.box.settings.file for c in cameras)
+    if not all_cameras:
+        files = {"annotations.json": None}
     for name in files:
         ann = path / name
         if ann.exists():

@@ -21,6 +21,7 @@ from fillsense.bags.reader import BagReadError, recording_name
 from fillsense.data.datamodule import to_batch
 from fillsense.deploy.inputs import InputsError, resolve_inputs
 from fillsense.ingest import IngestError
+from fillsense.ingest.box_sources import BOX_ERRORS
 from fillsense.ingest.recording import ingest_recording
 from fillsense.rundir.load import RunError, TrainedRun, load_run
 from fillsense.utils.atomic import write_text
@@ -66,17 +67,22 @@ def lift_verdict(run: TrainedRun, preds, scores) -> dict[str, dict]:
 
 
 def predict(
-    run: TrainedRun, recordings: list[Path], annotations: Path | dict | None = None
+    run: TrainedRun,
+    recordings: list[Path],
+    annotations: Path | dict | None = None,
+    fixed_box: tuple[float, float, float, float] | None = None,
 ) -> list[dict[str, Any]]:
     """``annotations``: one COCO file for every camera the model reads, or {image sense:
-    file}; a model that reads no camera needs none (``deploy.inputs``)."""
+    file}; ``fixed_box``: one box [x, y, w, h] for every frame instead; a model that reads
+    no camera, or whose box source reads the bags (tf, detections), needs neither
+    (``deploy.inputs``)."""
     if missing := [str(p) for p in recordings if not Path(p).exists()]:
         raise PredictError(
             f"no such recording: {', '.join(missing)} (give rosbag2 folders or .mcap files)"
         )
     try:
         # the run's camera leads even where the model reads none: its stamps, not its frames
-        inputs = resolve_inputs(run, annotations, recording=recordings[0] if recordings else None)
+        inputs = resolve_inputs(run, annotations, fixed_box=fixed_box)
     except InputsError as e:
         raise PredictError(str(e)) from None
     settings, boxes = inputs.settings, inputs.boxes
@@ -90,7 +96,7 @@ def predict(
             raise PredictError(
                 f"{e} (the model {run.info['strategy']} needs {run.modalities})"
             ) from None
-        except IngestError as e:
+        except (IngestError, *BOX_ERRORS) as e:
             raise PredictError(str(e)) from None
         batch = to_batch({m: arrays[m] for m in run.modalities}, run.norm, settings.images)
         with torch.no_grad():
@@ -161,12 +167,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="[SENSE=]FILE",
         help="COCO boxes of the container: one file for every camera, or SENSE=FILE for each",
     )
+    ap.add_argument("--fixed-box", type=float, nargs=4, metavar=("X", "Y", "W", "H"),
+                    help="one box for every frame (full-frame pixels), not the run's")  # fmt: skip
     ap.add_argument("--output", type=Path, help="write the predictions as JSON here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     try:
         run = load_run(args.run, args.strategy)
-        results = predict(run, args.recordings, _annotation_files(args.annotations))
+        results = predict(run, args.recordings, _annotation_files(args.annotations), args.fixed_box)
     except (RunError, PredictError) as e:
         print(f"fillsense.predict: error: {e}", file=sys.stderr)
         return 2

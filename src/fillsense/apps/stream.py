@@ -21,6 +21,7 @@ from fillsense.bags.reader import Bag, BagReadError
 from fillsense.deploy.export import SIDECAR, ExportError
 from fillsense.deploy.inputs import InputsError
 from fillsense.deploy.stream import LiftClassifier, Verdict
+from fillsense.ingest.box_sources import BOX_ERRORS
 from fillsense.rundir.load import RunError, load_run
 from fillsense.utils.atomic import write_text
 
@@ -78,28 +79,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("bag", type=Path, help="a rosbag2 folder or an .mcap")
     ap.add_argument("--strategy", help="with a sweep directory: the best run of this strategy")
     ap.add_argument("--annotations", type=Path, help="COCO boxes of the container's frames")
-    ap.add_argument("--frame-size", type=int, nargs=2, metavar=("W", "H"),
-                    help="with the data config's fixed_box: the camera's frame size")  # fmt: skip
+    ap.add_argument("--fixed-box", type=float, nargs=4, metavar=("X", "Y", "W", "H"),
+                    help="one box for every frame (full-frame pixels), not the run's")  # fmt: skip
     ap.add_argument("--realtime", action="store_true", help="at the recorded speed")
     ap.add_argument("--output", type=Path, help="write the timeline as CSV here")
     args = ap.parse_args(argv)
     try:
         if (args.run / SIDECAR).exists() and not (args.run / "metrics.json").exists():
-            clf = LiftClassifier.from_export(args.run, args.annotations, args.frame_size)
+            clf = LiftClassifier.from_export(args.run, args.annotations, fixed_box=args.fixed_box)
         else:
             run = load_run(args.run, args.strategy)
             if run.which:  # a sweep: which of its runs answers
                 print(run.which)
-            clf = LiftClassifier.from_run(run, args.annotations, args.frame_size)
+            clf = LiftClassifier.from_run(run, args.annotations, fixed_box=args.fixed_box)
         verdicts = replay(clf, args.bag, args.realtime)
-    except (RunError, ExportError, InputsError, BagReadError) as e:
+    except (RunError, ExportError, InputsError, BagReadError, *BOX_ERRORS) as e:
         print(f"fillsense.stream: error: {e}", file=sys.stderr)
         return 2
     if not verdicts:
         print(
             f"fillsense.stream: {args.bag}: no sample (dropped: {dict(clf.dropped)}); "
-            "'no box': pass --annotations listing this bag's frames (its name), or set "
-            "data.preprocess.fixed_box with --frame-size; 'not held': check data.held",
+            "'no box': pass --annotations listing this bag's frames (its name), or "
+            "--fixed-box X Y W H; 'hand out of view', 'no tf at the frame': check the run's "
+            "data.streams.<camera>.box.tf; 'not held': check data.held",
             file=sys.stderr,
         )
         return 2

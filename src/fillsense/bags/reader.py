@@ -300,7 +300,7 @@ class Bag:
                     t = (
                         msg.log_time
                         if time_base == "log"
-                        else _header_time(decoded, path, channel.topic)
+                        else _header_time(decoded, path, channel.topic, msg.log_time)
                     )
                     yield channel.topic, t, msg.log_time, message
             except BagReadError:
@@ -357,8 +357,10 @@ class Bag:
                     else:
                         stamps = np.array(
                             [
-                                _header_time(decode(part.data(i)), path, channel.topic)
-                                for i in range(len(part.starts))
+                                _header_time(
+                                    decode(part.data(i)), path, channel.topic, int(log_time)
+                                )
+                                for i, log_time in enumerate(part.log_times)
                             ],
                             np.int64,
                         )
@@ -485,7 +487,13 @@ class Bag:
         return decode, has_leading_header(text)
 
 
-def _header_time(decoded: Any, path: Path, topic: str) -> int:
+def _header_time(decoded: Any, path: Path, topic: str, log_time: int) -> int:
+    if not hasattr(decoded, "header") and hasattr(decoded, "transforms"):
+        # a tf2_msgs/TFMessage has no header: its transforms' latest stamp (tf2 orders by
+        # them; ingest/transforms.py times each transform by its own), or its log time
+        stamps = [tr.header.stamp.sec * 1_000_000_000 + tr.header.stamp.nanosec
+                  for tr in decoded.transforms]  # fmt: skip
+        return max(stamps, default=log_time)
     try:
         stamp = decoded.header.stamp
     except AttributeError:

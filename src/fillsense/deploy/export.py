@@ -16,7 +16,7 @@ import torch
 from omegaconf import OmegaConf
 
 from fillsense import __version__
-from fillsense.deploy.inputs import resolve_inputs
+from fillsense.deploy.inputs import resolve_inputs, with_fixed_box
 from fillsense.deploy.modules import (
     STATE_MEANING,
     STATE_NAMES,
@@ -128,7 +128,7 @@ def _serialised(path: torch.nn.Module, example: tuple, fmt: str, names) -> bytes
 
 
 def sidecar(
-    run: TrainedRun, fmt: str, inputs, outputs, first_state: tuple | None
+    run: TrainedRun, fmt: str, inputs, outputs, first_state: tuple | None, fixed_box=None
 ) -> dict[str, Any]:
     """What a consumer of the export needs besides the file: the run, the classes, each
     input and output, and the data config's ingestion rules (topics, fields, held phase,
@@ -136,8 +136,10 @@ def sidecar(
     ``first_state``: a sequential kind's state before a lift (None: a frame kind)."""
     sequential = first_state is not None
     data = OmegaConf.to_container(run.cfg.data, resolve=True)
+    if fixed_box is not None:  # --fixed-box: the export crops every frame there
+        data = with_fixed_box(data, fixed_box)
     # the consumer brings the boxes: the settings say which cameras need them
-    settings = resolve_inputs(run, with_boxes=False).settings
+    settings = resolve_inputs(run, with_boxes=False, fixed_box=fixed_box).settings
     metrics = run_files.read_metrics(run.path) if (run.path / run_files.METRICS).exists() else {}
     info = {
         "format": fmt,
@@ -180,6 +182,8 @@ def sidecar(
         "ingestion": {
             "held": settings.held.method,
             "boxes": list(settings.cropped),
+            # each of them's box source and its settings (data.streams.<camera>.box)
+            "box_sources": {m: c.box.fingerprint() for m, c in settings.cropped.items()},
             "stamps_only": list(settings.stamps_only),
         },
     }
@@ -200,8 +204,9 @@ def sidecar(
     return info
 
 
-def export_run(run: TrainedRun, fmt: str, out: Path) -> Path:
-    """``out``/model.onnx or model.pt and ``out``/model.json (the sidecar); its path."""
+def export_run(run: TrainedRun, fmt: str, out: Path, fixed_box=None) -> Path:
+    """``out``/model.onnx or model.pt and ``out``/model.json (the sidecar); its path.
+    ``fixed_box`` [x, y, w, h]: the sidecar's box source of every camera is this box."""
     if fmt not in FORMATS:
         raise ExportError(f"--format must be one of {sorted(FORMATS)}, got {fmt!r}")
     if fmt == "onnx":
@@ -218,7 +223,7 @@ def export_run(run: TrainedRun, fmt: str, out: Path) -> Path:
     blob = _serialised(path, _example(run, path, sequential), fmt, (inputs, outputs))
     write_bytes(out / FORMATS[fmt], blob)
     first_state = path.initial_state(1) if sequential else None
-    meta = sidecar(run, fmt, inputs, outputs, first_state)
+    meta = sidecar(run, fmt, inputs, outputs, first_state, fixed_box)
     write_text(out / SIDECAR, json.dumps(meta, indent=1) + "\n")
     return out / SIDECAR
 

@@ -6,9 +6,12 @@ classifier (``LiftClassifier.from_run``, ``from_export``) and export:
   manifest row), and a camera the model does not read is kept for its stamps alone
   (``IngestSettings.stamps_only``: it still leads the synchronisation, so the samples are
   the very samples of the training cache, but no frame of it is decoded or cropped);
-- the container's boxes of each camera the model does read: from annotations (one COCO file
-  or ``Boxes`` for every camera, or one per camera), else the data config's
-  ``preprocess.fixed_box`` on frames of a known size. Other box sources join in ``_boxes``.
+- the box source of each camera the model does read (``ingest.box_sources``): annotations
+  given here (one COCO file or ``Boxes`` for every camera, or one per camera) win; else the
+  camera's ``box.source`` of the data config: ``tf`` and ``detections`` read the robot's own
+  topics, ``fixed`` its box (``fixed_box`` here: the same box for every camera, what
+  ``--fixed-box`` gives predict, stream and export); a camera of ``source: annotations`` with
+  none given takes ``box.fixed.box`` where it is set (what ``preprocess.fixed_box`` was).
 
 A model is a trained run (``rundir.load.TrainedRun``) or an export's sidecar (its
 ``model.json``, as ``ExportedModel.info`` holds it)."""
@@ -23,16 +26,16 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from fillsense.bags.reader import Bag, BagReadError
+from fillsense.formats.legacy_keys import renamed_in
 from fillsense.ingest import DataConfigError, IngestSettings, ingest_settings, parse_data_config
 from fillsense.ingest.annotations import AnnotationError, Boxes, FixedBox
+from fillsense.ingest.box_sources import DetectionBoxes, TfBoxes
 from fillsense.ingest.data_config import DataConfig
-from fillsense.ingest.images import ImageError, decode, image_size
 from fillsense.rundir.load import TrainedRun
 
 log = logging.getLogger(__name__)
 
-BoxSource = Boxes | FixedBox
+BoxSource = Boxes | FixedBox | TfBoxes | DetectionBoxes
 # what annotations may be: a COCO file or its boxes for every camera the model reads, or
 # {image sense: either} per camera
 Annotations = str | Path | BoxSource | Mapping[str, str | Path | BoxSource] | None
@@ -56,15 +59,17 @@ def resolve_inputs(
     model: TrainedRun | Mapping[str, Any],
     annotations: Annotations = None,
     frame_size: tuple[int, int] | None = None,
-    recording: Path | None = None,
     *,
+    fixed_box: tuple[float, float, float, float] | None = None,
     with_boxes: bool = True,
 ) -> ResolvedInputs:
-    """The inputs of ``model`` (a trained run, or an export's sidecar). ``frame_size``
-    (width, height): the camera's, for the fixed box; else ``recording``'s first frame of
-    each camera gives it. ``with_boxes`` False: the settings alone (an export: the consumer
-    brings the boxes)."""
+    """The inputs of ``model`` (a trained run, or an export's sidecar). ``fixed_box``
+    [x, y, w, h]: every camera's source becomes ``fixed`` with this box; ``frame_size``
+    (width, height): a fixed box's frames (else each frame's header says it). ``with_boxes``
+    False: the settings alone (an export's: the consumer brings the boxes)."""
     data, senses, name = _model(model)
+    if fixed_box is not None:
+        data = with_fixed_box(data, fixed_box)
     try:
         parsed = _held_for_new_recordings(parse_data_config(data), data, name)
         settings = ingest_settings(parsed)
@@ -76,8 +81,24 @@ def resolve_inputs(
             f"(data.modalities {list(settings.modalities)})"
         )
     settings = replace(settings, stamps_only=tuple(m for m in settings.images if m not in senses))
-    boxes = _boxes(settings, parsed, annotations, frame_size, recording) if with_boxes else {}
+    boxes = _boxes(settings, annotations, frame_size) if with_boxes else {}
     return ResolvedInputs(settings, boxes)
+
+
+def with_fixed_box(data: Mapping[str, Any], box) -> dict[str, Any]:
+    """A data config (a plain dict) whose every camera's box source is ``fixed`` at ``box``
+    [x, y, w, h] (full-frame pixels)."""
+    if len(box) != 4 or any(not isinstance(v, int | float) for v in box):
+        raise InputsError(f"--fixed-box takes X Y W H in pixels, got {list(box)}")
+    data, _ = renamed_in(dict(data), "data")  # an older config's keys, where the box now lies
+    for stream in (data.get("streams") or {}).values():
+        if isinstance(stream, dict) and stream.get("type") == "image":
+            stream["box"] = {
+                **(stream.get("box") or {}),
+                "source": "fixed",
+                "fixed": {"box": [float(v) for v in box]},
+            }
+    return data
 
 
 def _model(model: TrainedRun | Mapping[str, Any]) -> tuple[dict, list[str], str]:
@@ -112,13 +133,9 @@ def _held_for_new_recordings(parsed: DataConfig, data: dict, name: str) -> DataC
 
 
 def _boxes(
-    s: IngestSettings,
-    parsed: DataConfig,
-    annotations: Annotations,
-    frame_size: tuple[int, int] | None,
-    recording: Path | None,
+    s: IngestSettings, annotations: Annotations, frame_size: tuple[int, int] | None
 ) -> dict[str, BoxSource]:
-    """Each cropped camera's boxes: its annotations, else the fixed box."""
+    """Each cropped camera's box source: annotations given, else its data config's."""
     if annotations is None:
         given: Mapping = {}
     elif isinstance(annotations, Mapping):
@@ -131,23 +148,26 @@ def _boxes(
     else:
         given = {m: annotations for m in s.cropped}
     out: dict[str, BoxSource] = {}
-    fixed = parsed.preprocess.fixed_box
     for m, camera in s.cropped.items():
+        box, fixed = camera.box, camera.box.sections.get("fixed")
         if m in given:
             out[m] = _loaded(given[m])
-        elif fixed is not None and (
-            size := frame_size or _first_frame_size(recording, camera.topic, s.time_base)
-        ):
-            out[m] = FixedBox(list(fixed), tuple(size))
+        elif box.source == "tf":
+            out[m] = TfBoxes(box.settings)
+        elif box.source == "detections":
+            out[m] = DetectionBoxes(box.settings)
+        elif fixed is not None and fixed.box is not None:
+            out[m] = FixedBox(list(fixed.box), frame_size)
         else:
             raise InputsError(
-                f"{m} (camera {camera.topic}) needs the container's box on each frame: pass "
+                f"{m} (camera {camera.topic}) needs the container's box on each frame, and "
+                f"its data config's data.streams.{m}.box.source is annotations: pass "
                 "--annotations (a COCO file of the frames, e.g. from fillsense.export_frames "
-                "and CVAT; [SENSE=]FILE per camera), or set data.preprocess.fixed_box in the "
-                "data config"
-                + ("" if recording else " and give the camera's frame size (--frame-size W H)")
-                + "; or use a model of a strategy without a camera (e.g. tactile, proprio, or "
-                "a fusion with modalities=[tactile,proprio]), which needs no box"
+                "and CVAT; [SENSE=]FILE per camera) or --fixed-box X Y W H; or train with "
+                f"data.streams.{m}.box.source=tf (the robot's /tf and CameraInfo) or "
+                "detections (a detector's boxes); or use a model of a strategy without a "
+                "camera (e.g. tactile, proprio, or a fusion with modalities=[tactile,proprio]), "
+                "which needs no box (docs/bags.md#the-containers-box)"
             )
     return out
 
@@ -159,22 +179,3 @@ def _loaded(given: str | Path | BoxSource) -> BoxSource:
         return Boxes.load(Path(given))
     except AnnotationError as e:
         raise InputsError(str(e)) from None
-
-
-def _first_frame_size(recording: Path | None, topic: str, time_base: str) -> tuple[int, int] | None:
-    """(width, height) of the recording's first frame on ``topic`` (None: no recording)."""
-    if recording is None:
-        return None
-    try:
-        for _, _, _, msg in Bag(recording).messages([topic], time_base, lazy=[topic]):
-            frame = msg.decode()
-            if size := image_size(frame):
-                return size
-            img, _ = decode(frame)
-            return img.shape[1], img.shape[0]
-    except (BagReadError, ImageError) as e:
-        raise InputsError(f"{recording}: cannot read a frame to size the fixed box: {e}") from None
-    raise InputsError(
-        f"{recording}: no frame on {topic} to size data.preprocess.fixed_box by; pass the "
-        "camera's frame size (--frame-size W H)"
-    )

@@ -82,23 +82,24 @@ class LiftClassifier:
         self.reset()
 
     @classmethod
-    def from_run(cls, run, boxes=None, frame_size=None) -> LiftClassifier:
+    def from_run(cls, run, boxes=None, frame_size=None, *, fixed_box=None) -> LiftClassifier:
         """From a trained run (``rundir.load.load_run``) or its directory. ``boxes``: the
-        annotations of ``deploy.inputs.resolve_inputs`` (none where the run reads no camera);
-        ``frame_size``: the camera's (width, height), for the data config's fixed box."""
+        annotations of ``deploy.inputs.resolve_inputs`` (none where the run reads no camera
+        or its box source needs none); ``fixed_box`` [x, y, w, h]: a fixed box for every
+        camera instead; ``frame_size``: a fixed box's frames (else their headers')."""
         from fillsense.rundir.load import load_run
 
         if isinstance(run, str | Path):
             run = load_run(Path(run))
-        inputs = resolve_inputs(run, boxes, frame_size)
+        inputs = resolve_inputs(run, boxes, frame_size, fixed_box=fixed_box)
         return cls(_TorchModel(run), inputs.settings, inputs.boxes, run.class_names)
 
     @classmethod
-    def from_export(cls, folder, boxes=None, frame_size=None) -> LiftClassifier:
+    def from_export(cls, folder, boxes=None, frame_size=None, *, fixed_box=None) -> LiftClassifier:
         """From an export (``fillsense.export``): needs only its folder and onnxruntime or
-        torch; ``boxes`` and ``frame_size`` as ``from_run``'s."""
+        torch; ``boxes``, ``frame_size`` and ``fixed_box`` as ``from_run``'s."""
         model = ExportedModel(Path(folder))
-        inputs = resolve_inputs(model.info, boxes, frame_size)
+        inputs = resolve_inputs(model.info, boxes, frame_size, fixed_box=fixed_box)
         return cls(model, inputs.settings, inputs.boxes, model.info["class_names"])
 
     @property

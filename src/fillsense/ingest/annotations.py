@@ -120,10 +120,16 @@ class Boxes:
 
 
 class FixedBox:
-    """The container stands at a known spot: one box for every frame."""
+    """The container stands at a known spot: one box for every frame. ``size``: the frames'
+    (width, height); None: each frame's own (its header says it)."""
 
-    def __init__(self, box: list[float], size: tuple[int, int]) -> None:
-        self.box, self.size = tuple(float(v) for v in box), size
+    def __init__(self, box: list[float], size: tuple[int, int] | None = None) -> None:
+        self.box = tuple(float(v) for v in box)
+        self.size = None if size is None else (int(size[0]), int(size[1]))
+
+    def digest(self, recording: str) -> None:
+        """Nothing beyond the settings (which key the cache): the box is one for all."""
+        return None
 
     def lookup(self, recording: str, stamp_ns: int, tolerance_ns: float):
         return self.box
@@ -131,5 +137,5 @@ class FixedBox:
     def own(self, recording: str, stamp_ns: int) -> tuple[float, ...]:
         return self.box
 
-    def frame_size(self, recording: str) -> tuple[int, int]:
+    def frame_size(self, recording: str) -> tuple[int, int] | None:
         return self.size

@@ -30,6 +30,7 @@ from fillsense.bags.reader import BagReadError, MissingTopics, recording_name
 from fillsense.formats import cache_files
 from fillsense.formats.cache_files import INDEX_COLUMNS, META, SHARDS, array_file, stamp_column
 from fillsense.ingest.annotations import AnnotationError, Boxes
+from fillsense.ingest.box_sources import dataset_boxes
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.recording import IngestError, ingest_recording, missing_topics_error
 from fillsense.utils.atomic import file_lock, write_text
@@ -181,7 +182,7 @@ def find_recordings(dataset: Path) -> dict[str, Path]:
 
 def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
     """One job per recording (its shard named by the recording's content and the settings),
-    and each camera's container boxes."""
+    and each camera's box source (``box_sources.dataset_boxes``)."""
     dataset = s.dataset_dir
     if not dataset.is_dir():
         raise IngestError(
@@ -199,12 +200,10 @@ def plan(s: IngestSettings) -> tuple[list[RecordingJob], dict[str, Boxes]]:
         raise IngestError(
             f"{dataset / 'manifest.csv'} lists {absent}, which are not in {dataset / 'recordings'}"
         )
-    boxes: dict[str, Boxes] = {}
-    for m, camera in s.images.items():
-        try:
-            boxes[m] = Boxes.load(dataset / camera.annotations)
-        except AnnotationError as e:
-            raise IngestError(str(e)) from None
+    try:
+        boxes = dataset_boxes(s)
+    except AnnotationError as e:
+        raise IngestError(str(e)) from None
     settings_key = json_digest([CACHE_FORMAT, s.fingerprint()])
     digests = FileDigests(s.cache_dir / SHARDS)  # beside the per-recording shards
     digests.prefetch([f for path in recordings.values() for f in _files(path)], s.workers)

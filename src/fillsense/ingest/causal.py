@@ -15,8 +15,9 @@ Against the offline rules (``held.py``, ``sync.py``, ``Boxes.lookup``), which ma
 - synchronisation: lead samples take, in time order, the nearest partner within ``slop_ms``
   that no earlier sample took (ties to the earlier partner), decided once every partner
   stream has passed the lead's stamp + slop;
-- boxes: a frame's own box (an annotated frame, or ``preprocess.fixed_box``), never one
-  interpolated towards a later annotation.
+- boxes (``box_sources``): a frame's own annotated box, never one interpolated towards a
+  later annotation; tf from the transforms stamped at most ``slop_ms`` after the frame,
+  decided once the tf has passed that stamp.
 
 A topic's stamps must not go back: a message whose stamp is before its topic's last is
 dropped and counted."""
@@ -31,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from fillsense.bags.reader import LazyMessage
+from fillsense.ingest.box_sources import crop, tracks
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.data_config import HeldConfig
 from fillsense.ingest.fields import FieldError, MissingEntries, Source
-from fillsense.ingest.images import ImageError, image_size, preprocess
+from fillsense.ingest.images import ImageError
 
 
 class CausalError(ValueError):
@@ -134,14 +136,10 @@ class Sample:
     stamps: dict[str, int]
 
 
-def _box(boxes, recording: str, stamp: int):
-    return boxes.own(recording, stamp) if boxes is not None else None
-
-
 class CausalIngest:
     """``push(topic, stamp, message)`` -> the samples that message completes; ``finish()``
     at the end of a recording -> the rest. ``dropped``: counts by reason, as ingestion's.
-    ``boxes``: each cropped image sense's boxes (``Boxes`` or ``FixedBox``; none for a camera
+    ``boxes``: each cropped image sense's box source (``box_sources``; none for a camera
     of ``IngestSettings.stamps_only``); ``held_row``:
     the manifest row where ``held.method`` is manifest."""
 
@@ -174,6 +172,8 @@ class CausalIngest:
         for m, c in s.images.items():
             self.cameras.setdefault(c.topic, []).append(m)
         self.topics = list(self.sources) + [c for c in self.cameras if c not in self.sources]
+        self.tracks = tracks(boxes, s, recording, live)  # the boxes' own topics (tf, ...)
+        self.topics += sorted(self.tracks.topics - set(self.topics))
         self._frames = {m: 0 for m in s.images}  # camera messages seen, per image sense
         self._last: dict[str, int] = {}
         # every stream a sample draws on: ("image", sense) or (sense, source index)
@@ -202,6 +202,9 @@ class CausalIngest:
 
     def push(self, topic: str, stamp: int, msg: Any) -> list[Sample]:
         stamp = int(stamp)
+        if topic in self.tracks.topics:  # timed by their own stamps (a transform's, ...)
+            self.tracks.observe(topic, msg)
+            return self._decide() if self.live else []
         if stamp < self._last.get(topic, stamp):
             self.dropped[f"stamp went back ({topic})"] += 1
             return []
@@ -233,7 +236,10 @@ class CausalIngest:
             p.done = True
         if self.tracker is not None:
             self.tracker.finish()
-        return self._decide(final=True)
+        self.tracks.finish()
+        out = self._decide(final=True)
+        self.tracks.check()
+        return out
 
     def _append(self, key: tuple, stamp: int, item: Any) -> None:
         p = self.streams[key]
@@ -264,6 +270,8 @@ class CausalIngest:
             held = self._held(stamp, final)
             if held is None or not all(p.passed(stamp, self.slop) for p in partners.values()):
                 break
+            if not self.tracks.ready(stamp + self.slop):  # a partner frame's box may change
+                break
             self._leads.popleft()
             if not held:
                 self.dropped["not held"] += 1
@@ -292,22 +300,14 @@ class CausalIngest:
             stamps[m] = t
             if m in self.s.stamps_only:
                 continue
-            boxes = self.boxes.get(m)
-            box = _box(boxes, self.recording, t)
-            if box is None:
-                self.dropped["no box"] += 1
+            track = self.tracks.by_sense.get(m)
+            box = track.box(t, causal=True) if track else "no box"
+            if isinstance(box, str):
+                self.dropped[box] += 1
                 return None
             try:
                 msg = msg.decode() if isinstance(msg, LazyMessage) else msg
-                size = image_size(msg) or boxes.frame_size(self.recording)
-                values[m] = preprocess(
-                    msg,
-                    box,
-                    size,
-                    out_size=self.s.image_size,
-                    margin=self.s.margin,
-                    invert=self.s.invert,
-                )
+                values[m] = crop(track, msg, box, self.s, self.s.images[m].topic)
             except ImageError:
                 self.dropped["undecodable image"] += 1
                 return None

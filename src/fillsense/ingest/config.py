@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from fillsense.formats.inert_keys import INGEST_ONLY_KEYS
+from fillsense.ingest.box_config import DEFAULT_TOLERANCE_MS, AnnotationsBox
 from fillsense.ingest.data_config import (
     DataConfig,
     DataConfigError,
@@ -34,7 +35,6 @@ class IngestSettings:
     image_size: int
     margin: float
     invert: bool
-    box_tolerance_ms: float
     workers: int
     on_bad_recording: str  # fail | skip; the cache key names what was skipped
     causal: bool = False  # the live rules (ingest/causal.py), not the offline ones
@@ -54,11 +54,30 @@ class IngestSettings:
             d.pop("causal")
         if not d["stamps_only"]:  # every cache's: every camera cropped
             d.pop("stamps_only")
-        # which COCO file holds the boxes changes nothing: their content keys each shard
-        d["images"] = {
-            m: {"topic": c.topic, "every_nth": c.every_nth} for m, c in self.images.items()
-        }
+        d["images"] = {m: self._camera_key(m) for m in self.images}
+        d["box_tolerance_ms"] = self._tolerance_key()
         return d
+
+    # What every cache key held before the box sources (data.preprocess.box_tolerance_ms, the
+    # shipped value), there with or without a camera: the keys of annotated caches, and of
+    # caches with no camera, stay what they were.
+    TOLERANCE_KEY_MS: ClassVar[float] = DEFAULT_TOLERANCE_MS
+
+    def _tolerance_key(self) -> float:
+        """The annotated cameras' tolerance (the first's), where the key has always held it."""
+        annotated = [c.box.settings for c in self.images.values() if c.box.source == "annotations"]
+        return annotated[0].tolerance_ms if annotated else self.TOLERANCE_KEY_MS
+
+    def _camera_key(self, m: str) -> dict[str, Any]:
+        c = self.images[m]
+        key: dict[str, Any] = {"topic": c.topic, "every_nth": c.every_nth}
+        box = c.box.settings
+        if not isinstance(box, AnnotationsBox):  # the source and its settings
+            key["box"] = c.box.fingerprint()
+        elif box.tolerance_ms != self._tolerance_key():  # a second camera's own tolerance
+            key["box_tolerance_ms"] = box.tolerance_ms
+        # which COCO file holds the boxes changes nothing: their content keys each shard
+        return key
 
     def sense_type(self, sense: str) -> str:
         return "image" if sense in self.images else "vector"
@@ -88,6 +107,13 @@ def ingest_settings(cfg: DataConfig) -> IngestSettings:
             "partner averaged over +- a window reads messages after the sample"
         )
     images = {m: cfg.streams[m] for m in cfg.images}
+    for m, camera in images.items():
+        if camera.box.source in ("tf", "detections") and cfg.time_base != "header":
+            raise DataConfigError(
+                f"data.streams.{m}.box.source={camera.box.source} looks the box up by the "
+                "frames' header stamps, as tf and a detector stamp theirs: it needs "
+                f"data.time_base=header (got {cfg.time_base})"
+            )
     lead = cfg.sync.lead or next(iter(images), "")  # the (first) camera leads by default
     return IngestSettings(
         dataset_dir=cfg.dataset_dir,
@@ -106,7 +132,6 @@ def ingest_settings(cfg: DataConfig) -> IngestSettings:
         image_size=pre.image_size,
         margin=pre.margin,
         invert=pre.invert,
-        box_tolerance_ms=pre.box_tolerance_ms,
         workers=cfg.ingest_workers,
         on_bad_recording=cfg.on_bad_recording,
         causal=cfg.causal,

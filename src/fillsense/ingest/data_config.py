@@ -8,12 +8,20 @@ predict all read this object; ``parse_data_config`` is the one way to get it.
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import MISSING, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
+from fillsense.formats.legacy_keys import renamed_in
 from fillsense.ingest.fields import FieldError, Source, sources_from_config
+
+if TYPE_CHECKING:
+    from fillsense.ingest.box_config import BoxConfig
+
+log = logging.getLogger(__name__)
 
 HELD_METHODS = ("force", "manifest", "none")
 TIME_BASES = ("header", "log")
@@ -29,13 +37,13 @@ class DataConfigError(ValueError):
 @dataclass(frozen=True)
 class ImageStream:
     """A camera topic (CompressedImage or Image): every n-th frame by header stamp, cropped
-    around the container's COCO boxes (``annotations``, a file in the dataset folder) and
+    around the container's box (``box``: where each frame's comes from, ``box_config``) and
     resized."""
 
     sense_type: ClassVar[str] = "image"
     topic: str
     every_nth: int
-    annotations: str
+    box: BoxConfig
 
 
 @dataclass(frozen=True)
@@ -88,8 +96,6 @@ class PreprocessConfig:
     image_size: int
     margin: float
     invert: bool
-    box_tolerance_ms: float
-    fixed_box: tuple[float, float, float, float] | None
 
 
 @dataclass(frozen=True)
@@ -239,16 +245,13 @@ def _stream(name: str, cfg: Any) -> ImageStream | VectorStream:
     sense_type = _choice(cfg["type"], f"{where}.type", tuple(SENSE_TYPES))
     c = _section({k: v for k, v in cfg.items() if k != "type"}, where, SENSE_TYPES[sense_type])
     if sense_type == "image":
-        for key in ("topic", "annotations"):
-            if not isinstance(c[key], str) or not c[key]:
-                raise DataConfigError(
-                    f"{where}.{key} must name the camera "
-                    + ("topic" if key == "topic" else "boxes' COCO file in data.dataset_dir")
-                    + f", got {c[key]!r}"
-                )
-        return ImageStream(
-            c["topic"], _integer(c["every_nth"], f"{where}.every_nth", 1), c["annotations"]
-        )
+        # box_config builds on this module's checks: imported here, not above
+        from fillsense.ingest.box_config import parse_box
+
+        if not isinstance(c["topic"], str) or not c["topic"]:
+            raise DataConfigError(f"{where}.topic must name the camera topic, got {c['topic']!r}")
+        every_nth = _integer(c["every_nth"], f"{where}.every_nth", 1)
+        return ImageStream(c["topic"], every_nth, parse_box(c["box"], where))
     try:
         return VectorStream(tuple(sources_from_config(name, c)))
     except FieldError as e:
@@ -291,20 +294,16 @@ def _sync(cfg: Any, modalities: tuple[str, ...]) -> SyncConfig:
 
 def _preprocess(cfg: Any) -> PreprocessConfig:
     c = _section(cfg, "data.preprocess", PreprocessConfig)
-    box = c["fixed_box"]
-    if box is not None:
-        if not isinstance(box, list | tuple) or len(box) != 4:
-            raise DataConfigError(
-                f"data.preprocess.fixed_box must be null or [x, y, w, h] in pixels, got {box!r}"
-            )
-        box = tuple(_number(v, "data.preprocess.fixed_box[]") for v in box)
     return PreprocessConfig(
         image_size=_integer(c["image_size"], "data.preprocess.image_size", 8),
         margin=_number(c["margin"], "data.preprocess.margin"),
         invert=_flag(c["invert"], "data.preprocess.invert"),
-        box_tolerance_ms=_number(c["box_tolerance_ms"], "data.preprocess.box_tolerance_ms"),
-        fixed_box=box,
     )
+
+
+@lru_cache(maxsize=64)
+def _say_moved(line: str) -> None:  # once per process: old runs' configs are parsed often
+    log.warning("%s (formats/legacy_keys.py): read as the new key", line)
 
 
 def _split(cfg: Any) -> SplitConfig:
@@ -335,7 +334,11 @@ def _split(cfg: Any) -> SplitConfig:
 
 def parse_data_config(data: dict[str, Any]) -> DataConfig:
     """``data`` is the composed ``data`` config as a plain dict (resolved); ``_target_`` is
-    Hydra's and ignored. Raises DataConfigError naming the key."""
+    Hydra's and ignored; the keys of older configs are read as their new ones
+    (``formats.legacy_keys``). Raises DataConfigError naming the key."""
+    data, moved = renamed_in(dict(data), "data")
+    for line in moved:
+        _say_moved(line)
     c = _section({k: v for k, v in data.items() if k != HYDRA_TARGET}, "data", DataConfig)
     classes = c["class_names"]
     if (

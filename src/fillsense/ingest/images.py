@@ -23,6 +23,11 @@ class ImageError(ValueError):
     """An image message that cannot be decoded; the message says which and why."""
 
 
+class FrameSizeError(ValueError):
+    """A frame of another size than its box source says (a CameraInfo's): an error, never a
+    dropped frame, since every box of the camera would be off."""
+
+
 def decode(msg: Any, reduce: int = 1) -> tuple[np.ndarray, int]:
     """BGR uint8 image and the factor it was reduced by (1 for raw images)."""
     if hasattr(msg, "format"):  # CompressedImage
@@ -48,6 +53,37 @@ def image_size(msg: Any) -> tuple[int, int] | None:
     if hasattr(msg, "format"):
         return None
     return int(msg.width), int(msg.height)
+
+
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def header_size(msg: Any) -> tuple[int, int] | None:
+    """(width, height) of any image message from its header: a raw image's fields, a PNG's
+    IHDR or a JPEG's start-of-frame marker, without decoding a pixel (None: neither found)."""
+    if (size := image_size(msg)) is not None:
+        return size
+    data = bytes(msg.data[:65536]) if len(msg.data) > 65536 else bytes(msg.data)
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _SOF:
+            width, height = data[i + 7 : i + 9], data[i + 5 : i + 7]
+            return int.from_bytes(width, "big"), int.from_bytes(height, "big")
+        if 0xD0 <= marker <= 0xD9 or marker == 0x01:  # markers without a length
+            i += 2
+            continue
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
 
 
 def square_crop(
@@ -79,11 +115,21 @@ def preprocess(
     out_size: int,
     margin: float,
     invert: bool,
+    size_from: str | None = None,
 ) -> np.ndarray:
-    """RGB uint8 (out_size, out_size, 3) network input from one camera message."""
+    """RGB uint8 (out_size, out_size, 3) network input from one camera message.
+    ``size_from``: what says the frame is ``frame_size`` (a CameraInfo): a frame of another
+    size is a FrameSizeError, where otherwise only a smaller one is an ImageError."""
     width, height = frame_size
     x0, y0, side = square_crop(box, width, height, margin)
     img, r = decode(msg, reduction_for(side, out_size, hasattr(msg, "format")))
+    # a reduced decode is the full size / r, rounded either way (JPEG's up, others' down)
+    if size_from and (abs(img.shape[1] * r - width) >= r or abs(img.shape[0] * r - height) >= r):
+        raise FrameSizeError(
+            f"a frame is {img.shape[1] * r}x{img.shape[0] * r}"
+            + (" (to a factor of decoding)" if r > 1 else "")
+            + f", {size_from} says {width}x{height}"
+        )
     if img.shape[1] * r < width - r or img.shape[0] * r < height - r:
         raise ImageError(
             f"frame is {img.shape[1] * r}x{img.shape[0] * r}, the annotations say {width}x{height}"

@@ -17,11 +17,11 @@ import numpy as np
 from fillsense.bags.fastcdr import columns_decoder
 from fillsense.bags.frames import every_nth_frame
 from fillsense.bags.reader import Bag, MissingTopics, TopicRows
-from fillsense.ingest.annotations import Boxes
+from fillsense.ingest.box_sources import BOX_ERRORS, NO_BOX, Tracks, crop, tracks
 from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.fields import FieldError, MissingEntries, Source
 from fillsense.ingest.held import force_windows, inside
-from fillsense.ingest.images import ImageError, image_size, preprocess
+from fillsense.ingest.images import ImageError
 from fillsense.ingest.sync import match_nearest, window_mean
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,12 @@ def missing_topics_error(e: MissingTopics, path: Path, s: IngestSettings) -> Ing
     problems = []
     for topic in e.missing:
         keys = [f"data.streams.{m}.topic" for m, c in s.images.items() if c.topic == topic]
+        keys += [
+            key
+            for m, c in s.cropped.items()
+            for t, key in c.box.topics(f"data.streams.{m}").items()
+            if t == topic
+        ]
         keys += [
             f"{source_key(s, src)}.topic"
             for sources in s.sources.values()
@@ -125,11 +131,11 @@ def ingest_recording(
     bag_path: Path,
     recording: str,
     held_row: dict[str, Any] | None,
-    boxes: dict[str, Boxes] | None,
+    boxes: dict[str, Any] | None,
     s: IngestSettings,
 ) -> tuple[dict, dict]:
     """Arrays {"lead_ns", <sense>, "stamp_<sense>"} and stats; ``boxes``: each image
-    sense's container boxes."""
+    sense's box source (``box_sources``)."""
     bag = Bag(bag_path)
     if s.causal:
         return _causal_recording(bag, recording, held_row, boxes, s)
@@ -143,12 +149,16 @@ def ingest_recording(
     total = len(aligned.lead_t)
     images: dict[str, list[np.ndarray]] = {}
     if s.cropped:
-        images, aligned = _crops(frames, aligned, boxes or {}, s, recording, dropped)
+        try:
+            track = _tracks(bag, boxes or {}, s, recording)
+            images, aligned = _crops(frames, aligned, track, s, recording, dropped)
+        except BOX_ERRORS as e:
+            raise _box_error(bag_path, recording, e) from None
     if len(aligned.lead) == 0:
         raise IngestError(
             f"{recording}: no sample left after filtering ({total} lead samples; "
             f"dropped: {_fmt(dropped)}); check data.held thresholds, "
-            "data.sync.slop_ms and the annotations"
+            "data.sync.slop_ms and the boxes (data.streams.<camera>.box)"
         )
     out = _samples(aligned, arrays, images, frames, s)
     return out, _stats(bag, recording, total, len(aligned.lead), dropped, warnings)
@@ -189,6 +199,8 @@ def _causal_recording(
     except CausalError as e:
         _check_sources(bag, s)
         raise IngestError(f"{bag.path}: {e}") from None
+    except BOX_ERRORS as e:
+        raise _box_error(bag.path, recording, e) from None
     dropped = engine.dropped
     if not samples:
         _check_sources(bag, s)
@@ -456,10 +468,26 @@ def _align(
     return aligned
 
 
+def _tracks(bag: Bag, boxes: dict[str, Any], s: IngestSettings, recording: str) -> Tracks:
+    """Each cropped camera's box track, fed every message of the topics it reads."""
+    found = tracks(boxes, s, recording, live=False)
+    if found.topics:
+        for topic, _, _, msg in bag.messages(sorted(found.topics), time_base=s.time_base):
+            found.observe(topic, msg)
+    found.finish()
+    return found
+
+
+def _box_error(path: Path, recording: str, e: Exception) -> IngestError:
+    """A box source that does not fit the bag: the same words for every bag it hits."""
+    problem = str(e).removeprefix(f"{recording}: ")
+    return IngestError(f"{path}: {problem}", problem=problem, config=True)
+
+
 def _crops(
     frames: dict[str, list[tuple[int, Any]]],
     aligned: Alignment,
-    boxes: dict[str, Boxes],
+    track: Tracks,
     s: IngestSettings,
     recording: str,
     dropped: Counter,
@@ -472,24 +500,20 @@ def _crops(
         crops = {}
         for m, camera in s.cropped.items():
             t, lazy_msg = frames[m][aligned.partners[(m, camera.topic)][pos]]
-            b = boxes.get(m)
-            box = b.lookup(recording, t, s.box_tolerance_ms * 1e6) if b else None
-            if box is None:
-                dropped["no box"] += 1
+            tr = track.by_sense.get(m)
+            box = tr.box(t, causal=False) if tr else NO_BOX
+            if isinstance(box, str):
+                dropped[box] += 1
                 break
             try:
-                msg = lazy_msg.decode()
-                size = image_size(msg) or b.frame_size(recording)
-                crops[m] = preprocess(
-                    msg, box, size, out_size=s.image_size, margin=s.margin, invert=s.invert
-                )
+                crops[m] = crop(tr, lazy_msg.decode(), box, s, camera.topic)
             except ImageError as e:
                 dropped["undecodable image"] += 1
                 log.warning("%s: frame %d dropped: %s", recording, t, e)
                 break
         else:
-            for m, crop in crops.items():
-                images[m].append(crop)
+            for m, c in crops.items():
+                images[m].append(c)
             good.append(pos)
     return images, aligned.keep(np.asarray(good, np.int64))
 

@@ -121,10 +121,12 @@ def test_the_old_config_keys_are_one_table_that_both_readers_follow():
     from fillsense.strategies.config import with_aliases
 
     values = {"stacking.method": "in_sample", "stacking.folds": 3, "stacking.evaluate_with": "x"}
-    assert set(RENAMED_KEYS.values()) == set(values)
-    overrides = [f"{old}={values[new]}" for old, new in RENAMED_KEYS.items()]
+    # the data config's old keys are read by its parser (tests/test_box_sources.py)
+    renamed = {old: new for old, new in RENAMED_KEYS.items() if not old.startswith("data.")}
+    assert set(renamed.values()) == set(values)
+    overrides = [f"{old}={values[new]}" for old, new in renamed.items()]
     read = with_aliases(compose_config("train", ["strategy=mid_fusion", *overrides]))
-    for old, new in RENAMED_KEYS.items():
+    for old, new in renamed.items():
         assert OmegaConf.select(read, new) == values[new], new
         assert old.removeprefix("strategy.") not in read.strategy
         assert old_names(new) == (old,)

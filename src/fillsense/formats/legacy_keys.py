@@ -94,9 +94,9 @@ def _expand(tree: dict, parts: list[str], star: str | None) -> list[tuple[list[s
 
 def renamed_in(tree: dict[str, Any], root: str) -> tuple[dict[str, Any], list[str]]:
     """``tree`` (the config node at ``root``, e.g. ``data``) with its old keys moved to
-    their new names (a new key already set, not null, wins) and the keys with a ``*`` added since set
-    to the value older configs ran under; and one line per old key moved. A copy: ``tree``
-    is not changed."""
+    their new names (a new key already set, not null, wins) and the keys with a ``*`` added
+    since set to the value older configs ran under; and one line per old key moved. A copy:
+    ``tree`` is not changed."""
     import copy
 
     tree, moved = copy.deepcopy(tree), []

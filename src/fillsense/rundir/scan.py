@@ -20,7 +20,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from fillsense.formats import run_files
-from fillsense.formats.legacy_keys import ADDED_KEYS, old_names
+from fillsense.formats.legacy_keys import added_value, old_names
 from fillsense.utils.paths import CONF_DIR
 
 # What a metrics.json holds to be a run's.
@@ -184,7 +184,7 @@ def setting(flat: dict[str, Any], key: str) -> Any:
     """``key`` of a run's config as it ran: under an old name (``legacy_keys.RENAMED_KEYS``),
     or the value a run older than the key ran under (``legacy_keys.ADDED_KEYS``); None where
     the kind lacks it."""
-    return config_value(flat, key, ADDED_KEYS.get(key))
+    return config_value(flat, key, added_value(key))
 
 
 def config_matches(flat: dict[str, Any], when: dict[str, Any]) -> bool:

@@ -277,8 +277,6 @@ def data_config(dataset: Path, cache: Path) -> dict:
             "image_size": 64,
             "margin": 0.15,
             "invert": True,
-            "box_tolerance_ms": 400.0,
-            "fixed_box": None,
         },
         "split": {
             "method": "recording",

@@ -201,7 +201,7 @@ def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tm
     assert "final: " in proc.stdout
     rows = out.read_text().splitlines()
     assert len(rows) == 1 + len(from_run) and rows[0].startswith("stamp_ns,samples,verdict")
-    with pytest.raises(InputsError, match="fixed_box"):
+    with pytest.raises(InputsError, match="--fixed-box"):
         LiftClassifier.from_run(runs["sensor_fusion"])  # a camera with no box
 
 

@@ -90,7 +90,7 @@ def test_bad_input_is_explained(trained: Path, tiny_dataset: Path, tmp_path):
     with pytest.raises(PredictError, match=r"missing topic.*needs \['proprio', 'tactile', "):
         predict(run_obj, [FIXTURES / "rosbag2" / "talker"], tiny_dataset / "annotations.json")
     rec = next((tiny_dataset / "recordings").iterdir())
-    with pytest.raises(PredictError, match=r"--annotations.*fixed_box.*without a camera"):
+    with pytest.raises(PredictError, match=r"--annotations.*--fixed-box.*without a camera"):
         predict(run_obj, [rec])
     broken = tmp_path / "run"
     broken.mkdir()

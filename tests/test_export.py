@@ -226,73 +226,184 @@ def test_the_causal_rules_are_an_option_with_their_own_cache_key(tiny_dataset, t
         )
 
 
-def _stand_in_ros(monkeypatch, bag: Path, published: list) -> None:
-    """rclpy, std_msgs and rosidl_runtime_py as far as examples/ros2_node.py uses them: spin
-    delivers the bag's messages, in the bag's order, to the node's subscriptions."""
-    import sys
-    import types
+NODE = Path(__file__).parents[1] / "examples" / "ros2_node.py"
+JOINTS = "/right/open_manipulator_p/joint_states"
+FINGERTIPS = "/right/AllSensors"
 
-    from fillsense.bags.reader import Bag
 
-    subscriptions: dict = {}
+def _node(monkeypatch, bag: Path, argv: list[str]):
+    """examples/ros2_node.py run as ``argv`` under the stand-in rclpy (tests/ros2_stand_in.py)
+    fed ``bag``: the stand-in, with what the node published."""
+    import runpy
 
-    class Node:
-        def __init__(self, name):
-            self.name = name
+    from ros2_stand_in import StandIn
 
-        def create_publisher(self, kind, topic, depth):
-            return types.SimpleNamespace(publish=lambda msg: published.append(msg.data))
+    stand_in = StandIn(bag).install(monkeypatch)
+    runpy.run_path(str(NODE))["main"](argv)
+    return stand_in
 
-        def create_subscription(self, kind, topic, callback, depth):
-            subscriptions[topic] = callback
 
-        def destroy_node(self):
-            pass
+def _round_trips(stand_in, folder: Path) -> None:
+    """Every message the node published, CDR-encoded by the bags' writer and decoded by
+    their reader, is what it published."""
+    from ros2_stand_in import round_trip, to_plain
 
-    def spin(node):
-        for topic, _, _, msg in Bag(bag).messages(list(subscriptions)):
-            subscriptions[topic](msg)
-
-    rclpy = types.ModuleType("rclpy")
-    rclpy.init, rclpy.spin, rclpy.shutdown = (lambda: None), spin, (lambda: None)
-    node_module = types.ModuleType("rclpy.node")
-    node_module.Node = Node
-    std_msgs, std_msg = types.ModuleType("std_msgs"), types.ModuleType("std_msgs.msg")
-    std_msg.String = lambda data: types.SimpleNamespace(data=data)
-    rosidl, utilities = types.ModuleType("rosidl_runtime_py"), types.ModuleType("utilities")
-    utilities.get_message = lambda name: name
-    for name, module in {
-        "rclpy": rclpy,
-        "rclpy.node": node_module,
-        "std_msgs": std_msgs,
-        "std_msgs.msg": std_msg,
-        "rosidl_runtime_py": rosidl,
-        "rosidl_runtime_py.utilities": utilities,
-    }.items():
-        monkeypatch.setitem(sys.modules, name, module)
+    assert stand_in.published
+    back = round_trip(stand_in.published, folder)
+    assert back == [to_plain(m) for _, m in stand_in.published]
 
 
 @pytest.mark.slow
-def test_the_ros2_node_publishes_the_streams_verdicts(runs, tiny_dataset, tmp_path, monkeypatch):
-    import runpy
-
+def test_the_ros2_node_publishes_typed_verdicts(runs, tiny_dataset, tmp_path, monkeypatch):
+    """vision_msgs/msg/Classification: the sample's stamp, the classes in the model's order,
+    each with its mean probability over the lift so far; the sensor topics best effort, the
+    verdict reliable, every message type the bag's own."""
     from fillsense.deploy.stream import LiftClassifier
+    from ros2_stand_in import HistoryPolicy, ReliabilityPolicy
 
     rec = json.loads((runs["mid_cross_fit"] / "split.json").read_text())["val_recordings"][0]
     bag = tiny_dataset / "recordings" / rec
     boxes = tiny_dataset / "annotations.json"
     export_run(load_run(runs["mid_cross_fit"]), "torchscript", tmp_path / "ts")
-    published: list = []
-    _stand_in_ros(monkeypatch, bag, published)
-    node = runpy.run_path(str(Path(__file__).parents[1] / "examples" / "ros2_node.py"))
+    args = [f"model:={tmp_path / 'ts'}", "box_source:=annotations", f"annotations:={boxes}"]
+    argv = ["ros2_node.py", "--ros-args", *(w for a in args for w in ("-p", a))]
+    argv += ["-p", f"recording:={rec}", "-r", "/fillsense/verdict:=/robot/verdict"]
+    stand_in = _node(monkeypatch, bag, argv)
     clf = LiftClassifier.from_export(tmp_path / "ts", boxes)
-    types = [f"--type={t}=pkg/msg/T" for t in clf.topics]
-    node["main"]([str(tmp_path / "ts"), *types, "--annotations", str(boxes), "--recording", rec])
     want = stream_verdicts(clf, bag, rec)
-    got = [json.loads(p) for p in published]
-    assert [g["stamp_ns"] for g in got] == [v.stamp_ns for v in want]
-    assert [g["verdict"] for g in got] == [v.label for v in want]
-    assert (
-        len((Path(__file__).parents[1] / "examples" / "ros2_node.py").read_text().splitlines())
-        <= 90
+    got = [m for topic, m in stand_in.published if topic == "/robot/verdict"]
+    assert len(got) == len(stand_in.published) == len(want) > 0
+    kind, qos = stand_in.publishers["/robot/verdict"]
+    assert kind._type == "vision_msgs/msg/Classification"
+    assert (qos.reliability, qos.history, qos.depth) == (
+        ReliabilityPolicy.RELIABLE, HistoryPolicy.KEEP_LAST, 10
+    )  # fmt: skip
+    assert sorted(stand_in.subscriptions) == sorted(clf.topics)
+    for _, _, sensor_qos in stand_in.subscriptions.values():
+        assert (sensor_qos.reliability, sensor_qos.depth) == (ReliabilityPolicy.BEST_EFFORT, 10)
+    for i, (msg, v) in enumerate(zip(got, want, strict=True)):
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(v.stamp_ns, 10**9)
+        assert [r.class_id for r in msg.results] == clf.class_names
+        # the lift's mean probability of each class so far: float64 sums of at most a few
+        # dozen float32 probabilities, in another order, differ by far under 1e-9
+        mean = np.mean(np.array([w.scores for w in want[: i + 1]], np.float64), axis=0)
+        np.testing.assert_allclose([r.score for r in msg.results], mean, rtol=0, atol=1e-9)
+    assert any("lift over" in text for _, text in stand_in.logged)
+    _round_trips(stand_in, tmp_path / "round_trip")
+    assert len(NODE.read_text().splitlines()) <= 150  # was 90 with argv flags and JSON alone;
+    # its settings as declared ROS parameters, their checks, QoS and the typed message take
+    # the rest: still an adapter, the classifier is LiftClassifier
+
+
+def _readme_node_commands() -> list[list[str]]:
+    """The README's commands of its ROS 2 node block, as words."""
+    import shlex
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    block = text[text.index("## On the robot") :].split("```bash\n", 1)[1].split("```")[0]
+    return [shlex.split(line) for line in block.replace("\\\n", " ").splitlines() if line]
+
+
+@pytest.mark.slow
+def test_the_readmes_node_command_runs_on_the_demo_export(
+    runs, tiny_dataset, tmp_path, monkeypatch
+):
+    """The README's export and node commands as written, with the demo's sweep and export
+    folders standing for the tiny data's; then the same node on the run folder itself (its
+    message types from its dataset's bags), as JSON, and on the node's clock (a replay
+    under use_sim_time) where the data's time base is the log's."""
+    from fillsense.deploy.stream import LiftClassifier
+
+    rec = json.loads((runs["tactile"] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    folders = {"outputs/sweeps/demo": str(runs["tactile"]), "outputs/export/": f"{tmp_path}/"}
+    export, node = _readme_node_commands()
+    assert export[:3] == ["python", "-m", "fillsense.export"] and node[1] == "examples/ros2_node.py"
+    for words in (export, node):
+        for i in range(len(words)):
+            for demo, here in folders.items():
+                words[i] = words[i].replace(demo, here)
+    assert main(export[3:]) == 0  # python -m fillsense.export
+    stand_in = _node(monkeypatch, bag, node[1:])
+    ts = tmp_path / "tactile"
+    assert stand_in.declared["model"] == str(ts)
+    sidecar = json.loads((ts / "model.json").read_text())
+    assert sidecar["message_types"][FINGERTIPS] == "sensor_pkg/msg/AllSensors"
+    want = stream_verdicts(LiftClassifier.from_export(ts), bag, rec)
+    got = [m for _, m in stand_in.published]
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in got] == [
+        divmod(v.stamp_ns, 10**9) for v in want
+    ]
+    argv = ["ros2_node.py", "--ros-args", "-p", f"model:={runs['tactile']}"]
+    as_json = _node(monkeypatch, bag, [*argv, "-p", "verdict_format:=json"])
+    verdicts = [json.loads(m.data) for _, m in as_json.published]
+    assert [(v["stamp_ns"], v["verdict"]) for v in verdicts] == [
+        (v.stamp_ns, v.label) for v in want
+    ]
+    _round_trips(as_json, tmp_path / "round_trip")
+    # the data's time base the log's: the stamps are the node's clock's, which under
+    # use_sim_time is the replay's /clock (the stand-in's: each message's log time)
+    sidecar["data"]["time_base"] = "log"
+    (ts / "model.json").write_text(json.dumps(sidecar))
+    clocked = _node(monkeypatch, bag, [*node[1:], "-p", "use_sim_time:=true"])
+    logged = stream_verdicts(LiftClassifier.from_export(ts), bag, rec)
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in clocked.published] == [
+        v.stamp_ns for v in logged
+    ]
+    assert [v.stamp_ns for v in logged] != [v.stamp_ns for v in want]
+
+
+def _fed(classifier, bag: Path, recording: str, silent: str, after_ns: int) -> list:
+    """``stream_verdicts`` with ``silent`` giving nothing after ``after_ns``: (verdict,
+    whether it came before the end of the bag)."""
+    from fillsense.bags.reader import Bag
+
+    classifier.reset(recording)
+    out = []
+    lazy = list(classifier.engine.cameras)
+    for topic, t, _, msg in Bag(bag).messages(classifier.topics, "header", lazy=lazy):
+        if topic != silent or t <= after_ns:
+            out += [(v, True) for v in classifier.feed(topic, t, msg)]
+    return out + [(v, False) for v in classifier.finish()]
+
+
+@pytest.mark.slow
+def test_a_silent_topic_is_classified_without_its_sense_or_dropped(runs, tiny_dataset):
+    """The joints go silent mid-lift: the soft vote classifies the samples that waited for
+    them, live, from the camera and the fingertips alone, as the torch path does with the
+    joints missing; the tactile net alone cannot answer without the fingertips, so when they
+    go silent their samples are dropped and counted."""
+    from fillsense.deploy.stream import LiftClassifier
+    from fillsense.formats.batch_keys import present_key
+    from fillsense.ingest.recording import ingest_recording
+
+    trained = load_run(runs["soft_vote"])
+    rec = json.loads((runs["soft_vote"] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    clf = LiftClassifier.from_run(trained, tiny_dataset / "annotations.json")
+    # the samples of the whole recording (the stream's: test_the_stream_gives_what_...)
+    offline = ingest_recording(bag, rec, None, clf.boxes, clf.settings)[0]
+    cut = int(offline["lead_ns"][len(offline["lead_ns"]) // 2])
+    fed = _fed(clf, bag, rec, JOINTS, cut)
+    assert [v.stamp_ns for v, _ in fed] == offline["lead_ns"].tolist()
+    assert clf.silences == {JOINTS: 1}
+    rows = [i for i, (v, _) in enumerate(fed) if v.missing]
+    assert rows and all(fed[i][0].missing == ("proprio",) and fed[i][1] for i in rows)
+    batch = to_batch(
+        {m: offline[m][rows] for m in trained.modalities}, trained.norm, _images(trained)
     )
+    with torch.no_grad():
+        every = trained.module.evaluate(batch).scores.numpy()
+        batch[present_key("proprio")] = torch.zeros(len(rows), dtype=torch.bool)
+        want = trained.module.evaluate(batch).scores.numpy()
+    got = np.stack([fed[i][0].scores for i in rows])
+    np.testing.assert_allclose(got, want, rtol=0, atol=TOLERANCE)
+    assert not np.allclose(got, every, atol=1e-3)  # the joints' vote is gone
+
+    tactile = LiftClassifier.from_run(runs["tactile"], timeout_s=0.5)
+    rec = json.loads((runs["tactile"] / "split.json").read_text())["val_recordings"][0]
+    bag = tiny_dataset / "recordings" / rec
+    whole = stream_verdicts(tactile, bag, rec)
+    kept = _fed(tactile, bag, rec, FINGERTIPS, whole[len(whole) // 2].stamp_ns)
+    assert 0 < len(kept) < len(whole) and tactile.silences == {FINGERTIPS: 1}
+    assert tactile.dropped[f"{FINGERTIPS} silent"] >= len(whole) - len(kept)

@@ -263,24 +263,19 @@ def _node_verdicts(case: Case, trained, n: int, monkeypatch) -> dict[str, int | 
     import runpy
 
     from fillsense.deploy.stream import LiftClassifier
-    from test_export import _stand_in_ros
+    from ros2_stand_in import StandIn
 
     clf = _scripted_classifier(case, trained, n)  # the node makes it from the run's path
+    types = LiftClassifier.from_run(trained.run, trained.boxes).message_types()
     with monkeypatch.context() as m:
         m.setattr(LiftClassifier, "from_run", classmethod(lambda cls, *args: clf))
-        published: list = []
-        _stand_in_ros(m, trained.bag, published)
+        m.setattr(clf, "message_types", lambda: types)
+        stand_in = StandIn(trained.bag).install(m)
         node = runpy.run_path(str(NODE))
-        node["main"](
-            [
-                str(trained.dir),
-                *(f"--type={t}=pkg/msg/T" for t in clf.topics),
-                "--annotations",
-                str(trained.boxes),
-                "--recording",
-                trained.recording,
-            ]
-        )
+        params = [f"model:={trained.dir}", "verdict_format:=json", "box_source:=annotations",
+                  f"annotations:={trained.boxes}", f"recording:={trained.recording}"]  # fmt: skip
+        node["main"](["ros2_node.py", "--ros-args", *(w for p in params for w in ("-p", p))])
+    published = [msg.data for _, msg in stand_in.published]
     last = json.loads(published[-1])
     assert last["samples"] == n == len(published)
     got = {last["rule"]: last["verdict"]}

@@ -70,6 +70,8 @@ _FIELDS: dict[str, str] = {
     ),
     "vision_msgs/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections",
     "vision_msgs/Classification": "std_msgs/Header header\nvision_msgs/ObjectHypothesis[] results",
+    # the node's verdict as JSON text (verdict_format: json), as in ros2/common_interfaces
+    "std_msgs/String": "string data",
 }
 
 _PRIMITIVES = {

@@ -17,6 +17,7 @@ from omegaconf import OmegaConf
 
 from fillsense import __version__
 from fillsense.deploy.inputs import resolve_inputs
+from fillsense.deploy.message_types import for_sidecar
 from fillsense.deploy.modules import (
     STATE_MEANING,
     STATE_NAMES,
@@ -26,6 +27,7 @@ from fillsense.deploy.modules import (
 )
 from fillsense.formats import run_files
 from fillsense.ingest import parse_data_config
+from fillsense.ingest.causal import read_topics
 from fillsense.rundir.load import TrainedRun
 from fillsense.utils.atomic import write_bytes, write_text
 
@@ -182,6 +184,9 @@ def sidecar(
             "boxes": list(settings.cropped),
             "stamps_only": list(settings.stamps_only),
         },
+        # each topic's pkg/msg/Type, from the schemas of a recording of the run's dataset:
+        # what a ROS node subscribes with
+        "message_types": for_sidecar(data, read_topics(settings)),
     }
     if sequential:
         state = [s for s in STATE_NAMES if s in inputs]
@@ -246,6 +251,7 @@ class ExportedModel:
             ) from None
         self.senses = [s["name"] for s in self.info["senses"]]
         self.dtypes = {s["name"]: np.dtype(s["dtype"]) for s in self.info["senses"]}
+        self.dims = {s["name"]: tuple(s["shape"][1:]) for s in self.info["senses"]}
         self.sequential = bool(self.info["sequential"])
         # a hard vote's scores are vote shares: no summed log-probability verdict
         self.probabilities = self.info["scores"] == "class probabilities"

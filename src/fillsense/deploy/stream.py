@@ -3,7 +3,13 @@ stamp, message), applies the run's ingestion under the causal rules (``ingest/ca
 the same engine as ``data.causal=true`` ingestion), classifies each new sample, and gives the
 running verdict on the lift by the per-lift rule of the report and predict
 (``fillsense.verdicts``: the majority of the samples so far, or a sequential kind's own
-verdict), and the class of the summed log-probabilities."""
+verdict), and the class of the summed log-probabilities.
+
+A topic silent for longer than ``timeout_s`` (by default three of the lead's sample periods,
+by the stamps fed: ``ingest.causal.Silence``) holds up no sample: those waiting for it are
+classified without its sense where the model reads another (the strategy's own handling of
+a missing sense, as in robustness: ``presence``), else dropped and counted in ``dropped``;
+``silences`` counts each topic's silences."""
 
 from __future__ import annotations
 
@@ -15,9 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from fillsense.deploy.export import ExportedModel, exportable, presence
+from fillsense.deploy.export import SIDECAR, ExportedModel, exportable, presence
 from fillsense.deploy.inputs import resolve_inputs
-from fillsense.ingest.causal import CausalIngest, Sample
+from fillsense.deploy.message_types import recorded_types, sidecar_types
+from fillsense.ingest.causal import CausalIngest, Sample, Silence
 from fillsense.ingest.config import IngestSettings
 from fillsense.verdicts import LiftTally, verdict_name
 
@@ -36,6 +43,10 @@ class Verdict:
     sample_label: str | None  # the new sample's own prediction (None: undecided)
     scores: np.ndarray  # the new sample's scores (C,)
     held: bool = True
+    # each class's score on the lift so far (C,): the mean of its samples' scores, or a
+    # sequential kind's own (its scores are the verdict on the lift so far)
+    lift_scores: np.ndarray | None = None
+    missing: tuple[str, ...] = ()  # the senses a silent topic left out of the new sample
 
 
 class _TorchModel:
@@ -44,6 +55,7 @@ class _TorchModel:
     def __init__(self, run) -> None:
         self.path, _, _, self.sequential = exportable(run)
         self.senses = list(run.modalities)
+        self.dims = {m: tuple(run.info["dims"][m]) for m in self.senses}
         self.probabilities = bool(run.strategy.scores_are_probabilities)
 
     def _values(self, senses: dict, present: dict | None) -> list[torch.Tensor]:
@@ -75,14 +87,19 @@ class LiftClassifier:
     completes; ``finish()`` at the end of the lift -> the rest; ``reset()`` starts a new lift.
     ``held``: whether the container is held at the last force message."""
 
-    def __init__(self, model, settings: IngestSettings, boxes: dict, class_names) -> None:
+    def __init__(
+        self, model, settings: IngestSettings, boxes: dict, class_names, timeout_s=None
+    ) -> None:
+        """``timeout_s``: how long a topic may be silent (None: three lead periods)."""
         self.model, self.settings, self.boxes = model, _causal(settings), boxes
         self.class_names = list(class_names)
         self.sequential = bool(model.sequential)
+        self.silence = Silence(seconds=timeout_s, may_miss=self._may_miss)
+        self._types = self._no_types  # each topic's message type: from_run's or from_export's
         self.reset()
 
     @classmethod
-    def from_run(cls, run, boxes=None, frame_size=None) -> LiftClassifier:
+    def from_run(cls, run, boxes=None, frame_size=None, timeout_s=None) -> LiftClassifier:
         """From a trained run (``rundir.load.load_run``) or its directory. ``boxes``: the
         annotations of ``deploy.inputs.resolve_inputs`` (none where the run reads no camera);
         ``frame_size``: the camera's (width, height), for the data config's fixed box."""
@@ -91,15 +108,42 @@ class LiftClassifier:
         if isinstance(run, str | Path):
             run = load_run(Path(run))
         inputs = resolve_inputs(run, boxes, frame_size)
-        return cls(_TorchModel(run), inputs.settings, inputs.boxes, run.class_names)
+        out = cls(_TorchModel(run), inputs.settings, inputs.boxes, run.class_names, timeout_s)
+        # a run records no message types: its dataset's bags do (the export's sidecar
+        # copies them from there too), read when asked, as the cache key needs none
+        dataset = Path(str(run.cfg.data.dataset_dir))
+        out._types = lambda: recorded_types(dataset, out.topics, f"the run {run.path}")
+        return out
 
     @classmethod
-    def from_export(cls, folder, boxes=None, frame_size=None) -> LiftClassifier:
+    def from_export(cls, folder, boxes=None, frame_size=None, timeout_s=None) -> LiftClassifier:
         """From an export (``fillsense.export``): needs only its folder and onnxruntime or
-        torch; ``boxes`` and ``frame_size`` as ``from_run``'s."""
+        torch; ``boxes``, ``frame_size`` and ``timeout_s`` as ``from_run``'s."""
         model = ExportedModel(Path(folder))
         inputs = resolve_inputs(model.info, boxes, frame_size)
-        return cls(model, inputs.settings, inputs.boxes, model.info["class_names"])
+        out = cls(model, inputs.settings, inputs.boxes, model.info["class_names"], timeout_s)
+        out._types = lambda: sidecar_types(model.info, out.topics, Path(folder))
+        return out
+
+    @classmethod
+    def from_folder(cls, folder, boxes=None, frame_size=None, timeout_s=None) -> LiftClassifier:
+        """From an export folder, else a run directory."""
+        folder = Path(folder)
+        export = (folder / SIDECAR).exists() and not (folder / "metrics.json").exists()
+        make = cls.from_export if export else cls.from_run
+        return make(folder, boxes, frame_size, timeout_s)
+
+    @staticmethod
+    def _no_types() -> dict[str, str]:
+        raise ValueError(
+            "a LiftClassifier made from its parts knows no message types: make it with "
+            "from_run or from_export (a run's dataset's bags, or an export's sidecar, say them)"
+        )
+
+    def message_types(self) -> dict[str, str]:
+        """``pkg/msg/Type`` of each topic it reads: an export's sidecar's, or the schemas of
+        a run's dataset's bags."""
+        return self._types()
 
     @property
     def topics(self) -> list[str]:
@@ -115,8 +159,23 @@ class LiftClassifier:
     def dropped(self) -> Counter:
         return self.engine.dropped
 
+    @property
+    def silences(self) -> Counter:
+        """Each topic's silences in this lift (``silent``: those silent now)."""
+        return self.engine.silences
+
+    @property
+    def silent(self) -> set[str]:
+        return self.engine.silent
+
+    def _may_miss(self, senses: frozenset[str]) -> bool:
+        """Whether a sample may go without ``senses``: those the model does not read, or
+        some of them where it reads another (a unimodal model cannot answer without it)."""
+        read = set(senses) & set(self.model.senses)
+        return not read or len(read) < len(self.model.senses)
+
     def reset(self, recording: str = "live") -> None:
-        self.engine = CausalIngest(self.settings, self.boxes, recording)
+        self.engine = CausalIngest(self.settings, self.boxes, recording, silence=self.silence)
         self.state = self.model.initial_state(1) if self.sequential else None
         self.tally = LiftTally(
             len(self.class_names), with_probs=self.model.probabilities, sequential=self.sequential
@@ -132,20 +191,23 @@ class LiftClassifier:
 
     def _classify(self, sample: Sample) -> Verdict:
         senses = {m: v[None] for m, v in sample.values.items()}
+        present, missing = None, []
+        if sample.missing and (missing := [m for m in self.model.senses if m in sample.missing]):
+            # a missing sense's values are never read: its presence mask says so
+            for m in missing:
+                dtype = np.uint8 if len(self.model.dims[m]) == 3 else np.float32
+                senses[m] = np.zeros((1, *self.model.dims[m]), dtype)
+            present = {m: np.array([m not in missing]) for m in self.model.senses}
         if self.sequential:
-            scores, pred, self.state = self.model.step(senses, self.state)
+            scores, pred, self.state = self.model.step(senses, self.state, present)
         else:
-            scores, pred = self.model(senses)
+            scores, pred = self.model(senses, present)
         scores, pred = scores[0], int(pred[0])
         self._scores += scores
         v = self.tally.add(pred, scores[None]).verdicts()
         self.samples, best = v.samples, v.verdict
-        if best is None:
-            probability = 0.0
-        elif self.sequential:
-            probability = float(scores[best])
-        else:
-            probability = float(self._scores[best] / v.samples)
+        lift_scores = scores if self.sequential else self._scores / v.samples
+        probability = 0.0 if best is None else float(lift_scores[best])
         name = lambda c: verdict_name(c, self.class_names)  # noqa: E731
         return Verdict(
             stamp_ns=sample.lead_ns,
@@ -157,6 +219,8 @@ class LiftClassifier:
             sample_label=name(pred),
             scores=scores,
             held=self.held,
+            lift_scores=np.array(lift_scores),
+            missing=tuple(missing),
         )
 
 

@@ -19,12 +19,22 @@ Against the offline rules (``held.py``, ``sync.py``, ``Boxes.lookup``), which ma
   interpolated towards a later annotation.
 
 A topic's stamps must not go back: a message whose stamp is before its topic's last is
-dropped and counted."""
+dropped and counted.
+
+A live stream also has a silence rule (``Silence``; ingestion has none, so the caches are
+what they were): a topic that gives nothing for longer than the timeout, by the stamps of the
+messages fed (never by the wall clock, so a replay gives what the robot did), no longer holds
+up the samples that wait for it. Each is decided with what that topic gave before its
+silence: without its sense where ``Silence.may_miss`` allows it (the strategy treats a
+missing sense as in robustness), else dropped and counted; a silent force sense leaves the
+held phase as its last sample had it. Each silence is logged and counted."""
 
 from __future__ import annotations
 
+import logging
 from bisect import bisect_left, bisect_right
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +45,8 @@ from fillsense.ingest.config import IngestSettings
 from fillsense.ingest.data_config import HeldConfig
 from fillsense.ingest.fields import FieldError, MissingEntries, Source
 from fillsense.ingest.images import ImageError, image_size, preprocess
+
+log = logging.getLogger(__name__)
 
 
 class CausalError(ValueError):
@@ -127,11 +139,35 @@ class _Partner:
 
 @dataclass
 class Sample:
-    """One synchronised sample: each sense's cache value, and each sense's stamp."""
+    """One synchronised sample: each sense's cache value, and each sense's stamp; ``missing``:
+    the senses a silent topic left out (``Silence``), with no value and no stamp."""
 
     lead_ns: int
     values: dict[str, np.ndarray]
     stamps: dict[str, int]
+    missing: frozenset[str] = frozenset()
+
+
+def _never(missing: frozenset[str]) -> bool:
+    return False
+
+
+@dataclass(frozen=True)
+class Silence:
+    """When a topic is silent: nothing from it for ``seconds``, or (None) for ``periods``
+    times the lead's sample period (the median gap of its first samples; no timeout before
+    it has two). ``may_miss(senses)``: whether a sample may go without those senses."""
+
+    seconds: float | None = None
+    periods: float = 3.0
+    may_miss: Callable[[frozenset[str]], bool] = _never
+
+
+def read_topics(s: IngestSettings) -> list[str]:
+    """The topics ingestion of ``s`` reads: each vector source's, then each camera's."""
+    sources = [src.topic for srcs in s.sources.values() for src in srcs]
+    cameras = [c.topic for c in s.images.values()]
+    return list(dict.fromkeys(sources + cameras))
 
 
 def _box(boxes, recording: str, stamp: int):
@@ -143,7 +179,8 @@ class CausalIngest:
     at the end of a recording -> the rest. ``dropped``: counts by reason, as ingestion's.
     ``boxes``: each cropped image sense's boxes (``Boxes`` or ``FixedBox``; none for a camera
     of ``IngestSettings.stamps_only``); ``held_row``:
-    the manifest row where ``held.method`` is manifest."""
+    the manifest row where ``held.method`` is manifest. ``silences``: each topic's silences
+    (``Silence``), ``silent``: those silent now, ``missing``: samples given without a sense."""
 
     def __init__(
         self,
@@ -152,10 +189,11 @@ class CausalIngest:
         recording: str,
         held_row: dict[str, Any] | None = None,
         live: bool = True,
+        silence: Silence | None = None,
     ) -> None:
         """``live``: decide each sample as soon as it can be decided (a stream); False: only
         at ``finish``, with the whole recording known (ingestion, which shows that deciding
-        early changed nothing)."""
+        early changed nothing). ``silence``: the live stream's rule for a silent topic."""
         if not s.lead:
             raise CausalError(
                 "the causal rules need a lead sense (data.sync.lead, or a camera): the "
@@ -173,7 +211,14 @@ class CausalIngest:
         self.cameras: dict[str, list[str]] = {}  # topic -> its image senses
         for m, c in s.images.items():
             self.cameras.setdefault(c.topic, []).append(m)
-        self.topics = list(self.sources) + [c for c in self.cameras if c not in self.sources]
+        self.topics = read_topics(s)
+        self.silence = silence
+        self.silences: Counter = Counter()  # topic -> times it went silent
+        self.missing: Counter = Counter()  # sense -> samples given without it
+        self.silent: set[str] = set()
+        self._now: int | None = None  # the latest stamp fed, of any topic
+        self._start = 0
+        self._timeout_ns: float | None = None
         self._frames = {m: 0 for m in s.images}  # camera messages seen, per image sense
         self._last: dict[str, int] = {}
         # every stream a sample draws on: ("image", sense) or (sense, source index)
@@ -206,6 +251,8 @@ class CausalIngest:
             self.dropped[f"stamp went back ({topic})"] += 1
             return []
         self._last[topic] = stamp
+        if self.silence is not None:
+            self._clock(topic, stamp)
         for m in self.cameras.get(topic, ()):
             n = self._frames[m]
             self._frames[m] += 1
@@ -235,6 +282,41 @@ class CausalIngest:
             self.tracker.finish()
         return self._decide(final=True)
 
+    def _timeout(self) -> float | None:
+        if self._timeout_ns is not None:
+            return self._timeout_ns
+        if self.silence.seconds is not None:
+            self._timeout_ns = self.silence.seconds * 1e9
+            return self._timeout_ns
+        t = self.streams[self.lead].t[:11]
+        if len(t) < 2:
+            return None
+        timeout = self.silence.periods * float(np.median(np.diff(t)))
+        if len(t) == 11:  # the period of the first ten gaps: fixed from here on
+            self._timeout_ns = timeout
+        return timeout
+
+    def _clock(self, topic: str, stamp: int) -> None:
+        """Time moves on to ``stamp``: which topics are silent now."""
+        if self._now is None:
+            self._now = self._start = stamp
+        self._now = max(self._now, stamp)
+        if topic in self.silent:
+            self.silent.discard(topic)
+            log.info("%s: %s is back", self.recording, topic)
+        if (timeout := self._timeout()) is None:
+            return
+        for t in self.topics:
+            gap = self._now - self._last.get(t, self._start)
+            if gap > timeout and t not in self.silent:
+                self.silent.add(t)
+                self.silences[t] += 1
+                log.warning(
+                    "%s: %s silent for %.2f s (timeout %.2f s): the samples that wait for it "
+                    "go without it where the model allows, else are dropped",
+                    self.recording, t, gap / 1e9, timeout / 1e9,
+                )  # fmt: skip
+
     def _append(self, key: tuple, stamp: int, item: Any) -> None:
         p = self.streams[key]
         p.t.append(stamp)
@@ -247,9 +329,11 @@ class CausalIngest:
     def _held(self, stamp: int, final: bool) -> bool | None:
         """Whether the lead sample at ``stamp`` is held; None: not known yet."""
         if self.tracker is not None:
-            if not (final or self.tracker.decided(stamp)):
+            if final or self.tracker.decided(stamp):
+                return self.tracker.held(stamp)
+            if self._topic(self._force) not in self.silent:
                 return None
-            return self.tracker.held(stamp)
+            return bool(self.tracker.counted and self.tracker.counted[-1])  # as it last was
         if self._window is not None:
             return self._window[0] <= stamp <= self._window[1]
         return True
@@ -262,20 +346,28 @@ class CausalIngest:
             i = self._leads[0]
             stamp = lead.t[i]
             held = self._held(stamp, final)
-            if held is None or not all(p.passed(stamp, self.slop) for p in partners.values()):
+            waiting = {k for k, p in partners.items() if not p.passed(stamp, self.slop)}
+            if held is None or any(self._topic(k) not in self.silent for k in waiting):
                 break
             self._leads.popleft()
             if not held:
                 self.dropped["not held"] += 1
                 continue
             chosen = {k: p.nearest_free(stamp, self.slop) for k, p in partners.items()}
-            if missing := [k for k, j in chosen.items() if j is None]:
-                self.dropped[f"no {self._topic(missing[0])} within {self.s.slop_ms:g} ms"] += 1
+            lost = {k for k, j in chosen.items() if j is None}
+            if gone := [k for k in chosen if k in lost and k not in waiting]:
+                self.dropped[f"no {self._topic(gone[0])} within {self.s.slop_ms:g} ms"] += 1
+                continue
+            senses = frozenset(k[1] if k[0] == "image" else k[0] for k in lost)
+            if lost and not self.silence.may_miss(senses):
+                silent = next(k for k in chosen if k in lost)
+                self.dropped[f"{self._topic(silent)} silent"] += 1
                 continue
             for k, j in chosen.items():
-                partners[k].used.add(j)
+                if j is not None:
+                    partners[k].used.add(j)
             chosen[self.lead] = i
-            sample = self._sample(stamp, chosen)
+            sample = self._sample(stamp, chosen, senses)
             if sample is not None:
                 out.append(sample)
         return out
@@ -284,9 +376,13 @@ class CausalIngest:
         m, k = key
         return self.s.images[k].topic if m == "image" else self.s.sources[m][k].topic
 
-    def _sample(self, stamp: int, chosen: dict[tuple, int]) -> Sample | None:
+    def _sample(
+        self, stamp: int, chosen: dict[tuple, int | None], missing: frozenset[str]
+    ) -> Sample | None:
         values, stamps = {}, {}
         for m in self.s.images:
+            if m in missing:
+                continue
             p = self.streams[("image", m)]
             t, msg = p.t[chosen[("image", m)]], p.items[chosen[("image", m)]]
             stamps[m] = t
@@ -312,6 +408,8 @@ class CausalIngest:
                 self.dropped["undecodable image"] += 1
                 return None
         for m, srcs in self.s.sources.items():
+            if m in missing:
+                continue
             parts = []
             for k in range(len(srcs)):
                 p = self.streams[(m, k)]
@@ -320,4 +418,5 @@ class CausalIngest:
                 if k == 0:
                     stamps[m] = p.t[j]
             values[m] = np.concatenate(parts).astype(np.float32)
-        return Sample(stamp, values, stamps)
+        self.missing.update(missing)
+        return Sample(stamp, values, stamps, missing)

@@ -36,6 +36,7 @@ from bisect import bisect_left, bisect_right
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from statistics import median
 from typing import Any
 
 import numpy as np
@@ -218,7 +219,7 @@ class CausalIngest:
         self.silent: set[str] = set()
         self._now: int | None = None  # the latest stamp fed, of any topic
         self._start = 0
-        self._timeout_ns: float | None = None
+        self._timeout_ns: tuple[int, float | None] = (0, None)  # (lead samples, timeout)
         self._frames = {m: 0 for m in s.images}  # camera messages seen, per image sense
         self._last: dict[str, int] = {}
         # every stream a sample draws on: ("image", sense) or (sense, source index)
@@ -283,18 +284,16 @@ class CausalIngest:
         return self._decide(final=True)
 
     def _timeout(self) -> float | None:
-        if self._timeout_ns is not None:
-            return self._timeout_ns
+        """In ns; None: not known yet. Worked out again only when the lead has a new sample
+        (each message pays for this)."""
         if self.silence.seconds is not None:
-            self._timeout_ns = self.silence.seconds * 1e9
-            return self._timeout_ns
-        t = self.streams[self.lead].t[:11]
-        if len(t) < 2:
-            return None
-        timeout = self.silence.periods * float(np.median(np.diff(t)))
-        if len(t) == 11:  # the period of the first ten gaps: fixed from here on
-            self._timeout_ns = timeout
-        return timeout
+            return self.silence.seconds * 1e9
+        t = self.streams[self.lead].t
+        n = min(len(t), 11)  # the period of the first ten gaps: fixed from there on
+        if n != self._timeout_ns[0]:
+            gaps = [b - a for a, b in zip(t[: n - 1], t[1:n], strict=True)]
+            self._timeout_ns = (n, self.silence.periods * median(gaps) if gaps else None)
+        return self._timeout_ns[1]
 
     def _clock(self, topic: str, stamp: int) -> None:
         """Time moves on to ``stamp``: which topics are silent now."""

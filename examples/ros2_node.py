@@ -53,7 +53,7 @@ def classification(v, class_names) -> Classification:
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(v.stamp_ns), 1_000_000_000)
     msg.results = [
         ObjectHypothesis(class_id=c, score=float(s))
-        for c, s in zip(class_names, v.lift_scores, strict=True)
+        for c, s in zip(class_names, v.running, strict=True)
     ]
     return msg
 

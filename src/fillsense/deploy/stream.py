@@ -43,9 +43,10 @@ class Verdict:
     sample_label: str | None  # the new sample's own prediction (None: undecided)
     scores: np.ndarray  # the new sample's scores (C,)
     held: bool = True
-    # each class's score on the lift so far (C,): the mean of its samples' scores, or a
-    # sequential kind's own (its scores are the verdict on the lift so far)
-    lift_scores: np.ndarray | None = None
+    # each class's probability by ``rule`` so far (C,): its mean over the samples (majority),
+    # the step's own (own); ``probability`` is the verdict's entry
+    running: np.ndarray | None = None
+    sample: Sample | None = None  # what the net was given (a camera's crop among its values)
     missing: tuple[str, ...] = ()  # the senses a silent topic left out of the new sample
 
 
@@ -206,8 +207,8 @@ class LiftClassifier:
         self._scores += scores
         v = self.tally.add(pred, scores[None]).verdicts()
         self.samples, best = v.samples, v.verdict
-        lift_scores = scores if self.sequential else self._scores / v.samples
-        probability = 0.0 if best is None else float(lift_scores[best])
+        running = scores if self.sequential else self._scores / v.samples
+        probability = 0.0 if best is None else float(running[best])
         name = lambda c: verdict_name(c, self.class_names)  # noqa: E731
         return Verdict(
             stamp_ns=sample.lead_ns,
@@ -219,7 +220,8 @@ class LiftClassifier:
             sample_label=name(pred),
             scores=scores,
             held=self.held,
-            lift_scores=np.array(lift_scores),
+            running=running,
+            sample=sample,
             missing=tuple(missing),
         )
 

@@ -60,8 +60,7 @@ vector: &vector
     {folds: 3, inner_fraction: 0.2, monitor: loss, patience: 10, min_delta: 0.0, refit: true,
      capacity: [{net: {hidden: []}, optimizer: {lr: 0.005}},
                 {net: {hidden: [100]}}, {net: {hidden: [100, 100]}},
-                {net: {hidden: [100, 100, 100]}}, {net: {hidden: [100, 100, 100, 100]}},
-                {net: {hidden: [100], frequencies: 16}}, {net: {hidden: [100, 100], frequencies: 16}}]}
+                {net: {hidden: [100, 100, 100]}}, {net: {hidden: [100, 100, 100, 100]}}]}
   calibrate: true
 vision: *image
 tactile: *vector

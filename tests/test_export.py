@@ -31,7 +31,7 @@ KINDS = [
     ("vision", "vision", []),
     ("tactile", "tactile", []),
     # an MLP with the periodic feature embedding (the default recipe's vector candidates)
-    ("tactile_periodic", "tactile", ["unimodal.tactile.net.frequencies=4"]),
+    ("tactile_periodic", "tactile", ["+unimodal.tactile.net.frequencies=4"]),
     ("proprio", "proprio", []),
     ("hard_vote", "hard_vote", []),
     ("soft_vote", "soft_vote", []),

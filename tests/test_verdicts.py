@@ -268,7 +268,7 @@ def _node_verdicts(case: Case, trained, n: int, monkeypatch) -> dict[str, int | 
     clf = _scripted_classifier(case, trained, n)  # the node makes it from the run's path
     types = LiftClassifier.from_run(trained.run, trained.boxes).message_types()
     with monkeypatch.context() as m:
-        m.setattr(LiftClassifier, "from_run", classmethod(lambda cls, *args: clf))
+        m.setattr(LiftClassifier, "from_run", classmethod(lambda cls, *args, **kwargs: clf))
         m.setattr(clf, "message_types", lambda: types)
         stand_in = StandIn(trained.bag).install(m)
         node = runpy.run_path(str(NODE))

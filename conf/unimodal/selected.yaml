@@ -16,7 +16,9 @@ defaults:
 # and one temperature per net is fitted on its logits of all inner rows (calibrated probabilities for the votes and the stacking). refit:
 # the same initial weights are then trained on the whole training split for the folds' mean
 # best epoch count (keeping the temperature), so the kept net has seen every training lift
-# (folds > 1 needs it). 3 folds against one inner set of a fifth: every training lift helps
+# (folds > 1 needs it); refit_length: steps trains it for the folds' optimizer steps instead
+# (on the test world no net's accuracy or ECE differed; the soft vote's accuracy rose and its
+# calibration worsened: docs/selection.md). 3 folds against one inner set of a fifth: every training lift helps
 # select and calibrate (docs/selection.md). AdamW: decoupled weight
 # decay; the learning rate follows a cosine over the epochs. batch_size / batches_per_read as
 # in conf/unimodal/paper.yaml. The MLPs: half the paper's learning rate on twice its batch (a

@@ -1,0 +1,99 @@
+"""A known answer where fusion can lose (issue #46, tests/knownanswer_weak.py): one
+informative sense (grip) and three weak 40-joint ones, whose uninformative joints carry a
+large offset per recording; 36 recordings, three container instances. Every fusion a user
+runs, composed through Hydra, with lifts held out (split by recording) and with whole
+instances held out (fold 0 of 3): mid fusion, sensor fusion and the stacked ensemble each at
+least the best single sense minus 1 point, the best of them within 3 points of the Bayes
+rule over all senses (the nuisance integrated out) on the same validation rows. The votes
+are printed, not held.
+
+The recipe is the default one's selection (k-fold early stopping and temperature, the
+capacities linear and one hidden layer of 100) with 40 epochs at most: the capacities that
+the default recipe selects on this data, at a third of its time. Validated on 240 samples (8
+lifts) and 360 (12 lifts, one instance): a sample's neighbours share its lift's offset, so a
+point here is not the tight point of independent samples. The margins are the issue's."""
+
+from __future__ import annotations
+
+import pytest
+
+import knownanswer_weak
+from conftest import FEWER_ROUNDS, searched_data_config, shared_by_workers
+from fillsense.apps.train import run
+from fillsense.data import build_datamodule
+
+BEST_SENSE_MARGIN = 0.01
+BAYES_MARGIN = 0.03
+RECIPE = [
+    "~logger",
+    "unimodal.vector.epochs=40",
+    "unimodal.vector.selection.capacity=[{net:{hidden:[]},optimizer:{lr:0.005}},{net:{hidden:[100]}}]",
+    FEWER_ROUNDS,
+]
+PROTOCOLS = {
+    "lifts held out": [],
+    "instances held out": [
+        "data.split.method=group",
+        "data.split.group=instance",
+        "data.split.folds=3",
+        "data.split.fold=0",
+    ],
+}
+HELD = ("mid_fusion", "sensor_fusion", "ensemble")
+REPORTED = ("hard_vote", "soft_vote", "product_vote")
+
+
+@pytest.fixture(scope="session")
+def weak_senses(tmp_path_factory) -> dict:
+    """The recordings, their data config in a Hydra search path, the cache built once."""
+    from pathlib import Path
+
+    from fillsense.ingest import ingest, ingest_settings, parse_data_config
+
+    def build(root: Path) -> dict:
+        dataset = knownanswer_weak.write_dataset(root / "dataset")
+        conf = knownanswer_weak.write_config_dir(root / "conf", dataset, root / "cache")
+        data = knownanswer_weak.data_config(dataset, root / "cache")
+        ingest(ingest_settings(parse_data_config({**data, "seed": 0})), progress=False)
+        return {"root": str(root), "conf": str(conf), "data": data}
+
+    found = shared_by_workers(tmp_path_factory, "knownanswer_weak", build)
+    return {"root": Path(found["root"]), "conf": Path(found["conf"]), "data": found["data"]}
+
+
+def _validation_bayes(data: dict, split: list[str]) -> float:
+    overrides = dict(o.split("=", 1) for o in split)
+    given = {k.removeprefix("data.split."): v for k, v in overrides.items()}
+    given = {k: int(v) if k in ("folds", "fold") else v for k, v in given.items()}
+    dm = build_datamodule({**data, "seed": 0, "split": {**data["split"], **given}})
+    dm.setup("fit")
+    return knownanswer_weak.validation_bayes(dm, list(knownanswer_weak.SENSES))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("protocol", list(PROTOCOLS))
+def test_fusions_do_not_lose_to_their_best_sense_on_weak_noisy_senses(
+    weak_senses, protocol, tmp_path
+):
+    split = PROTOCOLS[protocol]
+    bayes = _validation_bayes(weak_senses["data"], split)
+    got, weights = {}, None
+    for strategy in (*knownanswer_weak.SENSES, *REPORTED, *HELD):
+        sense = strategy in knownanswer_weak.SENSES
+        extra = [*RECIPE, *split, *([f"modalities=[{strategy}]"] if sense else [])]
+        cfg = searched_data_config(
+            weak_senses["conf"],
+            "knownanswer_weak",
+            weak_senses["root"] / "store",
+            "unimodal" if sense else strategy,
+            extra,
+        )
+        metrics = run(cfg, tmp_path / strategy)
+        got[strategy] = metrics["accuracy"]
+        weights = metrics.get("ensemble", weights)
+    table = {s: round(100 * a, 1) for s, a in got.items()}
+    best = max(knownanswer_weak.SENSES, key=got.get)
+    print(f"{protocol}: Bayes {100 * bayes:.1f}", table, "ensemble:", weights)
+    for strategy in HELD:
+        assert got[strategy] >= got[best] - BEST_SENSE_MARGIN, (strategy, best, table)
+    assert max(got[s] for s in HELD) >= bayes - BAYES_MARGIN, (bayes, table)

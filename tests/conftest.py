@@ -234,6 +234,7 @@ def known_answer_config(ka: dict, strategy: str, extra: list[str] | None = None)
 LONGEST_FIRST = (
     "test_sweep.py",
     "test_known_answer.py",
+    "test_known_answer_fusion.py",
     "test_export.py",
     "test_results.py",
     "test_strategies.py",

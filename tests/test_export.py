@@ -38,6 +38,9 @@ KINDS = [
     ("mid_cross_fit", "mid_fusion", []),
     ("mid_fold_mean", "mid_fusion", ["stacking.evaluate_with=fold_mean"]),
     ("sensor_fusion", "sensor_fusion", []),
+    # the tiny data's one training lift per class leaves its weights nothing to be fit on:
+    # the product vote's (strategies/ensemble.py), through the ensemble's own path
+    ("ensemble", "ensemble", []),
     ("temporal", "temporal", []),
     ("temporal_mid", "temporal_mid", []),
 ]

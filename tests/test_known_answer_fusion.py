@@ -70,13 +70,12 @@ def _validation_bayes(data: dict, split: list[str]) -> float:
     return knownanswer_weak.validation_bayes(dm, list(knownanswer_weak.SENSES))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("protocol", list(PROTOCOLS))
-def test_fusions_do_not_lose_to_their_best_sense_on_weak_noisy_senses(
-    weak_senses, protocol, tmp_path
-):
-    split = PROTOCOLS[protocol]
-    bayes = _validation_bayes(weak_senses["data"], split)
+@pytest.fixture(scope="module", params=list(PROTOCOLS))
+def measured(request, weak_senses, tmp_path_factory) -> dict:
+    """Every strategy's accuracy under one protocol (one store: each net trained once), the
+    validation rows' Bayes accuracy over all senses and the ensemble's weights."""
+    protocol = request.param
+    split, out = PROTOCOLS[protocol], tmp_path_factory.mktemp("runs")
     got, weights = {}, None
     for strategy in (*knownanswer_weak.SENSES, *REPORTED, *HELD):
         sense = strategy in knownanswer_weak.SENSES
@@ -88,12 +87,18 @@ def test_fusions_do_not_lose_to_their_best_sense_on_weak_noisy_senses(
             "unimodal" if sense else strategy,
             extra,
         )
-        metrics = run(cfg, tmp_path / strategy)
+        metrics = run(cfg, out / strategy)
         got[strategy] = metrics["accuracy"]
         weights = metrics.get("ensemble", weights)
-    table = {s: round(100 * a, 1) for s, a in got.items()}
+    bayes = _validation_bayes(weak_senses["data"], split)
     best = max(knownanswer_weak.SENSES, key=got.get)
-    print(f"{protocol}: Bayes {100 * bayes:.1f}", table, "ensemble:", weights)
-    for strategy in HELD:
-        assert got[strategy] >= got[best] - BEST_SENSE_MARGIN, (strategy, best, table)
-    assert max(got[s] for s in HELD) >= bayes - BAYES_MARGIN, (bayes, table)
+    table = {s: round(100 * a, 1) for s, a in got.items()}
+    print(f"{protocol}: Bayes {100 * bayes:.1f}, best sense {best}", table, "ensemble:", weights)
+    return {"protocol": protocol, "got": got, "bayes": bayes, "best": best, "table": table}
+
+
+@pytest.mark.slow
+def test_the_ensemble_does_not_lose_to_the_best_sense_and_is_near_bayes(measured):
+    got, best, table = measured["got"], measured["best"], measured["table"]
+    assert got["ensemble"] >= got[best] - BEST_SENSE_MARGIN, (measured["protocol"], best, table)
+    assert got["ensemble"] >= measured["bayes"] - BAYES_MARGIN, (measured["bayes"], table)

@@ -154,6 +154,20 @@ def reference_scalars(reference: dict[str, Any]) -> dict[str, float]:
     }
 
 
+def flat_numbers(report: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    """A strategy's ``report`` as TensorBoard scalars: each number by its path
+    (``ensemble/weights/grip``), a list's by its index."""
+    out: dict[str, float] = {}
+    items = report.items() if isinstance(report, dict) else enumerate(report)
+    for k, v in items:
+        key = f"{prefix}{k}"
+        if isinstance(v, dict | list):
+            out.update(flat_numbers(v, f"{key}/"))
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[key] = float(v)
+    return out
+
+
 def _fit_loaders(train, val):
     """A LightningDataModule whose hooks call ``train()`` and ``val()`` for the loaders."""
     import lightning as L
@@ -291,13 +305,16 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if trainer.global_rank != 0:
         return {}
     reference = references(cfg, dm, modalities, threads)
-    metrics = metrics_cb.write(run_dir, header, dm.index, beside={"reference": reference})
+    own = strategy.report(module.model)  # what the strategy says of itself (its weights)
+    metrics = metrics_cb.write(run_dir, header, dm.index, beside={**own, "reference": reference})
     path = run_dir / run_files.FINAL_CHECKPOINT
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(module.state_dict(), path)
     if logger:
         if reference:  # the references' scores as scalars (at the run's last step)
             logger.log_metrics(reference_scalars(reference), step=trainer.global_step)
+        if own_scalars := flat_numbers(own):
+            logger.log_metrics(own_scalars, step=trainer.global_step)
         logger.log_hyperparams(
             {
                 "strategy": s.name,

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
@@ -163,6 +164,11 @@ class Strategy(ABC):
     def own_net(self, model: Inference) -> nn.Module | None:
         """The part of ``model`` that the run trains (not from the store), if any."""
         return None
+
+    def report(self, model: Inference) -> dict[str, Any]:
+        """What metrics.json keeps of the trained ``model`` beside its scores, under its
+        own keys (a stacked ensemble's member weights); TensorBoard gets its numbers."""
+        return {}
 
     def eval_loader(self, dm: FillDataModule, rows, batch_size: int | None = None) -> DataLoader:
         """The batches its path is evaluated on (validation, robustness), in order;
@@ -343,11 +349,15 @@ class MidFusion(TrainedFusion):
     def own_net(self, model):
         return model.fusion
 
-    def train_loader(self, cfg, dm, nets, senses, world_size):
-        ds = FeatureSet(
-            stacking_features(Stacking.of(cfg), nets, sorted(senses)),
-            torch.from_numpy(dm.labels[dm.train_rows]),
-        )
+    def train_loader(self, cfg, dm, nets, senses, world_size, rows=None):
+        """``rows``: a part of the training rows to train on (a stacked ensemble's inner
+        fold), their stacking features those of the whole training split's."""
+        feats, labels = stacking_features(Stacking.of(cfg), nets, sorted(senses)), dm.labels
+        if rows is None:
+            ds = FeatureSet(feats, torch.from_numpy(labels[dm.train_rows]))
+        else:
+            at = torch.from_numpy(np.searchsorted(dm.train_rows, rows))
+            ds = FeatureSet(feats[at], torch.from_numpy(labels[rows]))
 
         def loader() -> DataLoader:
             sampler = batch_sampler(ds, True, self.train_batch(world_size), int(cfg.seed))
@@ -416,8 +426,9 @@ class SensorFusion(TrainedFusion):
                 "share one; set strategy.net.dense_arms=per_sense"
             )
 
-    def train_loader(self, cfg, dm, nets, senses, world_size):
-        return lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
+    def train_loader(self, cfg, dm, nets, senses, world_size, rows=None):
+        rows = dm.train_rows if rows is None else rows
+        return lambda: dm.loader(rows, True, self.train_batch(world_size))
 
     def inference(self, cfg, spec, nets, dm):
         net = instantiate(

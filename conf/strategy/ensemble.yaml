@@ -3,8 +3,9 @@
 # out-of-fold class probabilities over `inner_folds` inner folds of the training rows (fewer where
 # the split's groups allow fewer, at least 2), the outer validation never read before the
 # final evaluation. Each member alone is one of its candidates, and so is the product vote.
-# Each fusion trains folds + 1 times (each fold's rest, then all the training rows): not in
-# make demo's sweep (docs/training.md).
+# Every member is trained on each fold's rest and evaluated as the mean of its fold models
+# (the ones the weights were fit on): each sense's net and each fusion train inner_folds times
+# more than alone, so the ensemble is not in make demo's sweep (docs/training.md).
 defaults:
   - /strategy@fusions.mid_fusion: mid_fusion
   - /strategy@fusions.sensor_fusion: sensor_fusion

@@ -13,15 +13,16 @@ that carries nothing gets 0. A convex combination of the probabilities (a linear
 keep the first property and lose the second: averaging probabilities does not add up
 independent evidence.
 
-Nested: the unimodal members' out-of-fold probabilities are their own selection's (the
-recipe's k folds of the training rows, dealt by the split's rule), or else those of fold
-nets on ``inner_folds`` folds; each fusion member is trained on every fold's rest and predicts its
-held-out rows (mid fusion through the unimodal members' out-of-fold probabilities of those
-rows), then trained once more on all the training rows for the pool. The outer validation
-rows are never read before the final evaluation. With two or three training groups (whole
-instances held out) the folds are as many as the groups allow (at least 2), and the pool's
-few weights stay estimable where a net on the stacked probabilities has too few rows of
-each group to learn from."""
+Nested: the training rows are dealt into ``inner_folds`` folds by the split's rule; every
+member is trained on each fold's rest and predicts the fold (a sense's net as its selection
+chose it, a fusion as its own strategy trains it, mid fusion on the unimodal fold nets'
+out-of-fold probabilities), and the pool is evaluated through the mean of each member's
+fold models: the models the weights were fit on (a net refit on all the training rows is
+more confident on new lifts than its fold nets were on theirs, and the weights would not
+know it). The outer validation rows are never read before the final evaluation. With two
+or three training groups (whole instances held out) the folds are as many as the groups
+allow (at least 2), and the pool's few weights stay estimable where a net on the stacked
+probabilities has too few rows of each group to learn from."""
 
 from __future__ import annotations
 
@@ -32,9 +33,12 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 from torch import nn
+from torch.utils.data import DataLoader
 
+from fillsense.data import identity_collate
+from fillsense.data.datamodule import batch_sampler
 from fillsense.data.splits import SplitError
 from fillsense.strategies.errors import StrategyError
 from fillsense.strategies.inference import (
@@ -42,6 +46,7 @@ from fillsense.strategies.inference import (
     Evaluation,
     Inference,
     MidFusionInference,
+    SensorFusionInference,
     UnimodalInference,
     batch_length,
     missing_probs,
@@ -49,7 +54,7 @@ from fillsense.strategies.inference import (
     where_present,
 )
 from fillsense.strategies.kinds import Strategy, TrainedFusion
-from fillsense.strategies.stacking import Stacking, stacking_features
+from fillsense.strategies.stacking import FeatureSet, FoldMean, Stacking, stacking_features
 from fillsense.strategies.voting import class_prior
 
 log = logging.getLogger(__name__)
@@ -174,10 +179,10 @@ class StackedEnsemble(Strategy):
     def check(self, modalities, available, cfg=None) -> None:
         super().check(modalities, available, cfg)
         k = self.inner_folds
-        if isinstance(k, bool) or not isinstance(k, int) or k < 2:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise StrategyError(
-                f"strategy {self.name}: strategy.inner_folds must be an integer >= 2 (the inner "
-                f"folds its weights are fit on), got {k!r}"
+                f"strategy {self.name}: strategy.inner_folds must be an integer >= 1 (the inner "
+                f"folds its weights are fit on; 1: none, the product vote), got {k!r}"
             )
         for member in self.fusions().values():
             member.check(modalities, available, cfg)
@@ -187,36 +192,35 @@ class StackedEnsemble(Strategy):
         return {"ensemble": {"weights": weights, "bias": model.bias.tolist()}}
 
     def inference(self, cfg, spec, nets, dm):
-        members: dict[str, Inference] = {m: UnimodalInference(nets.net(m), m) for m in spec.senses}
         fusions = self.fusions()
-        for member in fusions.values():
-            members[member.name] = member.inference(cfg, spec, nets, dm)
-        pool = PoolInference(members, spec.num_classes)
-        if dm is None:  # a skeleton: the weights come with the run's checkpoint
-            return pool
-        rows, senses = dm.train_rows, spec.senses
+        if dm is None:  # a skeleton, of the folds the run had (its saved strategy.inner_folds)
+            return self._pool(cfg, spec, nets, None, fusions, int(self.inner_folds))[0]
         k = self.fold_count(dm)
+        if k != self.inner_folds:  # the saved config says what ran, for the run's skeleton
+            with open_dict(cfg):
+                cfg.strategy.inner_folds = k
+        pool, folds = self._pool(cfg, spec, nets, dm, fusions, k)
+        rows, senses, c = dm.train_rows, spec.senses, spec.num_classes
         if k < 2:  # nothing to hold out: the product vote of the unimodal members
             prior = class_prior(dm.labels[rows], dm.class_names).double().log().numpy()
             weights = np.array([1.0 if n in senses else 0.0 for n in pool.names])
             pool.set_pool(weights, -(len(senses) - 1) * prior)
             return pool
-        # the unimodal members' out-of-fold probabilities: their selection's where it ran on
-        # k > 1 folds, else fold nets' on k folds (stacking's cross-fit, its own folds knob)
-        oof = stacking_features(Stacking("cross_fit", k, "full"), nets, senses)
-        c = spec.num_classes
+        # the unimodal members' out-of-fold probabilities, from the very fold nets whose mean
+        # the pool evaluates (stacking's cross-fit over them)
+        oof = stacking_features(Stacking("cross_fit", k, "fold_mean"), nets, senses)
         held = {m: oof[:, j * c : (j + 1) * c] for j, m in enumerate(senses)}
         out = [held[m] for m in senses]
         for member in fusions.values():
             oof_member = torch.zeros(len(rows), c)
-            for f, fold in enumerate(nets.folds(k, KNOB)):
+            for f, (fold, model) in enumerate(
+                zip(nets.folds(k, KNOB), folds[member.name], strict=True)
+            ):
                 at = torch.from_numpy(np.searchsorted(rows, fold))
                 rest = np.setdiff1d(rows, fold)
-                model = member.inference(cfg, spec, nets, dm)
-                self._train(cfg, member, model, dm, nets, senses, rest, seed=f + 1)
+                self._train(cfg, member, model, dm, nets, senses, rest, oof, seed=f + 1)
                 oof_member[at] = self._probs(model, dm, fold, {m: p[at] for m, p in held.items()})
             out.append(oof_member)
-            self._train(cfg, member, members[member.name], dm, nets, senses, rows, seed=0)
         labels = torch.from_numpy(dm.labels[rows])
         weights, bias = fit_pool(torch.stack(out).clamp_min(FLOOR).log(), labels)
         pool.set_pool(weights, bias)
@@ -228,6 +232,29 @@ class StackedEnsemble(Strategy):
             k,
         )
         return pool
+
+    def _pool(self, cfg, spec, nets, dm, fusions, k: int):
+        """The pool's path and each fusion's fold paths (to train). Every member is the mean
+        of its k fold models (``FoldMean``: the models whose out-of-fold probabilities the
+        weights are fit on, so the pool meets at evaluation what it was fit on; a model
+        refit on all the training rows is more confident on new lifts than its fold models
+        were on theirs, and with two training instances it saw twice the data); k = 1: the
+        whole training split's nets, untrained fusions (weighted 0)."""
+        if k < 2:
+            unimodal = {m: nets.net(m) for m in spec.senses}
+        else:
+            unimodal = {m: FoldMean(nets.fold_nets(m, k, KNOB)) for m in spec.senses}
+        members: dict[str, Inference] = {m: UnimodalInference(n, m) for m, n in unimodal.items()}
+        folds: dict[str, list[Inference]] = {}
+        for member in fusions.values():
+            paths = [member.inference(cfg, spec, nets, dm) for _ in range(max(k, 1))]
+            folds[member.name] = paths
+            path = member.inference(cfg, spec, nets, dm) if k < 2 else paths[0]
+            if k >= 2:
+                own = FoldMean([member.own_net(p) for p in paths])
+                path = _with_own_net(path, own, unimodal)
+            members[member.name] = path
+        return PoolInference(members, spec.num_classes), folds
 
     def fold_count(self, dm) -> int:
         """``inner_folds``, or as many as every class has training units (groups) for; 1
@@ -255,13 +282,23 @@ class StackedEnsemble(Strategy):
             )
         return min(self.inner_folds, fewest)
 
-    def _train(self, cfg, member, model, dm, nets, senses, rows, seed: int) -> None:
-        """``member``'s net in ``model`` trained on ``rows`` as its own strategy trains it."""
-        try:
-            loader = member.train_loader(cfg, dm, nets, senses, 1, rows=rows)
-        except SplitError as e:
-            raise StrategyError(f"strategy {self.name}: {e}") from None
+    def _train(self, cfg, member, model, dm, nets, senses, rows, oof, seed: int) -> None:
+        """``member``'s net in ``model`` trained on ``rows`` as its own strategy trains it;
+        a mid fusion's on the unimodal members' out-of-fold probabilities ``oof`` of those
+        rows (the inputs its fold predicts from, and its fold mean is evaluated on)."""
         L.seed_everything(int(cfg.seed) * 1000 + seed, workers=True, verbose=False)
+        if isinstance(model, MidFusionInference):
+            at = torch.from_numpy(np.searchsorted(dm.train_rows, rows))
+            ds = FeatureSet(oof[at], torch.from_numpy(dm.labels[rows]))
+            sampler = batch_sampler(ds, True, member.train_batch(1), int(cfg.seed))
+
+            def loader():
+                return DataLoader(ds, batch_sampler=sampler, collate_fn=identity_collate)
+        else:
+            try:
+                loader = member.train_loader(cfg, dm, nets, senses, 1, rows=rows)
+            except SplitError as e:
+                raise StrategyError(f"strategy {self.name}: {e}") from None
         module = member.module(model)
         trainer = instantiate(
             cfg.trainer,
@@ -290,3 +327,13 @@ class StackedEnsemble(Strategy):
                 on_host = {k: v.cpu() for k, v in batch.items()}  # under data.device_cache
                 out.append(model.evaluate(on_host).scores.float())
         return torch.cat(out)
+
+
+def _with_own_net(path: Inference, own: nn.Module, unimodal: dict[str, nn.Module]) -> Inference:
+    """A fusion's path whose own net is ``own`` (its fold nets' mean); a mid fusion's read
+    the unimodal members' nets (their fold means)."""
+    if isinstance(path, MidFusionInference):
+        return type(path)(unimodal, own, path.num_classes)
+    if isinstance(path, SensorFusionInference):
+        return type(path)(own, path.senses, path.shapes)
+    raise StrategyError(f"a fusion member of path {type(path).__name__}: not one the pool takes")

@@ -18,7 +18,6 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 import lightning as L
-import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
@@ -349,15 +348,11 @@ class MidFusion(TrainedFusion):
     def own_net(self, model):
         return model.fusion
 
-    def train_loader(self, cfg, dm, nets, senses, world_size, rows=None):
-        """``rows``: a part of the training rows to train on (a stacked ensemble's inner
-        fold), their stacking features those of the whole training split's."""
-        feats, labels = stacking_features(Stacking.of(cfg), nets, sorted(senses)), dm.labels
-        if rows is None:
-            ds = FeatureSet(feats, torch.from_numpy(labels[dm.train_rows]))
-        else:
-            at = torch.from_numpy(np.searchsorted(dm.train_rows, rows))
-            ds = FeatureSet(feats[at], torch.from_numpy(labels[rows]))
+    def train_loader(self, cfg, dm, nets, senses, world_size):
+        ds = FeatureSet(
+            stacking_features(Stacking.of(cfg), nets, sorted(senses)),
+            torch.from_numpy(dm.labels[dm.train_rows]),
+        )
 
         def loader() -> DataLoader:
             sampler = batch_sampler(ds, True, self.train_batch(world_size), int(cfg.seed))
@@ -427,6 +422,7 @@ class SensorFusion(TrainedFusion):
             )
 
     def train_loader(self, cfg, dm, nets, senses, world_size, rows=None):
+        # rows: a part of the training split (a stacked ensemble's fold member)
         rows = dm.train_rows if rows is None else rows
         return lambda: dm.loader(rows, True, self.train_batch(world_size))
 

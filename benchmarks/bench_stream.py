@@ -36,6 +36,7 @@ STRATEGIES = (
     "mid_fusion",
     "sensor_fusion",
     "temporal",
+    "ensemble",
 )
 
 
@@ -62,6 +63,8 @@ def _train(dataset: Path, work: Path, size: int, strategy: str) -> Path:
         overrides.append("strategy.epochs=1")
     if own.get("frame_epochs"):  # a sequential kind's frame epochs before its lift epochs
         overrides.append("strategy.frame_epochs=0")
+    for member in own.get("fusions") or {}:  # the ensemble's fusion members
+        overrides.append(f"strategy.fusions.{member}.epochs=1")
     run_dir = work / f"{strategy}_{size}"
     if not (run_dir / "metrics.json").exists():
         run(compose_config("train", overrides), run_dir)

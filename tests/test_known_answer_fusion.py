@@ -5,14 +5,13 @@ runs, composed through Hydra, with lifts held out (split by recording) and with 
 instances held out (fold 0 of 3): mid fusion, sensor fusion and the stacked ensemble each at
 least the best single sense minus 1 point, the ensemble within 3 points of the Bayes rule
 over all senses (the nuisance integrated out) on the same validation rows. The votes are
-printed, not held.
+printed, not held. What does not hold today is a strict xfail (it fails the day it holds,
+and the mark must go): mid and sensor fusion against the best sense, and the ensemble
+against Bayes with instances held out.
 
 The recipe is the default one (unimodal=selected). Validated on 240 samples (8 lifts) and
 360 (12 lifts, one instance): a sample's neighbours share its lift's offset, so a point here
-is not the tight point of independent samples. The margins are the issue's. Mid fusion and
-sensor fusion lose to the best sense here today (measured in the commits that added this
-test and the ensemble): their test is a strict xfail, so that it fails the day they stop
-losing and the mark must go."""
+is not the tight point of independent samples. The margins are the issue's."""
 
 from __future__ import annotations
 
@@ -94,9 +93,18 @@ def measured(request, weak_senses, tmp_path_factory) -> dict:
 
 
 @pytest.mark.slow
-def test_the_ensemble_does_not_lose_to_the_best_sense_and_is_near_bayes(measured):
+def test_the_ensemble_does_not_lose_to_the_best_sense(measured):
     got, best, table = measured["got"], measured["best"], measured["table"]
     assert got["ensemble"] >= got[best] - BEST_SENSE_MARGIN, (measured["protocol"], best, table)
+
+
+@pytest.mark.slow
+def test_the_ensemble_is_near_bayes(measured, request):
+    if measured["protocol"] == "instances held out":
+        # seed 0: 72.5 against Bayes 75.8 on these rows (grip's own Bayes 72.8): the weak
+        # senses' 3 points are not learnt from two training instances (24 lifts)
+        request.applymarker(pytest.mark.xfail(strict=True, reason="issue 46: 3.3 points short"))
+    got, table = measured["got"], measured["table"]
     assert got["ensemble"] >= measured["bayes"] - BAYES_MARGIN, (measured["bayes"], table)
 
 

@@ -15,6 +15,8 @@ is not the tight point of independent samples. The margins are the issue's."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 import knownanswer_weak
@@ -22,6 +24,14 @@ from conftest import FEWER_ROUNDS, searched_data_config, shared_by_workers
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 
+# Not yet in make test: its 20 runs (4 senses' selections, fold nets and fusions, twice) took
+# 32 min on 2 cores shared at a load of 14 (2026-12-24), far over the suite's budget, and
+# the recipe that would shrink it is not measured; run it with
+#   FILLSENSE_KNOWN_ANSWER_FUSION=1 .venv/bin/python -m pytest tests/test_known_answer_fusion.py -s
+pytestmark = pytest.mark.skipif(
+    os.environ.get("FILLSENSE_KNOWN_ANSWER_FUSION") != "1",
+    reason="about 30 min on 2 cores: set FILLSENSE_KNOWN_ANSWER_FUSION=1 to run it",
+)
 BEST_SENSE_MARGIN = 0.01
 BAYES_MARGIN = 0.03
 RECIPE = ["~logger", FEWER_ROUNDS]

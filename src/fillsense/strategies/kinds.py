@@ -164,6 +164,11 @@ class Strategy(ABC):
         """The part of ``model`` that the run trains (not from the store), if any."""
         return None
 
+    def report(self, model: Inference) -> dict[str, Any]:
+        """What metrics.json keeps of the trained ``model`` beside its scores, under its
+        own keys (a stacked ensemble's member weights); TensorBoard gets its numbers."""
+        return {}
+
     def eval_loader(self, dm: FillDataModule, rows, batch_size: int | None = None) -> DataLoader:
         """The batches its path is evaluated on (validation, robustness), in order;
         ``batch_size``: rows per batch (default the data's; a sequential kind batches its
@@ -416,8 +421,10 @@ class SensorFusion(TrainedFusion):
                 "share one; set strategy.net.dense_arms=per_sense"
             )
 
-    def train_loader(self, cfg, dm, nets, senses, world_size):
-        return lambda: dm.loader(dm.train_rows, True, self.train_batch(world_size))
+    def train_loader(self, cfg, dm, nets, senses, world_size, rows=None):
+        # rows: a part of the training split (a stacked ensemble's fold member)
+        rows = dm.train_rows if rows is None else rows
+        return lambda: dm.loader(rows, True, self.train_batch(world_size))
 
     def inference(self, cfg, spec, nets, dm):
         net = instantiate(

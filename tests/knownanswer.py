@@ -262,17 +262,25 @@ def data_config(dataset: Path, cache: Path) -> dict:
                 ],
             },
         },
+        **vector_robot_settings(held_by="tactile", lead="proprio"),
+    }
+
+
+def vector_robot_settings(held_by: str, lead: str) -> dict:
+    """A data config's settings beyond its senses for a robot of vector senses alone, always
+    held, every sample its own (the known-answer robots here and tests/knownanswer_weak.py)."""
+    return {
         "time_base": "header",
         "held": {  # always held; the thresholds apply to method force only
             "method": "none",
-            "modality": "tactile",
+            "modality": held_by,
             "baseline_s": 0.25,
             "on_threshold": 150.0,
             "off_threshold": 100.0,
             "min_duration_s": 0.5,
             "smooth_s": 0.1,
         },
-        "sync": {"lead": "proprio", "slop_ms": 5.0, "window_ms": 0.0},
+        "sync": {"lead": lead, "slop_ms": 5.0, "window_ms": 0.0},
         "preprocess": {  # no camera: these change nothing
             "image_size": 64,
             "margin": 0.15,
@@ -300,11 +308,16 @@ def data_config(dataset: Path, cache: Path) -> dict:
 def write_config_dir(root: Path, dataset: Path, cache: Path) -> Path:
     """ROOT/data/knownanswer.yaml, for ``hydra.searchpath=[file://ROOT]`` and
     ``data=knownanswer``."""
+    config = data_config(dataset, cache)
+    title = "The known-answer robot (tests/knownanswer.py)"
+    return write_data_config(root, "knownanswer", title, config)
+
+
+def write_data_config(root: Path, name: str, title: str, config: dict) -> Path:
+    """ROOT/data/NAME.yaml holding ``config``, under a comment line of ``title``."""
     (root / "data").mkdir(parents=True, exist_ok=True)
-    text = "# The known-answer robot (tests/knownanswer.py)\n" + yaml.safe_dump(
-        data_config(dataset, cache), sort_keys=False
-    )
-    (root / "data" / "knownanswer.yaml").write_text(text)
+    text = f"# {title}\n" + yaml.safe_dump(config, sort_keys=False)
+    (root / "data" / f"{name}.yaml").write_text(text)
     return root
 
 

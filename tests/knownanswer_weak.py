@@ -25,9 +25,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from fillsense.bags import BagWriter
+from knownanswer import vector_robot_settings, write_data_config
 
 CLASSES = ["empty", "quarter", "half", "full"]
 INSTANCES = ["cup_a", "cup_b", "cup_c"]  # the manifest's instance column: one of each kind
@@ -185,52 +185,16 @@ def data_config(dataset: Path, cache: Path) -> dict:
             }
             for s in SENSES
         },
-        "time_base": "header",
-        "held": {  # always held; the thresholds apply to method force only
-            "method": "none",
-            "modality": "grip",
-            "baseline_s": 0.25,
-            "on_threshold": 150.0,
-            "off_threshold": 100.0,
-            "min_duration_s": 0.5,
-            "smooth_s": 0.1,
-        },
-        "sync": {"lead": "grip", "slop_ms": 5.0, "window_ms": 0.0},
-        "preprocess": {  # no camera: these change nothing
-            "image_size": 64,
-            "margin": 0.15,
-            "invert": True,
-            "box_tolerance_ms": 400.0,
-            "fixed_box": None,
-        },
-        "split": {
-            "method": "recording",
-            "val_fraction": 0.2,
-            "group": None,
-            "folds": None,
-            "fold": 0,
-        },
-        "seed": "${oc.select:seed,0}",
-        "ingest_workers": 2,
-        "on_bad_recording": "fail",
-        "batch_size": 32,
-        "num_workers": 0,
-        "pin_memory": False,
-        "device_cache": "off",
-        "device_cache_fraction": 0.5,
-        "device_cache_accelerator": "${oc.select:trainer.accelerator,cpu}",
+        **vector_robot_settings(held_by="grip", lead="grip"),
     }
 
 
 def write_config_dir(root: Path, dataset: Path, cache: Path) -> Path:
     """ROOT/data/knownanswer_weak.yaml, for ``hydra.searchpath=[file://ROOT]`` and
     ``data=knownanswer_weak``."""
-    (root / "data").mkdir(parents=True, exist_ok=True)
-    text = "# The weak-senses known-answer robot (tests/knownanswer_weak.py)\n" + yaml.safe_dump(
-        data_config(dataset, cache), sort_keys=False
-    )
-    (root / "data" / "knownanswer_weak.yaml").write_text(text)
-    return root
+    config = data_config(dataset, cache)
+    title = "The weak-senses known-answer robot (tests/knownanswer_weak.py)"
+    return write_data_config(root, "knownanswer_weak", title, config)
 
 
 def main(argv: list[str]) -> None:

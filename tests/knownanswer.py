@@ -226,17 +226,27 @@ def write_dataset(out: Path, containers: bool = False) -> Path:
             rows.append({"recording": rec, "label": CLASSES[c]})
             if containers:
                 rows[-1]["container"] = CONTAINERS[r % len(CONTAINERS)]
-    with open(out / "manifest.csv", "w", newline="") as f:
+    write_manifest(out, rows)
+    return out
+
+
+def write_manifest(dataset: Path, rows: list[dict]) -> None:
+    """DATASET/manifest.csv: one row per recording, the first row's keys as its columns."""
+    with open(dataset / "manifest.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    return out
+
+
+def manifest_column(dataset: Path, column: str) -> dict[str, str]:
+    """Each recording's ``column``, from the dataset's manifest."""
+    with open(dataset / "manifest.csv", newline="") as f:
+        return {r["recording"]: r[column] for r in csv.DictReader(f)}
 
 
 def containers(dataset: Path) -> dict[str, str]:
     """Each recording's container, from the dataset's manifest."""
-    with open(dataset / "manifest.csv", newline="") as f:
-        return {r["recording"]: r["container"] for r in csv.DictReader(f)}
+    return manifest_column(dataset, "container")
 
 
 def data_config(dataset: Path, cache: Path) -> dict:

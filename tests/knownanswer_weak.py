@@ -20,14 +20,13 @@ standard error under 0.12 points).
 
 from __future__ import annotations
 
-import csv
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from fillsense.bags import BagWriter
-from knownanswer import vector_robot_settings, write_data_config
+from knownanswer import manifest_column, vector_robot_settings, write_data_config, write_manifest
 
 CLASSES = ["empty", "quarter", "half", "full"]
 INSTANCES = ["cup_a", "cup_b", "cup_c"]  # the manifest's instance column: one of each kind
@@ -157,17 +156,13 @@ def write_dataset(out: Path) -> Path:
                         )
             instance = INSTANCES[r % len(INSTANCES)]
             rows.append({"recording": rec, "label": name, "container": "cup", "instance": instance})
-    with open(out / "manifest.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_manifest(out, rows)
     return out
 
 
 def instances(dataset: Path) -> dict[str, str]:
     """Each recording's instance, from the dataset's manifest."""
-    with open(dataset / "manifest.csv", newline="") as f:
-        return {r["recording"]: r["instance"] for r in csv.DictReader(f)}
+    return manifest_column(dataset, "instance")
 
 
 def data_config(dataset: Path, cache: Path) -> dict:

@@ -231,7 +231,7 @@ def cnn_throughput(
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--dataset", type=Path, default=REPO / "data" / "simulated" / "paper")
     ap.add_argument("--work", type=Path, default=WORK, help="cache, store, sweep, logs")
@@ -242,7 +242,7 @@ def main() -> None:
     ap.add_argument("--sim-workers", type=int, default=2)
     ap.add_argument("--device-cache", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--out", type=Path, default=REPO / "outputs" / "bench" / "paper.json")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     gpu = has_gpu()
     seeds = args.seeds or (10 if gpu else 1)
     size = args.image_size or (256 if gpu else 64)

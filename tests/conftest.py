@@ -3,6 +3,7 @@ session written by the real command line."""
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -123,26 +124,39 @@ def tiny_cache_cfg(tiny_dataset: Path, tmp_path_factory) -> dict:
 # The tiny runs use the paper's recipe directly, with fewer epochs. The default recipe's
 # selection is tested on the known-answer data (tests/test_known_answer.py) and on the tiny
 # data under split=sample.
-# The reference learners beside every run (conf/reference/) fit 20 boosting rounds, not 200:
-# still a real fit, at a fifth of the cost (test_strategies.py's 17 fits took 20 s of its 98
-# at 200 rounds, 3.5 s of 56 at 20; test_known_answer.py's and test_temporal.py's 14 fits
-# 25 s of 120 at 200, 4 s of 101 at 20; on 2 shared cores).
+# The reference learners beside every run (conf/reference/): a test of them, or of what shows
+# them (the report, TensorBoard), asks for them with WITH_REFERENCES, at 20 boosting rounds,
+# not 200 (still a real fit, at a fifth of the cost: test_strategies.py's 17 fits took 20 s of
+# its 98 at 200 rounds, 3.5 s of 56 at 20, on 2 shared cores). The other tests' runs go
+# without (reference=none), as their metrics need none: a fit of both learners is 0.2 s a
+# tiny run in process and an import of scikit-learn (1.5 s) for each command line.
 FEWER_ROUNDS = "++reference.settings={gradient_boosting:{max_iter:20}}"
+WITH_REFERENCES = ["reference=default", FEWER_ROUNDS]
+NO_REFERENCES = "reference=none"
 TINY_TRAINING = [
     "unimodal=paper",
     "unimodal.vision.epochs=2",
     "unimodal.tactile.epochs=2",
     "unimodal.proprio.epochs=3",
     "strategy.epochs=2",
-    FEWER_ROUNDS,
+    NO_REFERENCES,
 ]
+
+
+@functools.cache
+def _strategy_shape(strategy: str, own: tuple[str, ...]) -> tuple[bool, bool]:
+    """Whether the strategy (with the test's own ``strategy.*`` overrides) trains a net, and
+    whether it has frame epochs: composed once per worker and strategy (a compose of the
+    train config is a quarter of a second, and most tests ask for the same few)."""
+    from fillsense.strategies.config import strategy_of
+
+    cfg = fillsense_config.compose_config("train", [f"strategy={strategy}", *own]).strategy
+    return strategy_of(cfg).trains, bool(cfg.get("frame_epochs"))
 
 
 def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | None = None):
     """The train config composed through Hydra, pointed at the tiny cache and shrunk: the
     epochs of a strategy that trains (its kind says), two folds where it stacks."""
-    from fillsense.strategies.config import strategy_of
-
     extra = extra or []
     overrides = [
         f"strategy={strategy}",
@@ -154,10 +168,12 @@ def train_config(tiny_cfg: dict, store: Path, strategy: str, extra: list[str] | 
     ]
     if any(o.startswith("unimodal=") for o in extra):
         overrides.remove("unimodal=paper")  # the test picks its recipe
-    own = fillsense_config.compose_config("train", overrides + extra).strategy
-    if strategy_of(own).trains:
+    # the test's own strategy settings, and a search path that finds its own strategy
+    own = tuple(o for o in extra if "strategy" in o.split("=")[0] or o.startswith("hydra."))
+    trains, frame_epochs = _strategy_shape(strategy, own)
+    if trains:
         overrides += [o for o in TINY_TRAINING if o.startswith("strategy.")]
-    if own.get("frame_epochs"):  # a sequential kind's frame epochs before its lift epochs
+    if frame_epochs:  # a sequential kind's frame epochs before its lift epochs
         overrides.append("strategy.frame_epochs=1")
     overrides.append("++stacking.folds=2")  # cross-fit stacking's fold nets: two
     return fillsense_config.compose_config("train", overrides + extra)
@@ -212,7 +228,7 @@ def searched_data_config(
             f"data={data}",
             f"strategy={strategy}",
             f"store_dir={store}",
-            FEWER_ROUNDS,
+            NO_REFERENCES,
             *(extra or []),
         ],
     )

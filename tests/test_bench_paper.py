@@ -4,8 +4,6 @@ checked: speed is for the benchmark itself)."""
 from __future__ import annotations
 
 import importlib.util
-import subprocess
-import sys
 
 import pytest
 
@@ -38,15 +36,13 @@ def test_nvidia_smi_samples_give_utilisation_and_peak_memory():
         assert monitor.summary is None  # not measured, and said so
 
 
-def test_the_command_line_says_what_it_does():
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_paper.py"), "--help"],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "--episodes-per-class" in proc.stdout and "--seeds" in proc.stdout
+def test_the_command_line_says_what_it_does(capsys):
+    # its own main, in this process: a child would spend seconds importing Lightning first
+    with pytest.raises(SystemExit) as done:
+        _bench().main(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert "--episodes-per-class" in out and "--seeds" in out
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from conftest import train_config
+from conftest import WITH_REFERENCES, train_config
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
 from fillsense.references import ReferenceSettings, score_learners
@@ -97,7 +97,7 @@ def tactile_runs(tiny_cache_cfg, tmp_path_factory):
     senses in the same store, then one with ``reference=none``: one training of the net."""
     root = tmp_path_factory.mktemp("references")
     store = root / "store"
-    first = train_config(tiny_cache_cfg, store, "tactile", ["threads=1"])
+    first = train_config(tiny_cache_cfg, store, "tactile", ["threads=1", *WITH_REFERENCES])
     a = run(first, root / "a")
     (stored,) = (store / "references").glob("*.json")
     mtime = stored.stat().st_mtime_ns
@@ -110,7 +110,10 @@ def tactile_runs(tiny_cache_cfg, tmp_path_factory):
     logger.setLevel(logging.INFO)
     try:
         second = train_config(
-            tiny_cache_cfg, store, "unimodal", ["modalities=[tactile]", "threads=1"]
+            tiny_cache_cfg,
+            store,
+            "unimodal",
+            ["modalities=[tactile]", "threads=1", *WITH_REFERENCES],
         )
         b = run(second, root / "b")
     finally:
@@ -199,7 +202,12 @@ def test_reference_none_gives_none_and_changes_no_figure(tactile_runs):
 
 @pytest.mark.slow
 def test_a_sample_split_run_has_no_lift_references(tiny_cache_cfg, tmp_path):
-    cfg = train_config(tiny_cache_cfg, tmp_path / "store", "tactile", ["data.split.method=sample"])
+    cfg = train_config(
+        tiny_cache_cfg,
+        tmp_path / "store",
+        "tactile",
+        ["data.split.method=sample", *WITH_REFERENCES],
+    )
     ref = run(cfg, tmp_path / "run")["reference"]
     assert set(ref["learners"]) == set(LEARNERS)
     assert all(v["lift_accuracy"] is None for v in ref["learners"].values())

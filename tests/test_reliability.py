@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import NO_REFERENCES, REPO
 from fillsense.bags.reader import Bag, BagReadError
 
 
@@ -100,55 +100,61 @@ def test_fuzzed_bags_raise_clear_errors(tiny_dataset: Path, tmp_path: Path):
 
 
 @pytest.mark.slow
-def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_path: Path):
+def test_killed_training_resumes_to_the_same_metrics(tiny_cache_cfg: dict, tmp_path: Path, caplog):
     # The kill is planted (tests/faults.py: SIGKILL of its own process at the start of epoch
     # 5 while the armed file exists), not timed from outside: on a fast CPU a run of tiny
     # epochs outran a kill sent 0.3 s after its first checkpoint. Every run has the same
-    # callback, so the same config; only the armed file differs.
+    # callback, so the same config; only the armed file differs. The killed run is a process
+    # of its own (the kill ends it); the uninterrupted run and the resumed one run here, all
+    # three on one thread, so that all three compute the same.
+    import json
+    import logging
+
+    import torch
+
+    from fillsense.apps.train import run
+    from fillsense.utils.compose import compose_config
+
     armed = tmp_path / "kill.armed"
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]),
     }
-
-    def cmd(run_dir: Path) -> list[str]:
-        return [
-            sys.executable,
-            "-m",
-            "fillsense.train",
-            "strategy=sensor_fusion",
-            "modalities=[tactile,proprio]",
-            "strategy.epochs=12",
-            f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
-            f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
-            f"store_dir={tmp_path / 'store'}",
-            f"hydra.run.dir={run_dir}",
-            f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
-            "run:'${strategy.name}',target:sensor_fusion,epoch:5}",
-        ]
-
-    def train(run_dir: Path) -> subprocess.CompletedProcess:
-        return subprocess.run(cmd(run_dir), cwd=REPO, capture_output=True, text=True, env=env)
-
-    whole = train(tmp_path / "whole")
-    assert whole.returncode == 0, whole.stderr[-2000:]
+    overrides = [
+        "strategy=sensor_fusion",
+        "modalities=[tactile,proprio]",
+        "strategy.epochs=12",
+        "threads=1",
+        NO_REFERENCES,
+        f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
+        f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
+        f"store_dir={tmp_path / 'store'}",
+        f"+callbacks.kill={{_target_:faults.Fault,action:kill,armed:'{armed}',"
+        "run:'${strategy.name}',target:sensor_fusion,epoch:5}",
+    ]
+    run(compose_config("train", overrides), tmp_path / "whole")
     killed = tmp_path / "killed"
     armed.touch()
-    proc = train(killed)
+    proc = subprocess.run(
+        [sys.executable, "-m", "fillsense.train", *overrides, f"hydra.run.dir={killed}"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     armed.unlink()
     last = killed / "checkpoints" / "last.ckpt"
     assert not (killed / "metrics.json").exists(), "finished before the kill"
-    import torch
-
     epoch_at_kill = torch.load(last, weights_only=True)["epoch"]
     assert epoch_at_kill < 11
-    again = train(killed)
-    assert again.returncode == 0, again.stderr[-2000:]
-    assert "resuming from" in (killed / "train.log").read_text()  # the details: in the log
-    a = __import__("json").loads((tmp_path / "whole" / "metrics.json").read_text())
-    b = __import__("json").loads((killed / "metrics.json").read_text())
+    with caplog.at_level(logging.INFO, logger="fillsense"):
+        run(compose_config("train", overrides), killed)
+    assert "resuming from" in caplog.text
+    a = json.loads((tmp_path / "whole" / "metrics.json").read_text())
+    b = json.loads((killed / "metrics.json").read_text())
     # exact: the same computation run twice (the same kernels on the same shapes, on this
-    # machine), the resumed run restoring weights, optimizer state and the epoch's shuffle
+    # machine and one thread), the resumed run restoring weights, optimizer state and the
+    # epoch's shuffle
     for key in ("accuracy", "per_class_accuracy", "confusion_matrix", "n_val"):
         assert a[key] == b[key], key

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli, train_config
+from conftest import NO_REFERENCES, WITH_REFERENCES, run_cli, train_config
 from fillsense.apps.train import run
 from fillsense.reporting.paper import PAPER_CLASSES
 from fillsense.reporting.runs import ReportError
@@ -99,6 +99,7 @@ def _train_cli(cfg: dict, run_dir: Path, *extra: str):
         f"hydra.run.dir={run_dir}",
         "unimodal=paper",  # the tiny data is too small for an inner split by recording
         "unimodal.tactile.epochs=2",
+        NO_REFERENCES,
         *extra,
     )
 
@@ -106,9 +107,9 @@ def _train_cli(cfg: dict, run_dir: Path, *extra: str):
 @pytest.mark.slow
 def test_a_failed_rerun_of_another_config_leaves_no_old_result(tiny_cache_cfg, tmp_path):
     d = tmp_path / "run"
-    proc = _train_cli(tiny_cache_cfg, d, "strategy=tactile")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert (d / "metrics.json").exists()
+    # a finished run (trained in this process: the command line's part is the rerun's)
+    run(train_config(tiny_cache_cfg, tmp_path / "store", "tactile"), d)
+    assert (d / "metrics.json").exists() and list(d.glob("events.out.tfevents.*"))
     # the same directory, another config, which fails
     proc = _train_cli(tiny_cache_cfg, d, "strategy=tactile", "unimodal.tactile.batch_size=0")
     assert proc.returncode == 2 and "unimodal.tactile.batch_size" in proc.stderr
@@ -1122,6 +1123,7 @@ def test_ddp_sim_ranks_train_on_their_own_half(tiny_cache_cfg, tmp_path, strateg
         "unimodal=paper",
         "unimodal.tactile.epochs=1",
         "unimodal.proprio.epochs=1",
+        NO_REFERENCES,
         f"+callbacks.probe={{_target_:probes.RowRecorder,out:'{probe}'}}",
         f"data.dataset_dir={tiny_cache_cfg['dataset_dir']}",
         f"data.cache_dir={tiny_cache_cfg['cache_dir']}",
@@ -1223,6 +1225,7 @@ def test_report_of_a_sweep_over_both_splits(tiny_cache_cfg, tmp_path):
         for method in ("sample", "recording"):
             for seed in (0, 1):
                 extra = [f"data.split.method={method}", f"seed={seed}", "~logger"]
+                extra += WITH_REFERENCES  # the report's reference columns
                 cfg = train_config(tiny_cache_cfg, tmp_path / "store", strategy, extra)
                 run(cfg, sweep / f"seed={seed},split={method},strategy={strategy}")
     text = report(sweep, plots=False)

@@ -10,6 +10,7 @@ import torch
 
 from conftest import run_cli, train_config
 from fillsense.apps.robustness import corrupt, evaluate_run
+from fillsense.apps.robustness import main as robustness_main
 from fillsense.apps.train import run
 from fillsense.rundir.load import load_run
 
@@ -68,7 +69,7 @@ def test_missing_sense_per_strategy(fusion_runs):
 
 
 @pytest.mark.slow
-def test_command_line_writes_table_and_curves(fusion_runs, tmp_path):
+def test_command_line_writes_table_and_curves(fusion_runs, tmp_path, capsys):
     proc = run_cli(
         "fillsense.robustness",
         str(fusion_runs["soft_vote"]),
@@ -80,8 +81,9 @@ def test_command_line_writes_table_and_curves(fusion_runs, tmp_path):
     assert (tmp_path / "robustness.png").stat().st_size > 5000
     text = (tmp_path / "robustness.csv").read_text()
     assert "soft_vote" in text and "mid_fusion" in text and "missing" in text
-    bad = run_cli("fillsense.robustness", str(tmp_path / "none"))
-    assert bad.returncode == 2 and "no trained run" in bad.stderr
+    # its error, from the app's own main (a second process would import Lightning for it)
+    assert robustness_main([str(tmp_path / "none")]) == 2
+    assert "no trained run" in capsys.readouterr().err
 
 
 @pytest.mark.slow

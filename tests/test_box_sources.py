@@ -228,3 +228,61 @@ def test_tf_trains_predicts_streams_and_exports_without_annotations(unannotated,
     # --fixed-box on an export (or a run): every camera's box, whatever the source
     fixed = LiftClassifier.from_export(tmp_path / "ts", fixed_box=(200, 60, 160, 160))
     assert fixed.boxes["vision"].box == (200, 60, 160, 160)
+
+
+def _box_gap():
+    import importlib.util
+
+    from conftest import REPO
+
+    spec = importlib.util.spec_from_file_location("box_gap", REPO / "benchmarks" / "box_gap.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_gap_measurement_s_fixed_box_and_paired_differences(tmp_path):
+    """benchmarks/box_gap.py's pieces (the measurement itself trains for 40 minutes): a seed's
+    fixed box is the union of its training lifts' boxes only, and each source is compared
+    with the annotations on the same seeds, per sample and per lift."""
+    gap = _box_gap()
+    images, anns = [], []
+    for i, (rec, box) in enumerate(
+        [
+            ("a", [10, 20, 30, 40]),
+            ("a", [5, 25, 30, 40]),
+            ("b", [50, 60, 10, 10]),
+            ("c", [0, 0, 500, 500]),
+        ]
+    ):
+        images.append(
+            {"id": i, "recording": rec, "stamp_ns": 1000 * i, "width": 640, "height": 480}
+        )
+        anns.append({"id": i, "image_id": i, "bbox": box})
+    (tmp_path / "a.json").write_text(json.dumps({"images": images, "annotations": anns}))
+    boxes = gap.Boxes.load(tmp_path / "a.json")
+    # c is held out: its huge box is not in the union of a's and b's
+    assert gap.fixed_box({"val_recordings": ["c"]}, boxes) == [5.0, 20.0, 55.0, 50.0]
+    assert gap.seeds_of("100-102") == [100, 101, 102] and gap.seeds_of("7,9") == [7, 9]
+
+    def runs(accs, lifts, strategy="vision"):
+        return [
+            {"strategy": strategy, "seed": s, "accuracy": a, "lift_accuracy": b}
+            for s, (a, b) in enumerate(zip(accs, lifts, strict=True))
+        ]
+
+    by_source = {
+        "annotations": runs([0.5, 0.6, 0.7], [0.5, 0.5, 1.0]),
+        "tf": runs([0.4, 0.6, 0.5], [0.5, 0.5, 0.5])[:2] + runs([0.9], [1.0], "mid_fusion"),
+    }
+    rows = gap.gap_rows(by_source, ["vision"])
+    tf = {r["metric"]: r for r in rows if r["source"] == "tf"}
+    # seeds 0 and 1 only (tf has no seed 2): -10 and 0 points
+    assert tf["per sample"]["delta"] == pytest.approx(-5.0)
+    assert tf["per sample"]["se"] == pytest.approx(5.0)
+    assert tf["per lift"]["delta"] == pytest.approx(0.0) and tf["per sample"]["n_seeds"] == 2
+    ann = [r for r in rows if r["source"] == "annotations"]
+    assert [r["delta"] for r in ann] == [None, None] and ann[0]["mean"] == pytest.approx(60.0)
+    md = gap.gap_md(rows)
+    assert md[2].startswith("| vision | per sample | annotations | 60.0 ± 10.0 | 3 |")
+    assert "| -5.0 ± 5.0 |" in md[4]

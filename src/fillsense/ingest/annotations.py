@@ -87,6 +87,17 @@ class Boxes:
     def recordings(self) -> set[str]:
         return set(self._by)
 
+    def union(self, recordings) -> tuple[float, float, float, float]:
+        """(x, y, w, h): the smallest box that holds every box of ``recordings`` (a fixed box
+        for a camera that does not move: the union of the training lifts' boxes)."""
+        chosen = [self._by[r][1] for r in sorted(set(recordings)) if r in self._by]
+        if not chosen:
+            raise AnnotationError(f"no boxes of recordings {sorted(recordings)[:3]}...")
+        b = np.concatenate(chosen)
+        x0, y0 = b[:, 0].min(), b[:, 1].min()
+        x1, y1 = (b[:, 0] + b[:, 2]).max(), (b[:, 1] + b[:, 3]).max()
+        return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
+
     def own(self, recording: str, stamp_ns: int, tolerance_ns: float = 1000.0):
         """The box drawn on this very frame (the causal rules' box: nothing interpolated
         towards a later annotation), or None. ``tolerance_ns``: a file's stamps may have

@@ -63,6 +63,28 @@ def run_cli(
     )
 
 
+def run_main(module: str, *args: str) -> subprocess.CompletedProcess:
+    """``python -m module args`` run in this process, as ``-m`` runs it (runpy, the module as
+    ``__main__``): its exit status and what it printed. For an app whose own process would
+    spend most of its time importing Lightning (6 s here) before the part a test is about;
+    run_cli starts the process where the process is the point."""
+    import contextlib
+    import io
+    import runpy
+
+    out, err, argv, code = io.StringIO(), io.StringIO(), sys.argv, 0
+    sys.argv = [module, *args]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else int(e.code is not None)
+    finally:
+        sys.argv = argv
+    cmd = [sys.executable, "-m", module, *args]
+    return subprocess.CompletedProcess(cmd, code, out.getvalue(), err.getvalue())
+
+
 def shared_by_workers(tmp_path_factory, name: str, build):
     """``build(folder)`` (a JSON value) of a session fixture, made once for all pytest-xdist
     workers (under a lock, in the folder they share) rather than once by each: what one

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli, stream_verdicts, train_config
+from conftest import run_main, stream_verdicts, train_config
 from fillsense.apps.export import main
 from fillsense.apps.train import run
 from fillsense.data import build_datamodule
@@ -124,7 +124,7 @@ def test_onnx_and_torchscript_give_the_torch_path(runs, name, tmp_path):
 @pytest.mark.slow
 def test_the_export_command_and_its_errors(runs, tmp_path, capsys):
     out = tmp_path / "ts"
-    proc = run_cli(
+    proc = run_main(
         "fillsense.export", str(runs["soft_vote"]), "--format", "torchscript", "--out", str(out)
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -191,7 +191,7 @@ def test_the_stream_runs_from_an_export_and_replays_a_bag(runs, tiny_dataset, tm
         atol=TOLERANCE,
     )
     out = tmp_path / "timeline.csv"
-    proc = run_cli(
+    proc = run_main(
         "fillsense.stream",
         str(tmp_path / "onnx"),
         str(bag),

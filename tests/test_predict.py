@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import knownanswer
-from conftest import FIXTURES, known_answer_config, run_cli, train_config
+from conftest import FIXTURES, known_answer_config, run_main, train_config
 from fillsense.apps.predict import PredictError, format_table, predict
 from fillsense.apps.train import run
 from fillsense.rundir.load import RunError, TrainedRun, load_run, pick_run
@@ -31,7 +31,7 @@ def test_predict_matches_the_validation_path(trained: Path, tiny_dataset: Path, 
     split = json.loads((trained / "split.json").read_text())
     rec = split["val_recordings"][0]
     out = tmp_path / "pred.json"
-    proc = run_cli(
+    proc = run_main(
         "fillsense.predict",
         str(trained),
         str(tiny_dataset / "recordings" / rec),

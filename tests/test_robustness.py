@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import run_cli, train_config
+from conftest import run_main, train_config
 from fillsense.apps.robustness import corrupt, evaluate_run
 from fillsense.apps.robustness import main as robustness_main
 from fillsense.apps.train import run
@@ -70,7 +70,7 @@ def test_missing_sense_per_strategy(fusion_runs):
 
 @pytest.mark.slow
 def test_command_line_writes_table_and_curves(fusion_runs, tmp_path, capsys):
-    proc = run_cli(
+    proc = run_main(
         "fillsense.robustness",
         str(fusion_runs["soft_vote"]),
         str(fusion_runs["mid_fusion"]),
@@ -93,7 +93,7 @@ def test_runs_over_other_senses_are_other_curves(fusion_runs, tiny_cache_cfg, tm
     three = tmp_path / "soft_vote3"
     store = fusion_runs["soft_vote"].parent / "store"  # the tactile and proprio nets reused
     run(train_config(tiny_cache_cfg, store, "soft_vote"), three)
-    proc = run_cli(
+    proc = run_main(
         "fillsense.robustness",
         str(fusion_runs["soft_vote"]),
         str(three),

@@ -4,6 +4,7 @@ strategy the list names but conf/strategy/ lacks fails here, not hours into a sw
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import pytest
@@ -57,7 +58,7 @@ def test_every_config_group_belongs_to_an_app():
 
 @pytest.mark.parametrize(("app", "group", "option"), GROUP_OPTIONS)
 def test_every_group_option_composes(app, group, option):
-    cfg = compose_config(app, [f"{group}={option}"])
+    cfg = _composed(app, f"{group}={option}")
     resolved = OmegaConf.to_container(cfg, resolve=True)
     assert resolved
     if app == "train":  # the strategy (this group's option or the default) names its kind
@@ -67,6 +68,14 @@ def test_every_group_option_composes(app, group, option):
         assert cfg.strategy.name == option  # conf/strategy/<name>.yaml names itself
 
 
+@functools.cache
+def _composed(app: str, *overrides: str):
+    """``compose_config(app, overrides)``, once per worker: several tests read the same
+    config (they only read it), and a compose of the train config is a quarter of a second."""
+    return compose_config(app, list(overrides))
+
+
+@functools.cache
 def _sweep(experiment: str) -> dict[str, str]:
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", [f"experiment={experiment}"], return_hydra_config=True)
@@ -94,9 +103,7 @@ def test_a_sweep_trains_each_unimodal_net_before_a_fusion_asks_for_it(experiment
     params = _sweep(experiment)
     assert next(iter(params)) == "strategy", params
     strategies = params["strategy"].split(",")
-    fuses = [
-        strategy_of(compose_config("train", [f"strategy={s}"]).strategy).fuses for s in strategies
-    ]
+    fuses = [strategy_of(_composed("train", f"strategy={s}").strategy).fuses for s in strategies]
     assert fuses == sorted(fuses), strategies  # no unimodal strategy after a fusion
 
 

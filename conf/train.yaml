@@ -44,7 +44,8 @@ hydra:
     dir: outputs/runs/${strategy.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S-%f}
   sweep:
     dir: outputs/sweeps/${experiment_name}/${now:%Y-%m-%d_%H-%M-%S-%f}
-    subdir: ${hydra.job.override_dirname}
+    # the job's overrides (less the inert keys), hashed past 200 bytes (formats/run_files.py)
+    subdir: ${fillsense.job_dirname:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:

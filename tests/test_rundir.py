@@ -132,3 +132,24 @@ def test_the_old_config_keys_are_one_table_that_both_readers_follow():
         assert old_names(new) == (old,)
         assert config_value({old: values[new]}, new) == values[new]  # an old run's
         assert config_value({old: "old", new: values[new]}, new) == values[new]
+
+
+def test_a_sweep_job_s_directory_name_stays_under_the_file_system_s_limit():
+    """conf/train.yaml names a sweep job's folder by its overrides; past 200 bytes (four
+    selection overrides made 297 characters, and the job failed with 'File name too long')
+    the name is cut and a hash of the whole added: the same overrides, the same folder."""
+    from omegaconf import OmegaConf
+
+    from fillsense.formats.run_files import JOB_DIRNAME_BYTES, job_dirname
+    from fillsense.utils.paths import CONF_DIR
+
+    short = "seed=0,strategy=tactile"
+    assert job_dirname(short) == short
+    long = ",".join(f"unimodal.{s}.selection.monitor=accuracy" for s in ("tactile", "proprio") * 4)
+    other = long.replace("accuracy", "loss", 1)
+    name = job_dirname(long)
+    assert len(name.encode()) <= JOB_DIRNAME_BYTES and name.startswith(long[:100])
+    assert name == job_dirname(long) and name != job_dirname(other)
+    assert len(job_dirname("é" * 150).encode()) <= JOB_DIRNAME_BYTES  # cut on a character
+    subdir = OmegaConf.load(CONF_DIR / "train.yaml").hydra.sweep._get_node("subdir")._value()
+    assert subdir == "${fillsense.job_dirname:${hydra.job.override_dirname}}"

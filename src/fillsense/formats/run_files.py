@@ -24,6 +24,7 @@ its runs, not their nets.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -138,3 +139,19 @@ def clear_results(run_dir: Path) -> None:
         for path in Path(run_dir).glob(pattern):
             path.unlink(missing_ok=True)
     shutil.rmtree(Path(run_dir) / CHECKPOINTS, ignore_errors=True)  # never resume from it
+
+
+# A sweep job's directory name: file systems allow 255 bytes, and Hydra's override_dirname of a
+# sweep over a few long keys passes that (297 characters for four selection overrides).
+JOB_DIRNAME_BYTES = 200
+
+
+def job_dirname(overrides: str) -> str:
+    """A sweep job's directory name (conf/train.yaml's ``hydra.sweep.subdir``): Hydra's
+    ``override_dirname`` as it is, or, past ``JOB_DIRNAME_BYTES``, its first 160 bytes and a
+    hash of the whole, so that the job runs and the same sweep again finds the same folder."""
+    raw = overrides.encode()
+    if len(raw) <= JOB_DIRNAME_BYTES:
+        return overrides
+    digest = hashlib.sha256(raw).hexdigest()[:16]
+    return f"{raw[:160].decode(errors='ignore')}~{digest}"

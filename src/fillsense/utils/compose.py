@@ -12,6 +12,7 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
 from fillsense.formats.inert_keys import dirname_excludes
+from fillsense.formats.run_files import job_dirname
 from fillsense.ingest.data_config import DataConfigError
 from fillsense.utils.paths import CONF_DIR
 
@@ -30,6 +31,8 @@ OmegaConf.register_new_resolver("fillsense.subsets", sense_subsets, replace=True
 # the overrides a sweep job's directory name leaves out (conf/train.yaml: hydra.job.config.
 # override_dirname.exclude_keys), from the one list of what changes no result
 OmegaConf.register_new_resolver("fillsense.dirname_excludes", dirname_excludes, replace=True)
+# a sweep job's directory name, kept under the file system's limit (formats/run_files.py)
+OmegaConf.register_new_resolver("fillsense.job_dirname", job_dirname, replace=True)
 
 
 def compose_config(name: str, overrides: list[str] | None = None) -> DictConfig:

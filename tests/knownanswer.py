@@ -251,35 +251,35 @@ def containers(dataset: Path) -> dict[str, str]:
 
 def data_config(dataset: Path, cache: Path) -> dict:
     """This robot's data config (the format of conf/data/simulated.yaml)."""
+    streams = {
+        "tactile": {
+            "type": "vector",
+            "sources": [
+                {"topic": t, "fields": ["wrench.force.x", "wrench.force.y", "wrench.force.z"]}
+                for t in TACTILE_TOPICS
+            ],
+        },
+        "proprio": {
+            "type": "vector",
+            "sources": [
+                {"topic": PROPRIO_TOPIC, "names": SELECTED, "fields": ["position", "effort"]}
+            ],
+        },
+    }
+    return vector_robot_config(dataset, cache, streams, held_by="tactile", lead="proprio")
+
+
+def vector_robot_config(dataset: Path, cache: Path, streams: dict, held_by: str, lead: str) -> dict:
+    """The data config of a robot of vector senses alone (``streams``, in their order),
+    always held, every sample its own (the known-answer robots here and
+    tests/knownanswer_weak.py)."""
     return {
         "_target_": "fillsense.data.FillDataModule.from_config",
         "dataset_dir": str(dataset),
         "cache_dir": str(cache),
-        "modalities": ["tactile", "proprio"],
+        "modalities": list(streams),
         "class_names": CLASSES,
-        "streams": {
-            "tactile": {
-                "type": "vector",
-                "sources": [
-                    {"topic": t, "fields": ["wrench.force.x", "wrench.force.y", "wrench.force.z"]}
-                    for t in TACTILE_TOPICS
-                ],
-            },
-            "proprio": {
-                "type": "vector",
-                "sources": [
-                    {"topic": PROPRIO_TOPIC, "names": SELECTED, "fields": ["position", "effort"]}
-                ],
-            },
-        },
-        **vector_robot_settings(held_by="tactile", lead="proprio"),
-    }
-
-
-def vector_robot_settings(held_by: str, lead: str) -> dict:
-    """A data config's settings beyond its senses for a robot of vector senses alone, always
-    held, every sample its own (the known-answer robots here and tests/knownanswer_weak.py)."""
-    return {
+        "streams": streams,
         "time_base": "header",
         "held": {  # always held; the thresholds apply to method force only
             "method": "none",

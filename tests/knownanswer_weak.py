@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from fillsense.bags import BagWriter
-from knownanswer import manifest_column, vector_robot_settings, write_data_config, write_manifest
+from knownanswer import manifest_column, vector_robot_config, write_data_config, write_manifest
 
 CLASSES = ["empty", "quarter", "half", "full"]
 INSTANCES = ["cup_a", "cup_b", "cup_c"]  # the manifest's instance column: one of each kind
@@ -167,21 +167,14 @@ def instances(dataset: Path) -> dict[str, str]:
 
 def data_config(dataset: Path, cache: Path) -> dict:
     """This robot's data config (the format of conf/data/simulated.yaml)."""
-    return {
-        "_target_": "fillsense.data.FillDataModule.from_config",
-        "dataset_dir": str(dataset),
-        "cache_dir": str(cache),
-        "modalities": list(SENSES),
-        "class_names": CLASSES,
-        "streams": {
-            s: {
-                "type": "vector",
-                "sources": [{"topic": topic(s), "names": joints(s), "fields": ["position"]}],
-            }
-            for s in SENSES
-        },
-        **vector_robot_settings(held_by="grip", lead="grip"),
+    streams = {
+        s: {
+            "type": "vector",
+            "sources": [{"topic": topic(s), "names": joints(s), "fields": ["position"]}],
+        }
+        for s in SENSES
     }
+    return vector_robot_config(dataset, cache, streams, held_by="grip", lead="grip")
 
 
 def write_config_dir(root: Path, dataset: Path, cache: Path) -> Path:
